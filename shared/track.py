@@ -1,0 +1,351 @@
+"""Race tracks: a ROS map_server occupancy grid plus a reference path (the centerline).
+
+Conventions follow the F1Tenth gym so that scans match: the image is flipped top to
+bottom (row 0 is the smallest y), a pixel is free when its value is > 128 (after
+`negate`), and `origin` is the world pose of the bottom-left pixel.  Progress is the
+arc length of the nearest point on the closed centerline; laps are counted on the
+unwrapped progress, so reversing across the line cannot fake a lap.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numba
+import numpy as np
+import yaml
+from PIL import Image, UnidentifiedImageError
+from scipy.ndimage import distance_transform_edt
+
+from shared.errors import InputError
+
+FREE_ABOVE = 128  # the F1Tenth gym's rule: pixel > 128 is free
+
+
+@dataclass(frozen=True)
+class MapFiles:
+    """Where a track came from, and the digests a kernel file pins it to."""
+
+    yaml_path: Path | None
+    image_path: Path | None
+    path_csv: Path | None
+    yaml_sha256: str
+    image_sha256: str
+
+
+@dataclass
+class Track:
+    """An occupancy grid with a closed reference path.
+
+    `free[row, col]` has row 0 at the bottom (smallest y).  `centerline` is (N, 2) in
+    metres, the loop closed implicitly; `widths` is (N, 2): distance to the right and
+    left edge.
+    """
+
+    name: str
+    free: np.ndarray
+    resolution: float
+    origin: tuple[float, float, float]
+    centerline: np.ndarray
+    widths: np.ndarray
+    raceline: np.ndarray | None = None
+    files: MapFiles | None = None
+
+    def __post_init__(self):
+        self.free = np.ascontiguousarray(self.free, dtype=bool)
+        self.centerline = np.ascontiguousarray(self.centerline, dtype=np.float64)
+        self.widths = np.ascontiguousarray(self.widths, dtype=np.float64)
+        if self.centerline.ndim != 2 or self.centerline.shape[0] < 3 or self.centerline.shape[1] != 2:
+            raise InputError(self.name, "the reference path needs at least 3 (x, y) points")
+        seg = np.diff(np.vstack([self.centerline, self.centerline[:1]]), axis=0)
+        self.segment_lengths = np.hypot(seg[:, 0], seg[:, 1])
+        if np.any(self.segment_lengths <= 0):
+            # Repeated points (e.g. a closing point equal to the first) carry no direction.
+            keep = self.segment_lengths > 1e-9
+            self.centerline = np.ascontiguousarray(self.centerline[keep])
+            self.widths = np.ascontiguousarray(self.widths[keep])
+            seg = np.diff(np.vstack([self.centerline, self.centerline[:1]]), axis=0)
+            self.segment_lengths = np.hypot(seg[:, 0], seg[:, 1])
+        # arc[i] = arc length at centerline[i]; arc[N] = length (the closing point)
+        self.arc = np.concatenate([[0.0], np.cumsum(self.segment_lengths)])
+        self.length = float(self.arc[-1])
+        yaw = self.origin[2]
+        self._cos, self._sin = math.cos(yaw), math.sin(yaw)
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.free.shape
+
+    @cached_property
+    def distance(self) -> np.ndarray:
+        """Euclidean distance (m) from each cell centre to the nearest occupied cell centre
+        (off the map counts as occupied); 0 on occupied cells."""
+        d = distance_transform_edt(np.pad(self.free, 1))[1:-1, 1:-1]
+        return (d * self.resolution).astype(np.float32)
+
+    def world_to_map(self, x, y):
+        """World metres to the map frame (origin at the bottom-left corner, axes along the grid)."""
+        dx, dy = np.asarray(x) - self.origin[0], np.asarray(y) - self.origin[1]
+        return self._cos * dx + self._sin * dy, -self._sin * dx + self._cos * dy
+
+    def map_to_world(self, mx, my):
+        mx, my = np.asarray(mx), np.asarray(my)
+        return (self.origin[0] + self._cos * mx - self._sin * my,
+                self.origin[1] + self._sin * mx + self._cos * my)
+
+    def world_to_cell(self, x, y):
+        """(row, col) integer cells; may lie outside the grid (check with `in_grid`)."""
+        mx, my = self.world_to_map(x, y)
+        return (np.floor(my / self.resolution).astype(np.int64),
+                np.floor(mx / self.resolution).astype(np.int64))
+
+    def cell_to_world(self, row, col):
+        """The world position of a cell's centre."""
+        return self.map_to_world((np.asarray(col) + 0.5) * self.resolution,
+                                 (np.asarray(row) + 0.5) * self.resolution)
+
+    def in_grid(self, row, col):
+        row, col = np.asarray(row), np.asarray(col)
+        return (row >= 0) & (row < self.free.shape[0]) & (col >= 0) & (col < self.free.shape[1])
+
+    def is_free(self, x, y):
+        """True where the point lies in a free cell; off the map is not free."""
+        row, col = self.world_to_cell(x, y)
+        inside = self.in_grid(row, col)
+        out = inside & self.free[np.where(inside, row, 0), np.where(inside, col, 0)]
+        return bool(out) if out.ndim == 0 else out
+
+    def free_distance_at(self, points: np.ndarray) -> np.ndarray:
+        """Distance to the nearest wall (m) at world points (N, 2); 0 off the map."""
+        row, col = self.world_to_cell(points[:, 0], points[:, 1])
+        inside = self.in_grid(row, col)
+        return np.where(inside, self.distance[np.where(inside, row, 0), np.where(inside, col, 0)], 0.0)
+
+    # ----------------------------------------------------------------- progress
+    def progress(self, x: float, y: float, hint: int = -1) -> tuple[float, int]:
+        """Arc length (m, in [0, length)) of the nearest centerline point, and its segment.
+
+        With `hint` (the previous segment) only nearby segments are searched, which is
+        what a car moving 0.2 m per step needs; -1 searches the whole loop.
+        """
+        s, i, _ = project(x, y, self.centerline, self.arc, hint, _WINDOW)
+        return s, i
+
+    def start_pose(self) -> tuple[float, float, float]:
+        """First centerline point, facing the second."""
+        (x0, y0), (x1, y1) = self.centerline[0], self.centerline[1]
+        return float(x0), float(y0), math.atan2(y1 - y0, x1 - x0)
+
+    def heading_at(self, s: float) -> float:
+        """Direction of travel of the centerline segment at arc length s."""
+        i = int(np.searchsorted(self.arc, s % self.length, side="right") - 1) % len(self.centerline)
+        a, b = self.centerline[i], self.centerline[(i + 1) % len(self.centerline)]
+        return math.atan2(b[1] - a[1], b[0] - a[0])
+
+
+_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)
+
+
+@numba.njit(cache=True)
+def project(x, y, path, arc, hint, window):
+    """Nearest point of the closed polyline `path` to (x, y).
+
+    Returns (arc length, segment index, squared distance).  Searches `window` segments
+    either side of `hint`, or all of them when hint < 0.
+    """
+    n = path.shape[0]
+    if hint < 0 or 2 * window + 1 >= n:
+        lo, count = 0, n
+    else:
+        lo, count = hint - window, 2 * window + 1
+    best_d2, best_i, best_t = 1e300, 0, 0.0
+    for k in range(count):
+        i = (lo + k) % n
+        j = (i + 1) % n
+        ax, ay = path[i, 0], path[i, 1]
+        dx, dy = path[j, 0] - ax, path[j, 1] - ay
+        seg2 = dx * dx + dy * dy
+        t = ((x - ax) * dx + (y - ay) * dy) / seg2
+        t = min(1.0, max(0.0, t))
+        px, py = ax + t * dx - x, ay + t * dy - y
+        d2 = px * px + py * py
+        if d2 < best_d2:
+            best_d2, best_i, best_t = d2, i, t
+    s = arc[best_i] + best_t * (arc[best_i + 1] - arc[best_i])
+    if s >= arc[n]:
+        s -= arc[n]
+    return s, best_i, best_d2
+
+
+class LapCounter:
+    """Counts laps on the unwrapped progress along the loop.
+
+    Each update adds the wrapped change in arc length, so driving backwards over the
+    start line subtracts progress and a lap needs a full forward loop past the best so far.
+    """
+
+    def __init__(self, length: float, s0: float = 0.0):
+        self.length = length
+        self.reset(s0)
+
+    def reset(self, s0: float = 0.0) -> None:
+        self.s = s0
+        self.total = 0.0   # unwrapped progress since reset (m)
+        self.laps = 0
+
+    def update(self, s: float) -> bool:
+        """Feed the new arc length; returns True when this update completes a lap."""
+        ds = (s - self.s + 0.5 * self.length) % self.length - 0.5 * self.length
+        self.s = s
+        self.total += ds
+        if self.total >= (self.laps + 1) * self.length:
+            self.laps += 1
+            return True
+        return False
+
+
+# ---------------------------------------------------------------------- loading
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def read_map_yaml(path: Path) -> dict:
+    """The map_server YAML fields we use, validated."""
+    if not path.is_file():
+        raise InputError(path, "map file not found")
+    try:
+        meta = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise InputError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(meta, dict):
+        raise InputError(path, "not a map_server YAML mapping")
+    for key in ("image", "resolution", "origin"):
+        if key not in meta:
+            raise InputError(path, f"missing '{key}'")
+    try:
+        res = float(meta["resolution"])
+    except (TypeError, ValueError):
+        raise InputError(path, f"'resolution' is not a number: {meta['resolution']!r}") from None
+    if not (res > 0 and math.isfinite(res)):
+        raise InputError(path, f"'resolution' must be positive, got {res}")
+    origin = meta["origin"]
+    try:
+        origin = tuple(float(v) for v in origin)
+    except (TypeError, ValueError):
+        origin = ()
+    if len(origin) != 3 or not all(map(math.isfinite, origin)):
+        raise InputError(path, f"'origin' must be [x, y, yaw], got {meta['origin']!r}")
+    return {"image": str(meta["image"]), "resolution": res, "origin": origin,
+            "negate": int(meta.get("negate", 0) or 0)}
+
+
+def read_occupancy(image_path: Path, negate: int) -> np.ndarray:
+    """Free cells (bool, row 0 at the bottom) from a PNG/PGM, by the gym's > 128 rule."""
+    if not image_path.is_file():
+        raise InputError(image_path, "map image not found")
+    try:
+        with Image.open(image_path) as im:
+            pixels = np.asarray(im.convert("L"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise InputError(image_path, f"unreadable image ({e.__class__.__name__})") from None
+    if negate:
+        pixels = 255 - pixels
+    return np.flipud(pixels > FREE_ABOVE).copy()
+
+
+def read_csv(path: Path, columns: tuple[int, ...]) -> np.ndarray:
+    """Numeric CSV with ',' or ';' separators; '#' lines and a text header are skipped.
+
+    Every row must have one of the allowed column counts.
+    """
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"unreadable CSV ({e.__class__.__name__})") from None
+    rows = []
+    for lineno, line in enumerate(lines, 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = [p.strip() for p in line.replace(";", ",").split(",")]
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            if not rows:      # a header line without '#'
+                continue
+            raise InputError(path, f"line {lineno}: not numeric") from None
+        if len(values) not in columns:
+            want = " or ".join(map(str, columns))
+            raise InputError(path, f"line {lineno}: {len(values)} columns, expected {want}")
+        if not all(map(math.isfinite, values)):
+            raise InputError(path, f"line {lineno}: non-finite value")
+        rows.append(values)
+    if len(rows) < 3:
+        raise InputError(path, "fewer than 3 data rows")
+    if len({len(r) for r in rows}) != 1:
+        raise InputError(path, "rows have different column counts")
+    return np.array(rows, dtype=np.float64)
+
+
+def read_centerline(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """`x, y, w_right, w_left` (4 columns), or the 6-column `x, y, nx, ny, w_right, w_left`."""
+    data = read_csv(path, (4, 6))
+    if data.shape[1] == 6:
+        return data[:, :2], data[:, 4:6]
+    return data[:, :2], data[:, 2:4]
+
+
+def read_raceline(path: Path) -> np.ndarray:
+    """TUMFTM raceline `s, x, y, psi, kappa, vx, ax` (7 columns) -> (M, 2) points."""
+    return read_csv(path, (7,))[:, 1:3]
+
+
+def _find_path_files(yaml_path: Path) -> tuple[Path | None, Path | None]:
+    """(centerline, raceline) next to the map, by the names public F1Tenth maps use."""
+    d, stem = yaml_path.parent, yaml_path.stem
+    centerline = next((p for p in (d / f"{stem}_centerline.csv", d / f"{stem}_std.csv") if p.is_file()), None)
+    raceline = next((p for p in (d / f"{stem}_raceline.csv", *sorted(d.glob("*_waypoints.csv")))
+                     if p.is_file()), None)
+    return centerline, raceline
+
+
+def load_track(yaml_path: str | Path, centerline: str | Path | None = None) -> Track:
+    """Load a map_server YAML and its reference path.
+
+    The centerline is `<name>_centerline.csv` (or `<name>_std.csv`) beside the YAML unless
+    given; a map with only a raceline (`<name>_raceline.csv`, `*_waypoints.csv`) uses the
+    raceline as its reference path, with widths from the distance transform.
+    """
+    yaml_path = Path(yaml_path)
+    meta = read_map_yaml(yaml_path)
+    image_path = yaml_path.parent / meta["image"]
+    free = read_occupancy(image_path, meta["negate"])
+
+    found_center, found_race = _find_path_files(yaml_path)
+    center_path = Path(centerline) if centerline is not None else found_center
+    raceline = read_raceline(found_race) if found_race is not None and found_race.suffix == ".csv" else None
+    if center_path is not None:
+        if not center_path.is_file():
+            raise InputError(center_path, "centerline file not found")
+        points, widths = read_centerline(center_path)
+        path_csv = center_path
+    elif raceline is not None:
+        points, widths, path_csv = raceline, None, found_race
+    else:
+        raise InputError(yaml_path, f"no centerline: expected {yaml_path.stem}_centerline.csv beside it")
+
+    track = Track(name=yaml_path.stem, free=free, resolution=meta["resolution"],
+                  origin=meta["origin"], centerline=points,
+                  widths=widths if widths is not None else np.zeros_like(points),
+                  raceline=raceline,
+                  files=MapFiles(yaml_path, image_path, path_csv,
+                                 _sha256(yaml_path), _sha256(image_path)))
+    if widths is None:
+        track.widths = np.repeat(track.free_distance_at(track.centerline)[:, None], 2, axis=1)
+    return track
+

@@ -1,0 +1,190 @@
+"""The one vehicle model: the F1Tenth gym's single-track model (CommonRoad "ST").
+
+The simulator, the kernel generator and the supervisor's prediction all call
+`advance` / `rollout` here, so what the kernel promises is what the car does.
+
+State (gym order): x, y, steering angle, speed, yaw, yaw rate, slip angle.
+Input per physics step: a steering target and a speed target; the controllers turn
+them into a steering rate and an acceleration within the car's limits.  Below
+`v_kinematic` the kinematic model replaces the dynamic one (its 1/v terms blow up).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numba
+import numpy as np
+
+X, Y, STEER, SPEED, YAW, YAW_RATE, SLIP = range(7)
+STATE_SIZE = 7
+
+RK4, EULER = 0, 1
+INTEGRATORS = {"rk4": RK4, "euler": EULER}
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """F1Tenth defaults (DESIGN.md §4).  Angles in rad, lengths in m, SI elsewhere."""
+
+    mu: float = 1.0489
+    C_Sf: float = 4.718
+    C_Sr: float = 5.4562
+    lf: float = 0.15875
+    lr: float = 0.17145
+    h: float = 0.074
+    m: float = 3.74
+    I: float = 0.04712
+    s_min: float = -0.4189
+    s_max: float = 0.4189
+    sv_min: float = -3.2
+    sv_max: float = 3.2
+    v_switch: float = 7.319
+    a_max: float = 9.51
+    v_min: float = -5.0
+    v_max: float = 20.0
+    v_kinematic: float = 0.5   # the gym's switch to the kinematic model
+    length: float = 0.58
+    width: float = 0.31
+
+    @property
+    def wheelbase(self) -> float:
+        return self.lf + self.lr
+
+    def array(self) -> np.ndarray:
+        """The parameters as the float64 vector the compiled functions take."""
+        return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
+
+    def replace(self, **changes) -> "VehicleParams":
+        return VehicleParams(**{**asdict(self), **changes})
+
+
+# indices into VehicleParams.array()
+(_MU, _CSF, _CSR, _LF, _LR, _H, _M, _I, _SMIN, _SMAX, _SVMIN, _SVMAX,
+ _VSW, _AMAX, _VMIN, _VMAX, _VKIN) = range(17)
+_G = 9.81
+
+
+@numba.njit(cache=True)
+def steering_rate(target, current, p, dt):
+    """Steering rate that reaches `target` without overshoot, within the rate limit.
+
+    (The gym's controller applies the full rate whenever the error exceeds 1e-4 and so
+    chatters ±sv_max·dt around the target.)
+    """
+    target = min(p[_SMAX], max(p[_SMIN], target))
+    return min(p[_SVMAX], max(p[_SVMIN], (target - current) / dt))
+
+
+@numba.njit(cache=True)
+def acceleration(target, current, p):
+    """The gym's proportional speed controller."""
+    diff = target - current
+    if current > 0.0:
+        kp = 10.0 * p[_AMAX] / (p[_VMAX] if diff > 0 else -p[_VMIN])
+    else:
+        kp = 2.0 * p[_AMAX] / (p[_VMAX] if diff > 0 else -p[_VMIN])
+    return kp * diff
+
+
+@numba.njit(cache=True)
+def _constrain(state, sv, acc, p):
+    """The gym's steering and acceleration constraints."""
+    steer, v = state[STEER], state[SPEED]
+    if (steer <= p[_SMIN] and sv <= 0.0) or (steer >= p[_SMAX] and sv >= 0.0):
+        sv = 0.0
+    else:
+        sv = min(p[_SVMAX], max(p[_SVMIN], sv))
+    pos_limit = p[_AMAX] * p[_VSW] / v if v > p[_VSW] else p[_AMAX]
+    if (v <= p[_VMIN] and acc <= 0.0) or (v >= p[_VMAX] and acc >= 0.0):
+        acc = 0.0
+    else:
+        acc = min(pos_limit, max(-p[_AMAX], acc))
+    return sv, acc
+
+
+@numba.njit(cache=True)
+def derivatives(state, sv, acc, p, out):
+    """d(state)/dt of the single-track model into `out` (kinematic at low speed)."""
+    sv, acc = _constrain(state, sv, acc, p)
+    steer, v, yaw, r, beta = state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
+    lf, lr = p[_LF], p[_LR]
+    lwb = lf + lr
+    out[STEER] = sv
+    out[SPEED] = acc
+    if abs(v) < p[_VKIN]:
+        out[X] = v * math.cos(yaw)
+        out[Y] = v * math.sin(yaw)
+        out[YAW] = v / lwb * math.tan(steer)
+        out[YAW_RATE] = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
+        out[SLIP] = 0.0
+        return
+    mu, csf, csr, h, m, inertia = p[_MU], p[_CSF], p[_CSR], p[_H], p[_M], p[_I]
+    front = csf * (_G * lr - acc * h)
+    rear = csr * (_G * lf + acc * h)
+    out[X] = v * math.cos(beta + yaw)
+    out[Y] = v * math.sin(beta + yaw)
+    out[YAW] = r
+    out[YAW_RATE] = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
+                     + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
+                     + mu * m / (inertia * lwb) * lf * front * steer)
+    out[SLIP] = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
+                 - mu / (v * lwb) * (rear + front) * beta
+                 + mu / (v * lwb) * front * steer)
+
+
+@numba.njit(cache=True)
+def physics_step(state, steer_target, speed_target, p, dt, integrator):
+    """One physics step in place: controllers, then RK4 or Euler with inputs held."""
+    sv = steering_rate(steer_target, state[STEER], p, dt)
+    acc = acceleration(speed_target, state[SPEED], p)
+    k1 = np.empty(STATE_SIZE)
+    derivatives(state, sv, acc, p, k1)
+    if integrator == EULER:
+        for i in range(STATE_SIZE):
+            state[i] += dt * k1[i]
+    else:
+        k2 = np.empty(STATE_SIZE)
+        k3 = np.empty(STATE_SIZE)
+        k4 = np.empty(STATE_SIZE)
+        tmp = np.empty(STATE_SIZE)
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + 0.5 * dt * k1[i]
+        derivatives(tmp, sv, acc, p, k2)
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + 0.5 * dt * k2[i]
+        derivatives(tmp, sv, acc, p, k3)
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + dt * k3[i]
+        derivatives(tmp, sv, acc, p, k4)
+        for i in range(STATE_SIZE):
+            state[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    # integration can step a hair past the limit; the car's steering cannot
+    state[STEER] = min(p[_SMAX], max(p[_SMIN], state[STEER]))
+
+
+@numba.njit(cache=True)
+def advance(state, steer_targets, speed_target, p, dt, integrator):
+    """Run len(steer_targets) physics steps in place (one target per step, so a
+    steering delay is just a shifted target sequence)."""
+    for k in range(steer_targets.shape[0]):
+        physics_step(state, steer_targets[k], speed_target, p, dt, integrator)
+
+
+@numba.njit(cache=True)
+def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
+    """States after each of n_steps physics steps with a constant target: (n_steps, 7).
+    `state` is not modified."""
+    s = state.copy()
+    out = np.empty((n_steps, STATE_SIZE))
+    for k in range(n_steps):
+        physics_step(s, steer_target, speed_target, p, dt, integrator)
+        out[k] = s
+    return out
+
+
+def initial_state(x: float, y: float, yaw: float, speed: float = 0.0, steer: float = 0.0) -> np.ndarray:
+    state = np.zeros(STATE_SIZE)
+    state[X], state[Y], state[YAW], state[SPEED], state[STEER] = x, y, yaw, speed, steer
+    return state

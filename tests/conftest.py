@@ -1,0 +1,42 @@
+"""Shared fixtures: the public F1Tenth maps (read from ../shared/maps, never copied) and
+small synthetic tracks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.track import Track
+
+MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
+PAPER_MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
+ALL_MAPS = ("f1_aut", "f1_aut_wide", "f1_esp", "f1_gbr", "f1_mco", "porto", "example_map")
+
+
+def map_yaml(name: str) -> Path:
+    path = MAPS_DIR / name / f"{name}.yaml"
+    if not path.is_file():
+        pytest.skip(f"public map {name} not available at {MAPS_DIR}")
+    return path
+
+
+def ring_track(outer: float = 6.0, inner: float = 4.2, resolution: float = 0.05) -> Track:
+    """A circular corridor centred on the origin (width outer - inner), counter-clockwise."""
+    half = outer + 0.5
+    n = int(round(2 * half / resolution))
+    centres = (np.arange(n) + 0.5) * resolution - half
+    xx, yy = np.meshgrid(centres, centres)
+    r = np.hypot(xx, yy)
+    free = (r < outer) & (r > inner)
+    radius = 0.5 * (outer + inner)
+    a = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    center = np.column_stack([radius * np.cos(a - np.pi / 2), radius * np.sin(a - np.pi / 2)])
+    widths = np.full((len(a), 2), 0.5 * (outer - inner))
+    return Track("ring", free, resolution, (-half, -half, 0.0), center, widths)
+
+
+@pytest.fixture
+def ring() -> Track:
+    return ring_track()

@@ -1,0 +1,117 @@
+"""The simulated car end to end, and `viable sim`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from shared.builtin_track import builtin_track
+from shared.track import load_track
+from vehicle.drivers import make_driver
+from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.drive import drive
+from tests.conftest import PAPER_MAPS, map_yaml
+
+
+def test_observation_is_20_beams_in_unit_range():
+    car = SimCar(builtin_track())
+    obs, info = car.reset(seed=0)
+    assert obs.shape == (20,) and obs.dtype == np.float32
+    assert (obs >= 0).all() and (obs <= 1).all()
+    assert car.scan.shape == (1080,)
+    # beams ahead see farther on the start straight than beams to the side
+    assert obs[9:11].mean() > obs[[0, -1]].mean()
+
+
+def test_pure_pursuit_laps_the_builtin_track_at_2_m_s():
+    track = builtin_track()
+    result = drive(SimCar(track), make_driver("pure-pursuit", track), 2000, seed=0)
+    assert result["collisions"] == 0 and result["laps"] >= 4
+    # pure pursuit cuts corners a little: lap time within 6% of length / speed
+    assert result["mean_lap_time_s"] == pytest.approx(track.length / 2.0, rel=0.06)
+
+
+@pytest.mark.parametrize("name", PAPER_MAPS)
+def test_pure_pursuit_laps_the_paper_maps(name):
+    track = load_track(map_yaml(name))
+    steps = int(1.1 * track.length / 0.2)        # a little over one lap
+    result = drive(SimCar(track), make_driver("pure-pursuit", track), steps, seed=0)
+    assert result["collisions"] == 0 and result["laps"] == 1
+    assert result["lap_times_s"][0] == pytest.approx(track.length / 2.0, rel=0.06)
+
+
+def test_straight_collides_and_resets_to_the_start():
+    track = builtin_track()
+    car = SimCar(track)
+    obs, info = car.reset(seed=0)
+    for _ in range(200):
+        obs, reward, terminated, truncated, info = car.step(0.0)
+        if terminated:
+            break
+    assert terminated and info["collision"] and reward == -1.0
+    result = drive(SimCar(track), make_driver("straight", track), 300, seed=0)
+    assert result["collisions"] >= 2
+
+
+def test_reset_options_and_seeded_determinism():
+    track = builtin_track()
+    car = SimCar(track, SimConfig(pose_noise=0.02))
+    obs, info = car.reset(seed=3, options={"pose": (5.0, 0.1, 0.05), "speed": 1.0})
+    assert info["true_pose"] == (5.0, 0.1, 0.05) and info["speed"] == 1.0
+    a = [car.step(0.1)[0] for _ in range(5)]
+    car.reset(seed=3, options={"pose": (5.0, 0.1, 0.05), "speed": 1.0})
+    b = [car.step(0.1)[0] for _ in range(5)]
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert info["pose"] != info["true_pose"], "pose noise reaches the reported pose"
+
+
+def test_steering_delay_holds_the_old_command():
+    track = builtin_track()
+    car = SimCar(track, SimConfig(steer_delay=10))
+    car.reset(seed=0)
+    _, _, _, _, info = car.step(0.3)
+    assert info["steering"] == 0.0          # the command has not reached the servo yet
+    _, _, _, _, info = car.step(0.3)
+    assert info["steering"] > 0.25
+
+
+def _viable(*args):
+    return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_viable_sim_json():
+    out = _viable("sim", "--policy", "pure-pursuit", "--steps", "800", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    for key in ("map", "policy", "steps", "collisions", "laps", "lap_times_s", "progress_m"):
+        assert key in result
+    assert result["map"] == "builtin" and result["collisions"] == 0 and result["laps"] >= 2
+
+
+def test_viable_sim_straight_says_it_collided():
+    out = _viable("sim", "--policy", "straight", "--steps", "300")
+    assert out.returncode == 0 and "collisions" in out.stdout
+    assert " 0 collisions" not in out.stdout
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--map", "/no/such/map.yaml"], "/no/such/map.yaml: map file not found"),
+    (["--steps", "0"], "must be > 0"),
+    (["--policy", "teleport"], "invalid choice"),
+])
+def test_viable_sim_bad_input_exits_2_with_one_line(args, needle):
+    out = _viable("sim", *args)
+    assert out.returncode == 2
+    assert needle in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_bad_map_file_is_one_line(tmp_path):
+    (tmp_path / "m.yaml").write_text("image: m.png\norigin: [0, 0, 0]\n")
+    out = _viable("sim", "--map", str(tmp_path / "m.yaml"))
+    assert out.returncode == 2
+    assert out.stderr.strip() == f"viable sim: error: {tmp_path / 'm.yaml'}: missing 'resolution'"

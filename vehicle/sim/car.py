@@ -1,0 +1,171 @@
+"""The simulated F1Tenth car with a Gymnasium-style API (no gymnasium needed).
+
+One `step` is one agent step (0.1 s): the steering action is held for 10 physics steps
+of the shared vehicle model at a constant speed target, then the LiDAR scans, the
+footprint is tested against the map and progress along the centerline is updated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.observation import beam_indices, observe
+from shared.track import LapCounter, Track
+from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleParams, advance,
+                                  initial_state)
+from vehicle.sim.collision import footprint_collides
+from vehicle.sim.lidar import Lidar, step_grid
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """How the simulated car and its sensors behave.  Noise and friction knobs exist to
+    test the supervisor against a car that is not the model it predicts with."""
+
+    speed: float = 2.0            # m/s, the constant speed target
+    physics_dt: float = 0.01      # s
+    agent_dt: float = 0.1         # s, the planner period
+    integrator: str = "rk4"       # or "euler"
+    steer_delay: int = 0          # physics steps between command and steering servo
+    lidar_beams: int = 1080
+    lidar_fov: float = 4.7        # rad
+    lidar_range: float = 30.0     # m
+    lidar_noise: float = 0.01     # m, Gaussian
+    pose_noise: float = 0.0       # m, Gaussian on the reported position
+    heading_noise: float = 0.0    # rad, Gaussian on the reported heading
+    friction_scale: float = 1.0   # the car's mu relative to the model's
+    max_steps: int = 0            # truncate an episode after this many steps (0: never)
+
+    def __post_init__(self):
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {sorted(INTEGRATORS)}, got {self.integrator!r}")
+        ratio = self.agent_dt / self.physics_dt
+        if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError("agent_dt must be a whole multiple of physics_dt")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.agent_dt / self.physics_dt))
+
+
+class SimCar:
+    """reset(seed=, options=) -> (obs, info); step(steering) -> obs, reward, terminated,
+    truncated, info.
+
+    The reward is the conventional one (progress / track length, +1 per lap, -1 on a
+    crash); supervised training ignores it.  `info["pose"]` is what a localiser would
+    report (with pose noise); `info["true_pose"]` is the ground truth.
+    """
+
+    def __init__(self, track: Track, config: SimConfig = SimConfig(),
+                 vehicle: VehicleParams = VehicleParams()):
+        self.track, self.config, self.vehicle = track, config, vehicle
+        self.params = vehicle.replace(mu=vehicle.mu * config.friction_scale).array()
+        self.lidar = Lidar(config.lidar_beams, config.lidar_fov, config.lidar_range, config.lidar_noise)
+        self._obs_idx = beam_indices(self.lidar.angle_min, self.lidar.angle_increment, config.lidar_beams)
+        self._integrator = INTEGRATORS[config.integrator]
+        self._dist = track.distance
+        self._grid = step_grid(track.free)
+        self._half_len, self._half_wid = vehicle.length / 2, vehicle.width / 2
+        self.laps = LapCounter(track.length)
+        self.rng = np.random.default_rng()
+        self.state = initial_state(*track.start_pose(), speed=config.speed)
+        self.scan = np.zeros(config.lidar_beams, dtype=np.float32)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Place the car at the start pose, or at options["pose"] = (x, y, yaw), moving at
+        options.get("speed", config.speed) with options.get("steering", 0)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        options = options or {}
+        x, y, yaw = options.get("pose", self.track.start_pose())
+        self.state = initial_state(x, y, yaw, speed=options.get("speed", self.config.speed),
+                                   steer=options.get("steering", 0.0))
+        self._pending = np.full(self.config.steer_delay, self.state[STEER])
+        self.steps = 0
+        self.time = 0.0
+        self._lap_start = 0.0
+        self._hint = -1
+        s = self._progress()
+        self.laps.reset(s)
+        self._last_total = 0.0
+        self.collided = self._collides()
+        obs = self._sense()
+        return obs, self._info(lap=False, lap_time=None)
+
+    def step(self, action):
+        steer = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+        if not math.isfinite(steer):
+            steer = 0.0
+        cfg = self.config
+        targets = np.concatenate([self._pending, np.full(cfg.substeps, steer)])
+        self._pending = targets[cfg.substeps:]
+        advance(self.state, targets[:cfg.substeps], cfg.speed, self.params, cfg.physics_dt, self._integrator)
+        self.steps += 1
+        self.time += cfg.agent_dt
+
+        lap = self.laps.update(self._progress())
+        lap_time = None
+        if lap:
+            lap_time = self.time - self._lap_start
+            self._lap_start = self.time
+        self.collided = self._collides()
+        obs = self._sense()
+        reward = (-1.0 if self.collided else self._reward_progress()) + (1.0 if lap else 0.0)
+        truncated = bool(cfg.max_steps and self.steps >= cfg.max_steps)
+        return obs, reward, self.collided, truncated, self._info(lap, lap_time)
+
+    # ------------------------------------------------------------- internals
+    def _map_pose(self):
+        mx, my = self.track.world_to_map(self.state[X], self.state[Y])
+        return float(mx), float(my), float(self.state[YAW] - self.track.origin[2])
+
+    def _progress(self) -> float:
+        s, self._hint = self.track.progress(self.state[X], self.state[Y], self._hint)
+        return s
+
+    def _reward_progress(self) -> float:
+        r = (self.laps.total - self._last_total) / self.track.length
+        self._last_total = self.laps.total
+        return r
+
+    def _collides(self) -> bool:
+        mx, my, myaw = self._map_pose()
+        return bool(footprint_collides(self._dist, self.track.resolution, mx, my, myaw,
+                                       self._half_len, self._half_wid))
+
+    def _sense(self) -> np.ndarray:
+        mx, my, myaw = self._map_pose()
+        self.scan = self.lidar.scan(self._grid, self.track.resolution, mx, my, myaw, self.rng)
+        return observe(self.scan, self._obs_idx)
+
+    def true_pose(self) -> tuple[float, float, float]:
+        return float(self.state[X]), float(self.state[Y]), float(self.state[YAW])
+
+    def measured_pose(self) -> tuple[float, float, float]:
+        x, y, yaw = self.true_pose()
+        cfg = self.config
+        if cfg.pose_noise > 0:
+            x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
+        if cfg.heading_noise > 0:
+            yaw += self.rng.normal(0, cfg.heading_noise)
+        return x, y, yaw
+
+    def _info(self, lap: bool, lap_time: float | None) -> dict:
+        return {
+            "pose": self.measured_pose(),
+            "true_pose": self.true_pose(),
+            "speed": float(self.state[SPEED]),
+            "steering": float(self.state[STEER]),
+            "progress_m": self.laps.total,
+            "laps": self.laps.laps,
+            "lap_completed": lap,
+            "lap_time_s": lap_time,
+            "collision": self.collided,
+            "time_s": self.time,
+            "step": self.steps,
+        }

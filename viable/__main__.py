@@ -1,0 +1,5 @@
+import sys
+
+from viable.cli import main
+
+sys.exit(main())

@@ -1,0 +1,49 @@
+"""`viable <command> ...`: dispatch to one command module, imported only when used.
+
+The car installs without torch or rerun, so a command's module (and what it imports)
+is loaded only when that command runs; `viable --help` imports none of them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from shared.errors import EXIT_BAD_INPUT, InputError
+
+# command -> (module with build_parser() and run(args), one-line help)
+COMMANDS = {
+    "sim": ("viable.commands.sim", "drive a simulated car with a scripted driver"),
+    "track": ("viable.commands.track", "export the built-in track as map_server files"),
+}
+
+USAGE = "usage: viable <command> [options]   (viable <command> --help for its options)"
+
+
+def _help() -> str:
+    width = max(map(len, COMMANDS))
+    lines = [USAGE, "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_help())
+        return 0 if argv else EXIT_BAD_INPUT
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"viable: error: unknown command {name!r}\n{USAGE}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    module = importlib.import_module(COMMANDS[name][0])
+    parser = module.build_parser()
+    parser.prog = f"viable {name}"
+    args = parser.parse_args(rest)
+    try:
+        return int(module.run(args) or 0)
+    except InputError as e:
+        print(f"viable {name}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130

@@ -1,0 +1,1 @@
+"""One module per command: build_parser() and run(args) -> exit code."""

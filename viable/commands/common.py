@@ -1,0 +1,60 @@
+"""What several commands share: the --map option, JSON output, progress bars."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from shared.builtin_track import builtin_track
+from shared.errors import EXIT_BAD_INPUT
+from shared.track import Track, load_track
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the project's error style: one line naming the bad value, exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def add_map_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--map", metavar="M.yaml", default=None,
+                        help="map_server YAML with a centerline CSV beside it (default: the built-in track)")
+
+
+def load_map(path: str | None) -> Track:
+    return builtin_track() if path is None else load_track(path)
+
+
+def map_name(path: str | None) -> str:
+    return "builtin" if path is None else path
+
+
+def emit_json(obj: dict) -> None:
+    """The single machine-readable result object on stdout."""
+    json.dump(obj, sys.stdout, separators=(",", ":"))
+    sys.stdout.write("\n")
+    sys.stdout.flush()
+
+
+def progress(total: int, desc: str, enabled: bool = True):
+    """A progress bar on stderr (quiet when stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr, dynamic_ncols=True,
+                disable=not enabled or not sys.stderr.isatty(), mininterval=0.5)
+
+
+def non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
