@@ -84,3 +84,63 @@ class NumpyPolicy:
             if i < last:
                 np.maximum(h, 0.0, out=h)
         return float(self.scale * np.tanh(h[0]))
+
+
+# ---------------------------------------------------------------------- files
+POLICY_FILE = "policy.npz"
+_FILE_FORMAT = "viable-policy"
+_FILE_VERSION = 1
+
+
+def save_policy(path, weights: PolicyWeights) -> None:
+    """Write weights as an .npz: one float32 array per layer name plus a JSON header
+    (format, version, policy version, architecture, sha256).  No pickle either way."""
+    import json
+    from pathlib import Path
+
+    weights.validate()
+    header = json.dumps({"format": _FILE_FORMAT, "format_version": _FILE_VERSION, "version": weights.version,
+                         "architecture": weights.architecture, "sha256": weights.digest()})
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, header=np.array(header),
+                 **{name: np.asarray(weights.arrays[name], np.float32) for name, _ in layer_names(weights.architecture)})
+    tmp.replace(path)
+
+
+def load_policy(path) -> PolicyWeights:
+    """Read `save_policy`'s file (or a run directory holding policy.npz); a missing,
+    malformed, tampered or wrongly shaped file raises InputError naming it."""
+    import json
+    import zipfile
+    from pathlib import Path
+
+    from shared.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / POLICY_FILE
+    if not path.is_file():
+        raise InputError(path, "no such policy file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            header = json.loads(str(f["header"]))
+            if header.get("format") != _FILE_FORMAT:
+                raise InputError(path, "not a viable policy file")
+            if header.get("format_version") != _FILE_VERSION:
+                raise InputError(path, f"policy file format {header.get('format_version')!r}, expected {_FILE_VERSION}")
+            arch = header["architecture"]
+            arrays = {name: f[name] for name, _ in layer_names(arch)}
+            weights = PolicyWeights(int(header["version"]), arch, arrays)
+    except InputError:
+        raise
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+        raise InputError(path, f"cannot read policy: {e}") from None
+    try:
+        weights.validate()
+    except ValueError as e:
+        raise InputError(path, str(e)) from None
+    if weights.digest() != header.get("sha256"):
+        raise InputError(path, "sha256 does not match the weights (corrupted or edited file)")
+    return weights

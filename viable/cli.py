@@ -14,6 +14,8 @@ from shared.errors import EXIT_BAD_INPUT, InputError
 # command -> (module with build_parser() and run(args), one-line help)
 COMMANDS = {
     "sim": ("viable.commands.sim", "drive a simulated car with a scripted driver"),
+    "train": ("viable.commands.train", "train TD3 on the simulated car (supervised or --baseline)"),
+    "eval": ("viable.commands.eval", "evaluate a policy for N laps without the supervisor"),
     "track": ("viable.commands.track", "export the built-in track as map_server files"),
 }
 

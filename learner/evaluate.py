@@ -1,0 +1,189 @@
+"""The paper's evaluation: drive laps without the supervisor and measure them.
+
+The car starts at the start pose and drives `laps` consecutive laps; a collision (or a
+lap that takes longer than `timeout_factor` x the nominal lap time) fails that lap and
+puts the car back at the start.  Metrics (DESIGN.md §4):
+
+- success_rate: laps completed without collision / laps attempted (0..1)
+- mean_lap_time_s over completed laps, and normalised_lap_time = it / (centerline length / speed)
+- mean_abs_steering_rad: mean |steering command| over every step driven
+- total_curvature: sum of |kappa| along the 10 Hz path of a completed lap (1/m), averaged
+  over completed laps, kappa = heading change / distance between path points
+- distance_m: metres driven in all
+- with a supervisor: interventions_per_lap
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from shared.policy import NumpyPolicy
+from shared.track import Track
+from vehicle.platform import Sensors
+from vehicle.pure_pursuit import PurePursuit
+from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.platform import SimPlatform
+
+Driver = Callable[[Sensors], float]
+
+
+def policy_driver(policy: NumpyPolicy) -> Driver:
+    """The deterministic policy on the LiDAR observation (no exploration noise)."""
+    return lambda sensors: policy.act(sensors.observation())
+
+
+def pure_pursuit_driver(track: Track) -> Driver:
+    pp = PurePursuit(track)
+    return lambda sensors: pp.steer(*sensors.pose)
+
+
+@dataclass
+class LapRecord:
+    completed: bool
+    time_s: float | None
+    path: np.ndarray            # (n, 2) true positions at 10 Hz, from the lap's start
+    steering: np.ndarray        # commands driven during the lap
+    interventions: int
+    end: str                    # "lap", "collision" or "timeout"
+
+
+@dataclass
+class Evaluation:
+    summary: dict
+    laps: list[LapRecord] = field(repr=False)
+
+
+def path_curvature(path: np.ndarray) -> np.ndarray:
+    """|kappa| at each interior point of a polyline: turn angle / mean adjacent segment length."""
+    if len(path) < 3:
+        return np.zeros(0)
+    seg = np.diff(path, axis=0)
+    ds = np.hypot(seg[:, 0], seg[:, 1])
+    keep = ds > 1e-9
+    seg, ds = seg[keep], ds[keep]
+    if len(seg) < 2:
+        return np.zeros(0)
+    heading = np.arctan2(seg[:, 1], seg[:, 0])
+    turn = (np.diff(heading) + math.pi) % (2 * math.pi) - math.pi
+    return np.abs(turn) / (0.5 * (ds[1:] + ds[:-1]))
+
+
+def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, speed: float = 2.0,
+             seed: int = 0, timeout_factor: float = 3.0, sim_config: SimConfig | None = None,
+             on_lap: Callable[[LapRecord], None] | None = None) -> Evaluation:
+    """Drive `laps` laps with `driver` (optionally under `supervisor`) and measure them."""
+    if laps <= 0:
+        raise ValueError("laps must be > 0")
+    config = sim_config or SimConfig(speed=speed)
+    platform = SimPlatform(SimCar(track, config), seed=seed)
+    nominal = track.length / config.speed
+    max_steps = int(math.ceil(timeout_factor * nominal / config.agent_dt))
+    records: list[LapRecord] = []
+    total_steps = total_interventions = 0
+
+    def new_lap():
+        pose = platform.car.true_pose()
+        return [pose[:2]], [], 0
+
+    path, steering, interventions = new_lap()
+    if supervisor is not None and hasattr(supervisor, "reset"):
+        supervisor.reset()
+    while len(records) < laps:
+        sensors = platform.sensors()
+        action = float(driver(sensors))
+        if supervisor is not None:
+            d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=action)
+            action = float(d.action)
+            interventions += bool(d.intervened)
+        platform.drive(action, config.speed)
+        info = platform.sensors().info
+        total_steps += 1
+        path.append(info["true_pose"][:2])
+        steering.append(action)
+        end = None
+        if info["collision"]:
+            end = "collision"
+        elif info["lap_completed"]:
+            end = "lap"
+        elif len(steering) >= max_steps:
+            end = "timeout"
+        if end is None:
+            continue
+        done = end == "lap"
+        rec = LapRecord(done, info["lap_time_s"] if done else None, np.asarray(path), np.asarray(steering),
+                        interventions, end)
+        records.append(rec)
+        total_interventions += interventions
+        if on_lap is not None:
+            on_lap(rec)
+        if not done:
+            platform.reset()
+            if supervisor is not None and hasattr(supervisor, "reset"):
+                supervisor.reset()
+        path, steering, interventions = new_lap()
+
+    done = [r for r in records if r.completed]
+    all_steer = np.concatenate([r.steering for r in records])
+    distance = sum(float(np.hypot(*np.diff(r.path, axis=0).T).sum()) for r in records)
+    mean_time = float(np.mean([r.time_s for r in done])) if done else None
+    summary = {
+        "map": track.name,
+        "laps": len(records),
+        "laps_completed": len(done),
+        "collisions": sum(r.end == "collision" for r in records),
+        "timeouts": sum(r.end == "timeout" for r in records),
+        "success_rate": len(done) / len(records),
+        "mean_lap_time_s": round(mean_time, 3) if mean_time is not None else None,
+        "normalised_lap_time": round(mean_time / nominal, 4) if mean_time is not None else None,
+        "mean_abs_steering_rad": round(float(np.abs(all_steer).mean()), 5),
+        "total_curvature": (round(float(np.mean([path_curvature(r.path).sum() for r in done])), 3)
+                            if done else None),
+        "distance_m": round(distance, 2),
+        "steps": total_steps,
+        "speed_m_s": config.speed,
+        "centerline_m": round(track.length, 3),
+        "lap_times_s": [round(r.time_s, 2) for r in done],
+    }
+    if supervisor is not None:
+        summary["interventions"] = total_interventions
+        summary["interventions_per_lap"] = round(total_interventions / len(records), 3)
+    return Evaluation(summary, records)
+
+
+def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | None = None) -> None:
+    """The driven paths over the track (the paper's Fig. 10): walls dark, centerline
+    dashed, each lap a line, failed laps ending in a red cross."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, cols = track.free.shape
+    ox, oy, _ = track.origin
+    extent = (ox, ox + cols * track.resolution, oy, oy + rows * track.resolution)
+    fig, ax = plt.subplots(figsize=(8, 8 * rows / max(cols, 1) + 0.6))
+    ax.imshow(~track.free, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6,
+              interpolation="nearest")
+    c = np.vstack([track.centerline, track.centerline[:1]])
+    ax.plot(c[:, 0], c[:, 1], "--", color="0.6", lw=0.8, label="centerline")
+    cmap = plt.get_cmap("viridis")
+    n = len(evaluation.laps)
+    for i, rec in enumerate(evaluation.laps):
+        ax.plot(rec.path[:, 0], rec.path[:, 1], color=cmap(i / max(n - 1, 1)), lw=0.9, alpha=0.8)
+        if not rec.completed:
+            ax.plot(rec.path[-1, 0], rec.path[-1, 1], "x", color="red", ms=9, mew=2)
+    s = evaluation.summary
+    ax.set_title(title or f"{track.name}: {s['laps_completed']}/{s['laps']} laps, "
+                          f"mean lap {s['mean_lap_time_s']} s")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_xlim(c[:, 0].min() - 2, c[:, 0].max() + 2)
+    ax.set_ylim(c[:, 1].min() - 2, c[:, 1].max() + 2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,166 @@
+"""Actor and learner in one process: the deterministic synchronous training loop.
+
+Each step: the actor reads the simulated car's sensors, chooses (and the supervisor
+checks) a steering action, the car drives one 0.1 s step; the transition goes straight
+into the replay buffer; the learner makes `updates_per_step` TD3 updates and the actor
+gets the new weights.  Everything is seeded (simulator noise, exploration, replay
+sampling, target noise), so a run repeats exactly.
+
+Two training modes (DESIGN.md §4):
+- supervised (default): the supervisor intervenes on unsafe actions, interventions
+  are the only (negative) reward, the car is never reset;
+- baseline (`baseline=True`): no supervisor, progress reward, crash -> reset.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from learner.replay import ReplayAdder, ReplayBuffer
+from learner.td3 import TD3, TD3Config, save_checkpoint
+from shared.policy import NumpyPolicy, POLICY_FILE, save_policy
+from shared.track import Track
+from vehicle.actor import Actor, ActorConfig, ActorStep
+from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.platform import SimPlatform
+
+LOG_EVERY = 20          # steps per row of log.csv (the paper's training curves)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 6000
+    seed: int = 0
+    baseline: bool = False              # conventional TD3: no supervisor, crash -> reset
+    speed: float = 2.0
+    random_steps: int = 0               # uniform random actions before the policy drives
+    lap_reward: float | None = None     # None: 0 supervised, +1 baseline
+    policy_every: int = 1               # steps between weight exports to the actor
+    td3: TD3Config = field(default_factory=TD3Config)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["td3"] = self.td3.to_dict()
+        return d
+
+
+STEP_COLUMNS = ("step", "x", "y", "agent_steering", "applied_steering", "intervened", "emergency", "crashed",
+                "reward", "terminal", "lap", "policy_version", "updates")
+LOG_COLUMNS = ("step", "reward", "interventions", "crashes", "laps", "episodes", "updates", "policy_version",
+               "critic_loss", "actor_loss", "wall_s")
+
+
+def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=None,
+                 out_dir: str | Path | None = None,
+                 on_step: Callable[[int, dict], None] | None = None) -> dict:
+    """Train; returns the summary (also written to out_dir/summary.json with the policy,
+    checkpoint, steps.csv and log.csv when out_dir is given)."""
+    if not config.baseline and supervisor is None:
+        raise ValueError("supervised training needs a supervisor (or baseline=True)")
+    cfg, td3_cfg = config, config.td3.replace(seed=config.seed)
+    agent = TD3(td3_cfg)
+    replay = ReplayBuffer(td3_cfg.buffer_size, td3_cfg.obs_size)
+    lap_reward = cfg.lap_reward if cfg.lap_reward is not None else (1.0 if cfg.baseline else 0.0)
+    actor = Actor(agent.policy_weights(version=0), None if cfg.baseline else supervisor,
+                  ReplayAdder(replay, td3_cfg.action_scale),
+                  ActorConfig(speed=cfg.speed, exploration_noise=td3_cfg.exploration_noise,
+                              random_steps=cfg.random_steps, lap_reward=lap_reward,
+                              progress_reward=cfg.baseline, track_length=track.length, seed=cfg.seed + 2))
+    platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.speed)), seed=cfg.seed)
+    if supervisor is not None and hasattr(supervisor, "reset"):
+        supervisor.reset()
+
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        steps_file = open(out / "steps.csv", "w", newline="")
+        log_file = open(out / "log.csv", "w", newline="")
+        steps_csv, log_csv = csv.writer(steps_file), csv.writer(log_file)
+        steps_csv.writerow(STEP_COLUMNS)
+        log_csv.writerow(LOG_COLUMNS)
+    version, owed, window_reward = 0, 0.0, 0.0
+    window = {"interventions": 0, "crashes": 0}
+    first_all_clear = None          # first step after which no intervention happened again
+    last_intervention = -1
+    start = time.perf_counter()
+    update_time = 0.0
+    try:
+        for step in range(cfg.steps):
+            s: ActorStep = actor.step(platform.sensors())
+            if s.crashed:                       # the baseline crashed: reset, then act
+                crash_tr = s.transition
+                platform.reset()
+                if supervisor is not None and hasattr(supervisor, "reset"):
+                    supervisor.reset()
+                s = actor.step(platform.sensors())
+                s = ActorStep(s.steering, s.agent_action, s.intervened, s.emergency, crash_tr, crashed=True)
+            x, y, _ = platform.sensors().pose
+            platform.drive(s.steering, cfg.speed)
+
+            n_updates = 0
+            if len(replay) >= td3_cfg.learning_starts:
+                owed += td3_cfg.updates_per_step
+                n_updates = int(owed)
+                owed -= n_updates
+                t0 = time.perf_counter()
+                agent.update_from(replay, n_updates)
+                update_time += time.perf_counter() - t0
+                if n_updates and step % cfg.policy_every == 0:
+                    version += 1
+                    actor.set_policy(NumpyPolicy(agent.policy_weights(version)))
+
+            tr = s.transition
+            window_reward += tr.reward if tr is not None else 0.0
+            window["interventions"] += s.intervened
+            window["crashes"] += s.crashed
+            if s.intervened:
+                last_intervention = step
+            if out is not None:
+                steps_csv.writerow((step, f"{x:.3f}", f"{y:.3f}", f"{s.agent_action:.4f}", f"{s.steering:.4f}",
+                                    int(s.intervened), int(s.emergency), int(s.crashed),
+                                    "" if tr is None else f"{tr.reward:.5f}", "" if tr is None else int(tr.terminal),
+                                    "" if tr is None else int(tr.lap), actor.policy_version, agent.updates))
+            if (step + 1) % LOG_EVERY == 0:
+                row = {"step": step + 1, "reward": round(window_reward, 5), **window,
+                       "laps": actor.stats.laps, "episodes": actor.stats.episodes, "updates": agent.updates,
+                       "policy_version": actor.policy_version,
+                       "critic_loss": round(agent.last_losses["critic"], 6),
+                       "actor_loss": round(agent.last_losses["actor"], 6),
+                       "wall_s": round(time.perf_counter() - start, 3)}
+                if out is not None:
+                    log_csv.writerow([row[c] for c in LOG_COLUMNS])
+                if on_step is not None:
+                    on_step(step + 1, row)
+                window_reward, window = 0.0, {"interventions": 0, "crashes": 0}
+    finally:
+        if out is not None:
+            steps_file.close()
+            log_file.close()
+    wall = time.perf_counter() - start
+    if last_intervention < cfg.steps - 1:
+        first_all_clear = last_intervention + 1
+
+    weights = agent.policy_weights(version + 1)
+    st = actor.stats
+    summary = {
+        "map": track.name, "mode": "baseline" if cfg.baseline else "supervised", "seed": cfg.seed,
+        "steps": cfg.steps, "wall_s": round(wall, 3), "steps_per_s": round(cfg.steps / wall, 1),
+        "learner_updates": agent.updates, "updates_per_s": round(agent.updates / update_time, 1) if update_time else None,
+        "laps": st.laps, "interventions": st.interventions, "emergencies": st.emergencies, "crashes": st.crashes,
+        "episodes": st.episodes, "transitions_stored": replay.added,
+        "last_intervention_step": last_intervention if last_intervention >= 0 else None,
+        "intervention_free_from_step": first_all_clear,
+        "policy_version": weights.version, "policy_sha256": weights.digest(),
+        "config": cfg.to_dict(),
+    }
+    if out is not None:
+        save_policy(out / POLICY_FILE, weights)
+        save_checkpoint(out / "checkpoint.pt", agent, replay,
+                        {"train_config": cfg.to_dict(), "policy_version": weights.version, "map": track.name})
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

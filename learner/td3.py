@@ -1,0 +1,204 @@
+"""TD3 (Fujimoto et al. 2018) for the steering policy, in one file, CleanRL-style.
+
+Read top to bottom: the hyperparameters, then `TD3.update`, which is the whole
+algorithm.  Actions inside the learner are in units of the action range ([-1, 1],
+tanh); the car gets them multiplied by `action_scale` (0.4 rad), which the exported
+`PolicyWeights` carry, so `shared.policy.NumpyPolicy` reproduces the torch actor.
+
+The networks are tiny (20 -> 100 -> 100 -> 1), so an update costs per-call overhead,
+not arithmetic: `learner.nets` gives them hand-written backpropagation, the twin
+critics as one batched module, and Adam on one flat vector (why, and the numbers:
+docs/learning.md).  torch runs on one thread by default, the fastest for these sizes.
+More than two critics make a REDQ-style ensemble, for spending the learner's spare
+compute on a higher update-to-data ratio.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learner.nets import Adam, BatchedMLP
+from learner.replay import ReplayBuffer
+from shared.policy import PolicyWeights, layer_names, mlp_architecture
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """The paper's values (DESIGN.md §4) unless noted.  Noise is in units of the action
+    range: 0.1 means a standard deviation of 0.1 x 0.4 rad."""
+
+    obs_size: int = 20
+    hidden: tuple[int, ...] = (100, 100)
+    action_scale: float = 0.4           # rad at tanh = 1
+    learning_rate: float = 1e-3         # Adam, actor and critics
+    batch_size: int = 100
+    gamma: float = 0.99
+    tau: float = 0.005                  # target network step
+    policy_noise: float = 0.2           # target policy smoothing
+    noise_clip: float = 0.5
+    policy_delay: int = 2               # critic updates per actor update
+    exploration_noise: float = 0.1      # the actor's Gaussian noise (applied on the car side)
+    buffer_size: int = 100_000
+    learning_starts: int = 500          # transitions stored before the first update
+    updates_per_step: float = 2.0       # update-to-data ratio (the paper: 2)
+    n_critics: int = 2                  # > 2: a REDQ-style ensemble
+    critic_subset: int = 2              # members whose minimum forms the target
+    seed: int = 0
+    threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
+
+    def replace(self, **changes) -> "TD3Config":
+        return TD3Config(**{**asdict(self), **changes})
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TD3Config":
+        return cls(**{**d, "hidden": tuple(d["hidden"])})
+
+
+class TD3:
+    """Actor, twin critics, their targets and optimisers; `update_from(replay, n)` trains."""
+
+    def __init__(self, config: TD3Config = TD3Config()):
+        cfg = self.config = config
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)      # deliberate: see the module docstring
+        torch.set_flush_denormal(True)              # Adam's tiny second moments are slow as denormals
+        if not 2 <= cfg.critic_subset <= cfg.n_critics:
+            raise ValueError("need 2 <= critic_subset <= n_critics")
+        init = torch.Generator().manual_seed(cfg.seed)
+        self.actor = BatchedMLP([cfg.obs_size, *cfg.hidden, 1], 1, "tanh", init)
+        self.critic = BatchedMLP([cfg.obs_size + 1, *cfg.hidden, 1], cfg.n_critics, "linear", init)
+        self.actor_target, self.critic_target = self.actor.clone(), self.critic.clone()
+        self.actor_opt = Adam(self.actor.params, cfg.learning_rate)
+        self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
+        self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
+        self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
+        self.updates = 0
+        self.last_losses = {"critic": float("nan"), "actor": float("nan")}
+
+    # ----------------------------------------------------------------- learning
+    def update(self, obs, action, reward, next_obs, terminal) -> None:
+        """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, 1) in [-1, 1];
+        reward, terminal (B, 1)."""
+        cfg, batch = self.config, obs.shape[0]
+
+        # Clipped double-Q target with target policy smoothing.
+        noise = torch.randn(action.shape, generator=self.generator).mul_(cfg.policy_noise)
+        noise.clamp_(-cfg.noise_clip, cfg.noise_clip)
+        next_action = self.actor_target(next_obs)[0].add_(noise).clamp_(-1.0, 1.0)
+        q_next = self.critic_target(torch.cat([next_obs, next_action], dim=1))
+        if cfg.critic_subset < cfg.n_critics:             # REDQ: min over a random subset
+            q_next = q_next[torch.randperm(cfg.n_critics, generator=self.generator)[:cfg.critic_subset]]
+        target = reward + cfg.gamma * (1.0 - terminal) * q_next.amin(dim=0)
+
+        # Every critic regresses on the target: loss = sum over critics of the batch MSE.
+        q = self.critic(torch.cat([obs, action], dim=1))
+        error = q - target
+        self.critic.backward(error * (2.0 / batch))
+        self.critic_opt.step(self.critic.grad)
+        self.updates += 1
+
+        # Delayed policy update: ascend Q1 (an ensemble: the members' mean) through the
+        # actor's action, then move the target networks.
+        if self.updates % cfg.policy_delay == 0:
+            new_action = self.actor(obs)[0]
+            members = 1 if cfg.n_critics == 2 else cfg.n_critics
+            q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
+            d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
+                                           inputs=True)
+            self.actor.backward(d_input[:, :, -1:].sum(dim=0, keepdim=True))
+            self.actor_opt.step(self.actor.grad)
+            self.actor_target.params.lerp_(self.actor.params, cfg.tau)
+            self.critic_target.params.lerp_(self.critic.params, cfg.tau)
+            self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
+                                "actor": float(-q_pi.mean())}
+
+    def update_from(self, replay: ReplayBuffer, n: int) -> None:
+        """n updates on batches sampled from the replay buffer."""
+        c = replay.cols
+        for _ in range(n):
+            rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
+            self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]],
+                        rows[:, c["next_obs"]], rows[:, c["terminal"]])
+
+    # ------------------------------------------------------------------ export
+    def act(self, obs: np.ndarray) -> float:
+        """The deterministic action in rad (for tests and comparison with the numpy policy)."""
+        a = self.actor(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1))
+        return float(a[0, 0, 0]) * self.config.action_scale
+
+    def policy_weights(self, version: int) -> PolicyWeights:
+        """The actor as the car runs it: float32 arrays named by `layer_names`, weights
+        in nn.Linear's (out, in) layout."""
+        arch = mlp_architecture(self.config.obs_size, self.config.hidden, self.config.action_scale)
+        names = iter(name for name, _ in layer_names(arch))
+        arrays = {}
+        for w, b in zip(self.actor.weights, self.actor.biases):
+            arrays[next(names)] = w[0].T.numpy().astype(np.float32, copy=True)
+            arrays[next(names)] = b[0, 0].numpy().astype(np.float32, copy=True)
+        return PolicyWeights(version=version, architecture=arch, arrays=arrays)
+
+    # -------------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        return {
+            "config": self.config.to_dict(),
+            "actor": self.actor.params.clone(), "critic": self.critic.params.clone(),
+            "actor_target": self.actor_target.params.clone(), "critic_target": self.critic_target.params.clone(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "generator": self.generator.get_state(), "rng": self.rng.bit_generator.state,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target"):
+            getattr(self, name).params.copy_(state[name])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.generator.set_state(state["generator"])
+        self.rng.bit_generator.state = state["rng"]
+        self.updates = int(state["updates"])
+
+
+def save_checkpoint(path: str | Path, agent: TD3, replay: ReplayBuffer, extra: dict | None = None) -> None:
+    """Networks, optimisers, noise and sampling state, the replay buffer and the caller's
+    own state (`extra`), in one torch file written atomically."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    r = replay.state_dict()
+    r["rows"] = torch.from_numpy(r["rows"])      # tensors only, so loading needs no pickle
+    torch.save({"format": "viable-td3-checkpoint", "version": 1, "agent": agent.state_dict(),
+                "replay": r, "extra": extra or {}}, tmp)
+    tmp.replace(path)
+
+
+@dataclass
+class Checkpoint:
+    agent: TD3
+    replay: ReplayBuffer
+    extra: dict = field(default_factory=dict)
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Rebuild the agent and replay buffer from `save_checkpoint`'s file."""
+    from shared.errors import InputError
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)   # no code from the file runs
+    except Exception as e:      # torch raises pickle, zip, runtime and OS errors alike
+        raise InputError(path, f"cannot read checkpoint: {str(e).splitlines()[0][:200]}") from None
+    if not isinstance(state, dict) or state.get("format") != "viable-td3-checkpoint":
+        raise InputError(path, "not a viable TD3 checkpoint")
+    agent = TD3(TD3Config.from_dict(state["agent"]["config"]))
+    agent.load_state_dict(state["agent"])
+    r = state["replay"]
+    replay = ReplayBuffer(r["capacity"], r["obs_size"], r["action_size"])
+    replay.load_state_dict({**r, "rows": r["rows"].numpy()})
+    return Checkpoint(agent, replay, state["extra"])

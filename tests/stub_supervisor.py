@@ -1,0 +1,62 @@
+"""A stand-in supervisor for the learning tests: the interface of
+`vehicle.supervisor.Supervisor`, with a look-ahead check instead of a kernel lookup.
+
+The agent's action is safe when, holding it for one 0.1 s step and then following pure
+pursuit for `horizon` more steps, the car's footprint (plus `margin`) never touches a
+wall; otherwise pure pursuit's action replaces it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.vehicle_model import RK4, VehicleParams, advance, initial_state
+from vehicle.pure_pursuit import PurePursuit
+from vehicle.sim.collision import footprint_collides
+
+
+@dataclass(frozen=True)
+class Decision:
+    action: float
+    intervened: bool
+    emergency: bool
+    reason: str
+
+
+class LookaheadSupervisor:
+    def __init__(self, track, horizon: int = 8, margin: float = 0.05, speed: float = 2.0):
+        self.track, self.horizon, self.speed = track, horizon, speed
+        self.params = VehicleParams().array()
+        self.pp = PurePursuit(track)
+        self.half_len, self.half_wid = 0.29 + margin, 0.155 + margin
+        self.checks = 0
+
+    def reset(self) -> None:
+        self.pp.reset()
+
+    def _collides(self, state) -> bool:
+        t = self.track
+        mx, my = t.world_to_map(state[0], state[1])
+        return bool(footprint_collides(t.distance, t.resolution, float(mx), float(my),
+                                       float(state[4] - t.origin[2]), self.half_len, self.half_wid))
+
+    def _safe(self, pose, speed, steering, action) -> bool:
+        state = initial_state(*pose, speed=speed, steer=steering)
+        follow = PurePursuit(self.track)
+        follow.hint = self.pp.hint
+        u = action
+        for _ in range(self.horizon + 1):
+            advance(state, np.full(10, u), self.speed, self.params, 0.01, RK4)
+            if self._collides(state):
+                return False
+            u = follow.steer(state[0], state[1], state[4])
+        return True
+
+    def check(self, pose, speed, steering, action) -> Decision:
+        self.checks += 1
+        fallback = self.pp.steer(*pose)
+        if self._safe(pose, speed, steering, action):
+            return Decision(float(action), False, False, "safe")
+        return Decision(float(fallback), True, False, "pure-pursuit")

@@ -1,0 +1,138 @@
+"""TD3: the hand-written backward matches autograd, the numpy policy matches the torch
+actor, runs repeat exactly, and a checkpoint resumes exactly where it left off."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from learner.nets import Adam, BatchedMLP
+from learner.replay import ReplayBuffer
+from learner.td3 import TD3, TD3Config, load_checkpoint, save_checkpoint
+from shared.policy import NumpyPolicy, layer_names
+
+
+def _autograd_mlp(net: BatchedMLP):
+    """The same network as autograd sees it: leaf tensors that share no memory with `net`."""
+    ws = [w.detach().clone().requires_grad_(True) for w in net.weights]
+    bs = [b.detach().clone().requires_grad_(True) for b in net.biases]
+
+    def forward(x, members):
+        x = x.expand(members, -1, -1) if x.dim() == 2 else x
+        for i, (w, b) in enumerate(zip(ws, bs)):
+            x = torch.baddbmm(b[:members], x, w[:members])
+            x = torch.relu(x) if i < len(ws) - 1 else x
+        return torch.tanh(x) if net.output == "tanh" else x
+
+    return ws, bs, forward
+
+
+@pytest.mark.parametrize("members,used,output", [(2, 2, "linear"), (2, 1, "linear"), (1, 1, "tanh"),
+                                                 (5, 5, "linear")])
+def test_backward_matches_autograd(members, used, output):
+    gen = torch.Generator().manual_seed(0)
+    net = BatchedMLP([7, 16, 16, 1], members, output, gen)
+    x = torch.randn(32, 7, generator=gen, requires_grad=True)
+    d_out = torch.randn(used, 32, 1, generator=gen)
+
+    y = net.forward(x.detach(), used)
+    d_in = net.backward(d_out, weights=True, inputs=True)
+
+    ws, bs, forward = _autograd_mlp(net)
+    y_ref = forward(x, used)
+    (y_ref * d_out).sum().backward()
+    torch.testing.assert_close(y, y_ref.detach())
+    for i in range(len(ws)):
+        torch.testing.assert_close(net.grad_weights[i], ws[i].grad, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(net.grad_biases[i], bs[i].grad, rtol=1e-5, atol=1e-6)
+    # a shared (batch, n_in) input: its gradient is the sum over the members' input gradients
+    torch.testing.assert_close(d_in.sum(dim=0), x.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_adam_matches_torch_optim():
+    gen = torch.Generator().manual_seed(1)
+    p = torch.randn(50, generator=gen)
+    ref = p.clone().requires_grad_(True)
+    ours = Adam(p, lr=1e-2)
+    theirs = torch.optim.Adam([ref], lr=1e-2)
+    for _ in range(20):
+        g = torch.randn(50, generator=gen)
+        ours.step(g)
+        ref.grad = g.clone()
+        theirs.step()
+    torch.testing.assert_close(p, ref.detach())
+
+
+def _filled_replay(n=1500, seed=0) -> ReplayBuffer:
+    rng = np.random.default_rng(seed)
+    rb = ReplayBuffer(10_000, 20)
+    terminal = rng.random(n) < 0.05
+    rb.add_batch(rng.random((n, 20)), rng.uniform(-1, 1, (n, 1)), -terminal.astype(np.float32),
+                 rng.random((n, 20)), terminal)
+    return rb
+
+
+def test_numpy_policy_gives_the_torch_actors_actions():
+    agent = TD3(TD3Config(seed=3))
+    agent.update_from(_filled_replay(), 20)          # weights away from their initial values
+    weights = agent.policy_weights(version=7)
+    assert [n for n, _ in layer_names(weights.architecture)] == list(weights.arrays)
+    policy = NumpyPolicy(weights)
+    rng = np.random.default_rng(0)
+    obs = rng.random((200, 20), dtype=np.float32)
+    ours = np.array([policy.act(o) for o in obs])
+    torch_actions = np.array([agent.act(o) for o in obs])
+    np.testing.assert_allclose(ours, torch_actions, atol=1e-6)
+    assert np.abs(ours).max() <= 0.4 and np.std(ours) > 1e-3      # scaled by 0.4 rad, not constant
+
+
+def _run(seed: int, updates: int) -> TD3:
+    agent = TD3(TD3Config(seed=seed))
+    agent.update_from(_filled_replay(), updates)
+    return agent
+
+
+def test_training_is_reproducible_for_a_seed():
+    a, b, c = _run(5, 30), _run(5, 30), _run(6, 30)
+    assert torch.equal(a.actor.params, b.actor.params) and torch.equal(a.critic.params, b.critic.params)
+    assert not torch.equal(a.actor.params, c.actor.params)
+
+
+def test_checkpoint_resumes_exactly(tmp_path):
+    replay = _filled_replay()
+    straight = TD3(TD3Config(seed=2))
+    straight.update_from(replay, 40)
+
+    first = TD3(TD3Config(seed=2))
+    first.update_from(replay, 20)
+    save_checkpoint(tmp_path / "ck.pt", first, replay, {"step": 123})
+    ck = load_checkpoint(tmp_path / "ck.pt")
+    assert ck.extra == {"step": 123} and len(ck.replay) == len(replay)
+    np.testing.assert_array_equal(ck.replay.data[:len(replay)], replay.data[:len(replay)])
+    ck.agent.update_from(ck.replay, 20)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        assert torch.equal(getattr(ck.agent, name).params, getattr(straight, name).params), name
+
+
+def test_critic_learns_a_terminal_penalty():
+    """States whose transitions are terminal with -1 get Q near -1; the others near 0."""
+    rng = np.random.default_rng(0)
+    n = 2000
+    obs = rng.random((n, 20)).astype(np.float32)
+    bad = obs[:, 0] > 0.5
+    rb = ReplayBuffer(n, 20)
+    rb.add_batch(obs, rng.uniform(-1, 1, (n, 1)), -bad.astype(np.float32), obs, bad)
+    agent = TD3(TD3Config(seed=0))
+    agent.update_from(rb, 600)
+    q = agent.critic(torch.cat([torch.from_numpy(obs), torch.zeros(n, 1)], 1))[0, :, 0].numpy()
+    assert q[bad].mean() < -0.6 and q[~bad].mean() > -0.4
+
+
+def test_bad_checkpoint_is_a_one_line_input_error(tmp_path):
+    from shared.errors import InputError
+
+    path = tmp_path / "ck.pt"
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="ck.pt"):
+        load_checkpoint(path)

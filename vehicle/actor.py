@@ -1,0 +1,186 @@
+"""The actor: what runs on the car each 10 Hz step (numpy only, no learner imports).
+
+    sensors -> observation -> policy + exploration noise -> supervisor -> steering
+
+`Actor.step(sensors)` also closes the previous step's transition, now that its outcome
+is known, and hands it to an *adder*: in one process that is the learner's replay
+buffer; over Zenoh it is a sender thread.  New weights arrive through `set_policy`
+(from any thread) and are swapped in at the start of the next step.
+
+Rewards (DESIGN.md §4):
+- supervised (the paper's method): 0 per step; when the supervisor intervenes the
+  transition stores the agent's *rejected* action with -1 and is terminal.  The car is
+  not reset: the supervisor's action is applied, driving goes on and a new episode
+  starts.  Optionally +lap_reward per lap.
+- conventional (the baseline, no supervisor): progress / track length per step,
+  +1 per lap, -1 and terminal on a crash, after which the platform is reset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from shared.policy import NumpyPolicy, PolicyWeights
+from vehicle.platform import Sensors
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One step of experience, as the learner stores it."""
+
+    obs: np.ndarray             # float32 observation the action was chosen from
+    action: float               # the agent's steering (rad), also when the supervisor replaced it
+    reward: float
+    next_obs: np.ndarray
+    terminal: bool              # an intervention or a crash ended the episode here
+    intervened: bool
+    lap: bool                   # a lap was completed during this step
+    policy_version: int         # the policy that chose `action`
+    applied: float              # the steering that was driven (the supervisor's, after an intervention)
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    speed: float = 2.0                  # m/s commanded
+    exploration_noise: float = 0.1      # Gaussian std, in units of the action range
+    random_steps: int = 0               # uniform random actions for the first steps (TD3 warm-up)
+    intervention_reward: float = -1.0
+    crash_reward: float = -1.0
+    lap_reward: float = 0.0             # supervised default; the baseline uses +1
+    progress_reward: bool = False       # the baseline: + progress / track length per step
+    track_length: float = 0.0           # needed when progress_reward is on
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class ActorStep:
+    """What one call of `Actor.step` decided."""
+
+    steering: float                     # command this to the platform
+    agent_action: float                 # what the policy (plus noise) wanted
+    intervened: bool
+    emergency: bool
+    transition: Transition | None       # the previous step's, closed by these sensors
+    crashed: bool = False               # the sensors report a collision: reset the platform, then call
+                                        # step again (nothing to drive from a crashed state)
+
+
+@dataclass
+class _Pending:
+    obs: np.ndarray
+    action: float
+    applied: float
+    intervened: bool
+    progress: float
+    policy_version: int
+
+
+@dataclass
+class ActorStats:
+    steps: int = 0
+    interventions: int = 0
+    emergencies: int = 0
+    crashes: int = 0
+    laps: int = 0
+    episodes: int = 0
+    transitions: int = 0
+    policy_swaps: int = 0
+    reasons: dict = field(default_factory=dict)
+
+
+class Actor:
+    """Chooses steering from sensors; closes and emits transitions through `adder`."""
+
+    def __init__(self, policy: NumpyPolicy | PolicyWeights, supervisor=None,
+                 adder: Callable[[Transition], None] | None = None, config: ActorConfig = ActorConfig()):
+        self.policy = policy if isinstance(policy, NumpyPolicy) else NumpyPolicy(policy)
+        self.supervisor, self.adder, self.config = supervisor, adder, config
+        if config.progress_reward and config.track_length <= 0:
+            raise ValueError("progress_reward needs the track length")
+        self.rng = np.random.default_rng(config.seed)
+        self.stats = ActorStats()
+        self._next_policy: NumpyPolicy | None = None
+        self._pending: _Pending | None = None
+
+    # ----------------------------------------------------------------- policy
+    def set_policy(self, policy: NumpyPolicy | PolicyWeights) -> None:
+        """Install new weights before the next step.  Safe to call from another thread:
+        a single reference assignment, read once per step by the control loop."""
+        self._next_policy = policy if isinstance(policy, NumpyPolicy) else NumpyPolicy(policy)
+
+    @property
+    def policy_version(self) -> int:
+        return self.policy.version
+
+    # ------------------------------------------------------------------- step
+    def step(self, sensors: Sensors) -> ActorStep:
+        nxt = self._next_policy
+        if nxt is not None:
+            self._next_policy = None
+            self.policy = nxt
+            self.stats.policy_swaps += 1
+        obs = sensors.observation()
+        info = sensors.info
+        crashed = bool(info.get("collision", False))
+        transition = self._close(obs, info, crashed)
+        if crashed:
+            self.stats.crashes += 1
+            self._pending = None
+            return ActorStep(0.0, 0.0, False, False, transition, crashed=True)
+
+        action = self._choose(obs)
+        applied, intervened, emergency = action, False, False
+        if self.supervisor is not None:
+            d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                      action=action)
+            applied, intervened, emergency = float(d.action), bool(d.intervened), bool(d.emergency)
+            if intervened:
+                self.stats.interventions += 1
+                self.stats.reasons[d.reason] = self.stats.reasons.get(d.reason, 0) + 1
+            self.stats.emergencies += emergency
+        if self._pending is None:
+            self.stats.episodes += 1
+        self._pending = _Pending(obs, action, applied, intervened, float(info.get("progress_m", 0.0)),
+                                 self.policy.version)
+        self.stats.steps += 1
+        return ActorStep(applied, action, intervened, emergency, transition)
+
+    def end_episode(self) -> None:
+        """Forget the open step (the platform was reset by someone else)."""
+        self._pending = None
+
+    # -------------------------------------------------------------- internals
+    def _choose(self, obs: np.ndarray) -> float:
+        cfg, scale = self.config, self.policy.scale
+        if self.stats.steps < cfg.random_steps:
+            return float(self.rng.uniform(-scale, scale))
+        a = self.policy.act(obs)
+        if cfg.exploration_noise > 0:
+            a += float(self.rng.normal(0.0, cfg.exploration_noise * scale))
+        return float(min(scale, max(-scale, a)))
+
+    def _close(self, obs: np.ndarray, info: dict, crashed: bool) -> Transition | None:
+        """The pending step's transition, now that its outcome is in these sensors."""
+        p, cfg = self._pending, self.config
+        if p is None:
+            return None
+        lap = bool(info.get("lap_completed", False))
+        reward, terminal = 0.0, False
+        if p.intervened:
+            reward, terminal = cfg.intervention_reward, True
+        if crashed:
+            reward, terminal = cfg.crash_reward, True
+        elif cfg.progress_reward:
+            reward += (float(info.get("progress_m", p.progress)) - p.progress) / cfg.track_length
+        if lap:
+            reward += cfg.lap_reward
+            self.stats.laps += 1
+        tr = Transition(p.obs, p.action, reward, obs, terminal, p.intervened, lap, p.policy_version, p.applied)
+        self._pending = None if terminal else self._pending
+        self.stats.transitions += 1
+        if self.adder is not None:
+            self.adder(tr)
+        return tr

@@ -1,0 +1,39 @@
+"""The simulated car behind the platform interface, for the synchronous loop.
+
+`drive` advances the simulation by one agent step (0.1 s) right away, so an actor that
+calls sensors() -> step -> drive() in a plain loop runs as fast as the CPU allows and
+repeats exactly for a seed.  The simulated car holds its configured speed
+(`SimConfig.speed`); the speed argument of `drive` is accepted for the interface.
+"""
+
+from __future__ import annotations
+
+from vehicle.platform import Sensors
+from vehicle.sim.car import SimCar
+
+
+class SimPlatform:
+    def __init__(self, car: SimCar, seed: int | None = None):
+        self.car = car
+        self.reset(seed=seed)
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> Sensors:
+        """Put the car back (at the start pose, or options["pose"]); returns the sensors."""
+        _, info = self.car.reset(seed=seed, options=options)
+        self._sensors = self._read(info)
+        return self._sensors
+
+    def sensors(self) -> Sensors:
+        return self._sensors
+
+    def drive(self, steering: float, speed: float | None = None) -> None:
+        _, _, _, _, info = self.car.step(steering)
+        self._sensors = self._read(info)
+
+    def close(self) -> None:
+        pass
+
+    def _read(self, info: dict) -> Sensors:
+        lidar = self.car.lidar
+        return Sensors(ranges=self.car.scan, angle_min=lidar.angle_min, angle_increment=lidar.angle_increment,
+                       pose=info["pose"], speed=info["speed"], steering=info["steering"], info=info)

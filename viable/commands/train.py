@@ -1,0 +1,104 @@
+"""`viable train --sim --inline`: train TD3 on the simulated car, actor and learner in
+one deterministic process.  (`viable train --sim` alone will be the distributed main
+job: learner and car over Zenoh.)"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_int,
+                                    positive_int, progress)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(description="Train a TD3 steering policy on the simulated car, under the viability-kernel "
+                           "supervisor (the paper's method) or, with --baseline, conventional crash-and-reset TD3.")
+    p.add_argument("--sim", action="store_true", help="train on the simulated car (the only trainer here)")
+    p.add_argument("--inline", action="store_true",
+                   help="actor and learner in one process, synchronously, as fast as the CPU allows")
+    add_map_argument(p)
+    p.add_argument("--steps", type=positive_int, default=6000, help="agent steps (0.1 s each) (default: 6000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: 0)")
+    p.add_argument("--baseline", action="store_true",
+                   help="conventional TD3: no supervisor, progress reward, crash -> reset to the start")
+    p.add_argument("--kernel", metavar="M.kernel", default=None,
+                   help="viability kernel for the supervisor (default: build one for the map, cached)")
+    p.add_argument("--updates-per-step", type=float, default=None, metavar="X",
+                   help="TD3 updates per agent step (default: 2, the paper's)")
+    p.add_argument("--critics", type=positive_int, default=None, metavar="N",
+                   help="critics in the ensemble (default: 2, TD3's twins; more: REDQ-style)")
+    p.add_argument("--random-steps", type=non_negative_int, default=0, metavar="N",
+                   help="uniform random actions for the first N steps (default: 0)")
+    p.add_argument("--speed", type=float, default=2.0, help="constant speed, m/s (default: 2.0)")
+    p.add_argument("--eval-laps", type=non_negative_int, default=0, metavar="N",
+                   help="evaluate the final policy for N laps without the supervisor (default: 0, skip)")
+    p.add_argument("--out", metavar="RUN_DIR", default=None,
+                   help="where the policy, checkpoint, logs and summary.json go (default: runs/<map>-<mode>-s<seed>)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    return p
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from shared.errors import InputError
+
+    if not args.sim:
+        raise InputError("--sim", "only simulated training exists here; give --sim (the real car trains with "
+                                  "viable actor and viable learner)")
+    if not args.inline:
+        raise InputError("--inline", "the distributed trainer (learner and car over Zenoh) is not built yet; "
+                                     "add --inline for the one-process loop")
+    if args.speed <= 0:
+        raise InputError("--speed", f"must be > 0, got {args.speed}")
+    if args.updates_per_step is not None and args.updates_per_step < 0:
+        raise InputError("--updates-per-step", f"must be >= 0, got {args.updates_per_step}")
+
+    from learner.inline import TrainConfig, train_inline
+    from learner.td3 import TD3Config
+
+    track = load_map(args.map)
+    mode = "baseline" if args.baseline else "supervised"
+    out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-{mode}-s{args.seed}"
+    td3 = TD3Config()
+    if args.updates_per_step is not None:
+        td3 = td3.replace(updates_per_step=args.updates_per_step)
+    if args.critics is not None:
+        td3 = td3.replace(n_critics=args.critics)
+    supervisor = None
+    if not args.baseline:
+        from learner.supervision import load_supervisor
+        supervisor = load_supervisor(track, args.kernel, speed=args.speed)
+    config = TrainConfig(steps=args.steps, seed=args.seed, baseline=args.baseline, speed=args.speed,
+                         random_steps=args.random_steps, td3=td3)
+
+    with progress(args.steps, f"train {mode}") as bar:
+        def on_step(step, row):
+            bar.update(step - bar.n)
+            bar.set_postfix(laps=row["laps"], interventions_20=row["interventions"], crashes_20=row["crashes"],
+                            version=row["policy_version"], refresh=False)
+        summary = train_inline(track, config, supervisor, out, on_step)
+    summary["run_dir"] = str(out)
+    if args.eval_laps:
+        import json
+
+        from learner.evaluate import evaluate, policy_driver
+        from shared.policy import NumpyPolicy, load_policy
+
+        ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(out))), laps=args.eval_laps, speed=args.speed,
+                      seed=args.seed)
+        summary["eval"] = ev.summary
+        (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items()}, indent=2) + "\n")
+    if args.json:
+        emit_json(summary)
+    else:
+        line = (f"{summary['map']} {mode} seed {args.seed}: {summary['steps']} steps in {summary['wall_s']} s, "
+                f"{summary['laps']} laps, {summary['interventions']} interventions, {summary['crashes']} crashes, "
+                f"{summary['learner_updates']} updates -> {out}")
+        if "eval" in summary:
+            e = summary["eval"]
+            line += (f"\neval: {e['laps_completed']}/{e['laps']} laps, mean lap {e['mean_lap_time_s']} s "
+                     f"(normalised {e['normalised_lap_time']})")
+        print(line, file=sys.stdout)
+    return 0
