@@ -1,0 +1,160 @@
+"""The actor core: what it stores after an intervention (the agent's rejected action,
+-1, terminal; never the supervisor's action), the baseline's crash handling, policy
+swaps, and that it stays free of torch."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from learner.replay import ReplayAdder, ReplayBuffer
+from shared.policy import PolicyWeights, layer_names, mlp_architecture
+from vehicle.actor import Actor, ActorConfig
+from vehicle.platform import Sensors
+from vehicle.sim import SimCar
+from vehicle.sim.platform import SimPlatform
+
+
+def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:
+    """A policy whose action is `action_rad` whatever it sees."""
+    arch = mlp_architecture()
+    arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
+    arrays["l2.bias"][0] = np.arctanh(action_rad / arch["scale"])
+    return PolicyWeights(version, arch, arrays)
+
+
+@dataclass(frozen=True)
+class Decision:
+    action: float
+    intervened: bool
+    emergency: bool
+    reason: str
+
+
+class ScriptedSupervisor:
+    """Intervenes (with `fallback`) on the calls whose index is in `at`."""
+
+    def __init__(self, at: set[int], fallback: float = -0.3):
+        self.at, self.fallback, self.calls = at, fallback, 0
+
+    def check(self, pose, speed, steering, action):
+        i, self.calls = self.calls, self.calls + 1
+        if i in self.at:
+            return Decision(self.fallback, True, False, "pure-pursuit")
+        return Decision(action, False, False, "safe")
+
+
+def drive(actor, platform, steps):
+    out = []
+    for _ in range(steps):
+        s = actor.step(platform.sensors())
+        out.append(s)
+        platform.drive(s.steering, 2.0)
+    return out
+
+
+def test_intervention_stores_the_agents_rejected_action_and_the_car_drives_on(ring):
+    replay = ReplayBuffer(100, 20)
+    stored = []
+    adder = ReplayAdder(replay, 0.4)
+    actor = Actor(constant_policy(0.2), ScriptedSupervisor({3}, fallback=-0.3),
+                  lambda t: (stored.append(t), adder(t)), ActorConfig(exploration_noise=0.0))
+    platform = SimPlatform(SimCar(ring), seed=0)
+    steps = drive(actor, platform, 7)
+
+    assert steps[3].intervened and steps[3].steering == pytest.approx(-0.3)   # the supervisor's action is driven
+    assert steps[3].agent_action == pytest.approx(0.2)
+    tr = stored[3]                                    # closed by the sensors of step 4
+    assert tr.intervened and tr.terminal and tr.reward == -1.0
+    assert tr.action == pytest.approx(0.2)            # the agent's rejected action ...
+    assert tr.applied == pytest.approx(-0.3)          # ... not the supervisor's
+    assert replay.column("action")[3, 0] == pytest.approx(0.2 / 0.4)
+    assert replay.column("reward")[3, 0] == -1.0 and replay.column("terminal")[3, 0] == 1.0
+    for i in (0, 1, 2, 4, 5):
+        assert stored[i].reward == 0.0 and not stored[i].terminal and not stored[i].intervened
+    # not reset: the next episode starts where the intervention left the car
+    np.testing.assert_array_equal(stored[4].obs, tr.next_obs)
+    assert platform.car.steps == 7 and actor.stats.episodes == 2
+    assert actor.stats.interventions == 1 and actor.stats.transitions == 6
+
+
+def test_each_transition_chains_to_the_next(ring):
+    stored = []
+    actor = Actor(constant_policy(0.1), ScriptedSupervisor(set()), stored.append, ActorConfig(seed=0))
+    drive(actor, SimPlatform(SimCar(ring), seed=0), 20)
+    for a, b in zip(stored, stored[1:]):
+        np.testing.assert_array_equal(a.next_obs, b.obs)
+    assert len({round(t.action, 6) for t in stored}) > 5          # exploration noise is on by default
+
+
+def _sensors(info=None, pose=(0.0, 0.0, 0.0)):
+    return Sensors(ranges=np.full(1080, 3.0, np.float32), angle_min=-2.35, angle_increment=4.7 / 1079,
+                   pose=pose, speed=2.0, steering=0.0, info=info or {})
+
+
+def test_baseline_rewards_progress_laps_and_crashes():
+    stored = []
+    actor = Actor(constant_policy(0.0), None, stored.append,
+                  ActorConfig(exploration_noise=0.0, progress_reward=True, track_length=50.0, lap_reward=1.0))
+    actor.step(_sensors({"progress_m": 0.0}))
+    actor.step(_sensors({"progress_m": 0.2}))
+    actor.step(_sensors({"progress_m": 0.5, "lap_completed": True}))
+    crash = actor.step(_sensors({"progress_m": 0.7, "collision": True}))
+    assert [round(t.reward, 6) for t in stored] == [round(0.2 / 50, 6), round(0.3 / 50 + 1.0, 6), -1.0]
+    assert [t.terminal for t in stored] == [False, False, True]
+    assert crash.crashed and actor.stats.crashes == 1 and actor.stats.laps == 1
+    # after the platform's reset a new episode opens; nothing dangles from the crash
+    assert actor.step(_sensors({"progress_m": 0.0})).transition is None
+
+
+def test_baseline_crash_on_the_simulated_car_resets_to_the_start(ring):
+    """Driving straight in the ring hits the outer wall; the run loop resets the car."""
+    stored = []
+    actor = Actor(constant_policy(0.0), None, stored.append,
+                  ActorConfig(exploration_noise=0.0, progress_reward=True, track_length=ring.length))
+    platform = SimPlatform(SimCar(ring), seed=0)
+    start = platform.sensors().pose
+    for _ in range(100):
+        s = actor.step(platform.sensors())
+        if s.crashed:
+            platform.reset()
+            break
+        platform.drive(s.steering, 2.0)
+    else:
+        pytest.fail("driving straight never crashed")
+    assert stored[-1].terminal and stored[-1].reward == -1.0
+    assert all(not t.terminal and t.reward > -0.5 for t in stored[:-1])
+    assert platform.sensors().pose == pytest.approx(start)
+
+
+def test_policy_swap_takes_effect_on_the_next_step():
+    stored = []
+    actor = Actor(constant_policy(0.1, version=1), None, stored.append, ActorConfig(exploration_noise=0.0))
+    a = actor.step(_sensors())
+    actor.set_policy(constant_policy(-0.2, version=2))
+    b = actor.step(_sensors())
+    actor.step(_sensors())
+    assert a.agent_action == pytest.approx(0.1) and b.agent_action == pytest.approx(-0.2)
+    assert [t.policy_version for t in stored] == [1, 2]
+    assert actor.stats.policy_swaps == 1
+
+
+def test_lap_reward_in_supervised_mode_and_random_warmup():
+    stored = []
+    actor = Actor(constant_policy(0.1), ScriptedSupervisor(set()), stored.append,
+                  ActorConfig(lap_reward=1.0, random_steps=2, seed=0))
+    first = actor.step(_sensors())
+    actor.step(_sensors({"lap_completed": True}))
+    actor.step(_sensors())
+    assert first.agent_action != pytest.approx(0.1)          # warm-up: uniform random
+    assert [t.reward for t in stored] == [1.0, 0.0]
+
+
+def test_the_actor_side_never_imports_torch():
+    code = ("import sys, vehicle.actor, vehicle.sim.platform, shared.policy; "
+            "assert 'torch' not in sys.modules and 'rerun' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], check=True)
