@@ -39,8 +39,10 @@ class TrainConfig:
     baseline: bool = False              # conventional TD3: no supervisor, crash -> reset
     speed: float = 2.0
     random_steps: int = 0               # uniform random actions before the policy drives
+    counterfactuals: int = 0            # supervisor-rejected candidate actions stored per step (supervised)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
+    snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
     td3: TD3Config = field(default_factory=TD3Config)
 
     def to_dict(self) -> dict:
@@ -70,7 +72,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                   ReplayAdder(replay, td3_cfg.action_scale),
                   ActorConfig(speed=cfg.speed, exploration_noise=td3_cfg.exploration_noise,
                               random_steps=cfg.random_steps, lap_reward=lap_reward,
-                              progress_reward=cfg.baseline, track_length=track.length, seed=cfg.seed + 2))
+                              progress_reward=cfg.baseline, track_length=track.length,
+                              counterfactuals=0 if cfg.baseline else cfg.counterfactuals, seed=cfg.seed + 2))
     platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.speed)), seed=cfg.seed)
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()
@@ -125,6 +128,9 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                                     int(s.intervened), int(s.emergency), int(s.crashed),
                                     "" if tr is None else f"{tr.reward:.5f}", "" if tr is None else int(tr.terminal),
                                     "" if tr is None else int(tr.lap), actor.policy_version, agent.updates))
+            if out is not None and cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
+                (out / "policies").mkdir(exist_ok=True)
+                save_policy(out / "policies" / f"step_{step + 1:06d}.npz", agent.policy_weights(version))
             if (step + 1) % LOG_EVERY == 0:
                 row = {"step": step + 1, "reward": round(window_reward, 5), **window,
                        "laps": actor.stats.laps, "episodes": actor.stats.episodes, "updates": agent.updates,
@@ -152,7 +158,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         "steps": cfg.steps, "wall_s": round(wall, 3), "steps_per_s": round(cfg.steps / wall, 1),
         "learner_updates": agent.updates, "updates_per_s": round(agent.updates / update_time, 1) if update_time else None,
         "laps": st.laps, "interventions": st.interventions, "emergencies": st.emergencies, "crashes": st.crashes,
-        "episodes": st.episodes, "transitions_stored": replay.added,
+        "episodes": st.episodes, "transitions_stored": replay.added, "counterfactual_labels": st.counterfactuals,
         "last_intervention_step": last_intervention if last_intervention >= 0 else None,
         "intervention_free_from_step": first_all_clear,
         "policy_version": weights.version, "policy_sha256": weights.digest(),

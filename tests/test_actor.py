@@ -158,3 +158,32 @@ def test_the_actor_side_never_imports_torch():
     code = ("import sys, vehicle.actor, vehicle.sim.platform, shared.policy; "
             "assert 'torch' not in sys.modules and 'rerun' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+class ThresholdSupervisor:
+    """Rejects every action above `limit` (rad), replacing it with `limit`."""
+
+    def __init__(self, limit: float):
+        self.limit, self.calls = limit, 0
+
+    def check(self, pose, speed, steering, action):
+        self.calls += 1
+        if action > self.limit:
+            return Decision(self.limit, True, False, "pure-pursuit")
+        return Decision(action, False, False, "safe")
+
+
+def test_counterfactual_labels_are_rejected_candidates_only_and_never_driven():
+    stored = []
+    sup = ThresholdSupervisor(0.1)
+    actor = Actor(constant_policy(0.0), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=8, seed=1))
+    steps = [actor.step(_sensors()) for _ in range(5)]
+    assert sup.calls == 5 * 9                                 # the agent's action + 8 candidates a step
+    assert all(s.steering == 0.0 and not s.intervened for s in steps)
+    labels = [t for t in stored if t.counterfactual]
+    real = [t for t in stored if not t.counterfactual]
+    assert len(real) == 4 and all(t.reward == 0.0 and t.action == 0.0 for t in real)
+    assert labels and len(labels) == actor.stats.counterfactuals
+    assert all(t.action > 0.1 and t.reward == -1.0 and t.terminal and t.intervened for t in labels)
+    assert actor.stats.interventions == 0                     # checking a candidate is not an intervention

@@ -40,6 +40,7 @@ class Transition:
     lap: bool                   # a lap was completed during this step
     policy_version: int         # the policy that chose `action`
     applied: float              # the steering that was driven (the supervisor's, after an intervention)
+    counterfactual: bool = False  # an action that was checked, not driven (see Actor.step)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,7 @@ class ActorConfig:
     lap_reward: float = 0.0             # supervised default; the baseline uses +1
     progress_reward: bool = False       # the baseline: + progress / track length per step
     track_length: float = 0.0           # needed when progress_reward is on
+    counterfactuals: int = 0            # extra random actions the supervisor checks per step (see step)
     seed: int | None = None
 
 
@@ -87,6 +89,7 @@ class ActorStats:
     laps: int = 0
     episodes: int = 0
     transitions: int = 0
+    counterfactuals: int = 0
     policy_swaps: int = 0
     reasons: dict = field(default_factory=dict)
 
@@ -141,6 +144,8 @@ class Actor:
                 self.stats.interventions += 1
                 self.stats.reasons[d.reason] = self.stats.reasons.get(d.reason, 0) + 1
             self.stats.emergencies += emergency
+            if self.config.counterfactuals and not emergency:
+                self._counterfactuals(sensors, obs)
         if self._pending is None:
             self.stats.episodes += 1
         self._pending = _Pending(obs, action, applied, intervened, float(info.get("progress_m", 0.0)),
@@ -153,6 +158,22 @@ class Actor:
         self._pending = None
 
     # -------------------------------------------------------------- internals
+    def _counterfactuals(self, sensors: Sensors, obs: np.ndarray) -> None:
+        """Labels the supervisor gives for free.  Under the supervised reward, taking an
+        action the supervisor rejects *is* reward -1 and the end of the episode, whatever
+        happens next; so every rejected candidate is an exact terminal transition (its
+        next observation is never used).  A few uniform candidates per step teach the
+        critic where the safe actions end, from states the car actually visited."""
+        scale = self.policy.scale
+        for a in self.rng.uniform(-scale, scale, self.config.counterfactuals):
+            d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                      action=float(a))
+            if d.intervened:
+                self.stats.counterfactuals += 1
+                if self.adder is not None:
+                    self.adder(Transition(obs, float(a), self.config.intervention_reward, obs, True, True, False,
+                                          self.policy.version, float(d.action), counterfactual=True))
+
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale
         if self.stats.steps < cfg.random_steps:
