@@ -69,7 +69,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
     replay = ReplayBuffer(td3_cfg.buffer_size, td3_cfg.obs_size)
     lap_reward = cfg.lap_reward if cfg.lap_reward is not None else (1.0 if cfg.baseline else 0.0)
     actor = Actor(agent.policy_weights(version=0), None if cfg.baseline else supervisor,
-                  ReplayAdder(replay, td3_cfg.action_scale),
+                  ReplayAdder(replay, td3_cfg.action_scale, td3_cfg.n_step, td3_cfg.gamma),
                   ActorConfig(speed=cfg.speed, exploration_noise=td3_cfg.exploration_noise,
                               random_steps=cfg.random_steps, lap_reward=lap_reward,
                               progress_reward=cfg.baseline, track_length=track.length,

@@ -1,17 +1,20 @@
 """The learner's replay buffer: a fixed-size numpy ring of transitions.
 
-Every transition is one float32 row `obs | action | reward | next_obs | terminal`, so a
-sampled batch is a single fancy-index copy that torch can wrap without another copy.
+Every transition is one float32 row `obs | action | reward | next_obs | terminal | steps`
+(`steps`: environment steps from obs to next_obs, 1 unless n-step returns are on), so
+a sampled batch is a single fancy-index copy that torch can wrap without another copy.
 Sampling draws indices from a numpy Generator the caller seeds, so a run repeats exactly.
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 
 class ReplayBuffer:
-    """Ring buffer of (obs, action, reward, next_obs, terminal); oldest rows are overwritten."""
+    """Ring buffer of (obs, action, reward, next_obs, terminal, steps); oldest rows are overwritten."""
 
     def __init__(self, capacity: int, obs_size: int, action_size: int = 1):
         if capacity <= 0:
@@ -20,8 +23,9 @@ class ReplayBuffer:
         o, a = obs_size, action_size
         # column slices of one row
         self.cols = {"obs": slice(0, o), "action": slice(o, o + a), "reward": slice(o + a, o + a + 1),
-                     "next_obs": slice(o + a + 1, 2 * o + a + 1), "terminal": slice(2 * o + a + 1, 2 * o + a + 2)}
-        self.width = 2 * o + a + 2
+                     "next_obs": slice(o + a + 1, 2 * o + a + 1), "terminal": slice(2 * o + a + 1, 2 * o + a + 2),
+                     "steps": slice(2 * o + a + 2, 2 * o + a + 3)}
+        self.width = 2 * o + a + 3
         self.data = np.zeros((capacity, self.width), dtype=np.float32)
         self.next = 0      # row the next insert goes to
         self.size = 0
@@ -30,24 +34,26 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, action, reward, next_obs, terminal) -> None:
+    def add(self, obs, action, reward, next_obs, terminal, steps: int = 1) -> None:
         """Insert one transition."""
         self.add_batch(np.asarray(obs, np.float32)[None], np.asarray(action, np.float32).reshape(1, -1),
                        np.asarray([reward], np.float32), np.asarray(next_obs, np.float32)[None],
-                       np.asarray([terminal], np.float32))
+                       np.asarray([terminal], np.float32), np.asarray([steps], np.float32))
 
-    def add_batch(self, obs, action, reward, next_obs, terminal) -> None:
+    def add_batch(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
         """Insert n transitions: obs/next_obs (n, obs_size), action (n, action_size) or (n,),
-        reward and terminal (n,)."""
+        reward, terminal and steps (n,); steps defaults to 1."""
         obs = np.asarray(obs, np.float32)
         n = obs.shape[0]
         if n == 0:
             return
+        if steps is None:
+            steps = np.ones(n, np.float32)
         if n > self.capacity:           # only the newest `capacity` rows can survive
             keep = slice(n - self.capacity, n)
             self.added += n - self.capacity
-            obs, action, reward, next_obs, terminal = (np.asarray(v)[keep] for v in
-                                                       (obs, action, reward, next_obs, terminal))
+            obs, action, reward, next_obs, terminal, steps = (np.asarray(v)[keep] for v in
+                                                              (obs, action, reward, next_obs, terminal, steps))
             n = self.capacity
         rows = (self.next + np.arange(n)) % self.capacity
         c = self.cols
@@ -56,6 +62,7 @@ class ReplayBuffer:
         self.data[rows, c["reward"]] = np.asarray(reward, np.float32).reshape(n, 1)
         self.data[rows, c["next_obs"]] = np.asarray(next_obs, np.float32)
         self.data[rows, c["terminal"]] = np.asarray(terminal, np.float32).reshape(n, 1)
+        self.data[rows, c["steps"]] = np.asarray(steps, np.float32).reshape(n, 1)
         self.next = int((self.next + n) % self.capacity)
         self.size = min(self.capacity, self.size + n)
         self.added += n
@@ -95,12 +102,40 @@ class ReplayBuffer:
 
 
 class ReplayAdder:
-    """The in-process adder: the actor's transitions straight into a replay buffer, the
-    steering action divided by the action scale (the learner works in [-1, 1])."""
+    """The actor's transitions into a replay buffer, the steering action divided by the
+    action scale (the learner works in [-1, 1]).
 
-    def __init__(self, replay: ReplayBuffer, action_scale: float):
-        self.replay, self.action_scale = replay, action_scale
+    With n_step > 1, consecutive transitions of one car are folded into n-step ones
+    (reward = discounted sum, next_obs n steps on, steps = n), so a terminal -1 reaches
+    the states n steps before it in one update; an episode's end flushes the window.
+    Counterfactual labels (terminal by definition) go in as they are.  Transitions must
+    arrive in order, as one car produces them (one adder per car).
+    """
+
+    def __init__(self, replay: ReplayBuffer, action_scale: float, n_step: int = 1, gamma: float = 0.99):
+        if n_step < 1:
+            raise ValueError("n_step must be >= 1")
+        self.replay, self.action_scale, self.n_step, self.gamma = replay, action_scale, n_step, gamma
+        self._window: deque = deque()
 
     def __call__(self, transition) -> None:
         t = transition
-        self.replay.add(t.obs, t.action / self.action_scale, t.reward, t.next_obs, t.terminal)
+        row = (t.obs, t.action / self.action_scale, t.reward, t.next_obs, t.terminal)
+        if self.n_step == 1 or getattr(t, "counterfactual", False):
+            self.replay.add(*row)
+            return
+        w = self._window
+        w.append(row)
+        if t.terminal:
+            while w:
+                self._emit()
+                w.popleft()
+        elif len(w) == self.n_step:
+            self._emit()
+            w.popleft()
+
+    def _emit(self) -> None:
+        w = self._window
+        reward = sum(self.gamma ** i * r[2] for i, r in enumerate(w))
+        first, last = w[0], w[-1]
+        self.replay.add(first[0], first[1], reward, last[3], last[4], steps=len(w))

@@ -45,6 +45,7 @@ class TD3Config:
     buffer_size: int = 100_000
     learning_starts: int = 500          # transitions stored before the first update
     updates_per_step: float = 2.0       # update-to-data ratio (the paper: 2)
+    n_step: int = 1                     # n-step returns (the paper: 1)
     n_critics: int = 2                  # > 2: a REDQ-style ensemble
     critic_subset: int = 2              # members whose minimum forms the target
     seed: int = 0
@@ -81,13 +82,15 @@ class TD3:
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
         self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
+        self.multi_step = cfg.n_step > 1
         self.updates = 0
         self.last_losses = {"critic": float("nan"), "actor": float("nan")}
 
     # ----------------------------------------------------------------- learning
-    def update(self, obs, action, reward, next_obs, terminal) -> None:
+    def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
         """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, 1) in [-1, 1];
-        reward, terminal (B, 1)."""
+        reward, terminal (B, 1); steps (B, 1) between obs and next_obs (n-step returns), or
+        None for 1."""
         cfg, batch = self.config, obs.shape[0]
 
         # Clipped double-Q target with target policy smoothing.
@@ -97,7 +100,8 @@ class TD3:
         q_next = self.critic_target(torch.cat([next_obs, next_action], dim=1))
         if cfg.critic_subset < cfg.n_critics:             # REDQ: min over a random subset
             q_next = q_next[torch.randperm(cfg.n_critics, generator=self.generator)[:cfg.critic_subset]]
-        target = reward + cfg.gamma * (1.0 - terminal) * q_next.amin(dim=0)
+        discount = cfg.gamma if steps is None else torch.pow(cfg.gamma, steps)
+        target = reward + discount * (1.0 - terminal) * q_next.amin(dim=0)
 
         # Every critic regresses on the target: loss = sum over critics of the batch MSE.
         q = self.critic(torch.cat([obs, action], dim=1))
@@ -127,7 +131,7 @@ class TD3:
         for _ in range(n):
             rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
             self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]],
-                        rows[:, c["next_obs"]], rows[:, c["terminal"]])
+                        rows[:, c["next_obs"]], rows[:, c["terminal"]], rows[:, c["steps"]] if self.multi_step else None)
 
     # ------------------------------------------------------------------ export
     def act(self, obs: np.ndarray) -> float:

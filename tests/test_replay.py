@@ -49,3 +49,41 @@ def test_state_dict_round_trip_keeps_order():
     np.testing.assert_array_equal(other.column("obs"), rb.column("obs"))
     other.add(*[v[0] for v in _batch(100, 1)])
     np.testing.assert_array_equal(other.column("obs")[:, 0], [4, 5, 6, 7, 8, 100])
+
+
+def _tr(i, reward=0.0, terminal=False, counterfactual=False):
+    from vehicle.actor import Transition
+
+    return Transition(np.full(3, i, np.float32), 0.2, reward, np.full(3, i + 1, np.float32), terminal,
+                      terminal, False, 0, 0.2, counterfactual)
+
+
+def test_n_step_adder_folds_rewards_and_flushes_at_the_episode_end():
+    from learner.replay import ReplayAdder
+
+    rb = ReplayBuffer(100, 3)
+    add = ReplayAdder(rb, action_scale=0.4, n_step=3, gamma=0.5)
+    for i in range(4):
+        add(_tr(i))
+    add(_tr(99, reward=-1.0, terminal=True, counterfactual=True))    # a label goes straight in
+    add(_tr(4, reward=-1.0, terminal=True))
+    obs, nxt = rb.column("obs")[:, 0], rb.column("next_obs")[:, 0]
+    steps, reward, term = rb.column("steps")[:, 0], rb.column("reward")[:, 0], rb.column("terminal")[:, 0]
+    # rows: (0->3), (1->4), label, then the flush at the terminal: (2->5), (3->5), (4->5)
+    np.testing.assert_array_equal(obs, [0, 1, 99, 2, 3, 4])
+    np.testing.assert_array_equal(nxt, [3, 4, 100, 5, 5, 5])
+    np.testing.assert_array_equal(steps, [3, 3, 1, 3, 2, 1])
+    np.testing.assert_allclose(reward, [0, 0, -1, -0.25, -0.5, -1])
+    np.testing.assert_array_equal(term, [0, 0, 1, 1, 1, 1])
+    np.testing.assert_allclose(rb.column("action")[:, 0], 0.5)
+
+
+def test_one_step_adder_stores_each_transition_once():
+    from learner.replay import ReplayAdder
+
+    rb = ReplayBuffer(100, 3)
+    add = ReplayAdder(rb, action_scale=0.4)
+    for i in range(3):
+        add(_tr(i, terminal=i == 1, reward=-1.0 if i == 1 else 0.0))
+    np.testing.assert_array_equal(rb.column("obs")[:, 0], [0, 1, 2])
+    np.testing.assert_array_equal(rb.column("steps")[:, 0], [1, 1, 1])

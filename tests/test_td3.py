@@ -136,3 +136,19 @@ def test_bad_checkpoint_is_a_one_line_input_error(tmp_path):
     path.write_bytes(b"not a checkpoint")
     with pytest.raises(InputError, match="ck.pt"):
         load_checkpoint(path)
+
+
+def test_n_step_discount_is_gamma_to_the_steps():
+    """steps = 1 is the one-step update; steps = 3 bootstraps with gamma^3."""
+    gen = torch.Generator().manual_seed(0)
+    obs, nxt = torch.rand(100, 20, generator=gen), torch.rand(100, 20, generator=gen)
+    act, rew, term = torch.rand(100, 1, generator=gen) * 2 - 1, torch.zeros(100, 1), torch.zeros(100, 1)
+    results = {}
+    for name, steps, gamma in (("none", None, 0.99), ("one", torch.ones(100, 1), 0.99),
+                               ("three", torch.full((100, 1), 3.0), 0.99), ("cubed", None, 0.99 ** 3)):
+        agent = TD3(TD3Config(seed=0, gamma=gamma))
+        agent.update(obs, act, rew, nxt, term, steps)
+        results[name] = agent.critic.params.clone()
+    assert torch.equal(results["none"], results["one"])
+    torch.testing.assert_close(results["three"], results["cubed"])
+    assert not torch.equal(results["one"], results["three"])
