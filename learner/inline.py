@@ -39,7 +39,8 @@ class TrainConfig:
     baseline: bool = False              # conventional TD3: no supervisor, crash -> reset
     speed: float = 2.0
     random_steps: int = 0               # uniform random actions before the policy drives
-    counterfactuals: int = 0            # supervisor-rejected candidate actions stored per step (supervised)
+    counterfactuals: int = 0            # candidate actions the supervisor labels per step (supervised)
+    counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -73,7 +74,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                   ActorConfig(speed=cfg.speed, exploration_noise=td3_cfg.exploration_noise,
                               random_steps=cfg.random_steps, lap_reward=lap_reward,
                               progress_reward=cfg.baseline, track_length=track.length,
-                              counterfactuals=0 if cfg.baseline else cfg.counterfactuals, seed=cfg.seed + 2))
+                              counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
+                              counterfactual_spread=cfg.counterfactual_spread, seed=cfg.seed + 2))
     platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.speed)), seed=cfg.seed)
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()

@@ -53,7 +53,8 @@ class ActorConfig:
     lap_reward: float = 0.0             # supervised default; the baseline uses +1
     progress_reward: bool = False       # the baseline: + progress / track length per step
     track_length: float = 0.0           # needed when progress_reward is on
-    counterfactuals: int = 0            # extra random actions the supervisor checks per step (see step)
+    counterfactuals: int = 0            # extra candidate actions the supervisor checks per step
+    counterfactual_spread: float = 0.0  # > 0: half the candidates ~ N(agent's action, spread x range)
     seed: int | None = None
 
 
@@ -145,7 +146,7 @@ class Actor:
                 self.stats.reasons[d.reason] = self.stats.reasons.get(d.reason, 0) + 1
             self.stats.emergencies += emergency
             if self.config.counterfactuals and not emergency:
-                self._counterfactuals(sensors, obs)
+                self._counterfactuals(sensors, obs, action)
         if self._pending is None:
             self.stats.episodes += 1
         self._pending = _Pending(obs, action, applied, intervened, float(info.get("progress_m", 0.0)),
@@ -158,14 +159,20 @@ class Actor:
         self._pending = None
 
     # -------------------------------------------------------------- internals
-    def _counterfactuals(self, sensors: Sensors, obs: np.ndarray) -> None:
+    def _counterfactuals(self, sensors: Sensors, obs: np.ndarray, action: float) -> None:
         """Labels the supervisor gives for free.  Under the supervised reward, taking an
         action the supervisor rejects *is* reward -1 and the end of the episode, whatever
         happens next; so every rejected candidate is an exact terminal transition (its
-        next observation is never used).  A few uniform candidates per step teach the
-        critic where the safe actions end, from states the car actually visited."""
-        scale = self.policy.scale
-        for a in self.rng.uniform(-scale, scale, self.config.counterfactuals):
+        next observation is never used).  Candidates drawn over the whole range teach the
+        critic where the safe actions end, from states the car actually visited; those
+        drawn near the agent's own action tell it when that action is only just safe,
+        which pushes the policy to the middle of the safe interval."""
+        cfg, scale = self.config, self.policy.scale
+        k = cfg.counterfactuals
+        near = k // 2 if cfg.counterfactual_spread > 0 else 0
+        candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
+                                     self.rng.uniform(-scale, scale, k - near)])
+        for a in np.clip(candidates, -scale, scale):
             d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                       action=float(a))
             if d.intervened:
