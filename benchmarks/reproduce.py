@@ -6,9 +6,9 @@
 On each map and seed (DESIGN.md §1, §4):
 - `paper`:        supervised TD3 with the paper's settings (2 updates per step), 6,000 steps,
                   evaluated at 3,000 and 6,000 steps;
-- `ours`:         supervised TD3 with the learner's spare compute spent (a higher
-                  update-to-data ratio and counterfactual intervention labels), 3,000 steps;
-- `utd`, `labels`: each of those two changes alone, 3,000 steps (the ablation);
+- `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns
+                  and 32 counterfactual supervisor labels per step, 3,000 steps;
+- `utd`, `nstep`, `labels`: each of those three changes alone, 3,000 steps (the ablation);
 - `baseline`:     conventional crash-and-reset TD3, 40,000 steps;
 - `pure-pursuit`: the scripted driver on the centerline.
 Every policy is evaluated for 20 laps without the supervisor.  Writes results.json (every
@@ -33,16 +33,19 @@ from pathlib import Path
 MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
-# name -> (mode, steps, steps to evaluate at, TD3 changes, training changes)
+# name -> (mode, steps, steps to evaluate at, recipe, changes to it)
+FAST = {"counterfactuals": 32, "counterfactual_spread": 0.25}
 METHODS = {
-    "paper": ("supervised", 6000, (3000, 6000), {"updates_per_step": 2.0}, {}),
-    "ours": ("supervised", 3000, (3000,), {"updates_per_step": 4.0}, {"counterfactuals": 16}),
-    "utd": ("supervised", 3000, (3000,), {"updates_per_step": 4.0}, {}),
-    "labels": ("supervised", 3000, (3000,), {"updates_per_step": 2.0}, {"counterfactuals": 16}),
-    "baseline": ("baseline", 40000, (40000,), {"updates_per_step": 2.0}, {}),
-    "pure-pursuit": ("scripted", 0, (0,), {}, {}),
+    "paper": ("supervised", 6000, (3000, 6000), "paper", {}),
+    "ours": ("supervised", 3000, (3000,), "fast", {}),
+    # the ablation: each of the fast recipe's three changes alone, on top of the paper's settings
+    "utd": ("supervised", 3000, (3000,), "paper", {"td3": {"updates_per_step": 4.0}}),
+    "nstep": ("supervised", 3000, (3000,), "paper", {"td3": {"n_step": 10}}),
+    "labels": ("supervised", 3000, (3000,), "paper", FAST),
+    "baseline": ("baseline", 40000, (40000,), "paper", {}),
+    "pure-pursuit": ("scripted", 0, (0,), None, {}),
 }
-QUICK_STEPS = {"paper": 3000, "ours": 3000, "utd": 3000, "labels": 3000, "baseline": 10000}
+QUICK_STEPS = {"paper": 3000, "ours": 3000, "utd": 3000, "nstep": 3000, "labels": 3000, "baseline": 10000}
 
 
 def map_path(name: str, maps_dir: Path) -> Path:
@@ -56,14 +59,13 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
     import torch
 
     from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
-    from learner.inline import TrainConfig, train_inline
+    from learner.inline import recipe_config, train_inline
     from learner.supervision import load_supervisor
-    from learner.td3 import TD3Config
     from shared.policy import NumpyPolicy, load_policy
     from shared.track import load_track
 
     torch.set_num_threads(1)
-    mode, _, _, td3_changes, train_changes = METHODS[method]
+    mode, _, _, recipe, changes = METHODS[method]
     track = load_track(map_file)
     run_dir = Path(out_dir) / f"{track.name}-{method}-s{seed}"
     record = {"method": method, "map": track.name, "seed": seed, "run_dir": str(run_dir)}
@@ -73,8 +75,8 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         return record
     supervisor = None if mode == "baseline" else load_supervisor(track)
-    config = TrainConfig(steps=steps, seed=seed, baseline=mode == "baseline", td3=TD3Config(**td3_changes),
-                         snapshot_every=min(eval_at), **train_changes)
+    config = recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
+                           snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
     summary = train_inline(track, config, supervisor, run_dir)
     record["train"] = {k: v for k, v in summary.items() if k != "config"}
     record["evals"] = {}
@@ -283,8 +285,8 @@ def main() -> None:
     result = {
         "benchmark": "reproduce", "quick": args.quick, "machine": platform.machine(), "cpus": os.cpu_count(),
         "maps": [m.stem for m in maps], "seeds": seeds, "methods": methods, "eval_laps": laps,
-        "method_settings": {m: {"mode": METHODS[m][0], "steps": METHODS[m][1], "td3": METHODS[m][3],
-                                "training": METHODS[m][4]} for m in methods},
+        "method_settings": {m: {"mode": METHODS[m][0], "steps": METHODS[m][1], "recipe": METHODS[m][3],
+                                "changes": METHODS[m][4]} for m in methods},
         "wall_s": round(time.perf_counter() - start, 1),
         "table": tab, "training": training_stats(records), "bars": bars(tab),
     }

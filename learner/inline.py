@@ -52,6 +52,25 @@ class TrainConfig:
         return d
 
 
+# Training recipes: the paper's settings, and the one that spends the learner's spare
+# compute and the supervisor's free labels (docs/learning.md has the ablation).
+RECIPES = {
+    "paper": {"td3": {}, "train": {}},
+    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10},
+             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25}},
+}
+
+
+def recipe_config(recipe: str, **changes) -> TrainConfig:
+    """A TrainConfig from a recipe; `changes` (TrainConfig fields, or TD3Config fields
+    under td3={...}) win over it."""
+    if recipe not in RECIPES:
+        raise ValueError(f"unknown recipe {recipe!r}; choose from {', '.join(RECIPES)}")
+    r = RECIPES[recipe]
+    td3 = TD3Config(**{**r["td3"], **changes.pop("td3", {})})
+    return TrainConfig(**{**r["train"], **changes, "td3": td3})
+
+
 STEP_COLUMNS = ("step", "x", "y", "agent_steering", "applied_steering", "intervened", "emergency", "crashed",
                 "reward", "terminal", "lap", "policy_version", "updates")
 LOG_COLUMNS = ("step", "reward", "interventions", "crashes", "laps", "episodes", "updates", "policy_version",
@@ -132,7 +151,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                                     "" if tr is None else int(tr.lap), actor.policy_version, agent.updates))
             if out is not None and cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
                 (out / "policies").mkdir(exist_ok=True)
-                save_policy(out / "policies" / f"step_{step + 1:06d}.npz", agent.policy_weights(version))
+                save_policy(out / "policies" / f"step_{step + 1:06d}.npz",
+                            agent.policy_weights(version, average=True))
             if (step + 1) % LOG_EVERY == 0:
                 row = {"step": step + 1, "reward": round(window_reward, 5), **window,
                        "laps": actor.stats.laps, "episodes": actor.stats.episodes, "updates": agent.updates,
@@ -153,7 +173,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
     if last_intervention < cfg.steps - 1:
         first_all_clear = last_intervention + 1
 
-    weights = agent.policy_weights(version + 1)
+    weights = agent.policy_weights(version + 1, average=True)
     st = actor.stats
     summary = {
         "map": track.name, "mode": "baseline" if cfg.baseline else "supervised", "seed": cfg.seed,

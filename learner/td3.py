@@ -47,6 +47,8 @@ class TD3Config:
     learning_starts: int = 500          # transitions stored before the first update
     updates_per_step: float = 2.0       # update-to-data ratio (the paper: 2)
     n_step: int = 1                     # n-step returns (the paper: 1)
+    policy_average: float = 0.0         # > 0: also keep an average of the actor (Polyak rate per actor
+                                        # update) and export that as the trained policy
     n_critics: int = 2                  # > 2: a REDQ-style ensemble
     critic_subset: int = 2              # members whose minimum forms the target
     seed: int = 0
@@ -79,6 +81,7 @@ class TD3:
         self.actor = BatchedMLP([cfg.obs_size, *cfg.hidden, 1], 1, "tanh", init)
         self.critic = BatchedMLP([cfg.obs_size + 1, *cfg.hidden, 1], cfg.n_critics, "linear", init)
         self.actor_target, self.critic_target = self.actor.clone(), self.critic.clone()
+        self.actor_average = self.actor.clone() if cfg.policy_average > 0 else None
         self.actor_opt = Adam(self.actor.params, cfg.actor_learning_rate or cfg.learning_rate)
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
@@ -123,6 +126,8 @@ class TD3:
             self.actor_opt.step(self.actor.grad)
             self.actor_target.params.lerp_(self.actor.params, cfg.tau)
             self.critic_target.params.lerp_(self.critic.params, cfg.tau)
+            if self.actor_average is not None:
+                self.actor_average.params.lerp_(self.actor.params, cfg.policy_average)
             self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
                                 "actor": float(-q_pi.mean())}
 
@@ -140,13 +145,15 @@ class TD3:
         a = self.actor(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1))
         return float(a[0, 0, 0]) * self.config.action_scale
 
-    def policy_weights(self, version: int) -> PolicyWeights:
+    def policy_weights(self, version: int, average: bool = False) -> PolicyWeights:
         """The actor as the car runs it: float32 arrays named by `layer_names`, weights
-        in nn.Linear's (out, in) layout."""
+        in nn.Linear's (out, in) layout.  average: the averaged actor, where kept (the
+        trained policy to deploy; exploration drives the current one)."""
         arch = mlp_architecture(self.config.obs_size, self.config.hidden, self.config.action_scale)
         names = iter(name for name, _ in layer_names(arch))
+        net = self.actor_average if average and self.actor_average is not None else self.actor
         arrays = {}
-        for w, b in zip(self.actor.weights, self.actor.biases):
+        for w, b in zip(net.weights, net.biases):
             arrays[next(names)] = w[0].T.numpy().astype(np.float32, copy=True)
             arrays[next(names)] = b[0, 0].numpy().astype(np.float32, copy=True)
         return PolicyWeights(version=version, architecture=arch, arrays=arrays)
@@ -157,6 +164,7 @@ class TD3:
             "config": self.config.to_dict(),
             "actor": self.actor.params.clone(), "critic": self.critic.params.clone(),
             "actor_target": self.actor_target.params.clone(), "critic_target": self.critic_target.params.clone(),
+            "actor_average": None if self.actor_average is None else self.actor_average.params.clone(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
             "generator": self.generator.get_state(), "rng": self.rng.bit_generator.state,
             "updates": self.updates,
@@ -165,6 +173,8 @@ class TD3:
     def load_state_dict(self, state: dict) -> None:
         for name in ("actor", "critic", "actor_target", "critic_target"):
             getattr(self, name).params.copy_(state[name])
+        if self.actor_average is not None:
+            self.actor_average.params.copy_(state["actor_average"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.generator.set_state(state["generator"])

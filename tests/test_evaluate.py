@@ -89,3 +89,16 @@ def test_bad_input_is_one_line_and_exit_2(args, where):
     assert r.returncode == 2 and r.stdout == ""
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and where in lines[0], r.stderr
+
+
+def test_viable_train_inline_baseline_writes_a_run_and_json(tmp_path):
+    out = tmp_path / "run"
+    r = _viable("train", "--sim", "--inline", "--baseline", "--steps", "120", "--seed", "3", "--out", str(out),
+                "--json", "--eval-laps", "1")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["mode"] == "baseline" and s["steps"] == 120 and s["recipe"] == "paper"
+    assert s["eval"]["laps"] == 1 and "success_rate" in s["eval"]
+    for name in ("policy.npz", "checkpoint.pt", "steps.csv", "log.csv", "summary.json"):
+        assert (out / name).is_file()
+    assert json.loads((out / "summary.json").read_text())["eval"] == s["eval"]

@@ -152,3 +152,17 @@ def test_n_step_discount_is_gamma_to_the_steps():
     assert torch.equal(results["none"], results["one"])
     torch.testing.assert_close(results["three"], results["cubed"])
     assert not torch.equal(results["one"], results["three"])
+
+
+def test_policy_average_is_exported_and_checkpointed(tmp_path):
+    replay = _filled_replay()
+    agent = TD3(TD3Config(seed=1, policy_average=0.1))
+    start = agent.actor.params.clone()
+    agent.update_from(replay, 2)                          # one actor update (policy delay 2)
+    torch.testing.assert_close(agent.actor_average.params, start + 0.1 * (agent.actor.params - start))
+    online, averaged = agent.policy_weights(1), agent.policy_weights(1, average=True)
+    assert online.digest() != averaged.digest()
+    save_checkpoint(tmp_path / "ck.pt", agent, replay)
+    back = load_checkpoint(tmp_path / "ck.pt").agent
+    assert back.policy_weights(1, average=True).digest() == averaged.digest()
+    assert TD3().policy_weights(0, average=True).digest() == TD3().policy_weights(0).digest()   # off: the actor

@@ -24,8 +24,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="conventional TD3: no supervisor, progress reward, crash -> reset to the start")
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
+    p.add_argument("--recipe", choices=("fast", "paper"), default=None,
+                   help="fast: 4 updates/step, 10-step returns, 32 supervisor labels/step (default, supervised); "
+                        "paper: the paper's settings (default with --baseline)")
     p.add_argument("--updates-per-step", type=float, default=None, metavar="X",
-                   help="TD3 updates per agent step (default: 2, the paper's)")
+                   help="TD3 updates per agent step (fast: 4, paper: 2)")
+    p.add_argument("--n-step", type=positive_int, default=None, metavar="N",
+                   help="n-step returns (fast: 10, paper: 1)")
+    p.add_argument("--counterfactuals", type=non_negative_int, default=None, metavar="K",
+                   help="candidate actions the supervisor labels per step (fast: 32, paper: 0)")
     p.add_argument("--critics", type=positive_int, default=None, metavar="N",
                    help="critics in the ensemble (default: 2, TD3's twins; more: REDQ-style)")
     p.add_argument("--random-steps", type=non_negative_int, default=0, metavar="N",
@@ -55,23 +62,23 @@ def run(args) -> int:
     if args.updates_per_step is not None and args.updates_per_step < 0:
         raise InputError("--updates-per-step", f"must be >= 0, got {args.updates_per_step}")
 
-    from learner.inline import TrainConfig, train_inline
-    from learner.td3 import TD3Config
+    from learner.inline import recipe_config, train_inline
 
+    if args.critics is not None and args.critics < 2:
+        raise InputError("--critics", f"must be >= 2, got {args.critics}")
     track = load_map(args.map)
     mode = "baseline" if args.baseline else "supervised"
+    recipe = args.recipe or ("paper" if args.baseline else "fast")
     out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-{mode}-s{args.seed}"
-    td3 = TD3Config()
-    if args.updates_per_step is not None:
-        td3 = td3.replace(updates_per_step=args.updates_per_step)
-    if args.critics is not None:
-        td3 = td3.replace(n_critics=args.critics)
+    td3 = {k: v for k, v in (("updates_per_step", args.updates_per_step), ("n_step", args.n_step),
+                             ("n_critics", args.critics)) if v is not None}
+    train = {"counterfactuals": args.counterfactuals} if args.counterfactuals is not None else {}
+    config = recipe_config(recipe, steps=args.steps, seed=args.seed, baseline=args.baseline, speed=args.speed,
+                           random_steps=args.random_steps, td3=td3, **train)
     supervisor = None
     if not args.baseline:
         from learner.supervision import load_supervisor
         supervisor = load_supervisor(track, args.kernel, speed=args.speed)
-    config = TrainConfig(steps=args.steps, seed=args.seed, baseline=args.baseline, speed=args.speed,
-                         random_steps=args.random_steps, td3=td3)
 
     with progress(args.steps, f"train {mode}") as bar:
         def on_step(step, row):
@@ -80,6 +87,7 @@ def run(args) -> int:
                             version=row["policy_version"], refresh=False)
         summary = train_inline(track, config, supervisor, out, on_step)
     summary["run_dir"] = str(out)
+    summary["recipe"] = recipe
     if args.eval_laps:
         import json
 
