@@ -97,14 +97,17 @@ class SimCar:
         obs = self._sense()
         return obs, self._info(lap=False, lap_time=None)
 
-    def step(self, action):
+    def step(self, action, speed: float | None = None):
+        """One agent step steering `action`; `speed` overrides the constant speed
+        target for this step (the ROS 2 fake car drives at the commanded speed)."""
         steer = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
         if not math.isfinite(steer):
             steer = 0.0
         cfg = self.config
+        speed = cfg.speed if speed is None or not math.isfinite(speed) else float(speed)
         targets = np.concatenate([self._pending, np.full(cfg.substeps, steer)])
         self._pending = targets[cfg.substeps:]
-        advance(self.state, targets[:cfg.substeps], cfg.speed, self.params, cfg.physics_dt, self._integrator)
+        advance(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt, self._integrator)
         self.steps += 1
         self.time += cfg.agent_dt
 

@@ -1,0 +1,200 @@
+"""Ros2Platform against the fake car over Zenoh: the real car's code path on one machine.
+
+The fake car stands in for the F1Tenth stack behind zenoh-bridge-ros2dds (a Python
+router session on a unix socket); the platform is a client of it, as the actor is of
+the bridge on the car.
+"""
+
+import json
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from shared.builtin_track import builtin_track
+from shared.observation import beam_indices, observe
+from vehicle.ros2 import Ros2Platform, Ros2Topics, bridge_key
+from vehicle.ros2.cdr import encode_odometry, encode_scan
+from vehicle.ros2.check import PursuitLoop
+from vehicle.ros2.fake_car import FakeCar, bridge_config
+
+
+def client_config(endpoint: str) -> zenoh.Config:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps("client"))
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    return c
+
+
+@pytest.fixture(scope="module")
+def track():
+    return builtin_track()
+
+
+@pytest.fixture
+def sessions(tmp_path):
+    endpoint = f"unixsock-stream/{tmp_path}/bridge.sock"
+    bridge = zenoh.open(bridge_config([endpoint]))
+    try:
+        actor = zenoh.open(client_config(endpoint))
+        try:
+            yield bridge, actor
+        finally:
+            actor.close()
+    finally:
+        bridge.close()
+
+
+@pytest.fixture
+def rig(sessions, track):
+    """(fake car, platform, pure-pursuit loop), driving."""
+    bridge, actor = sessions
+    car = FakeCar(bridge, track).start()
+    platform = Ros2Platform(actor)
+    loop = None
+    try:
+        assert platform.wait_ready(2.0)
+        loop = PursuitLoop(platform, track, speed=2.0).start()
+        yield car, platform, loop
+    finally:
+        if loop is not None:
+            loop.stop()
+        platform.close()
+        car.close()
+
+
+def wait_for(predicate, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.002)
+    return None
+
+
+def first_drive(car, after, moving):
+    """Arrival time of the first /drive after `after` that moves (or stops) the car."""
+    for t, _, speed in list(car.drives):
+        if t > after and (speed > 0) == moving:
+            return t
+    return None
+
+
+def test_bridge_keys():
+    assert bridge_key("/scan") == "scan"
+    assert bridge_key("/pf/pose/odom", "/car1") == "car1/pf/pose/odom"
+    t = Ros2Topics(namespace="car1")
+    assert (t.scan_key, t.odom_key, t.drive_key) == ("car1/scan", "car1/pf/pose/odom", "car1/drive")
+    with pytest.raises(Exception):
+        Ros2Topics(scan="/sc*n")
+
+
+def test_pure_pursuit_drives_the_fake_car_without_collisions(rig):
+    car, platform, loop = rig
+    start = time.monotonic()
+    time.sleep(8.0)                                   # 80 steps at 10 Hz
+    rate = car.drive_rate(since=start + 0.5)
+    assert loop.steps >= 70
+    assert car.collisions == 0
+    assert car.stats()["progress_m"] > 10.0
+    assert rate["rate_hz"] >= 10.0 and rate["max_gap_s"] < 0.2, rate
+    assert platform.stop is None and platform.rejected == {}
+    s = platform.sensors()
+    assert s.scan_age < 0.1 and s.pose_age < 0.1 and s.speed > 1.5
+    assert s.observation().shape == (20,)
+
+
+@pytest.mark.parametrize("sensor", ["scan", "pose"])
+def test_a_stale_sensor_stops_the_car_within_200_ms_and_it_resumes(rig, sensor):
+    car, platform, _ = rig
+    time.sleep(1.0)
+    setattr(car, f"publish_{sensor}", False)
+    paused = time.monotonic()
+    times = car.scan_times if sensor == "scan" else car.pose_times
+    stopped = wait_for(lambda: first_drive(car, paused, moving=False), 1.0)
+    last = times[-1]
+    assert stopped is not None
+    assert 0.2 <= stopped - last <= 0.23, stopped - last     # older than 200 ms: stop at once
+    assert platform.stop.kind == f"{sensor}_stale"
+    assert platform.sensors().info["stop"].startswith(f"{sensor}_stale")
+    time.sleep(0.3)                                          # it stays stopped
+    assert all(speed == 0 for t, _, speed in list(car.drives) if t > stopped)
+
+    setattr(car, f"publish_{sensor}", True)
+    resumed = time.monotonic()
+    moving = wait_for(lambda: first_drive(car, resumed, moving=True), 1.0)
+    assert moving is not None and moving - resumed < 0.1
+    assert platform.stop is None
+    assert platform.stops[f"{sensor}_stale"] == 1
+
+
+def test_a_pose_jump_stops_the_car_until_the_pose_settles(rig):
+    car, platform, _ = rig
+    time.sleep(0.5)
+    before = time.monotonic()
+    car.pose_offset = (0.0, 1.0)                             # the localiser jumps 1 m sideways
+    stopped = wait_for(lambda: first_drive(car, before, moving=False), 1.0)
+    assert stopped is not None and stopped - before < 0.1
+    assert platform.stops["pose_jump"] == 1
+    moving = wait_for(lambda: first_drive(car, stopped, moving=True), 1.0)
+    assert moving is not None                                 # 3 consistent poses later
+    assert platform.stop is None
+
+
+def test_an_overrunning_loop_stops_the_car(rig):
+    car, platform, loop = rig
+    time.sleep(0.5)
+    loop.stall(0.5)
+    stalled = wait_for(lambda: first_drive(car, time.monotonic() - 0.01, moving=False), 1.0)
+    assert stalled is not None
+    assert platform.stops["loop_overrun"] == 1
+    moving = wait_for(lambda: first_drive(car, stalled, moving=True), 1.0)
+    assert moving is not None and platform.stop is None
+
+
+def test_bad_messages_are_counted_and_the_car_keeps_driving(rig, sessions):
+    car, platform, _ = rig
+    bridge, _ = sessions
+    time.sleep(0.3)
+    for raw in (b"junk", b"\x00\x01\x00\x00" + b"\xff" * 40):
+        bridge.put("scan", raw)
+        bridge.put("pf/pose/odom", raw)
+    time.sleep(0.3)
+    assert sum(platform.rejected.values()) == 4
+    assert platform.rejected["scan: too short"] == 1
+    assert platform.stop is None and car.collisions == 0
+
+
+def test_the_observation_picks_beams_by_angle_on_another_scanner(sessions):
+    bridge, actor = sessions
+    platform = Ros2Platform(actor)
+    try:
+        # a 1440-beam scanner over a full turn, each range = its own angle + 4
+        n = 1440
+        angle_min, inc = -np.pi, 2 * np.pi / n
+        angles = angle_min + inc * np.arange(n)
+        bridge.put("scan", encode_scan((angles + 4).astype(np.float32), angle_min, inc, stamp=1.0))
+        bridge.put("pf/pose/odom", encode_odometry(1.0, 2.0, 0.5, 1.5, stamp=1.0))
+        assert wait_for(lambda: platform.received["scan"] and platform.received["pose"], 2.0)
+        s = platform.sensors()
+        assert s.pose == pytest.approx((1.0, 2.0, 0.5)) and s.speed == 1.5
+        wanted = np.linspace(-2.35, 2.35, 20)
+        np.testing.assert_allclose(s.observation() * 10 - 4, wanted, atol=inc)
+        np.testing.assert_array_equal(s.observation(), observe(s.ranges, beam_indices(angle_min, inc, n)))
+    finally:
+        platform.close()
+
+
+def test_close_leaves_the_car_stopped(sessions, track):
+    bridge, actor = sessions
+    with FakeCar(bridge, track) as car:
+        platform = Ros2Platform(actor)
+        assert platform.wait_ready(2.0)
+        platform.drive(0.0, 2.0)
+        assert wait_for(lambda: first_drive(car, 0, moving=True), 1.0)
+        platform.close()
+        assert wait_for(lambda: car.drives and car.drives[-1][2] == 0.0, 1.0)

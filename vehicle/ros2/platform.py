@@ -1,0 +1,201 @@
+"""The real car as a `vehicle.platform.Platform`: ROS 2 through zenoh-bridge-ros2dds.
+
+No rclpy: the car runs its usual F1Tenth stack plus the bridge, and this platform reads
+the bridge's keys for /scan (sensor_msgs/LaserScan) and the particle filter's
+/pf/pose/odom (nav_msgs/Odometry), and publishes /drive (AckermannDriveStamped), all as
+raw CDR.
+
+Never blocks the control loop:
+- the Zenoh callbacks decode, validate and store the newest message with its arrival
+  time (one attribute assignment, no lock);
+- `drive()` stores the command and wakes a publisher thread; that thread owns the
+  network: it publishes each new command at once, repeats the last one so /drive never
+  falls below `repeat_hz` (ackermann_mux drops navigation input after 0.2 s), and sends
+  speed 0 whenever the watchdog says the scan or pose is stale, the pose jumped or the
+  loop overran -- waking exactly when an input turns stale.  Why it stopped is in
+  `sensors().info["stop"]` and counted in `stats()`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import zenoh
+
+from vehicle.platform import Sensors
+from vehicle.ros2.cdr import CdrError, decode_odometry, decode_scan, encode_drive
+from vehicle.ros2.topics import Ros2Topics
+from vehicle.watchdog import Stop, Watchdog, WatchdogConfig
+
+log = logging.getLogger(__name__)
+
+_NO_SCAN = np.zeros(1, dtype=np.float32)
+
+
+class Ros2Platform:
+    """sensors() -> Sensors, drive(steering, speed), close(), over an open Zenoh session.
+
+    The session is the caller's (opened from deploy/car.json5 or a test's config); the
+    platform declares its subscribers and publisher on it and undeclares them on close,
+    leaving the session open.
+    """
+
+    def __init__(self, session: zenoh.Session, topics: Ros2Topics = Ros2Topics(),
+                 watchdog: WatchdogConfig = WatchdogConfig(), repeat_hz: float = 20.0,
+                 frame_id: str = "base_link", clock=time.monotonic, wall_clock=time.time):
+        if not repeat_hz >= 10.0:
+            raise ValueError("repeat_hz must be >= 10 (ackermann_mux times out after 0.2 s)")
+        self.topics = topics
+        self.watchdog = Watchdog(watchdog)
+        self._period = 1.0 / repeat_hz
+        self._frame_id = frame_id
+        self._clock, self._wall = clock, wall_clock
+        # newest (message, arrival time); replaced whole, so readers need no lock
+        self._scan = None
+        self._pose = None
+        self._command = None                 # (steering, speed, time)
+        self._stop: Stop | None = None
+        self._published = (0.0, 0.0)         # what went out last: steering, speed
+        self.received = Counter()            # scan, pose
+        self.rejected = Counter()            # "scan: <reason>" -> count
+        self.stops = Counter()               # stop kind -> times the car was stopped for it
+        self.published = 0
+        self._wake = threading.Event()
+        self._closed = False
+
+        self._publisher = session.declare_publisher(
+            topics.drive_key, encoding=zenoh.Encoding.APPLICATION_CDR,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME, express=True)
+        self._subscribers = [
+            session.declare_subscriber(topics.scan_key, self._on_scan),
+            session.declare_subscriber(topics.odom_key, self._on_pose),
+        ]
+        self._thread = threading.Thread(target=self._publish_loop, name="ros2-drive", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ Platform
+    def sensors(self) -> Sensors:
+        now = self._clock()
+        scan, pose = self._scan, self._pose
+        info = {"stop": str(self._stop) if self._stop else None,
+                "scan_stamp": scan[0].stamp if scan else None,
+                "pose_stamp": pose[0].stamp if pose else None}
+        if scan is None:
+            ranges, angle_min, increment, scan_age = _NO_SCAN, 0.0, 1.0, float("inf")
+        else:
+            s = scan[0]
+            ranges, angle_min, increment, scan_age = s.ranges, s.angle_min, s.angle_increment, now - scan[1]
+        if pose is None:
+            xyyaw, speed, pose_age = (0.0, 0.0, 0.0), 0.0, float("inf")
+        else:
+            p = pose[0]
+            xyyaw, speed, pose_age = (p.x, p.y, p.yaw), p.speed, now - pose[1]
+        # the car reports no steering angle: the last one commanded stands in
+        return Sensors(ranges, angle_min, increment, xyyaw, speed, self._published[0],
+                       scan_age=scan_age, pose_age=pose_age, info=info)
+
+    def drive(self, steering: float, speed: float) -> None:
+        self._command = (float(steering), float(speed), self._clock())
+        self._wake.set()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout=1.0)
+        for sub in self._subscribers:
+            sub.undeclare()
+        try:   # leave the car stopped rather than holding the last command for 0.2 s
+            self._publisher.put(encode_drive(self._published[0], 0.0, self._wall(), self._frame_id))
+        finally:
+            self._publisher.undeclare()
+
+    # ------------------------------------------------------------------ extras
+    @property
+    def stop(self) -> Stop | None:
+        """Why the car is held at speed 0 now, or None while it drives."""
+        return self._stop
+
+    def wait_ready(self, timeout: float) -> bool:
+        """Block until a scan and a pose have arrived (for start-up, not the loop)."""
+        end = self._clock() + timeout
+        while self._scan is None or self._pose is None:
+            if self._clock() > end:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def stats(self) -> dict:
+        return {"received": dict(self.received), "rejected": dict(self.rejected),
+                "stops": dict(self.stops), "published": self.published,
+                "stop": str(self._stop) if self._stop else None}
+
+    # ------------------------------------------------------------------ network side
+    def _reject(self, what: str, error: CdrError) -> None:
+        key = f"{what}: {error.reason}"
+        if not self.rejected[key]:
+            log.warning("dropping a bad %s message (%s); later ones are only counted", what, error.reason)
+        self.rejected[key] += 1
+
+    def _on_scan(self, sample: zenoh.Sample) -> None:
+        arrival = self._clock()
+        try:
+            scan = decode_scan(sample.payload.to_bytes())
+        except CdrError as e:
+            self._reject("scan", e)
+            return
+        self._scan = (scan, arrival)
+        self.received["scan"] += 1
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        arrival = self._clock()
+        try:
+            odom = decode_odometry(sample.payload.to_bytes())
+        except CdrError as e:
+            self._reject("pose", e)
+            return
+        self.watchdog.pose(odom.x, odom.y, odom.yaw, odom.speed, odom.stamp, arrival)
+        self._pose = (odom, arrival)
+        self.received["pose"] += 1
+
+    def _publish_loop(self) -> None:
+        last_put = -float("inf")
+        while not self._closed:
+            now = self._clock()
+            scan_t = self._scan[1] if self._scan else None
+            pose_t = self._pose[1] if self._pose else None
+            command = self._command
+            stop = self.watchdog.check(now, scan_t, pose_t, command[2] if command else None)
+            self._note(stop)
+            steering = command[0] if command else self._published[0]
+            speed = 0.0 if stop or command is None else command[1]
+            try:
+                self._publisher.put(encode_drive(steering, speed, self._wall(), self._frame_id))
+                self._published = (steering, speed)
+                self.published += 1
+            except zenoh.ZError:   # the session closed under us
+                return
+            last_put = now
+            # sleep until the repeat is due, an input turns stale, or a command arrives
+            stale_in = self.watchdog.next_change(now, scan_t, pose_t, command[2] if command else None)
+            timeout = min(last_put + self._period - self._clock(), stale_in + 5e-4)
+            if self._wake.wait(max(timeout, 0.0)):
+                self._wake.clear()
+
+    def _note(self, stop: Stop | None) -> None:
+        was = self._stop
+        if (stop and stop.kind) == (was and was.kind):
+            self._stop = stop      # same state; keep the freshest detail
+            return
+        self._stop = stop
+        if stop is not None:
+            self.stops[stop.kind] += 1
+            log.warning("speed 0: %s", stop)
+        else:
+            log.info("driving again (was %s)", was)

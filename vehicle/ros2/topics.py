@@ -1,0 +1,61 @@
+"""Which Zenoh keys zenoh-bridge-ros2dds gives the car's ROS topics.
+
+The bridge strips a topic's leading '/' and puts its namespace (if set) in front:
+`/scan` is `scan`, or `car1/scan` with namespace `/car1`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, fields
+
+from shared.errors import InputError
+
+_NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*/?$")
+
+
+def bridge_key(topic: str, namespace: str = "") -> str:
+    """The bridge's key for a ROS topic name."""
+    key = topic.strip("/")
+    namespace = namespace.strip("/")
+    return f"{namespace}/{key}" if namespace else key
+
+
+@dataclass(frozen=True)
+class Ros2Topics:
+    """The ROS topics the car's stack uses (F1Tenth names by default) and the bridge's
+    namespace."""
+
+    namespace: str = ""
+    scan: str = "/scan"               # sensor_msgs/LaserScan from the LiDAR driver
+    odom: str = "/pf/pose/odom"       # nav_msgs/Odometry from the particle filter
+    drive: str = "/drive"             # ackermann_msgs/AckermannDriveStamped into ackermann_mux
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, str):
+                raise InputError(f"ros2.{f.name}", f"must be a string, got {value!r}")
+            if (value.strip("/") or f.name != "namespace") and not _NAME.match(value):
+                raise InputError(f"ros2.{f.name}", f"not a ROS name: {value!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "ros2") -> "Ros2Topics":
+        if not isinstance(d, dict):
+            raise InputError(where, "must be an object")
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise InputError(where, f"unknown field {sorted(unknown)[0]!r}")
+        return cls(**d)
+
+    @property
+    def scan_key(self) -> str:
+        return bridge_key(self.scan, self.namespace)
+
+    @property
+    def odom_key(self) -> str:
+        return bridge_key(self.odom, self.namespace)
+
+    @property
+    def drive_key(self) -> str:
+        return bridge_key(self.drive, self.namespace)
