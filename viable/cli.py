@@ -15,6 +15,8 @@ from shared.errors import EXIT_BAD_INPUT, InputError
 COMMANDS = {
     "sim": ("viable.commands.sim", "drive a simulated car with a scripted driver"),
     "track": ("viable.commands.track", "export the built-in track as map_server files"),
+    "fake-car": ("viable.commands.fake_car", "the simulator as a ROS 2 car behind a stand-in zenoh-bridge-ros2dds"),
+    "ros2-check": ("viable.commands.ros2_check", "check the car's ROS 2 path: scans and poses in, /drive out"),
 }
 
 USAGE = "usage: viable <command> [options]   (viable <command> --help for its options)"

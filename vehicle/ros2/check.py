@@ -23,7 +23,11 @@ class PursuitLoop:
         if speed and track is None:
             raise ValueError("driving needs a track to follow")
         self.platform, self.speed, self.period = platform, speed, 1.0 / hz
-        self.pursuit = PurePursuit(track, lookahead=lookahead) if track is not None else None
+        self.pursuit = None
+        if track is not None:
+            self.pursuit = PurePursuit(track, lookahead=lookahead)
+            self.pursuit.steer(*track.start_pose())     # load the compiled code now, not in step 1
+            self.pursuit.reset()
         self.steps = 0
         self.overruns = 0                  # steps that started more than a period late
         self.sensors: Sensors | None = None

@@ -46,7 +46,10 @@ class Ros2Topics:
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise InputError(where, f"unknown field {sorted(unknown)[0]!r}")
-        return cls(**d)
+        try:
+            return cls(**d)
+        except InputError as e:
+            raise InputError(where, f"{e.where.rsplit('.', 1)[-1]}: {e.problem}") from None
 
     @property
     def scan_key(self) -> str:
