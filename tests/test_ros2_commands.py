@@ -100,3 +100,11 @@ def test_help():
     for cmd in ("fake-car", "ros2-check"):
         r = viable(cmd, "--help")
         assert r.returncode == 0 and "usage: viable " + cmd in r.stdout
+
+
+def test_the_car_side_imports_neither_torch_nor_rerun():
+    code = ("import sys, vehicle.ros2.platform, vehicle.ros2.fake_car, vehicle.ros2.check, "
+            "viable.commands.ros2_check, viable.commands.fake_car; "
+            "print(sorted(m for m in ('torch', 'rerun') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stderr

@@ -5,7 +5,6 @@ router session on a unix socket); the platform is a client of it, as the actor i
 the bridge on the car.
 """
 
-import json
 import time
 
 import numpy as np
@@ -13,20 +12,13 @@ import pytest
 import zenoh
 
 from shared.builtin_track import builtin_track
+from shared.errors import InputError
 from shared.observation import beam_indices, observe
-from vehicle.ros2 import Ros2Platform, Ros2Topics, bridge_key
+from vehicle.ros2 import Ros2Platform, Ros2Config, bridge_key
 from vehicle.ros2.cdr import encode_odometry, encode_scan
 from vehicle.ros2.check import PursuitLoop
 from vehicle.ros2.fake_car import FakeCar, bridge_config
-
-
-def client_config(endpoint: str) -> zenoh.Config:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("client"))
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("transport/shared_memory/enabled", "false")
-    return c
+from vehicle.ros2.session import plain_config
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +31,7 @@ def sessions(tmp_path):
     endpoint = f"unixsock-stream/{tmp_path}/bridge.sock"
     bridge = zenoh.open(bridge_config([endpoint]))
     try:
-        actor = zenoh.open(client_config(endpoint))
+        actor = zenoh.open(plain_config("client", connect=[endpoint]))
         try:
             yield bridge, actor
         finally:
@@ -87,20 +79,36 @@ def first_drive(car, after, moving):
 def test_bridge_keys():
     assert bridge_key("/scan") == "scan"
     assert bridge_key("/pf/pose/odom", "/car1") == "car1/pf/pose/odom"
-    t = Ros2Topics(namespace="car1")
+    t = Ros2Config(namespace="car1")
     assert (t.scan_key, t.odom_key, t.drive_key) == ("car1/scan", "car1/pf/pose/odom", "car1/drive")
-    with pytest.raises(Exception):
-        Ros2Topics(scan="/sc*n")
+    with pytest.raises(InputError):
+        Ros2Config(scan="/sc*n")
+    with pytest.raises(InputError):
+        Ros2Config.from_dict({"scan": "/scan", "odometry": "/odom"})
 
 
-def test_pure_pursuit_drives_the_fake_car_without_collisions(rig):
+def test_the_pose_offset_moves_the_localised_point_along_the_heading(sessions):
+    bridge, actor = sessions
+    platform = Ros2Platform(actor, Ros2Config(pose_offset=-0.1))
+    try:
+        bridge.put("pf/pose/odom", encode_odometry(1.0, 2.0, np.pi / 2, 0.0, stamp=1.0))
+        assert wait_for(lambda: platform.received["pose"], 2.0)
+        assert platform.sensors().pose == pytest.approx((1.0, 1.9, np.pi / 2))
+    finally:
+        platform.close()
+
+
+@pytest.mark.parametrize("steps", [60, pytest.param(400, marks=pytest.mark.slow)])   # 400: a lap
+def test_pure_pursuit_drives_the_fake_car_without_collisions(rig, steps):
     car, platform, loop = rig
     start = time.monotonic()
-    time.sleep(8.0)                                   # 80 steps at 10 Hz
+    time.sleep(steps / 10)
     rate = car.drive_rate(since=start + 0.5)
-    assert loop.steps >= 70
+    assert loop.steps >= 0.9 * steps
     assert car.collisions == 0
-    assert car.stats()["progress_m"] > 10.0
+    assert car.stats()["progress_m"] > 0.15 * steps
+    if steps >= 400:
+        assert car.laps >= 1
     assert rate["rate_hz"] >= 10.0 and rate["max_gap_s"] < 0.2, rate
     assert platform.stop is None and platform.rejected == {}
     s = platform.sensors()
@@ -138,7 +146,8 @@ def test_a_pose_jump_stops_the_car_until_the_pose_settles(rig):
     before = time.monotonic()
     car.pose_offset = (0.0, 1.0)                             # the localiser jumps 1 m sideways
     stopped = wait_for(lambda: first_drive(car, before, moving=False), 1.0)
-    assert stopped is not None and stopped - before < 0.1
+    jumped = next(t for t in list(car.pose_times) if t > before)
+    assert stopped is not None and stopped - jumped < 0.02            # at once, not at the next repeat
     assert platform.stops["pose_jump"] == 1
     moving = wait_for(lambda: first_drive(car, stopped, moving=True), 1.0)
     assert moving is not None                                 # 3 consistent poses later

@@ -5,6 +5,6 @@ the same keys, for tests and for trying the whole path on one machine.
 """
 
 from vehicle.ros2.platform import Ros2Platform
-from vehicle.ros2.topics import Ros2Topics, bridge_key
+from vehicle.ros2.config import Ros2Config, bridge_key
 
-__all__ = ["Ros2Platform", "Ros2Topics", "bridge_key"]
+__all__ = ["Ros2Platform", "Ros2Config", "bridge_key"]

@@ -14,7 +14,6 @@ shift the reported pose (`pose_offset`) to fake a localisation jump.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -28,23 +27,17 @@ import zenoh
 from shared.track import Track
 from shared.vehicle_model import YAW_RATE
 from vehicle.ros2.cdr import CdrError, decode_drive, encode_odometry, encode_scan
-from vehicle.ros2.topics import Ros2Topics
+from vehicle.ros2.config import Ros2Config
+from vehicle.ros2.session import plain_config
 from vehicle.sim.car import SimCar, SimConfig
 
 log = logging.getLogger(__name__)
 
 
 def bridge_config(listen: list[str]) -> zenoh.Config:
-    """The Zenoh side of a stand-in bridge: a router on explicit endpoints, no scouting,
-    no shared memory (what zenoh-bridge-ros2dds is, minus ROS)."""
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps("router"))
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("scouting/delay", "0")
-    c.insert_json5("transport/shared_memory/enabled", "false")
-    return c
+    """The Zenoh side of a stand-in bridge: a router on explicit endpoints (what
+    zenoh-bridge-ros2dds is, minus ROS)."""
+    return plain_config("router", listen=listen)
 
 
 @dataclass(frozen=True)
@@ -67,9 +60,9 @@ class FakeCarConfig:
 class FakeCar:
     """The simulated car on a Zenoh session (the caller's; it stays open on close)."""
 
-    def __init__(self, session: zenoh.Session, track: Track, topics: Ros2Topics = Ros2Topics(),
+    def __init__(self, session: zenoh.Session, track: Track, ros: Ros2Config = Ros2Config(),
                  config: FakeCarConfig = FakeCarConfig(), seed: int = 0):
-        self.track, self.topics, self.config = track, topics, config
+        self.track, self.ros, self.config = track, ros, config
         self.car = SimCar(track, config.sim_config())
         self._seed = seed
         self.publish_scan = True
@@ -88,12 +81,12 @@ class FakeCar:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._scan_pub = session.declare_publisher(
-            topics.scan_key, congestion_control=zenoh.CongestionControl.DROP,
+            ros.scan_key, congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME, express=True)
         self._pose_pub = session.declare_publisher(
-            topics.odom_key, congestion_control=zenoh.CongestionControl.DROP,
+            ros.odom_key, congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME, express=True)
-        self._drive_sub = session.declare_subscriber(topics.drive_key, self._on_drive)
+        self._drive_sub = session.declare_subscriber(ros.drive_key, self._on_drive)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FakeCar":

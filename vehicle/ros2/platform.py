@@ -12,13 +12,15 @@ Never blocks the control loop:
   network: it publishes each new command at once, repeats the last one so /drive never
   falls below `repeat_hz` (ackermann_mux drops navigation input after 0.2 s), and sends
   speed 0 whenever the watchdog says the scan or pose is stale, the pose jumped or the
-  loop overran -- waking exactly when an input turns stale.  Why it stopped is in
+  loop overran -- waking exactly when an input turns stale, and at once on a jump or
+  when fresh data returns.  Why it stopped is in
   `sensors().info["stop"]` and counted in `stats()`.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter
@@ -28,7 +30,7 @@ import zenoh
 
 from vehicle.platform import Sensors
 from vehicle.ros2.cdr import CdrError, decode_odometry, decode_scan, encode_drive
-from vehicle.ros2.topics import Ros2Topics
+from vehicle.ros2.config import Ros2Config
 from vehicle.watchdog import Stop, Watchdog, WatchdogConfig
 
 log = logging.getLogger(__name__)
@@ -44,12 +46,12 @@ class Ros2Platform:
     leaving the session open.
     """
 
-    def __init__(self, session: zenoh.Session, topics: Ros2Topics = Ros2Topics(),
+    def __init__(self, session: zenoh.Session, ros: Ros2Config = Ros2Config(),
                  watchdog: WatchdogConfig = WatchdogConfig(), repeat_hz: float = 20.0,
                  frame_id: str = "base_link", clock=time.monotonic, wall_clock=time.time):
         if not repeat_hz >= 10.0:
             raise ValueError("repeat_hz must be >= 10 (ackermann_mux times out after 0.2 s)")
-        self.topics = topics
+        self.ros = ros
         self.watchdog = Watchdog(watchdog)
         self._period = 1.0 / repeat_hz
         self._frame_id = frame_id
@@ -68,12 +70,12 @@ class Ros2Platform:
         self._closed = False
 
         self._publisher = session.declare_publisher(
-            topics.drive_key, encoding=zenoh.Encoding.APPLICATION_CDR,
+            ros.drive_key, encoding=zenoh.Encoding.APPLICATION_CDR,
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME, express=True)
         self._subscribers = [
-            session.declare_subscriber(topics.scan_key, self._on_scan),
-            session.declare_subscriber(topics.odom_key, self._on_pose),
+            session.declare_subscriber(ros.scan_key, self._on_scan),
+            session.declare_subscriber(ros.odom_key, self._on_pose),
         ]
         self._thread = threading.Thread(target=self._publish_loop, name="ros2-drive", daemon=True)
         self._thread.start()
@@ -93,8 +95,9 @@ class Ros2Platform:
         if pose is None:
             xyyaw, speed, pose_age = (0.0, 0.0, 0.0), 0.0, float("inf")
         else:
-            p = pose[0]
-            xyyaw, speed, pose_age = (p.x, p.y, p.yaw), p.speed, now - pose[1]
+            p, d = pose[0], self.ros.pose_offset
+            xyyaw = (p.x + d * math.cos(p.yaw), p.y + d * math.sin(p.yaw), p.yaw)
+            speed, pose_age = p.speed, now - pose[1]
         # the car reports no steering angle: the last one commanded stands in
         return Sensors(ranges, angle_min, increment, xyyaw, speed, self._published[0],
                        scan_age=scan_age, pose_age=pose_age, info=info)
@@ -121,6 +124,11 @@ class Ros2Platform:
     def stop(self) -> Stop | None:
         """Why the car is held at speed 0 now, or None while it drives."""
         return self._stop
+
+    @property
+    def last_command(self) -> tuple[float, float, float] | None:
+        """(steering, speed, monotonic time) of the last drive() call, None before any."""
+        return self._command
 
     def wait_ready(self, timeout: float) -> bool:
         """Block until a scan and a pose have arrived (for start-up, not the loop)."""
@@ -152,6 +160,8 @@ class Ros2Platform:
             return
         self._scan = (scan, arrival)
         self.received["scan"] += 1
+        if self._stop is not None:      # stopped: let the publisher see whether it may drive again
+            self._wake.set()
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         arrival = self._clock()
@@ -160,9 +170,11 @@ class Ros2Platform:
         except CdrError as e:
             self._reject("pose", e)
             return
-        self.watchdog.pose(odom.x, odom.y, odom.yaw, odom.speed, odom.stamp, arrival)
+        jumped = self.watchdog.pose(odom.x, odom.y, odom.yaw, odom.speed, odom.stamp, arrival)
         self._pose = (odom, arrival)
         self.received["pose"] += 1
+        if jumped or self._stop is not None:     # stop at once, or see whether it may drive again
+            self._wake.set()
 
     def _publish_loop(self) -> None:
         last_put = -float("inf")

@@ -1,8 +1,9 @@
-"""Reading a car's Zenoh config file: the Zenoh settings and the ROS topics it names.
+"""Reading a car's Zenoh config file: the Zenoh settings and the car's ROS side.
 
 A config (deploy/car.json5) is a plain Zenoh JSON5 file; what viable adds lives under
-`plugins.viable`, which Zenoh itself ignores.  The ROS 2 topics are in
-`plugins.viable.ros2` ({namespace, scan, odom, drive}); absent, the F1Tenth defaults.
+`plugins.viable`, which Zenoh itself ignores.  The ROS side is `plugins.viable.ros2`
+({namespace, scan, odom, drive, pose_offset}; see Ros2Config); absent, the F1Tenth
+defaults.
 """
 
 from __future__ import annotations
@@ -14,12 +15,27 @@ from pathlib import Path
 import zenoh
 
 from shared.errors import InputError
-from vehicle.ros2.topics import Ros2Topics
+from vehicle.ros2.config import Ros2Config
 
 
 def _one_line(error: Exception) -> str:
     text = re.sub(r"\s+at /\S+:\d+\.?", "", str(error))        # drop the Rust source location
     return " ".join(text.split())
+
+
+def plain_config(mode: str, listen: list[str] = (), connect: list[str] = ()) -> zenoh.Config:
+    """A Zenoh config without a file: explicit endpoints, no scouting, no shared memory
+    (for the fake car, tests and benchmarks; the car and laptop use deploy/*.json5)."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    if mode == "router":
+        c.insert_json5("scouting/delay", "0")      # nothing to scout for: open at once
+    return c
 
 
 def load_config(path: str | Path) -> zenoh.Config:
@@ -32,9 +48,9 @@ def load_config(path: str | Path) -> zenoh.Config:
         raise InputError(path, _one_line(e)) from None
 
 
-def topics_from_config(config: zenoh.Config, where: str = "config") -> Ros2Topics:
+def ros2_config_from(config: zenoh.Config, where: str = "config") -> Ros2Config:
     try:
         section = json.loads(config.get_json("plugins/viable/ros2"))
     except zenoh.ZError:          # no such section
-        return Ros2Topics()
-    return Ros2Topics.from_dict(section, where=f"{where}: plugins.viable.ros2")
+        return Ros2Config()
+    return Ros2Config.from_dict(section, where=f"{where}: plugins.viable.ros2")

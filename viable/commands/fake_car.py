@@ -42,8 +42,8 @@ def run(args) -> int:
 
     from shared.errors import InputError
     from vehicle.ros2.fake_car import FakeCar, FakeCarConfig, bridge_config
-    from vehicle.ros2.session import load_config, topics_from_config
-    from vehicle.ros2.topics import Ros2Topics
+    from vehicle.ros2.session import load_config, ros2_config_from
+    from vehicle.ros2.config import Ros2Config
 
     if args.rate <= 0 or args.seconds < 0 or args.pose_noise < 0:
         raise InputError("--rate/--seconds/--pose-noise", "must be positive")
@@ -56,7 +56,7 @@ def run(args) -> int:
     else:
         config = bridge_config(args.listen or ["tcp/127.0.0.1:7447"])
         namespace = ""
-    topics = Ros2Topics(namespace=args.namespace if args.namespace is not None else namespace)
+    ros = Ros2Config(namespace=args.namespace if args.namespace is not None else namespace)
     try:
         fake = FakeCarConfig(rate_hz=args.rate, physics_dt=1.0 / args.rate / 5, pose_noise=args.pose_noise)
     except ValueError as e:
@@ -69,9 +69,9 @@ def run(args) -> int:
     except zenoh.ZError as e:
         raise InputError(args.config or "--listen", f"cannot open the session: {e}") from None
     try:
-        with FakeCar(session, track, topics, fake, seed=args.seed) as car:
-            print(f"viable fake-car: {map_name(args.map)} on keys {topics.scan_key}, {topics.odom_key}, "
-                  f"{topics.drive_key}; Ctrl-C to stop", file=sys.stderr)
+        with FakeCar(session, track, ros, fake, seed=args.seed) as car:
+            print(f"viable fake-car: {map_name(args.map)} on keys {ros.scan_key}, {ros.odom_key}, "
+                  f"{ros.drive_key}; Ctrl-C to stop", file=sys.stderr)
             start = time.monotonic()
             total = int(args.seconds) if args.seconds else None
             with progress(total, "fake car") as bar:
@@ -86,7 +86,7 @@ def run(args) -> int:
         pass
     finally:
         session.close()
-    result = {"map": map_name(args.map), "namespace": topics.namespace, **car.stats()}
+    result = {"map": map_name(args.map), "namespace": ros.namespace, **car.stats()}
     if args.json:
         emit_json(result)
     else:

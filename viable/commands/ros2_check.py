@@ -9,7 +9,7 @@ rate, every stop and why, and every message refused.  Exit 1 if no scan or no po
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import signal
 import threading
 import time
@@ -36,9 +36,9 @@ def run(args) -> int:
     import zenoh
 
     from shared.errors import InputError
-    from vehicle.ros2 import Ros2Platform, Ros2Topics
+    from vehicle.ros2 import Ros2Platform, Ros2Config
     from vehicle.ros2.check import PursuitLoop
-    from vehicle.ros2.session import load_config, topics_from_config
+    from vehicle.ros2.session import load_config, plain_config, ros2_config_from
 
     if bool(args.config) == bool(args.connect):
         raise InputError("--config/--connect", "give exactly one")
@@ -46,16 +46,12 @@ def run(args) -> int:
         raise InputError("--speed/--seconds", "speed must be in [0, 5] m/s and seconds > 0")
     if args.config:
         config = load_config(args.config)
-        topics = topics_from_config(config, where=args.config)
+        ros = ros2_config_from(config, where=args.config)
     else:
-        config = zenoh.Config()
-        config.insert_json5("mode", json.dumps("client"))
-        config.insert_json5("connect/endpoints", json.dumps([args.connect]))
-        config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("transport/shared_memory/enabled", "false")
-        topics = Ros2Topics()
+        config = plain_config("client", connect=[args.connect])
+        ros = Ros2Config()
     if args.namespace is not None:
-        topics = Ros2Topics(args.namespace, topics.scan, topics.odom, topics.drive)
+        ros = dataclasses.replace(ros, namespace=args.namespace)
     track = load_map(args.map) if args.speed > 0 else None
 
     done = threading.Event()
@@ -65,7 +61,7 @@ def run(args) -> int:
     except zenoh.ZError as e:
         raise InputError(args.config or args.connect, f"cannot open the session: {e}") from None
     try:
-        platform = Ros2Platform(session, topics)
+        platform = Ros2Platform(session, ros)
         try:
             with PursuitLoop(platform, track, speed=args.speed) as loop, \
                     progress(int(args.seconds), "ros2-check") as bar:
@@ -87,7 +83,7 @@ def run(args) -> int:
     stats = platform.stats()
     received = stats["received"]
     result = {
-        "keys": {"scan": topics.scan_key, "odom": topics.odom_key, "drive": topics.drive_key},
+        "keys": {"scan": ros.scan_key, "odom": ros.odom_key, "drive": ros.drive_key},
         "seconds": round(elapsed, 2), "speed": args.speed,
         "map": map_name(args.map) if args.speed > 0 else None,
         "scan_hz": round(received.get("scan", 0) / elapsed, 1),

@@ -1,7 +1,7 @@
-"""Which Zenoh keys zenoh-bridge-ros2dds gives the car's ROS topics.
+"""The car's ROS side: its topics, the bridge's namespace, where the localiser's point is.
 
-The bridge strips a topic's leading '/' and puts its namespace (if set) in front:
-`/scan` is `scan`, or `car1/scan` with namespace `/car1`.
+zenoh-bridge-ros2dds strips a topic's leading '/' and puts its namespace (if set) in
+front: `/scan` is the key `scan`, or `car1/scan` with namespace `/car1`.
 """
 
 from __future__ import annotations
@@ -22,17 +22,25 @@ def bridge_key(topic: str, namespace: str = "") -> str:
 
 
 @dataclass(frozen=True)
-class Ros2Topics:
-    """The ROS topics the car's stack uses (F1Tenth names by default) and the bridge's
-    namespace."""
+class Ros2Config:
+    """The ROS topics the car's stack uses (F1Tenth names by default), the bridge's
+    namespace, and `pose_offset`: metres along the heading from the point the localiser
+    reports to the car's reference point (the footprint's centre, where the simulator,
+    the kernel and the supervisor put the car).  The F1Tenth particle filter reports the
+    laser's pose, ahead of that centre on most cars: measure yours and set it negative."""
 
     namespace: str = ""
     scan: str = "/scan"               # sensor_msgs/LaserScan from the LiDAR driver
     odom: str = "/pf/pose/odom"       # nav_msgs/Odometry from the particle filter
     drive: str = "/drive"             # ackermann_msgs/AckermannDriveStamped into ackermann_mux
+    pose_offset: float = 0.0          # m
 
     def __post_init__(self):
+        if not isinstance(self.pose_offset, (int, float)) or not abs(self.pose_offset) <= 1.0:
+            raise InputError("ros2.pose_offset", f"must be a number of metres in [-1, 1], got {self.pose_offset!r}")
         for f in fields(self):
+            if f.name == "pose_offset":
+                continue
             value = getattr(self, f.name)
             if not isinstance(value, str):
                 raise InputError(f"ros2.{f.name}", f"must be a string, got {value!r}")
@@ -40,7 +48,7 @@ class Ros2Topics:
                 raise InputError(f"ros2.{f.name}", f"not a ROS name: {value!r}")
 
     @classmethod
-    def from_dict(cls, d: dict, where: str = "ros2") -> "Ros2Topics":
+    def from_dict(cls, d: dict, where: str = "ros2") -> "Ros2Config":
         if not isinstance(d, dict):
             raise InputError(where, "must be an object")
         unknown = set(d) - {f.name for f in fields(cls)}
