@@ -99,7 +99,9 @@ issue() {
   rm -f "$dest/$name.csr" "$ext"
 }
 # The car's certificate names the address the laptop dials; the laptop's names its role.
-issue car "$car" "$address_san,DNS:$car,DNS:localhost,IP:127.0.0.1" "$sec/car"
+car_sans="DNS:$car,DNS:localhost,IP:127.0.0.1"
+case ",$car_sans," in *",$address_san,"*) ;; *) car_sans="$address_san,$car_sans" ;; esac
+issue car "$car" "$car_sans" "$sec/car"
 issue laptop laptop "DNS:laptop" "$sec/laptop"
 rm -f "$sec/ca/ca.srl"
 cp "$sec/ca/ca.pem" "$sec/car/ca.pem"

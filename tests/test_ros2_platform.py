@@ -15,7 +15,8 @@ from shared.builtin_track import builtin_track
 from shared.errors import InputError
 from shared.observation import beam_indices, observe
 from vehicle.ros2 import Ros2Platform, Ros2Config, bridge_key
-from vehicle.ros2.cdr import encode_odometry, encode_scan
+from shared.vehicle_model import SPEED
+from vehicle.ros2.cdr import encode_drive, encode_odometry, encode_scan
 from vehicle.ros2.check import PursuitLoop
 from vehicle.ros2.fake_car import FakeCar, bridge_config
 from vehicle.ros2.session import plain_config
@@ -68,6 +69,16 @@ def wait_for(predicate, timeout):
     return None
 
 
+def put_until(session, key, payload, predicate, timeout=2.0):
+    """Put until `predicate()` holds (a new subscriber takes a moment to reach the router)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        session.put(key, payload)
+        if wait_for(predicate, 0.05):
+            return True
+    return False
+
+
 def first_drive(car, after, moving):
     """Arrival time of the first /drive after `after` that moves (or stops) the car."""
     for t, _, speed in list(car.drives):
@@ -91,8 +102,8 @@ def test_the_pose_offset_moves_the_localised_point_along_the_heading(sessions):
     bridge, actor = sessions
     platform = Ros2Platform(actor, Ros2Config(pose_offset=-0.1))
     try:
-        bridge.put("pf/pose/odom", encode_odometry(1.0, 2.0, np.pi / 2, 0.0, stamp=1.0))
-        assert wait_for(lambda: platform.received["pose"], 2.0)
+        assert put_until(bridge, "pf/pose/odom", encode_odometry(1.0, 2.0, np.pi / 2, 0.0, stamp=1.0),
+                         lambda: platform.received["pose"])
         assert platform.sensors().pose == pytest.approx((1.0, 1.9, np.pi / 2))
     finally:
         platform.close()
@@ -186,9 +197,10 @@ def test_the_observation_picks_beams_by_angle_on_another_scanner(sessions):
         n = 1440
         angle_min, inc = -np.pi, 2 * np.pi / n
         angles = angle_min + inc * np.arange(n)
-        bridge.put("scan", encode_scan((angles + 4).astype(np.float32), angle_min, inc, stamp=1.0))
-        bridge.put("pf/pose/odom", encode_odometry(1.0, 2.0, 0.5, 1.5, stamp=1.0))
-        assert wait_for(lambda: platform.received["scan"] and platform.received["pose"], 2.0)
+        assert put_until(bridge, "scan", encode_scan((angles + 4).astype(np.float32), angle_min, inc, stamp=1.0),
+                         lambda: platform.received["scan"])
+        assert put_until(bridge, "pf/pose/odom", encode_odometry(1.0, 2.0, 0.5, 1.5, stamp=1.0),
+                         lambda: platform.received["pose"])
         s = platform.sensors()
         assert s.pose == pytest.approx((1.0, 2.0, 0.5)) and s.speed == 1.5
         wanted = np.linspace(-2.35, 2.35, 20)
@@ -196,6 +208,19 @@ def test_the_observation_picks_beams_by_angle_on_another_scanner(sessions):
         np.testing.assert_array_equal(s.observation(), observe(s.ranges, beam_indices(angle_min, inc, n)))
     finally:
         platform.close()
+
+
+def test_the_fake_car_stops_without_drive_like_ackermann_mux(sessions, track):
+    bridge, actor = sessions
+    with FakeCar(bridge, track) as car:
+        time.sleep(0.3)
+        for _ in range(10):                          # 1 s of 2 m/s straight ahead
+            actor.put("drive", encode_drive(0.0, 2.0, stamp=time.time()))
+            time.sleep(0.1)
+        assert car.car.state[SPEED] > 1.5
+        time.sleep(0.2 + 0.5)                        # the mux's timeout, then braking
+        assert car.car.state[SPEED] < 0.1
+        assert car.collisions == 0 and car.drive_rate()["messages"] >= 9
 
 
 def test_close_leaves_the_car_stopped(sessions, track):
