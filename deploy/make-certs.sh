@@ -19,7 +19,7 @@ here="$(cd "$(dirname "$0")" && pwd)"
 dir="" fleet="lab" car="car1" address="" port=7448 local_port=7447 namespace="" days=825 force=0
 
 usage() {
-  sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,20p' "$0" | grep '^#' | sed 's/^# \{0,1\}//'
   cat <<USAGE
 options:
   --car-address ADDR   the car's IP or DNS name on the WiFi (required; goes into its certificate)

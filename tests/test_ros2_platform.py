@@ -189,6 +189,18 @@ def test_bad_messages_are_counted_and_the_car_keeps_driving(rig, sessions):
     assert platform.stop is None and car.collisions == 0
 
 
+def test_a_non_finite_command_goes_out_as_speed_0(rig):
+    car, platform, loop = rig
+    time.sleep(0.3)
+    loop.stop()
+    before = time.monotonic()
+    platform.drive(float("nan"), 2.0)
+    stopped = wait_for(lambda: first_drive(car, before, moving=False), 1.0)
+    assert stopped is not None and stopped - before < 0.02
+    assert all(np.isfinite(steer) for _, steer, _ in list(car.drives))
+    assert platform.rejected["command: not finite"] == 1
+
+
 def test_the_observation_picks_beams_by_angle_on_another_scanner(sessions):
     bridge, actor = sessions
     platform = Ros2Platform(actor)

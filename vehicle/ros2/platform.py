@@ -103,7 +103,11 @@ class Ros2Platform:
                        scan_age=scan_age, pose_age=pose_age, info=info)
 
     def drive(self, steering: float, speed: float) -> None:
-        self._command = (float(steering), float(speed), self._clock())
+        steering, speed = float(steering), float(speed)
+        if not (math.isfinite(steering) and math.isfinite(speed)):
+            self._reject("command", CdrError("not finite"))     # never put NaN on /drive
+            steering, speed = self._published[0], 0.0
+        self._command = (steering, speed, self._clock())
         self._wake.set()
 
     def close(self) -> None:
