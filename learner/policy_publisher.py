@@ -1,0 +1,117 @@
+"""The learner's policy link: publish new weights without stalling training, and answer
+late-starting actors.
+
+    pub = PolicyPublisher(session, FleetKeys("lab")).start()
+    pub.publish(td3.export_policy())      # returns at once
+    pub.close()
+
+`publish` only hands the weights to the publisher thread (newest wins: a version that
+is superseded before it went out is skipped, and counted).  That thread encodes them
+(with the sha256 and the time `publish` was called) and puts them with a reliable,
+blocking publisher, so a slow link delays this thread only.  One put on
+`<root>/<fleet>/*/policy` reaches every car.  The queryable on
+`<root>/<fleet>/*/policy/latest` answers with the newest encoded weights.  The learner's
+liveliness token `<root>/<fleet>/*/alive/learner` is declared while it runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import zenoh
+
+from shared.keys import FleetKeys
+from shared.messages import encode_policy
+from shared.policy import PolicyWeights
+from shared.presence import announce
+
+log = logging.getLogger("viable.policy")
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+class PolicyPublisher:
+    def __init__(self, session: zenoh.Session, fleet: FleetKeys, *, key: str | None = None):
+        """`key` overrides the fleet-wide `*/policy` (e.g. one car's `policy` key)."""
+        self.session, self.fleet = session, fleet
+        self.key = key or fleet.all_policy
+        self._pending: tuple[PolicyWeights, float] | None = None
+        self._latest: bytes | None = None               # the newest encoded weights (for the queryable)
+        self.latest_version = -1
+        self.published = 0
+        self.superseded = 0
+        self.errors = 0
+        self._lock = threading.Lock()                   # between the learner's thread and this one
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="policy-publisher", daemon=True)
+        self._pub = self._queryable = self._token = None
+
+    def start(self) -> "PolicyPublisher":
+        self._pub = self.session.declare_publisher(self.key, encoding=MSGPACK,
+                                                   congestion_control=zenoh.CongestionControl.BLOCK,
+                                                   reliability=zenoh.Reliability.RELIABLE,
+                                                   priority=zenoh.Priority.DATA_HIGH)
+        self._queryable = self.session.declare_queryable(self.fleet.all_policy_latest, self._on_query,
+                                                         complete=True)
+        self._token = announce(self.session, self.fleet.all_alive_learner)
+        self._thread.start()
+        return self
+
+    def publish(self, weights: PolicyWeights) -> None:
+        """Hand over a new version (returns at once; the newest pending one wins)."""
+        with self._lock:
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = (weights, time.time())
+        self._wake.set()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            with self._lock:
+                item, self._pending = self._pending, None
+            if item is None:
+                continue
+            weights, called_at = item
+            try:
+                payload = encode_policy(weights, published_at=called_at)
+                self._latest, self.latest_version = payload, int(weights.version)
+                self._pub.put(payload)
+                self.published += 1
+            except Exception as e:
+                self.errors += 1
+                log.warning("policy publisher: version %s not sent: %s", weights.version, e)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with query:                                     # finalizes the query on exit
+            latest = self._latest
+            if latest is None:
+                query.reply_err(b"no policy published yet")
+            else:
+                query.reply(query.key_expr, latest, encoding=MSGPACK)
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        for entity in (self._token, self._queryable, self._pub):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+
+    def __enter__(self) -> "PolicyPublisher":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def stats(self) -> dict:
+        return {"published": self.published, "superseded": self.superseded, "errors": self.errors,
+                "latest_version": self.latest_version}

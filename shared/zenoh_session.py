@@ -1,0 +1,187 @@
+"""Zenoh sessions, configured explicitly and closed explicitly.
+
+A node's config is one JSON5 file that is a plain Zenoh config (zenohd and the ROS 2
+bridge read the same keys), with viable's own settings in Zenoh's free-form `metadata`
+section:
+
+    {
+      metadata: { viable: { fleet: "lab", car: "car1" } },
+      mode: "peer",
+      connect: { endpoints: ["tcp/192.168.1.10:7447"] },
+      scouting: { multicast: { enabled: false } },
+      transport: { shared_memory: { enabled: false } },
+    }
+
+Multicast scouting is turned off unless the file turns it on: it is unreliable over
+WiFi, and explicit endpoints are what a car and a laptop should use.
+
+Sessions must be closed, or callback threads keep the interpreter alive at exit; use
+`with open_session(cfg) as session:` and, in nodes, `shutdown_on_signals()` so
+SIGTERM/SIGINT end the main loop and the `with` closes the session.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import threading
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import zenoh
+
+from shared.errors import InputError
+from shared.keys import DEFAULT_CAR, DEFAULT_FLEET, DEFAULT_ROOT, CarKeys, FleetKeys, check_name, check_root
+
+MODES = ("peer", "client", "router")
+VIABLE_SETTINGS = {"fleet", "car", "root"}
+
+
+def make_config(mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
+                shared_memory: bool = False, lease_ms: int | None = None,
+                multicast_scouting: bool = False) -> zenoh.Config:
+    """A Zenoh config built key by key: explicit endpoints, multicast scouting off and
+    shared memory off by default (same-host shared memory hides the network path)."""
+    if mode not in MODES:
+        raise InputError("mode", f"{mode!r} is not one of {', '.join(MODES)}")
+    c = zenoh.Config()
+    _insert(c, "mode", mode)
+    _insert(c, "scouting/multicast/enabled", bool(multicast_scouting))
+    _insert(c, "transport/shared_memory/enabled", bool(shared_memory))
+    if listen:
+        _insert(c, "listen/endpoints", list(listen))
+    if connect:
+        _insert(c, "connect/endpoints", list(connect))
+    if lease_ms is not None:
+        if lease_ms <= 0:
+            raise InputError("lease_ms", f"must be > 0, got {lease_ms}")
+        _insert(c, "transport/link/tx/lease", int(lease_ms))
+    return c
+
+
+def _insert(c: zenoh.Config, key: str, value, where: str | None = None) -> None:
+    try:
+        c.insert_json5(key, json.dumps(value))          # insert_json5 takes JSON5 *text*
+    except zenoh.ZError as e:
+        raise InputError(where or key, _one_line(e)) from None
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """A loaded config file: the Zenoh config and viable's settings from `metadata.viable`."""
+
+    zenoh: zenoh.Config
+    fleet: str = DEFAULT_FLEET
+    car: str = DEFAULT_CAR
+    root: str = DEFAULT_ROOT
+    path: str = ""
+
+    @property
+    def car_keys(self) -> CarKeys:
+        return CarKeys(self.fleet, self.car, self.root)
+
+    @property
+    def fleet_keys(self) -> FleetKeys:
+        return FleetKeys(self.fleet, self.root)
+
+
+def load_config(path: str | Path) -> NodeConfig:
+    """Read a node's JSON5 config file; any problem is one `InputError` naming the file
+    (and the line or field where Zenoh says so)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from None
+    try:
+        cfg = zenoh.Config.from_json5(text)
+    except zenoh.ZError as e:
+        raise InputError(path, _one_line(e)) from None
+    settings = _viable_settings(cfg, path)
+    if json.loads(cfg.get_json("scouting/multicast/enabled")) is None:
+        _insert(cfg, "scouting/multicast/enabled", False, str(path))
+    return NodeConfig(cfg, settings.get("fleet", DEFAULT_FLEET), settings.get("car", DEFAULT_CAR),
+                      settings.get("root", DEFAULT_ROOT), str(path))
+
+
+def _viable_settings(cfg: zenoh.Config, path: Path) -> dict:
+    meta = json.loads(cfg.get_json("metadata"))
+    if meta is None:
+        return {}
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: metadata", "must be an object")
+    settings = meta.get("viable", {})
+    if not isinstance(settings, dict):
+        raise InputError(f"{path}: metadata.viable", "must be an object")
+    unknown = set(settings) - VIABLE_SETTINGS
+    if unknown:
+        raise InputError(f"{path}: metadata.viable", f"unknown setting(s) {sorted(unknown)}; "
+                                                     f"known: {sorted(VIABLE_SETTINGS)}")
+    for name in ("fleet", "car"):
+        if name in settings:
+            check_name(settings[name], f"{path}: metadata.viable.{name}")
+    if "root" in settings:
+        try:
+            check_root(settings["root"])
+        except InputError as e:
+            raise InputError(f"{path}: metadata.viable.root", e.problem) from None
+    return settings
+
+
+def _one_line(error: Exception) -> str:
+    """Zenoh's error text without source locations and line art, on one line."""
+    text = str(error)
+    text = re.sub(r"\s+at /\S+:\d+\.?", "", text)                       # " at /root/.cargo/...rs:86."
+    m = re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text)
+    if m:
+        return f"line {m.group(2)}, column {m.group(3)}: {m.group(1)}".replace('\\"', '"')
+    m = re.search(r"-->\s*(\d+):(\d+).*?=\s*(.*)", text, re.S)             # pest parse errors
+    if m:
+        return f"line {m.group(1)}, column {m.group(2)}: {' '.join(m.group(3).split())}"
+    text = re.sub(r'^Str\("(.*)"\)$', r"\1", text.strip())
+    return " ".join(text.split()) or type(error).__name__
+
+
+def open_session(config: zenoh.Config | NodeConfig) -> zenoh.Session:
+    """Open a session (a context manager: `with open_session(cfg) as s:` closes it).
+    A client that finds no router, or an endpoint that cannot be bound, is an
+    `InputError` naming the config."""
+    where = "zenoh config"
+    if isinstance(config, NodeConfig):
+        where, config = config.path or where, config.zenoh
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as e:
+        raise InputError(where, f"cannot open a Zenoh session: {_one_line(e)}") from None
+
+
+@contextmanager
+def session(config: zenoh.Config | NodeConfig) -> Iterator[zenoh.Session]:
+    """Open, yield, and always close."""
+    s = open_session(config)
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:
+    """An event set by the first SIGTERM/SIGINT, for a node's main loop to poll
+    (`while not stop.is_set()`); the loop then leaves its `with session(...)` and the
+    session closes.  A second signal raises SystemExit at once.  Call from the main thread.
+
+    Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
+    is the signal a supervisor (systemd, a parent process) should send."""
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise SystemExit(128 + signum)
+        stop.set()
+
+    for s in signals:
+        signal.signal(s, handler)
+    return stop

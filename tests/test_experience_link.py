@@ -1,0 +1,237 @@
+"""Experience over Zenoh: the control loop never waits, and every transition the actor
+produced is stored exactly once, across lost messages, learner restarts and actor restarts."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from learner.experience_receiver import CarSeqs, ExperienceReceiver
+from shared.keys import CarKeys, FleetKeys
+from shared.presence import announce
+from vehicle.experience_sender import ExperienceSender
+from vehicle.spool import Spool
+
+from wire_util import connect_config, listen_config, make_transitions, sessions, wait_until
+
+FLEET = FleetKeys("lab")
+
+
+class Store:
+    """A stand-in replay buffer: every stored transition, identified by (car, seq)."""
+
+    def __init__(self, seqs=()):
+        self.seqs = list(seqs)
+        self.obs = {}
+        self.lock = threading.Lock()
+
+    def __call__(self, batch):
+        with self.lock:
+            for i in range(batch.n):
+                self.seqs.append((batch.car, batch.seq + i))
+                self.obs[(batch.car, batch.seq + i)] = batch.obs[i].copy()
+
+    def count(self):
+        return len(self.seqs)
+
+    def exactly_once(self, car, n):
+        mine = sorted(s for c, s in self.seqs if c == car)
+        return mine == list(range(n))
+
+
+def produce(sender, transitions, period=0.0):
+    worst = 0.0
+    for t in transitions:
+        start = time.perf_counter()
+        sender.put(t)
+        worst = max(worst, time.perf_counter() - start)
+        if period:
+            time.sleep(period)
+    return worst
+
+
+# --- the sequence bookkeeping -----------------------------------------------------------
+
+def test_car_seqs_store_each_seq_once_and_report_gaps():
+    s = CarSeqs()
+    assert s.add(0, 10) == [(0, 10)] and s.next == 10
+    assert s.add(5, 15) == [(10, 15)]
+    assert s.add(20, 30) == [(20, 30)] and s.next == 15 and s.above == [[20, 30]]
+    assert s.missing(40) == [(15, 20), (30, 40)]
+    assert s.add(12, 35) == [(15, 20), (30, 35)] and s.next == 35 and s.above == []
+    s.add(40, 45), s.add(50, 55), s.add(60, 61)
+    assert s.add(38, 62) == [(38, 40), (45, 50), (55, 60), (61, 62)]
+    assert s.missing(62) == [(35, 38)]
+    assert CarSeqs.load(s.export()).export() == s.export()
+    with pytest.raises(ValueError):
+        CarSeqs.load({"next": -1})
+    with pytest.raises(ValueError):
+        CarSeqs.load({"next": 0, "above": [[5, 3]]})
+
+
+# --- over Zenoh -------------------------------------------------------------------------
+
+def test_batches_arrive_once_and_are_acknowledged(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        spool = Spool(tmp_path / "spool")
+        with ExperienceReceiver(learner_s, FLEET, store) as rx, \
+                ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10) as tx:
+            wait_until(lambda: tx._pub.matching_status.matching, what="the learner's subscriber")
+            produce(tx, make_transitions(95))
+            wait_until(lambda: store.count() == 95, what="95 transitions stored")
+            wait_until(lambda: spool.acked == 94, what="the ack of seq 94")
+            assert len(spool) == 0
+            assert store.exactly_once("car1", 95)
+            assert rx.stats()["cars"]["car1"]["duplicates"] == 0
+            first = make_transitions(95)[0]
+            assert np.array_equal(store.obs[("car1", 0)], first.obs)
+
+
+def test_put_never_blocks_with_no_learner_or_a_stuck_sender(tmp_path):
+    with sessions(tmp_path) as (_, actor_s):
+        hold = threading.Event()
+        stuck = ExperienceSender(actor_s, CarKeys("lab", "car1"), Spool(tmp_path / "s"), batch_size=5,
+                                 queue_size=50, drop_publish=lambda seq: hold.wait(10) and False)
+        with stuck:
+            worst = produce(stuck, make_transitions(400), period=0.0005)   # the sender thread is blocked
+            assert worst < 0.005, f"put took {worst * 1e3:.2f} ms"
+            wait_until(lambda: stuck.dropped > 0, what="drops to be counted")
+            assert stuck.dropped + len(stuck._queue) + stuck._taken == 400
+            hold.set()
+        with ExperienceSender(actor_s, CarKeys("lab", "car2"), Spool(tmp_path / "s2")) as lonely:
+            assert produce(lonely, make_transitions(300), period=0.0005) < 0.005     # nobody listening
+            wait_until(lambda: lonely.spool.next_seq == 300, what="everything spooled")
+            assert lonely.dropped == 0
+
+
+def test_lost_batches_are_pulled_back_from_the_spool(tmp_path):
+    store = Store()
+    lost = {20, 30, 90}                                   # first seqs of batches never published
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, store, sync_every_s=0.5) as rx, \
+                ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10,
+                                 drop_publish=lambda seq: seq in lost) as tx:
+            wait_until(lambda: tx._pub.matching_status.matching, what="the learner's subscriber")
+            produce(tx, make_transitions(100))            # the last batch (90) is lost too: found by sync
+            wait_until(lambda: store.count() == 100, what="100 transitions stored")
+            time.sleep(0.3)
+            assert store.exactly_once("car1", 100)
+            assert rx.stats()["cars"]["car1"]["pulls"] >= 1
+            wait_until(lambda: tx.spool.acked == 99, what="the final ack")
+
+
+def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
+    """The learner checkpoints (buffer + per-car state) mid-stream, keeps storing, and is
+    closed like a kill (what it stored after the checkpoint is gone); batches published
+    while it is down are lost on the wire.  Restarted from the checkpoint, it pulls the
+    rest from the spool, which still holds it because acks covered checkpointed data only."""
+    transitions = make_transitions(300)
+    spool = Spool(tmp_path / "spool")
+    with zenoh.open(listen_config(tmp_path)) as actor_s:
+        tx = ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10).start()
+        token = announce(actor_s, FLEET.car("car1").alive_actor)
+        try:
+            store1 = Store()
+            with zenoh.open(connect_config(tmp_path)) as learner1:
+                with ExperienceReceiver(learner1, FLEET, store1, ack="manual") as rx1:
+                    wait_until(lambda: tx._pub.matching_status.matching, what="learner 1")
+                    produce(tx, transitions[:120])
+                    wait_until(lambda: store1.count() == 120, what="learner 1 stores 120")
+                    with rx1.lock:                          # the checkpoint
+                        checkpoint = (list(store1.seqs), rx1.export_state())
+                    rx1.acknowledge(checkpoint[1])
+                    produce(tx, transitions[120:200])
+                    wait_until(lambda: store1.count() == 200, what="learner 1 stores 200")
+            wait_until(lambda: spool.acked == 119, what="the checkpoint's ack")
+            wait_until(lambda: not tx._pub.matching_status.matching, what="learner 1 to be gone")
+            produce(tx, transitions[200:250])
+            wait_until(lambda: spool.next_seq == 250, what="250 spooled")
+
+            store2 = Store(checkpoint[0])
+            with zenoh.open(connect_config(tmp_path)) as learner2:
+                with ExperienceReceiver(learner2, FLEET, store2, ack="manual", state=checkpoint[1]) as rx2:
+                    wait_until(lambda: store2.count() == 250, what="learner 2 pulls what it lacks")
+                    produce(tx, transitions[250:])
+                    wait_until(lambda: store2.count() == 300, what="learner 2 stores 300")
+                    time.sleep(0.2)
+                    assert store2.exactly_once("car1", 300)
+                    assert rx2.stats()["skipped"] == 0
+                    rx2.acknowledge()
+                    wait_until(lambda: spool.acked == 299, what="the final ack")
+        finally:
+            token.undeclare()
+            tx.close()
+
+
+def test_actor_restart_reloads_its_spool_and_continues_the_sequence(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, store, ack="manual"):
+            tx = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10).start()
+            wait_until(lambda: tx._pub.matching_status.matching, what="the learner")
+            produce(tx, make_transitions(50))
+            wait_until(lambda: store.count() == 50, what="50 stored")
+            tx.close()                                      # the actor stops (its spool stays on disk)
+
+            tx2 = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10).start()
+            assert tx2.spool.next_seq == 50 and len(tx2.spool) == 5      # nothing acknowledged yet
+            wait_until(lambda: tx2._pub.matching_status.matching, what="the learner again")
+            produce(tx2, make_transitions(30, seed=1))
+            wait_until(lambda: store.count() == 80, what="80 stored")
+            time.sleep(0.2)
+            assert store.exactly_once("car1", 80)
+            tx2.close()
+
+
+def test_several_cars_into_one_learner(tmp_path):
+    store = Store()
+    with sessions(tmp_path, n_connecting=3) as (learner_s, *actors):
+        with ExperienceReceiver(learner_s, FLEET, store) as rx:
+            senders = [ExperienceSender(s, FLEET.car(f"car{i}"), Spool(tmp_path / f"spool{i}"), batch_size=10).start()
+                       for i, s in enumerate(actors)]
+            try:
+                for tx in senders:
+                    wait_until(lambda: tx._pub.matching_status.matching, what="the learner")
+                for i, tx in enumerate(senders):
+                    produce(tx, make_transitions(60, seed=i))
+                wait_until(lambda: store.count() == 180, what="180 stored")
+                for i in range(3):
+                    assert store.exactly_once(f"car{i}", 60)
+                assert set(rx.stats()["cars"]) == {"car0", "car1", "car2"}
+            finally:
+                for tx in senders:
+                    tx.close()
+
+
+def test_bad_batches_are_counted_and_dropped(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, store) as rx:
+            wait_until(lambda: actor_s.declare_publisher(FLEET.car("car9").experience).matching_status.matching,
+                       what="the subscriber")
+            actor_s.put(FLEET.car("car9").experience, b"\xc1 not msgpack")
+            actor_s.put(FLEET.car("car9").experience, b"\x00" * (5 << 20))
+            wait_until(lambda: rx.rejected.total == 2, what="2 rejections")
+            assert rx.rejected.as_dict() == {"malformed": 1, "oversize": 1}
+            assert store.count() == 0
+
+
+def test_a_full_spool_loses_the_oldest_and_both_sides_count_it(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        tx = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool", max_batches=3), batch_size=10)
+        token = announce(actor_s, FLEET.car("car1").alive_actor)
+        with tx:
+            produce(tx, make_transitions(100))              # no learner yet: 10 batches into a 3-batch spool
+            wait_until(lambda: tx.spool.next_seq == 100, what="everything batched")
+            assert tx.spool.lost_transitions == 70
+            with ExperienceReceiver(learner_s, FLEET, store) as rx:
+                wait_until(lambda: store.count() == 30, what="the 30 the spool kept")
+                assert sorted(s for _, s in store.seqs) == list(range(70, 100))
+                assert rx.stats()["skipped"] == 70
+                produce(tx, make_transitions(10, seed=5))
+                wait_until(lambda: store.count() == 40, what="new data after the loss")
+        token.undeclare()

@@ -1,0 +1,121 @@
+"""Session set-up: explicit configs, config files with one-line errors, clean close."""
+
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from shared.errors import InputError
+from shared.zenoh_session import load_config, make_config, open_session, session
+
+from wire_util import endpoint, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_make_config_is_explicit():
+    c = make_config(mode="client", connect=["tcp/127.0.0.1:7447"], lease_ms=3000)
+    assert json.loads(c.get_json("mode")) == "client"
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 3000
+    assert json.loads(make_config(shared_memory=True).get_json("transport/shared_memory/enabled")) is True
+    with pytest.raises(InputError, match="mode"):
+        make_config(mode="perr")
+    with pytest.raises(InputError, match="lease_ms"):
+        make_config(lease_ms=0)
+
+
+def test_config_file_carries_viable_settings_in_metadata(tmp_path):
+    path = tmp_path / "car.json5"
+    path.write_text(textwrap.dedent(f"""\
+        // the car's config
+        {{
+          metadata: {{ viable: {{ fleet: "lab", car: "car7" }} }},
+          mode: "peer",
+          listen: {{ endpoints: ["{endpoint(tmp_path)}"] }},
+          transport: {{ shared_memory: {{ enabled: false }} }},
+        }}
+        """))
+    cfg = load_config(path)
+    assert (cfg.fleet, cfg.car, cfg.path) == ("lab", "car7", str(path))
+    assert cfg.car_keys.experience == "viable/lab/car7/experience"
+    assert cfg.fleet_keys.all_experience == "viable/lab/*/experience"
+    assert json.loads(cfg.zenoh.get_json("scouting/multicast/enabled")) is False   # off unless turned on
+    with session(cfg) as s:
+        assert not s.is_closed()
+    assert s.is_closed()
+    plain = tmp_path / "plain.json5"
+    plain.write_text('{mode: "peer", scouting: {multicast: {enabled: true}}}')
+    c = load_config(plain)
+    assert (c.fleet, c.car) == ("local", "car0")
+    assert json.loads(c.zenoh.get_json("scouting/multicast/enabled")) is True     # as written
+
+
+@pytest.mark.parametrize("text, says", [
+    ("{mode: peer}", "line 1, column 8"),
+    ('{mode: "peer", lissen: {}}', "unknown field `lissen`"),
+    ('{listen: {endpoints: "tcp/1"}}', "expected list of endpoints"),
+    ('{mode: "perr"}', "unknown variant `perr`"),
+    ('{metadata: {viable: {car: "a/*"}}}', "metadata.viable.car"),
+    ('{metadata: {viable: {cars: "x"}}}', "unknown setting"),
+    ('{metadata: {viable: 3}}', "metadata.viable"),
+    ("", "line 1"),
+])
+def test_malformed_config_is_one_line_naming_the_file(tmp_path, text, says):
+    path = tmp_path / "bad.json5"
+    path.write_text(text)
+    with pytest.raises(InputError) as e:
+        load_config(path)
+    message = str(e.value)
+    assert str(path) in message and says in message and "\n" not in message
+    assert ".rs:" not in message                            # no Rust source locations
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(InputError, match="cannot read"):
+        load_config(tmp_path / "absent.json5")
+
+
+def test_client_without_router_is_an_input_error():
+    with pytest.raises(InputError, match="cannot open a Zenoh session"):
+        open_session(make_config(mode="client", connect=["tcp/127.0.0.1:9"]))
+
+
+NODE = textwrap.dedent("""
+    import sys, time
+    from shared.zenoh_session import make_config, session, shutdown_on_signals
+    stop = shutdown_on_signals()
+    with session(make_config(listen=[sys.argv[1]])) as s:
+        sub = s.declare_subscriber("viable/**", lambda sample: None)      # a callback thread
+        q = s.declare_queryable("viable/q", lambda query: query.drop())
+        print("ready", flush=True)
+        while not stop.is_set():
+            time.sleep(0.05)
+    print("closed", flush=True)
+""")
+
+
+def test_node_closes_its_session_and_exits_on_sigterm(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", NODE, endpoint(tmp_path)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        with zenoh.open(make_config(connect=[endpoint(tmp_path)])) as peer:
+            wait_until(lambda: peer.info.peers_zid(), what="the node")
+            proc.send_signal(signal.SIGTERM)
+            start = time.monotonic()
+            out, err = proc.communicate(timeout=10)
+            assert proc.returncode == 0, err
+            assert out.strip() == "closed" and time.monotonic() - start < 5
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

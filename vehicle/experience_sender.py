@@ -1,0 +1,210 @@
+"""The actor's experience link: the control loop hands over transitions, a sender
+thread does everything that can wait (batching, the spool's fsyncs, the network).
+
+    sender = ExperienceSender(session, CarKeys("lab", "car1"), Spool(dir))
+    sender.start()
+    ...  sender.put(transition)      # in the 10 Hz loop: an append to a bounded deque
+    sender.close()
+
+`put` never blocks and takes no lock: when the deque is full (the sender thread is
+stuck behind a stalled link) the oldest transition is dropped and counted.  The sender
+thread groups transitions into batches (`batch_size` of them, or whatever has waited
+`max_delay_s`), numbers them, writes them to the spool, and publishes them with a
+reliable, blocking publisher, so a congested link slows this thread only.  It also
+applies the learner's acks (deleting acknowledged batches from the spool), serves the
+`experience/replay` queryable from the spool (the learner pulls what it lacks; the
+sender never guesses).  Zenoh callbacks only append to deques; the spool is touched by
+this thread alone.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from typing import Callable
+
+import zenoh
+
+from shared.keys import CarKeys
+from shared.messages import (ExperienceBatch, MessageError, Rejections, ReplayStatus, decode_ack,
+                             encode_experience, encode_replay_status)
+from vehicle.spool import Spool
+
+log = logging.getLogger("viable.experience")
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+class ExperienceSender:
+    def __init__(self, session: zenoh.Session, keys: CarKeys, spool: Spool, *, batch_size: int = 20,
+                 max_delay_s: float = 0.1, queue_size: int = 10_000, replay_limit: int = 256, tick_s: float = 0.01,
+                 drop_publish: Callable[[int], bool] | None = None):
+        """`drop_publish(seq) -> True` skips publishing that batch (it is still spooled):
+        a test hook that stands in for a lost message."""
+        self.session, self.keys, self.spool = session, keys, spool
+        self.batch_size, self.max_delay_s = batch_size, max_delay_s
+        self.replay_limit, self.tick_s = replay_limit, tick_s
+        self.drop_publish = drop_publish
+        self._queue: collections.deque = collections.deque(maxlen=queue_size)
+        self._puts = 0              # written by the control loop only
+        self._taken = 0             # written by the sender thread only
+        self._oldest_at = 0.0       # when the oldest waiting transition arrived (sender thread)
+        self._acks: collections.deque = collections.deque()      # from the ack callback
+        self._queries: collections.deque = collections.deque()   # from the replay queryable
+        self.rejected = Rejections("ack")
+        self.batches_published = 0
+        self.replays_served = 0
+        self.publish_errors = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"experience-sender-{keys.car}", daemon=True)
+        self._pub = session.declare_publisher(keys.experience, encoding=MSGPACK,
+                                              congestion_control=zenoh.CongestionControl.BLOCK,
+                                              reliability=zenoh.Reliability.RELIABLE,
+                                              priority=zenoh.Priority.DATA)
+        self._ack_sub = session.declare_subscriber(keys.ack, lambda s: self._acks.append(s.payload.to_bytes()))
+        self._replay = session.declare_queryable(keys.experience_replay, self._queries.append, complete=True)
+
+    # -- the control loop's side --------------------------------------------------------
+
+    def put(self, transition) -> None:
+        """Queue one transition (see `shared.messages.Transition`).  Never blocks."""
+        self._queue.append(transition)
+        self._puts += 1
+
+    @property
+    def dropped(self) -> int:
+        """Transitions dropped from the in-memory queue because it was full (never spooled)."""
+        return max(0, self._puts - self._taken - len(self._queue))
+
+    # -- lifecycle ----------------------------------------------------------------------
+
+    def start(self) -> "ExperienceSender":
+        self._thread.start()
+        return self
+
+    def close(self, flush: bool = True, timeout: float = 5.0) -> None:
+        """Stop the thread (first batching and spooling what is queued, if `flush`) and
+        undeclare; the session stays open (its owner closes it)."""
+        self._flush_on_stop = flush
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        for entity in (self._replay, self._ack_sub, self._pub):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass                                    # the session was closed first
+        while self._queries:                            # finalize queries nobody will answer
+            self._queries.popleft().drop()
+
+    def __enter__(self) -> "ExperienceSender":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the sender thread --------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._tick()
+            except Exception:                           # keep sending whatever happens
+                log.exception("experience sender: unexpected error (continuing)")
+            self._stop.wait(self.tick_s)
+        if getattr(self, "_flush_on_stop", True):
+            try:
+                while self._queue:
+                    self._send_batch()
+            except Exception:
+                log.exception("experience sender: flush at close failed")
+
+    def _tick(self) -> None:
+        self._apply_acks()
+        self._serve_queries()
+        now = time.monotonic()
+        if self._queue and not self._oldest_at:
+            self._oldest_at = now
+        while len(self._queue) >= self.batch_size or (self._queue and now - self._oldest_at >= self.max_delay_s):
+            self._send_batch()
+            self._oldest_at = now if self._queue else 0.0
+
+    def _send_batch(self) -> None:
+        items = []
+        while self._queue and len(items) < self.batch_size:
+            items.append(self._queue.popleft())
+        self._taken += len(items)
+        if not items:
+            return
+        seq = self.spool.allocate(len(items))
+        payload = encode_experience(ExperienceBatch.from_transitions(self.keys.car, seq, items, time.time()))
+        self.spool.append(seq, len(items), payload)
+        self._publish(seq, payload)
+
+    def _publish(self, seq: int, payload: bytes) -> None:
+        if self.drop_publish is not None and self.drop_publish(seq):
+            return
+        try:
+            self._pub.put(payload)
+            self.batches_published += 1
+        except zenoh.ZError as e:                       # the batch is in the spool: a replay recovers it
+            self.publish_errors += 1
+            log.warning("experience sender: publish of seq %d failed: %s", seq, e)
+
+    def _apply_acks(self) -> None:
+        highest = None
+        while self._acks:
+            try:
+                ack = decode_ack(self._acks.popleft())
+            except MessageError as e:
+                self.rejected.count(e, self.keys.ack)
+                continue
+            if ack.car != self.keys.car:
+                self.rejected.count(MessageError("car", f"ack for {ack.car!r}"), self.keys.ack)
+                continue
+            highest = ack.seq if highest is None else max(highest, ack.seq)
+        if highest is not None and highest > self.spool.acked:
+            self.spool.ack(highest)
+
+    def _serve_queries(self) -> None:
+        while self._queries:
+            query = self._queries.popleft()
+            try:
+                self._answer(query)
+            except Exception as e:
+                log.warning("experience sender: replay query failed: %s", e)
+            finally:
+                query.drop()
+
+    def _answer(self, query: zenoh.Query) -> None:
+        """Reply with the spooled batches overlapping [from, to] (at most `limit`), then a
+        ReplayStatus saying which seqs the reply covers."""
+        params = query.parameters
+        first = _param_int(params, "from", 0)
+        last = _param_int(params, "to", self.spool.next_seq - 1)
+        limit = min(_param_int(params, "limit", self.replay_limit), self.replay_limit)
+        batches = self.spool.get_range(first, last, limit)
+        for _, payload in batches:
+            query.reply(query.key_expr, payload, encoding=MSGPACK)
+        complete = len(batches) < limit or batches[-1][0].end > last
+        upto = min(last + 1, self.spool.next_seq) if complete else batches[-1][0].end
+        query.reply(query.key_expr, encode_replay_status(ReplayStatus(
+            self.keys.car, self.spool.first_seq, self.spool.next_seq, max(upto, 0))), encoding=MSGPACK)
+        self.replays_served += 1
+
+    def stats(self) -> dict:
+        return {"transitions_put": self._puts, "queued": len(self._queue), "dropped_queue_full": self.dropped,
+                "batches_published": self.batches_published, "replays_served": self.replays_served, "publish_errors": self.publish_errors,
+                "acks_rejected": self.rejected.as_dict(), **{f"spool_{k}": v for k, v in self.spool.stats().items()}}
+
+
+def _param_int(params: zenoh.Parameters, name: str, default: int) -> int:
+    value = params.get(name)
+    if value is None:
+        return default
+    try:
+        return int(value)
+    except ValueError:
+        raise MessageError("range", f"query parameter {name}={value!r} is not an integer") from None
