@@ -58,24 +58,23 @@ class CarSeqs:
     stored: int = 0             # transitions handed to the sink
     skipped: int = 0            # seqs given up: no longer in the actor's spool
 
-    def add(self, start: int, end: int) -> list[tuple[int, int]]:
-        """Record [start, end) as stored; return the parts that were not stored before."""
-        new = []
+    def fresh(self, start: int, end: int) -> list[tuple[int, int]]:
+        """The parts of [start, end) not stored yet."""
+        parts = []
         cursor = max(start, self.next)
-        i = bisect.bisect_left([r[1] for r in self.above], cursor + 1)   # first range ending after cursor
+        i = bisect.bisect_right([r[1] for r in self.above], cursor)     # first range ending after cursor
         while cursor < end:
             if i < len(self.above) and self.above[i][0] <= cursor:
                 cursor = self.above[i][1]                   # inside a stored range: skip it
                 i += 1
                 continue
             stop = min(end, self.above[i][0]) if i < len(self.above) else end
-            new.append((cursor, stop))
+            parts.append((cursor, stop))
             cursor = stop
-        for a, b in new:
-            self._insert(a, b)
-        return new
+        return parts
 
-    def _insert(self, a: int, b: int) -> None:
+    def mark(self, a: int, b: int) -> None:
+        """Record [a, b) (not stored before) as stored."""
         if a == self.next:
             self.next = b
         else:
@@ -89,6 +88,13 @@ class CarSeqs:
         while merged and merged[0][0] <= self.next:
             self.next = max(self.next, merged.pop(0)[1])
         self.above = merged
+
+    def add(self, start: int, end: int) -> list[tuple[int, int]]:
+        """Record [start, end) as stored; return the parts that were not stored before."""
+        parts = self.fresh(start, end)
+        for a, b in parts:
+            self.mark(a, b)
+        return parts
 
     def missing(self, upto: int) -> list[tuple[int, int]]:
         """The gaps below `upto`."""
@@ -231,7 +237,8 @@ class ExperienceReceiver:
             try:
                 if item is not None:
                     self._handle(*item)
-                self._sync_idle_cars()
+                else:                                       # caught up: look for what never arrived
+                    self._sync_idle_cars()
                 if self.ack_mode == "stored":
                     self._ack_progress()
             except Exception:
@@ -268,18 +275,22 @@ class ExperienceReceiver:
         return c
 
     def _store(self, batch: ExperienceBatch) -> None:
+        """Hand the seqs not stored yet to the sink; a part the sink refuses (raises) stays
+        unstored, so a later pull brings it again."""
         c = self.cars[batch.car]
         with self.lock:
-            new = c.seqs.add(batch.seq, batch.end)
-            fresh = sum(b - a for a, b in new)
+            parts = c.seqs.fresh(batch.seq, batch.end)
+            fresh = sum(b - a for a, b in parts)
             c.duplicates += batch.n - fresh
-            for a, b in new:
+            for a, b in parts:
                 try:
                     self.sink(batch.slice(a, b))
-                    c.seqs.stored += b - a
                 except Exception:
                     self.sink_errors += 1
                     log.exception("experience receiver: the sink failed on %s seqs %d-%d", batch.car, a, b - 1)
+                    continue
+                c.seqs.mark(a, b)
+                c.seqs.stored += b - a
         if fresh:
             c.last_new = time.monotonic()
 
@@ -313,7 +324,8 @@ class ExperienceReceiver:
             target = status.next if last is None else min(last + 1, status.next)
             with self.lock:
                 for a, b in c.seqs.missing(min(status.upto, target)):
-                    if a >= first:
+                    a = max(a, first)
+                    if a < b:
                         c.seqs.add(a, b)
                         c.seqs.skipped += b - a
                         log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
@@ -345,10 +357,44 @@ class ExperienceReceiver:
             c.acked = max(c.acked, seq)
 
     def stats(self) -> dict:
-        cars = {car: {**c.seqs.export(), "duplicates": c.duplicates, "pulls": c.pulls, "acked": c.acked}
-                for car, c in self.cars.items()}
+        with self.lock:
+            cars = {car: {**c.seqs.export(), "duplicates": c.duplicates, "pulls": c.pulls, "acked": c.acked}
+                    for car, c in self.cars.items()}
         return {"batches_received": self.batches_received, "queue_drops": self.queue_drops,
                 "queued": self._queue.qsize(), "sink_errors": self.sink_errors,
                 "rejected": self.rejected.as_dict(), "cars": cars,
-                "stored": sum(c.seqs.stored for c in self.cars.values()),
-                "skipped": sum(c.seqs.skipped for c in self.cars.values())}
+                "stored": sum(c["stored"] for c in cars.values()),
+                "skipped": sum(c["skipped"] for c in cars.values())}
+
+
+class StoredCounter:
+    """A sink (or a wrapper around one) that counts how often each (car, seq) was
+    stored: the evidence for "every transition stored exactly once"."""
+
+    def __init__(self, sink: Callable[[ExperienceBatch], None] | None = None):
+        self.sink = sink
+        self.counts: dict[tuple[str, int], int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, batch: ExperienceBatch) -> None:
+        if self.sink is not None:
+            self.sink(batch)
+        with self._lock:
+            for seq in range(batch.seq, batch.end):
+                self.counts[batch.car, seq] = self.counts.get((batch.car, seq), 0) + 1
+
+    def report(self, car: str) -> tuple[int, int]:
+        """(distinct seqs stored, seqs stored more than once) for one car."""
+        with self._lock:
+            mine = [c for (k, _), c in self.counts.items() if k == car]
+        return len(mine), sum(c > 1 for c in mine)
+
+    def seqs(self, car: str) -> list[int]:
+        with self._lock:
+            return sorted(s for (k, s) in self.counts if k == car)
+
+    def exactly_once(self, car: str, n: int) -> bool:
+        """Seqs 0..n-1 of `car` were each stored once, and nothing else."""
+        with self._lock:
+            mine = {s: c for (k, s), c in self.counts.items() if k == car}
+        return sorted(mine) == list(range(n)) and all(c == 1 for c in mine.values())

@@ -60,6 +60,11 @@ class PolicyPublisher:
         self._thread.start()
         return self
 
+    @property
+    def listening(self) -> bool:
+        """Whether any subscriber matches the key now."""
+        return self._pub is not None and self._pub.matching_status.matching
+
     def publish(self, weights: PolicyWeights) -> None:
         """Hand over a new version (returns at once; the newest pending one wins)."""
         with self._lock:

@@ -1,6 +1,9 @@
 """Experience over Zenoh: the control loop never waits, and every transition the actor
 produced is stored exactly once, across lost messages, learner restarts and actor restarts."""
 
+import multiprocessing
+import os
+import signal
 import threading
 import time
 
@@ -8,37 +11,39 @@ import numpy as np
 import pytest
 import zenoh
 
-from learner.experience_receiver import CarSeqs, ExperienceReceiver
+from learner.experience_receiver import CarSeqs, ExperienceReceiver, StoredCounter
 from shared.keys import CarKeys, FleetKeys
-from shared.presence import announce
 from vehicle.experience_sender import ExperienceSender
 from vehicle.spool import Spool
 
-from wire_util import connect_config, listen_config, make_transitions, sessions, wait_until
+from wire_util import (connect_config, endpoint, learner_process, listen_config, make_transitions, sessions,
+                       wait_until)
 
 FLEET = FleetKeys("lab")
 
 
-class Store:
-    """A stand-in replay buffer: every stored transition, identified by (car, seq)."""
+class Store(StoredCounter):
+    """A stand-in replay buffer: counts every stored (car, seq), keeps observations and
+    the order of storing; starts from a checkpoint's `seqs` if given."""
 
     def __init__(self, seqs=()):
-        self.seqs = list(seqs)
+        super().__init__()
         self.obs = {}
-        self.lock = threading.Lock()
+        for car, seq in seqs:
+            self.counts[car, seq] = 1
 
     def __call__(self, batch):
-        with self.lock:
-            for i in range(batch.n):
-                self.seqs.append((batch.car, batch.seq + i))
-                self.obs[(batch.car, batch.seq + i)] = batch.obs[i].copy()
+        super().__call__(batch)
+        for i in range(batch.n):
+            self.obs[batch.car, batch.seq + i] = batch.obs[i].copy()
 
     def count(self):
-        return len(self.seqs)
+        with self._lock:
+            return sum(self.counts.values())
 
-    def exactly_once(self, car, n):
-        mine = sorted(s for c, s in self.seqs if c == car)
-        return mine == list(range(n))
+    def snapshot(self):
+        with self._lock:
+            return list(self.counts)
 
 
 def produce(sender, transitions, period=0.0):
@@ -79,7 +84,7 @@ def test_batches_arrive_once_and_are_acknowledged(tmp_path):
         spool = Spool(tmp_path / "spool")
         with ExperienceReceiver(learner_s, FLEET, store) as rx, \
                 ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10) as tx:
-            wait_until(lambda: tx._pub.matching_status.matching, what="the learner's subscriber")
+            wait_until(lambda: tx.listening, what="the learner's subscriber")
             produce(tx, make_transitions(95))
             wait_until(lambda: store.count() == 95, what="95 transitions stored")
             wait_until(lambda: spool.acked == 94, what="the ack of seq 94")
@@ -99,7 +104,7 @@ def test_put_never_blocks_with_no_learner_or_a_stuck_sender(tmp_path):
             worst = produce(stuck, make_transitions(400), period=0.0005)   # the sender thread is blocked
             assert worst < 0.005, f"put took {worst * 1e3:.2f} ms"
             wait_until(lambda: stuck.dropped > 0, what="drops to be counted")
-            assert stuck.dropped + len(stuck._queue) + stuck._taken == 400
+            assert stuck.dropped + stuck.queued + stuck.spool.next_seq == 400
             hold.set()
         with ExperienceSender(actor_s, CarKeys("lab", "car2"), Spool(tmp_path / "s2")) as lonely:
             assert produce(lonely, make_transitions(300), period=0.0005) < 0.005     # nobody listening
@@ -114,7 +119,7 @@ def test_lost_batches_are_pulled_back_from_the_spool(tmp_path):
         with ExperienceReceiver(learner_s, FLEET, store, sync_every_s=0.5) as rx, \
                 ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10,
                                  drop_publish=lambda seq: seq in lost) as tx:
-            wait_until(lambda: tx._pub.matching_status.matching, what="the learner's subscriber")
+            wait_until(lambda: tx.listening, what="the learner's subscriber")
             produce(tx, make_transitions(100))            # the last batch (90) is lost too: found by sync
             wait_until(lambda: store.count() == 100, what="100 transitions stored")
             time.sleep(0.3)
@@ -132,21 +137,20 @@ def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
     spool = Spool(tmp_path / "spool")
     with zenoh.open(listen_config(tmp_path)) as actor_s:
         tx = ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10).start()
-        token = announce(actor_s, FLEET.car("car1").alive_actor)
         try:
             store1 = Store()
             with zenoh.open(connect_config(tmp_path)) as learner1:
                 with ExperienceReceiver(learner1, FLEET, store1, ack="manual") as rx1:
-                    wait_until(lambda: tx._pub.matching_status.matching, what="learner 1")
+                    wait_until(lambda: tx.listening, what="learner 1")
                     produce(tx, transitions[:120])
                     wait_until(lambda: store1.count() == 120, what="learner 1 stores 120")
                     with rx1.lock:                          # the checkpoint
-                        checkpoint = (list(store1.seqs), rx1.export_state())
+                        checkpoint = (store1.snapshot(), rx1.export_state())
                     rx1.acknowledge(checkpoint[1])
                     produce(tx, transitions[120:200])
                     wait_until(lambda: store1.count() == 200, what="learner 1 stores 200")
             wait_until(lambda: spool.acked == 119, what="the checkpoint's ack")
-            wait_until(lambda: not tx._pub.matching_status.matching, what="learner 1 to be gone")
+            wait_until(lambda: not tx.listening, what="learner 1 to be gone")
             produce(tx, transitions[200:250])
             wait_until(lambda: spool.next_seq == 250, what="250 spooled")
 
@@ -162,7 +166,6 @@ def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
                     rx2.acknowledge()
                     wait_until(lambda: spool.acked == 299, what="the final ack")
         finally:
-            token.undeclare()
             tx.close()
 
 
@@ -171,14 +174,14 @@ def test_actor_restart_reloads_its_spool_and_continues_the_sequence(tmp_path):
     with sessions(tmp_path) as (learner_s, actor_s):
         with ExperienceReceiver(learner_s, FLEET, store, ack="manual"):
             tx = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10).start()
-            wait_until(lambda: tx._pub.matching_status.matching, what="the learner")
+            wait_until(lambda: tx.listening, what="the learner")
             produce(tx, make_transitions(50))
             wait_until(lambda: store.count() == 50, what="50 stored")
             tx.close()                                      # the actor stops (its spool stays on disk)
 
             tx2 = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10).start()
             assert tx2.spool.next_seq == 50 and len(tx2.spool) == 5      # nothing acknowledged yet
-            wait_until(lambda: tx2._pub.matching_status.matching, what="the learner again")
+            wait_until(lambda: tx2.listening, what="the learner again")
             produce(tx2, make_transitions(30, seed=1))
             wait_until(lambda: store.count() == 80, what="80 stored")
             time.sleep(0.2)
@@ -194,7 +197,7 @@ def test_several_cars_into_one_learner(tmp_path):
                        for i, s in enumerate(actors)]
             try:
                 for tx in senders:
-                    wait_until(lambda: tx._pub.matching_status.matching, what="the learner")
+                    wait_until(lambda: tx.listening, what="the learner")
                 for i, tx in enumerate(senders):
                     produce(tx, make_transitions(60, seed=i))
                 wait_until(lambda: store.count() == 180, what="180 stored")
@@ -223,15 +226,74 @@ def test_a_full_spool_loses_the_oldest_and_both_sides_count_it(tmp_path):
     store = Store()
     with sessions(tmp_path) as (learner_s, actor_s):
         tx = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool", max_batches=3), batch_size=10)
-        token = announce(actor_s, FLEET.car("car1").alive_actor)
         with tx:
             produce(tx, make_transitions(100))              # no learner yet: 10 batches into a 3-batch spool
             wait_until(lambda: tx.spool.next_seq == 100, what="everything batched")
             assert tx.spool.lost_transitions == 70
             with ExperienceReceiver(learner_s, FLEET, store) as rx:
                 wait_until(lambda: store.count() == 30, what="the 30 the spool kept")
-                assert sorted(s for _, s in store.seqs) == list(range(70, 100))
+                assert store.seqs("car1") == list(range(70, 100))
                 assert rx.stats()["skipped"] == 70
                 produce(tx, make_transitions(10, seed=5))
                 wait_until(lambda: store.count() == 40, what="new data after the loss")
-        token.undeclare()
+
+
+def test_put_never_blocks_while_a_stalled_learner_blocks_the_sender(tmp_path):
+    """A learner process is paused (SIGSTOP: no FIN, the link just goes silent) while the
+    actor streams large observations: the sender thread's blocking put waits, the
+    control loop's put does not; after SIGCONT everything is stored exactly once."""
+    ctx = multiprocessing.get_context("spawn")
+    parent, child = ctx.Pipe()
+    learner = ctx.Process(target=learner_process, args=(endpoint(tmp_path), child), daemon=True)
+    learner.start()
+    try:
+        assert parent.poll(20) and parent.recv() == "ready"
+        with zenoh.open(connect_config(tmp_path)) as actor_s:
+            tx = ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=20).start()
+            wait_until(lambda: tx.listening, timeout=10, what="the learner process")
+            big = make_transitions(200, obs_dim=1080)                  # 173 KB per batch
+            produce(tx, big[:20])
+            os.kill(learner.pid, signal.SIGSTOP)
+            worst, produced = 0.0, 20
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:                         # ~2 s of a fast loop
+                worst = max(worst, produce(tx, [big[produced % 200]]))
+                produced += 1
+                time.sleep(0.002)
+            backlog = tx.queued
+            os.kill(learner.pid, signal.SIGCONT)
+            assert backlog > 100, "the sender thread was never blocked: the test did not stall the link"
+            assert worst < 0.005, f"put took {worst * 1e3:.2f} ms while the link was stalled"
+
+            def stored():
+                parent.send("count")
+                return parent.recv().get("car1", (0, 0))
+            wait_until(lambda: stored()[0] == produced, timeout=30, poll=0.1, what="everything stored")
+            assert stored() == (produced, 0) and tx.dropped == 0
+            tx.close()
+    finally:
+        os.kill(learner.pid, signal.SIGCONT)
+        parent.send("stop")
+        learner.join(10)
+        if learner.is_alive():
+            learner.kill()
+
+
+def test_a_batch_the_sink_refuses_is_pulled_again(tmp_path):
+    store = Store()
+    failures = []
+
+    def flaky(batch):
+        if batch.seq == 10 and not failures:                # the replay buffer fails once
+            failures.append(batch.seq)
+            raise RuntimeError("buffer busy")
+        store(batch)
+
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, flaky, sync_every_s=0.3) as rx, \
+                ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
+            wait_until(lambda: tx.listening, what="the learner")
+            produce(tx, make_transitions(30))
+            wait_until(lambda: store.count() == 30, what="30 stored")
+            assert failures == [10] and rx.sink_errors == 1
+            assert store.exactly_once("car1", 30)

@@ -4,7 +4,6 @@
 import time
 
 import numpy as np
-import zenoh
 
 from learner.policy_publisher import PolicyPublisher
 from shared.keys import FleetKeys
@@ -22,11 +21,11 @@ CAR = FLEET.car("car1")
 def test_published_weights_are_taken_between_steps(tmp_path):
     with sessions(tmp_path) as (learner_s, actor_s):
         with PolicyPublisher(learner_s, FLEET) as pub, PolicySubscriber(actor_s, CAR) as sub:
-            wait_until(lambda: pub._pub.matching_status.matching, what="the actor's subscriber")
+            wait_until(lambda: pub.listening, what="the actor's subscriber")
             assert sub.take() is None
             w = make_weights(1)
             pub.publish(w)
-            wait_until(lambda: sub._newest is not None, what="version 1")
+            wait_until(lambda: sub.gate.current == 1, what="version 1")
             policy = sub.take()
             assert isinstance(policy, NumpyPolicy) and policy.version == 1 and sub.version == 1
             obs = np.linspace(0, 1, 20, dtype=np.float32)
@@ -81,7 +80,7 @@ def test_newest_version_wins_when_publishing_faster_than_the_link(tmp_path):
     with sessions(tmp_path, n_connecting=2) as (learner_s, car1_s, car2_s):
         with PolicyPublisher(learner_s, FLEET) as pub, PolicySubscriber(car1_s, CAR) as s1, \
                 PolicySubscriber(car2_s, FLEET.car("car2")) as s2:
-            wait_until(lambda: pub._pub.matching_status.matching, what="subscribers")
+            wait_until(lambda: pub.listening, what="subscribers")
             time.sleep(0.1)
             for v in range(1, 31):
                 pub.publish(make_weights(v, seed=v))

@@ -24,7 +24,7 @@ def test_telemetry_reaches_a_viewer_with_the_scan_decimated(tmp_path):
     with sessions(tmp_path) as (viewer_s, actor_s):
         sub = viewer_s.declare_subscriber(CAR.telemetry, lambda s: got.append(decode_telemetry(s.payload.to_bytes())))
         with TelemetryPublisher(actor_s, CAR, scan_decimation=4) as tel:
-            wait_until(lambda: tel._pub.matching_status.matching, what="the viewer")
+            wait_until(lambda: tel.listening, what="the viewer")
             worst = 0.0
             for step in range(20):
                 start = time.perf_counter()

@@ -70,3 +70,18 @@ def wait_until(condition, timeout: float = 5.0, what: str = "condition", poll: f
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         time.sleep(poll)
+
+
+def learner_process(endpoint_: str, conn) -> None:
+    """A learner in its own (spawned) process: an experience receiver whose sink counts
+    every (car, seq); answers "count" with {car: (stored, stored more than once)}."""
+    from learner.experience_receiver import ExperienceReceiver, StoredCounter
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import session
+
+    counter = StoredCounter()
+    with session(make_config(listen=[endpoint_])) as s:
+        with ExperienceReceiver(s, FleetKeys("lab"), counter, obs_dim=None, sync_every_s=1.0):
+            conn.send("ready")
+            while conn.recv() == "count":
+                conn.send({car: counter.report(car) for car in {c for c, _ in list(counter.counts)}})

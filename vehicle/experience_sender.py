@@ -13,8 +13,8 @@ thread groups transitions into batches (`batch_size` of them, or whatever has wa
 reliable, blocking publisher, so a congested link slows this thread only.  It also
 applies the learner's acks (deleting acknowledged batches from the spool), serves the
 `experience/replay` queryable from the spool (the learner pulls what it lacks; the
-sender never guesses).  Zenoh callbacks only append to deques; the spool is touched by
-this thread alone.
+sender never guesses), and holds the actor's liveliness token `<car>/alive/actor`.
+Zenoh callbacks only append to deques; the spool is touched by this thread alone.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import zenoh
 from shared.keys import CarKeys
 from shared.messages import (ExperienceBatch, MessageError, Rejections, ReplayStatus, decode_ack,
                              encode_experience, encode_replay_status)
+from shared.presence import announce
 from vehicle.spool import Spool
 
 log = logging.getLogger("viable.experience")
@@ -58,6 +59,7 @@ class ExperienceSender:
         self.replays_served = 0
         self.publish_errors = 0
         self._stop = threading.Event()
+        self._flush_on_stop = True
         self._thread = threading.Thread(target=self._run, name=f"experience-sender-{keys.car}", daemon=True)
         self._pub = session.declare_publisher(keys.experience, encoding=MSGPACK,
                                               congestion_control=zenoh.CongestionControl.BLOCK,
@@ -65,6 +67,7 @@ class ExperienceSender:
                                               priority=zenoh.Priority.DATA)
         self._ack_sub = session.declare_subscriber(keys.ack, lambda s: self._acks.append(s.payload.to_bytes()))
         self._replay = session.declare_queryable(keys.experience_replay, self._queries.append, complete=True)
+        self._token = None
 
     # -- the control loop's side --------------------------------------------------------
 
@@ -72,6 +75,16 @@ class ExperienceSender:
         """Queue one transition (see `shared.messages.Transition`).  Never blocks."""
         self._queue.append(transition)
         self._puts += 1
+
+    @property
+    def queued(self) -> int:
+        """Transitions waiting for the sender thread."""
+        return len(self._queue)
+
+    @property
+    def listening(self) -> bool:
+        """Whether a learner's subscriber matches the experience key now."""
+        return self._pub.matching_status.matching
 
     @property
     def dropped(self) -> int:
@@ -82,6 +95,7 @@ class ExperienceSender:
 
     def start(self) -> "ExperienceSender":
         self._thread.start()
+        self._token = announce(self.session, self.keys.alive_actor)     # learners pull on seeing it
         return self
 
     def close(self, flush: bool = True, timeout: float = 5.0) -> None:
@@ -91,7 +105,13 @@ class ExperienceSender:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
-        for entity in (self._replay, self._ack_sub, self._pub):
+        if self._thread.is_alive():                     # stuck in a blocking put: the session's close ends it
+            log.warning("experience sender: still blocked on the network after %.1f s; leaving it to the "
+                        "session's close", timeout)
+            return
+        for entity in (self._token, self._replay, self._ack_sub, self._pub):
+            if entity is None:
+                continue
             try:
                 entity.undeclare()
             except zenoh.ZError:
@@ -114,7 +134,7 @@ class ExperienceSender:
             except Exception:                           # keep sending whatever happens
                 log.exception("experience sender: unexpected error (continuing)")
             self._stop.wait(self.tick_s)
-        if getattr(self, "_flush_on_stop", True):
+        if self._flush_on_stop:
             try:
                 while self._queue:
                     self._send_batch()

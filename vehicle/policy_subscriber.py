@@ -63,8 +63,8 @@ class PolicySubscriber:
 
     def _accept(self, payload: bytes, pushed: bool) -> bool:
         now = time.time()
-        self.received += 1
         with self._accept_lock:
+            self.received += 1
             try:
                 msg = decode_policy(payload, self.gate)
                 policy = NumpyPolicy(msg.weights)

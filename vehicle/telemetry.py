@@ -44,6 +44,11 @@ class TelemetryPublisher:
         self._thread.start()
         return self
 
+    @property
+    def listening(self) -> bool:
+        """Whether any subscriber matches the key now."""
+        return self._pub is not None and self._pub.matching_status.matching
+
     def publish(self, record: Telemetry) -> None:
         """Offer the newest record.  Never blocks."""
         self._pending = record
