@@ -1,25 +1,33 @@
 """Transport figures: codec cost, what the control loop pays to hand over experience,
 and how fast new weights reach the car, over Zenoh between two processes.
 
-    python benchmarks/transport.py [--healthy-s 30] [--stalled-s 15] [--absent-s 10] [--burst 20000]
+    python benchmarks/transport.py [--baseline-s 10] [--healthy-s 30] [--stalled-s 15]
+                                   [--absent-s 10] [--burst 20000]
 
 Prints one JSON object.  The learner runs in a spawned process (experience receiver +
 policy publisher) listening on TCP loopback with shared memory off; this process is the
-actor: a 10 Hz loop that puts one transition, publishes telemetry with a full scan, and
-takes new weights between steps, while the learner publishes a new version every
+actor: a 10 Hz loop that takes new weights, puts one transition and publishes
+telemetry with a full scan each step, while the learner publishes a new version every
 100 ms (+-30 ms jitter, so publish times are not locked to the loop's phase).
 
-Phases: healthy link; learner stalled (SIGSTOP, like a laptop that froze or a WiFi
-blackout), while a second car on the same session streams full-scan observations so
-the transmit queue fills and the sender threads' blocking puts really wait - the loop
-must not; learner back (SIGCONT) - then every transition of both cars must be stored
-exactly once; learner absent (terminated).  Then a burst: transitions put as fast as possible, to measure the
-link's ingest rate (bounded by the spool's fsync per batch).
+Phases:
+  baseline          the same loop with do-nothing stand-ins and no Zenoh: the machine's
+                    own timing noise, to read the other phases against;
+  healthy           the link works;
+  learner stalled   SIGSTOP, like a frozen laptop or a WiFi blackout, while a second car
+                    on the same session streams full-scan observations, so the transmit
+                    queue fills and the sender threads' blocking puts really wait (the
+                    loop must not); after SIGCONT every transition of both cars must be
+                    stored exactly once;
+  burst             a third car puts transitions as fast as it can: the link's ingest
+                    rate (bounded by the spool's fsync per batch);
+  learner absent    the learner process has exited.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import itertools
 import json
 import multiprocessing as mp
@@ -167,6 +175,26 @@ def control_loop(seconds: float, sender, policies, telemetry, source, stats: dic
         stats["steps"] += 1
 
 
+class NoTransport:
+    """Stands in for the sender, the subscriber and the telemetry publisher with the
+    cheapest possible calls: the loop's cost and jitter without any network piece."""
+
+    version = -1
+    queued = 0
+
+    def __init__(self):
+        self.items = collections.deque(maxlen=1000)
+
+    def put(self, item) -> None:
+        self.items.append(item)
+
+    def take(self):
+        return None
+
+    def publish(self, record) -> None:
+        self.last = record
+
+
 def new_phase() -> dict:
     return {"period_ms": [], "take_us": [], "put_us": [], "telemetry_us": [], "queued": [], "steps": 0}
 
@@ -188,6 +216,7 @@ def main() -> None:
     ap.add_argument("--healthy-s", type=float, default=30.0)
     ap.add_argument("--stalled-s", type=float, default=15.0)
     ap.add_argument("--absent-s", type=float, default=10.0)
+    ap.add_argument("--baseline-s", type=float, default=10.0, help="the same loop with no Zenoh at all")
     ap.add_argument("--burst", type=int, default=20_000, help="transitions in the ingest burst (0: skip)")
     args = ap.parse_args()
 
@@ -196,6 +225,10 @@ def main() -> None:
     from vehicle.policy_subscriber import PolicySubscriber
     from vehicle.spool import Spool
     from vehicle.telemetry import TelemetryPublisher
+
+    baseline = new_phase()                                  # the machine's own jitter, no Zenoh yet
+    control_loop(args.baseline_s, NoTransport(), NoTransport(), NoTransport(),
+                 itertools.cycle(transitions(10)), baseline)
 
     result = {"benchmark": "transport", "python": platform.python_version(), "machine": platform.machine(),
               "cpus": os.cpu_count(), "link": "tcp loopback, two processes, shared memory off",
@@ -216,7 +249,7 @@ def main() -> None:
         while not sender.listening and time.monotonic() < deadline:
             time.sleep(0.01)
         policies.fetch_latest(timeout=2.0)
-        phases = {}
+        phases = {"baseline_no_zenoh": summarise(baseline)}
 
         healthy = new_phase()
         control_loop(args.healthy_s, sender, policies, telemetry, source, healthy)
