@@ -91,7 +91,7 @@ def best_us(fn, repeats: int = 7, number: int = 200) -> float:
 def codec_figures() -> dict:
     out = {}
     for n in (20, 50):
-        batch = ExperienceBatch.from_transitions(CAR, 0, transitions(n), time.time())
+        batch = ExperienceBatch.from_transitions(CAR, "0123456789abcdef", 0, transitions(n), time.time())
         payload = encode_experience(batch)
         out[f"experience_{n}"] = {"bytes": len(payload), "encode_us": best_us(lambda: encode_experience(batch)),
                                   "decode_us": best_us(lambda: decode_experience(payload))}

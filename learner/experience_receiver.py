@@ -5,10 +5,12 @@
     ...
     receiver.close()
 
-It subscribes to `<root>/<fleet>/*/experience` and keeps, per car, which seqs are
-stored: everything below `next`, plus ranges above it that arrived out of order.  A
-batch's seqs that are already stored are cut away (re-sends and replays are harmless);
-the rest go to `sink` (the replay buffer), from one worker thread, in arrival order.
+It subscribes to `<root>/<fleet>/*/experience` and keeps, per car and stream (the id
+of the car's spool), which seqs are stored: everything below `next`, plus ranges above
+it that arrived out of order.  A batch's seqs that are already stored are cut away
+(re-sends and replays are harmless); the rest go to `sink` (the replay buffer), from
+one worker thread, in arrival order.  A car whose spool was wiped starts a new stream
+at seq 0, which is new data, not a repeat.
 
 It pulls what it lacks from the car's `experience/replay` queryable (the actor's spool):
   * on a gap (a batch starts above `next`): the missing range;
@@ -16,15 +18,16 @@ It pulls what it lacks from the car's `experience/replay` queryable (the actor's
   * every `sync_every_s` for a car that sent nothing new since, which finds a lost last batch.
 The reply ends with a ReplayStatus; seqs it covers that the spool no longer has (the
 spool was full, or a previous learner acknowledged them and was lost without a
-checkpoint) are given up and counted in `skipped`, never waited for forever.
+checkpoint) are given up and counted in `skipped`, never waited for forever; so are the
+known gaps of a stream the car has left behind.
 
-Acks (`<car>/ack`, the highest contiguous seq) go out after storing (`ack="stored"`),
-or only when the caller says its checkpoint holds the data (`ack="manual"`,
-`acknowledge(state)`), so that a learner killed between checkpoints can still pull
-back what it lost from the actors' spools.
+Acks (`<car>/ack`: stream and highest contiguous seq) go out after storing
+(`ack="stored"`), or only when the caller says its checkpoint holds the data
+(`ack="manual"`, `acknowledge(state)`), so that a learner killed between checkpoints
+can still pull back what it lost from the actors' spools.
 
-Per-car state is exported/imported with the learner's checkpoint: take the snapshot of
-the replay buffer and `export_state()` together while holding `receiver.lock`, which the
+The state is exported/imported with the learner's checkpoint: take the snapshot of the
+replay buffer and `export_state()` together while holding `receiver.lock`, which the
 worker holds while it stores.  Zenoh callbacks only enqueue; decoding, storing, acks and
 pulls happen on the worker thread.  This module is torch-free.
 """
@@ -43,14 +46,14 @@ import zenoh
 
 from shared.keys import FleetKeys
 from shared.messages import (Ack, ExperienceBatch, MessageError, Rejections, ReplayStatus, decode_experience,
-                             decode_replay_reply, encode_ack)
+                             decode_replay_reply, encode_ack, is_stream_id)
 
 log = logging.getLogger("viable.experience")
 
 
 @dataclass
 class CarSeqs:
-    """Which seqs of one car are stored: all below `next`, and the ranges in `above`
+    """Which seqs of one car's stream are stored: all below `next`, and the ranges in `above`
     (sorted, disjoint, half-open [start, end), all beyond `next`)."""
 
     next: int = 0
@@ -129,29 +132,31 @@ class CarSeqs:
 
 
 @dataclass
-class _Car:
+class _Stream:
     seqs: CarSeqs
     acked: int = -1                 # last ack published
     last_new: float = 0.0           # monotonic time new data last arrived
     last_sync: float = 0.0
     duplicates: int = 0             # transitions received again (re-sends, replays)
     pulls: int = 0
+    closed: bool = False            # the car has moved on to another stream
 
 
 class ExperienceReceiver:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, sink: Callable[[ExperienceBatch], None], *,
                  obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
-                 cars: Iterable[str] | None = None, max_cars: int = 256, queue_size: int = 4096,
+                 cars: Iterable[str] | None = None, max_streams: int = 1024, queue_size: int = 4096,
                  pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256):
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
         self.session, self.fleet, self.sink = session, fleet, sink
         self.obs_dim, self.ack_mode = obs_dim, ack
         self.only_cars = set(cars) if cars is not None else None
-        self.max_cars, self.pull_timeout_s = max_cars, pull_timeout_s
+        self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
         self.lock = threading.RLock()               # held by the worker while it stores
-        self.cars: dict[str, _Car] = {}
+        self.streams: dict[tuple[str, str], _Stream] = {}
+        self.current: dict[str, str] = {}           # car -> the stream it sends now
         if state:
             self.import_state(state)
         self.rejected = Rejections("experience")
@@ -208,23 +213,37 @@ class ExperienceReceiver:
     # -- checkpoint support -------------------------------------------------------------
 
     def export_state(self) -> dict:
-        """{car: {"next", "above", "stored", "skipped"}}; hold `lock` to pair it with a
-        replay-buffer snapshot."""
+        """{car: {"current": stream, "streams": {stream: {"next", "above", "stored",
+        "skipped", "closed"}}}}; hold `lock` to pair it with a replay-buffer snapshot."""
         with self.lock:
-            return {car: c.seqs.export() for car, c in self.cars.items()}
+            out: dict = {}
+            for (car, stream), st in self.streams.items():
+                entry = out.setdefault(car, {"current": self.current.get(car, ""), "streams": {}})
+                entry["streams"][stream] = {**st.seqs.export(), "closed": st.closed}
+            return out
 
     def import_state(self, state: dict) -> None:
+        """Restore `export_state()`; ValueError if it is malformed."""
         if not isinstance(state, dict):
             raise ValueError("receiver state must be a map of car -> state")
-        for car, d in state.items():
-            self.cars[car] = _Car(CarSeqs.load(d))
+        for car, entry in state.items():
+            if not isinstance(entry, dict) or not isinstance(entry.get("streams"), dict):
+                raise ValueError(f"bad receiver state for car {car!r}")
+            for stream, d in entry["streams"].items():
+                if not is_stream_id(stream):
+                    raise ValueError(f"bad stream id {stream!r} for car {car!r}")
+                self.streams[car, stream] = _Stream(CarSeqs.load(d), closed=bool(d.get("closed", False)))
+            if is_stream_id(entry.get("current")):
+                self.current[car] = entry["current"]
 
     def acknowledge(self, state: dict | None = None) -> None:
         """Publish acks for `state` (default: what is stored now): the actors may then
         delete those batches from their spools."""
         state = self.export_state() if state is None else state
-        for car, d in state.items():
-            self._send_ack(car, d["next"] - 1)
+        for car, entry in state.items():
+            stream = entry.get("current")
+            if stream in entry["streams"]:
+                self._send_ack(car, stream, entry["streams"][stream]["next"] - 1)
 
     # -- the worker thread --------------------------------------------------------------
 
@@ -246,42 +265,66 @@ class ExperienceReceiver:
 
     def _handle(self, what: str, key_or_car: str, payload: bytes | None) -> None:
         if what == "alive":
-            if self._car(key_or_car) is not None:
-                self._pull(key_or_car, self.cars[key_or_car].seqs.next)
+            car = key_or_car
+            if self._serves(car):
+                stream = self.current.get(car)
+                self._pull(car, stream, self._stream(car, stream).seqs.next if stream else 0)
             return
         key_car = self.fleet.car_of(key_or_car)
         try:
             batch = decode_experience(payload, self.obs_dim)
             if batch.car != key_car:
                 raise MessageError("car", f"batch of {batch.car!r} on the key of {key_car!r}")
-            if self._car(batch.car) is None:
-                raise MessageError("car", f"car {batch.car!r} is not served (or too many cars)")
+            st = self._stream(batch.car, batch.stream)
         except MessageError as e:
             self.rejected.count(e, key_or_car)
             return
         self.batches_received += 1
+        if self.current.get(batch.car) != batch.stream:     # a live batch: this is the car's stream now
+            self._switch(batch.car, batch.stream)
         self._store(batch)
-        gaps = self.cars[batch.car].seqs.missing(batch.seq)
+        gaps = st.seqs.missing(batch.seq)
         if gaps:
-            self._pull(batch.car, gaps[0][0], gaps[-1][1] - 1)
+            self._pull(batch.car, batch.stream, gaps[0][0], gaps[-1][1] - 1)
 
-    def _car(self, car: str) -> _Car | None:
-        c = self.cars.get(car)
-        if c is None:
-            if (self.only_cars is not None and car not in self.only_cars) or len(self.cars) >= self.max_cars:
-                return None
+    def _serves(self, car: str) -> bool:
+        return self.only_cars is None or car in self.only_cars
+
+    def _stream(self, car: str, stream: str) -> _Stream:
+        st = self.streams.get((car, stream))
+        if st is None:
+            if not self._serves(car):
+                raise MessageError("car", f"car {car!r} is not served")
+            if len(self.streams) >= self.max_streams:
+                raise MessageError("stream", f"more than {self.max_streams} streams")
             with self.lock:
-                c = self.cars[car] = _Car(CarSeqs())
-        return c
+                st = self.streams[car, stream] = _Stream(CarSeqs())
+        return st
+
+    def _switch(self, car: str, stream: str) -> None:
+        """The car now sends `stream`: its previous stream is closed, and the gaps known
+        in it can no longer be filled (they are counted as skipped)."""
+        old = self.current.get(car)
+        with self.lock:
+            self.current[car] = stream
+            if old is not None and (car, old) in self.streams and old != stream:
+                st = self.streams[car, old]
+                st.closed = True
+                above = st.seqs.above[-1][1] if st.seqs.above else st.seqs.next
+                for a, b in st.seqs.missing(above):
+                    st.seqs.mark(a, b)
+                    st.seqs.skipped += b - a
+                log.warning("experience receiver: %s moved from stream %s to %s (%d seqs of the old one "
+                            "skipped)", car, old, stream, st.seqs.skipped)
 
     def _store(self, batch: ExperienceBatch) -> None:
         """Hand the seqs not stored yet to the sink; a part the sink refuses (raises) stays
         unstored, so a later pull brings it again."""
-        c = self.cars[batch.car]
+        st = self._stream(batch.car, batch.stream)
         with self.lock:
-            parts = c.seqs.fresh(batch.seq, batch.end)
+            parts = st.seqs.fresh(batch.seq, batch.end)
             fresh = sum(b - a for a, b in parts)
-            c.duplicates += batch.n - fresh
+            st.duplicates += batch.n - fresh
             for a, b in parts:
                 try:
                     self.sink(batch.slice(a, b))
@@ -289,22 +332,25 @@ class ExperienceReceiver:
                     self.sink_errors += 1
                     log.exception("experience receiver: the sink failed on %s seqs %d-%d", batch.car, a, b - 1)
                     continue
-                c.seqs.mark(a, b)
-                c.seqs.stored += b - a
+                st.seqs.mark(a, b)
+                st.seqs.stored += b - a
         if fresh:
-            c.last_new = time.monotonic()
+            st.last_new = time.monotonic()
 
-    def _pull(self, car: str, first: int, last: int | None = None) -> None:
-        """Fetch [first, last] (last None: everything the spool has) from the car's
-        replay queryable, store it, and give up on seqs the spool no longer holds."""
-        c = self.cars[car]
-        c.last_sync = time.monotonic()
+    def _pull(self, car: str, stream: str | None, first: int, last: int | None = None) -> None:
+        """Fetch [first, last] of `stream` (None: whatever stream the car has; last None:
+        everything its spool holds) from the car's replay queryable, store it, and give
+        up on seqs the spool no longer holds."""
         key = self.fleet.car(car).experience_replay
         for _ in range(1000):                           # a bounded number of rounds of replay_limit
-            selector = f"{key}?from={first};limit={self.replay_limit}" + (f";to={last}" if last is not None else "")
+            params = f"from={first};limit={self.replay_limit}" + (f";to={last}" if last is not None else "")
+            if stream is not None:
+                params += f";stream={stream}"
+                st = self._stream(car, stream)
+                st.last_sync = time.monotonic()
+                st.pulls += 1
             status = None
-            c.pulls += 1
-            for reply in self.session.get(selector, timeout=self.pull_timeout_s,
+            for reply in self.session.get(f"{key}?{params}", timeout=self.pull_timeout_s,
                                           consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     continue
@@ -312,54 +358,76 @@ class ExperienceReceiver:
                     msg = decode_replay_reply(reply.ok.payload.to_bytes(), self.obs_dim)
                     if msg.car != car:
                         raise MessageError("car", f"replay of {msg.car!r} for {car!r}")
+                    if isinstance(msg, ReplayStatus):
+                        status = msg
+                    else:
+                        self._store(msg)
                 except MessageError as e:
                     self.rejected.count(e, key)
-                    continue
-                if isinstance(msg, ReplayStatus):
-                    status = msg
-                else:
-                    self._store(msg)
             if status is None:                          # no actor, or the reply timed out: retry later
                 return
+            if stream is None:                          # a car we knew nothing of: this is its stream
+                stream = status.stream
+                self.current.setdefault(car, stream)
+            elif status.stream != stream:               # the car has a new spool: move on to it
+                if self.current.get(car) == stream:
+                    self._switch(car, status.stream)
+                stream, first, last = status.stream, self._stream(car, status.stream).seqs.next, None
+                continue
             target = status.next if last is None else min(last + 1, status.next)
-            with self.lock:
-                for a, b in c.seqs.missing(min(status.upto, target)):
-                    a = max(a, first)
-                    if a < b:
-                        c.seqs.add(a, b)
-                        c.seqs.skipped += b - a
-                        log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
-                                    "(skipped, %d so far)", car, a, b - 1, c.seqs.skipped)
+            self._skip_missing(car, stream, first, min(status.upto, target))
             if status.upto >= target:
                 return
             first = status.upto
 
+    def _skip_missing(self, car: str, stream: str, first: int, upto: int) -> None:
+        """The reply covered [first, upto): what is still missing there is not in the spool."""
+        st = self._stream(car, stream)
+        with self.lock:
+            for a, b in st.seqs.missing(upto):
+                a = max(a, first)
+                if a < b:
+                    st.seqs.mark(a, b)
+                    st.seqs.skipped += b - a
+                    log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
+                                "(skipped, %d so far)", car, a, b - 1, st.seqs.skipped)
+
     def _sync_idle_cars(self) -> None:
         now = time.monotonic()
-        for car, c in list(self.cars.items()):
-            if now - max(c.last_new, c.last_sync) >= self.sync_every_s:
-                self._pull(car, c.seqs.next)
+        for car, stream in list(self.current.items()):
+            st = self.streams.get((car, stream))
+            if st is not None and now - max(st.last_new, st.last_sync) >= self.sync_every_s:
+                self._pull(car, stream, st.seqs.next)
 
     def _ack_progress(self) -> None:
-        for car, c in self.cars.items():
-            if c.seqs.next - 1 > c.acked:
-                self._send_ack(car, c.seqs.next - 1)
+        for (car, stream), st in list(self.streams.items()):
+            if not st.closed and st.seqs.next - 1 > st.acked:
+                self._send_ack(car, stream, st.seqs.next - 1)
 
-    def _send_ack(self, car: str, seq: int) -> None:
-        c = self.cars.get(car)
+    def _send_ack(self, car: str, stream: str, seq: int) -> None:
         try:
-            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, seq)),
+            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq)),
                              congestion_control=zenoh.CongestionControl.DROP)
         except zenoh.ZError as e:
             log.warning("experience receiver: ack to %s failed: %s", car, e)
             return
-        if c is not None:
-            c.acked = max(c.acked, seq)
+        st = self.streams.get((car, stream))
+        if st is not None:
+            st.acked = max(st.acked, seq)
 
     def stats(self) -> dict:
+        """Counters, and per car: its current stream's seqs, and totals over its streams."""
         with self.lock:
-            cars = {car: {**c.seqs.export(), "duplicates": c.duplicates, "pulls": c.pulls, "acked": c.acked}
-                    for car, c in self.cars.items()}
+            cars: dict = {}
+            for (car, stream), st in self.streams.items():
+                c = cars.setdefault(car, {"stream": self.current.get(car), "streams": 0, "stored": 0,
+                                          "skipped": 0, "duplicates": 0, "pulls": 0})
+                c["streams"] += 1
+                for k, v in (("stored", st.seqs.stored), ("skipped", st.seqs.skipped),
+                             ("duplicates", st.duplicates), ("pulls", st.pulls)):
+                    c[k] += v
+                if stream == self.current.get(car):
+                    c.update(next=st.seqs.next, above=[list(r) for r in st.seqs.above], acked=st.acked)
         return {"batches_received": self.batches_received, "queue_drops": self.queue_drops,
                 "queued": self._queue.qsize(), "sink_errors": self.sink_errors,
                 "rejected": self.rejected.as_dict(), "cars": cars,
@@ -368,12 +436,12 @@ class ExperienceReceiver:
 
 
 class StoredCounter:
-    """A sink (or a wrapper around one) that counts how often each (car, seq) was
+    """A sink (or a wrapper around one) that counts how often each (car, stream, seq) was
     stored: the evidence for "every transition stored exactly once"."""
 
     def __init__(self, sink: Callable[[ExperienceBatch], None] | None = None):
         self.sink = sink
-        self.counts: dict[tuple[str, int], int] = {}
+        self.counts: dict[tuple[str, str, int], int] = {}
         self._lock = threading.Lock()
 
     def __call__(self, batch: ExperienceBatch) -> None:
@@ -381,20 +449,32 @@ class StoredCounter:
             self.sink(batch)
         with self._lock:
             for seq in range(batch.seq, batch.end):
-                self.counts[batch.car, seq] = self.counts.get((batch.car, seq), 0) + 1
+                key = (batch.car, batch.stream, seq)
+                self.counts[key] = self.counts.get(key, 0) + 1
+
+    def _of(self, car: str, stream: str | None = None) -> dict[tuple[str, int], int]:
+        with self._lock:
+            return {(st, seq): c for (k, st, seq), c in self.counts.items()
+                    if k == car and (stream is None or st == stream)}
 
     def report(self, car: str) -> tuple[int, int]:
-        """(distinct seqs stored, seqs stored more than once) for one car."""
-        with self._lock:
-            mine = [c for (k, _), c in self.counts.items() if k == car]
-        return len(mine), sum(c > 1 for c in mine)
+        """(distinct transitions stored, transitions stored more than once) for one car."""
+        mine = self._of(car)
+        return len(mine), sum(c > 1 for c in mine.values())
 
-    def seqs(self, car: str) -> list[int]:
-        with self._lock:
-            return sorted(s for (k, s) in self.counts if k == car)
+    def streams(self, car: str) -> list[str]:
+        return sorted({st for st, _ in self._of(car)})
 
-    def exactly_once(self, car: str, n: int) -> bool:
-        """Seqs 0..n-1 of `car` were each stored once, and nothing else."""
-        with self._lock:
-            mine = {s: c for (k, s), c in self.counts.items() if k == car}
-        return sorted(mine) == list(range(n)) and all(c == 1 for c in mine.values())
+    def seqs(self, car: str, stream: str | None = None) -> list[int]:
+        return sorted(seq for _, seq in self._of(car, stream))
+
+    def exactly_once(self, car: str, n: int, stream: str | None = None) -> bool:
+        """Seqs 0..n-1 of `car`'s stream (its only one, if not named) were each stored
+        once, and nothing else."""
+        if stream is None:
+            streams = self.streams(car)
+            if len(streams) != 1:
+                return False
+            stream = streams[0]
+        mine = self._of(car, stream)
+        return sorted(seq for _, seq in mine) == list(range(n)) and all(c == 1 for c in mine.values())

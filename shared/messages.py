@@ -9,7 +9,7 @@ unpacking, then the schema version, the kind, the exact set of fields, each fiel
 type, every array's length, 0/1 flags and finite values.  Any failure raises
 `MessageError` with a short, stable `reason` ("oversize", "malformed", "schema",
 "kind", "field", "type", "shape", "range", "non-finite", "sha256", "stale version",
-"car") and a detail; `Rejections` counts them by reason and logs each reason once,
+"car", "stream") and a detail; `Rejections` counts them by reason and logs each reason once,
 so a bad message is dropped without stopping the actor or the learner.
 """
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import logging
 import math
+import re
+import secrets
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -45,6 +47,7 @@ MAX_SCAN_BEAMS = 8192
 MAX_TEXT = 256                        # bytes in a free-text field (emergency reason)
 
 F32, I64, U8 = np.dtype("<f4"), np.dtype("<i8"), np.dtype("u1")
+_STREAM = re.compile(r"[0-9a-f]{16}")
 
 
 class MessageError(ValueError):
@@ -168,6 +171,13 @@ def _text(msg: dict, name: str, limit: int = MAX_TEXT) -> str:
     return v
 
 
+def _stream(msg: dict) -> str:
+    stream = msg["stream"]
+    if not is_stream_id(stream):
+        raise MessageError("stream", f"stream id {stream!r} is not 16 hex digits")
+    return stream
+
+
 def _car(msg: dict) -> str:
     car = _text(msg, "car", 64)
     if not is_valid_name(car):
@@ -218,11 +228,23 @@ class Transition:
     policy_version: int = 0
 
 
+def new_stream_id() -> str:
+    """A fresh id for a car's sequence of seqs (one per spool)."""
+    return secrets.token_hex(8)
+
+
+def is_stream_id(text) -> bool:
+    return isinstance(text, str) and _STREAM.fullmatch(text) is not None
+
+
 @dataclass(frozen=True, eq=False)
 class ExperienceBatch:
-    """Transitions `seq, seq+1, ..., seq+n-1` of one car, column-wise."""
+    """Transitions `seq, seq+1, ..., seq+n-1` of one car, column-wise.  Seqs count within
+    a `stream`: the id of the actor's spool, new whenever the spool starts empty, so a
+    wiped spool's restarted numbering is never mistaken for data already stored."""
 
     car: str
+    stream: str                     # 16 hex digits
     seq: int
     policy_version: np.ndarray      # int64 (n,)
     obs: np.ndarray                 # float32 (n, obs_dim)
@@ -247,15 +269,16 @@ class ExperienceBatch:
         """The transitions with seqs in [start, stop) (clipped to this batch)."""
         i, j = max(start, self.seq) - self.seq, min(stop, self.end) - self.seq
         cut = slice(i, max(i, j))
-        return ExperienceBatch(self.car, self.seq + i, self.policy_version[cut], self.obs[cut],
+        return ExperienceBatch(self.car, self.stream, self.seq + i, self.policy_version[cut], self.obs[cut],
                                self.action[cut], self.reward[cut], self.next_obs[cut],
                                self.terminal[cut], self.intervened[cut], self.lap[cut], self.sent_at)
 
     @classmethod
-    def from_transitions(cls, car: str, seq: int, transitions: list, sent_at: float = 0.0) -> "ExperienceBatch":
+    def from_transitions(cls, car: str, stream: str, seq: int, transitions: list,
+                         sent_at: float = 0.0) -> "ExperienceBatch":
         """Stack transition-like objects (attributes as in `Transition`)."""
         ts = transitions
-        return cls(car, seq,
+        return cls(car, stream, seq,
                    np.array([t.policy_version for t in ts], dtype=np.int64),
                    np.array([np.asarray(t.obs, np.float32) for t in ts], dtype=np.float32),
                    np.array([np.atleast_1d(np.asarray(t.action, np.float32)) for t in ts], dtype=np.float32),
@@ -267,7 +290,7 @@ class ExperienceBatch:
                    sent_at)
 
 
-_EXPERIENCE_FIELDS = ("car", "seq", "n", "obs_dim", "action_dim", "policy_version", "obs", "action",
+_EXPERIENCE_FIELDS = ("car", "stream", "seq", "n", "obs_dim", "action_dim", "policy_version", "obs", "action",
                       "reward", "next_obs", "terminal", "intervened", "lap", "sent_at")
 
 
@@ -276,7 +299,8 @@ def encode_experience(b: ExperienceBatch) -> bytes:
     obs_dim = b.obs.shape[1] if b.obs.ndim == 2 else 0
     action_dim = b.action.shape[1] if b.action.ndim == 2 else 1
     return _pack({
-        "schema": SCHEMA_VERSION, "kind": "experience", "car": b.car, "seq": int(b.seq), "n": n,
+        "schema": SCHEMA_VERSION, "kind": "experience", "car": b.car, "stream": b.stream, "seq": int(b.seq),
+        "n": n,
         "obs_dim": int(obs_dim), "action_dim": int(action_dim),
         "policy_version": np.ascontiguousarray(b.policy_version, I64).tobytes(),
         "obs": np.ascontiguousarray(b.obs, F32).tobytes(),
@@ -308,7 +332,7 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
     if (versions < 0).any():
         raise MessageError("range", "policy_version must be >= 0")
     return ExperienceBatch(
-        car, seq, versions,
+        car, _stream(m), seq, versions,
         _array(m, "obs", F32, n * d, finite=True).reshape(n, d),
         _array(m, "action", F32, n * a, finite=True).reshape(n, a),
         _array(m, "reward", F32, n, finite=True),
@@ -323,42 +347,46 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
 
 @dataclass(frozen=True)
 class Ack:
-    """The learner has stored every transition of `car` up to and including `seq`
-    (-1: none yet)."""
+    """The learner has stored every transition of `car`'s `stream` up to and including
+    `seq` (-1: none yet)."""
 
     car: str
+    stream: str
     seq: int
 
 
 def encode_ack(ack: Ack) -> bytes:
-    return _pack({"schema": SCHEMA_VERSION, "kind": "ack", "car": ack.car, "seq": int(ack.seq)})
+    return _pack({"schema": SCHEMA_VERSION, "kind": "ack", "car": ack.car, "stream": ack.stream,
+                  "seq": int(ack.seq)})
 
 
 def decode_ack(payload: bytes) -> Ack:
-    m = _unpack(payload, MAX_ACK_BYTES, "ack", ("car", "seq"))
-    return Ack(_car(m), _int(m, "seq", -1))
+    m = _unpack(payload, MAX_ACK_BYTES, "ack", ("car", "stream", "seq"))
+    return Ack(_car(m), _stream(m), _int(m, "seq", -1))
 
 
 @dataclass(frozen=True)
 class ReplayStatus:
-    """The last reply to an `experience/replay` query: the spool holds seqs from `first`
-    (everything below was acknowledged or dropped when the spool was full); the actor's
-    next seq is `next`; this reply's batches cover seqs below `upto`."""
+    """The last reply to an `experience/replay` query: the actor's spool is `stream` and
+    holds seqs from `first` (everything below was acknowledged or dropped when the spool
+    was full); its next seq is `next`; this reply's batches cover seqs below `upto`
+    (0 and no batches when the query asked for another stream)."""
 
     car: str
+    stream: str
     first: int
     next: int
     upto: int
 
 
 def encode_replay_status(s: ReplayStatus) -> bytes:
-    return _pack({"schema": SCHEMA_VERSION, "kind": "replay_status", "car": s.car,
+    return _pack({"schema": SCHEMA_VERSION, "kind": "replay_status", "car": s.car, "stream": s.stream,
                   "first": int(s.first), "next": int(s.next), "upto": int(s.upto)})
 
 
 def decode_replay_status(payload: bytes) -> ReplayStatus:
-    m = _unpack(payload, MAX_REPLAY_STATUS_BYTES, "replay_status", ("car", "first", "next", "upto"))
-    s = ReplayStatus(_car(m), _int(m, "first", 0), _int(m, "next", 0), _int(m, "upto", 0))
+    m = _unpack(payload, MAX_REPLAY_STATUS_BYTES, "replay_status", ("car", "stream", "first", "next", "upto"))
+    s = ReplayStatus(_car(m), _stream(m), _int(m, "first", 0), _int(m, "next", 0), _int(m, "upto", 0))
     if not s.first <= s.next or s.upto > s.next:
         raise MessageError("range", f"replay status first={s.first} next={s.next} upto={s.upto}")
     return s

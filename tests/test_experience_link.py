@@ -13,6 +13,7 @@ import zenoh
 
 from learner.experience_receiver import CarSeqs, ExperienceReceiver, StoredCounter
 from shared.keys import CarKeys, FleetKeys
+from shared.messages import Ack, encode_ack
 from vehicle.experience_sender import ExperienceSender
 from vehicle.spool import Spool
 
@@ -29,13 +30,13 @@ class Store(StoredCounter):
     def __init__(self, seqs=()):
         super().__init__()
         self.obs = {}
-        for car, seq in seqs:
-            self.counts[car, seq] = 1
+        for key in seqs:
+            self.counts[key] = 1
 
     def __call__(self, batch):
         super().__call__(batch)
         for i in range(batch.n):
-            self.obs[batch.car, batch.seq + i] = batch.obs[i].copy()
+            self.obs[batch.car, batch.stream, batch.seq + i] = batch.obs[i].copy()
 
     def count(self):
         with self._lock:
@@ -87,12 +88,11 @@ def test_batches_arrive_once_and_are_acknowledged(tmp_path):
             wait_until(lambda: tx.listening, what="the learner's subscriber")
             produce(tx, make_transitions(95))
             wait_until(lambda: store.count() == 95, what="95 transitions stored")
-            wait_until(lambda: spool.acked == 94, what="the ack of seq 94")
-            assert len(spool) == 0
+            wait_until(lambda: spool.acked == 94 and len(spool) == 0, what="the ack of seq 94")
             assert store.exactly_once("car1", 95)
             assert rx.stats()["cars"]["car1"]["duplicates"] == 0
             first = make_transitions(95)[0]
-            assert np.array_equal(store.obs[("car1", 0)], first.obs)
+            assert np.array_equal(store.obs[("car1", spool.stream, 0)], first.obs)
 
 
 def test_put_never_blocks_with_no_learner_or_a_stuck_sender(tmp_path):
@@ -213,13 +213,15 @@ def test_bad_batches_are_counted_and_dropped(tmp_path):
     store = Store()
     with sessions(tmp_path) as (learner_s, actor_s):
         with ExperienceReceiver(learner_s, FLEET, store) as rx:
-            wait_until(lambda: actor_s.declare_publisher(FLEET.car("car9").experience).matching_status.matching,
-                       what="the subscriber")
-            actor_s.put(FLEET.car("car9").experience, b"\xc1 not msgpack")
-            actor_s.put(FLEET.car("car9").experience, b"\x00" * (5 << 20))
+            pub = actor_s.declare_publisher(FLEET.car("car9").experience,
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_until(lambda: pub.matching_status.matching, what="the subscriber")
+            pub.put(b"\xc1 not msgpack")
+            pub.put(b"\x00" * (5 << 20))
             wait_until(lambda: rx.rejected.total == 2, what="2 rejections")
             assert rx.rejected.as_dict() == {"malformed": 1, "oversize": 1}
             assert store.count() == 0
+            pub.undeclare()
 
 
 def test_a_full_spool_loses_the_oldest_and_both_sides_count_it(tmp_path):
@@ -233,7 +235,7 @@ def test_a_full_spool_loses_the_oldest_and_both_sides_count_it(tmp_path):
             with ExperienceReceiver(learner_s, FLEET, store) as rx:
                 wait_until(lambda: store.count() == 30, what="the 30 the spool kept")
                 assert store.seqs("car1") == list(range(70, 100))
-                assert rx.stats()["skipped"] == 70
+                wait_until(lambda: rx.stats()["skipped"] == 70, what="the loss counted at the learner")
                 produce(tx, make_transitions(10, seed=5))
                 wait_until(lambda: store.count() == 40, what="new data after the loss")
 
@@ -297,3 +299,59 @@ def test_a_batch_the_sink_refuses_is_pulled_again(tmp_path):
             wait_until(lambda: store.count() == 30, what="30 stored")
             assert failures == [10] and rx.sink_errors == 1
             assert store.exactly_once("car1", 30)
+
+
+def test_batches_the_disk_refuses_are_kept_in_memory_and_still_replayed(tmp_path, monkeypatch):
+    store = Store()
+    lost = {0, 10}
+    spool = Spool(tmp_path / "spool")
+    import vehicle.spool as spool_module
+
+    def full_disk(path, data):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(spool_module, "write_atomic", full_disk)
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, store, sync_every_s=0.3), \
+                ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10,
+                                 drop_publish=lambda seq: seq in lost) as tx:
+            wait_until(lambda: tx.listening, what="the learner")
+            produce(tx, make_transitions(30))
+            wait_until(lambda: store.count() == 30, what="30 stored, 20 of them pulled from memory")
+            assert store.exactly_once("car1", 30)
+            assert spool.write_errors >= 3 and not list((tmp_path / "spool").glob("*.batch"))
+            wait_until(lambda: spool.stats()["in_memory"] == 0, what="acks to free the memory")
+
+
+def test_a_wiped_spool_starts_a_new_stream_that_is_stored_not_taken_for_repeats(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceReceiver(learner_s, FLEET, store) as rx:
+            with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "old"), batch_size=10) as tx:
+                wait_until(lambda: tx.listening, what="the learner")
+                produce(tx, make_transitions(50))
+                wait_until(lambda: store.count() == 50, what="50 stored")
+                old = tx.spool.stream
+            with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "new"), batch_size=10) as tx2:
+                assert tx2.spool.stream != old and tx2.spool.next_seq == 0
+                wait_until(lambda: tx2.listening, what="the learner")
+                produce(tx2, make_transitions(30, seed=1))
+                wait_until(lambda: store.count() == 80, what="the new stream stored too")
+                wait_until(lambda: tx2.spool.acked == 29, what="the new stream acknowledged")
+                assert store.exactly_once("car1", 50, old) and store.exactly_once("car1", 30, tx2.spool.stream)
+                assert rx.stats()["cars"]["car1"]["stream"] == tx2.spool.stream
+                assert rx.stats()["cars"]["car1"]["streams"] == 2
+
+
+def test_acks_for_another_stream_delete_nothing(tmp_path):
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
+            produce(tx, make_transitions(20))
+            wait_until(lambda: tx.spool.next_seq == 20, what="spooled")
+            pub = learner_s.declare_publisher(FLEET.car("car1").ack)
+            wait_until(lambda: pub.matching_status.matching, what="the actor's ack subscriber")
+            pub.put(encode_ack(Ack("car1", "f" * 16, 19)))
+            wait_until(lambda: tx.rejected.total == 1, what="the ack to be refused")
+            assert tx.rejected.as_dict() == {"stream": 1} and len(tx.spool) == 2
+            pub.put(encode_ack(Ack("car1", tx.spool.stream, 19)))
+            wait_until(lambda: len(tx.spool) == 0, what="the right ack to apply")
+            pub.undeclare()

@@ -11,7 +11,7 @@ from shared import messages as m
 from shared.messages import Ack, ExperienceBatch, MessageError, Rejections, ReplayStatus, Telemetry, VersionGate
 from shared.policy import PolicyWeights
 
-from wire_util import make_batch, make_weights
+from wire_util import STREAM, make_batch, make_weights
 
 
 def repack(payload, **changes):
@@ -76,6 +76,7 @@ def test_experience_rejections_name_their_reason():
         "non-finite": repack(good, obs=nan_obs.tobytes()),
         "range": repack(good, terminal=bytes([2] * n)),
         "car": repack(good, car="car*1"),
+        "stream": repack(good, stream="XYZ"),
     }
     for want, payload in cases.items():
         assert reason(m.decode_experience, payload) == want, want
@@ -102,16 +103,16 @@ def test_oversize_is_refused_before_unpacking(monkeypatch):
 # --- ack, replay status ----------------------------------------------------------------
 
 def test_ack_and_replay_status_round_trip_and_validate():
-    assert m.decode_ack(m.encode_ack(Ack("car1", 41))) == Ack("car1", 41)
-    assert m.decode_ack(m.encode_ack(Ack("car1", -1))).seq == -1
-    assert reason(m.decode_ack, repack(m.encode_ack(Ack("car1", 4)), seq=-2)) == "range"
-    s = ReplayStatus("car1", 20, 80, 60)
+    assert m.decode_ack(m.encode_ack(Ack("car1", STREAM, 41))) == Ack("car1", STREAM, 41)
+    assert m.decode_ack(m.encode_ack(Ack("car1", STREAM, -1))).seq == -1
+    assert reason(m.decode_ack, repack(m.encode_ack(Ack("car1", STREAM, 4)), seq=-2)) == "range"
+    s = ReplayStatus("car1", STREAM, 20, 80, 60)
     assert m.decode_replay_status(m.encode_replay_status(s)) == s
-    assert reason(m.decode_replay_status, m.encode_replay_status(ReplayStatus("car1", 90, 80, 60))) == "range"
+    assert reason(m.decode_replay_status, m.encode_replay_status(ReplayStatus("car1", STREAM, 90, 80, 60))) == "range"
     assert m.decode_replay_reply(m.encode_replay_status(s)) == s
     small = make_batch(n=1)
     assert isinstance(m.decode_replay_reply(m.encode_experience(small)), ExperienceBatch)
-    assert reason(m.decode_replay_reply, m.encode_ack(Ack("car1", 1))) == "kind"
+    assert reason(m.decode_replay_reply, m.encode_ack(Ack("car1", STREAM, 1))) == "kind"
 
 
 # --- policy ----------------------------------------------------------------------------
@@ -193,7 +194,7 @@ def test_telemetry_round_trip_and_rejections():
 def test_rejections_count_by_reason_and_log_each_reason_once(caplog):
     r = Rejections("experience")
     with caplog.at_level(logging.WARNING, logger="viable.wire"):
-        for payload in (b"\xc1", b"\xc1", m.encode_ack(Ack("car1", 1)), b"\xc1"):
+        for payload in (b"\xc1", b"\xc1", m.encode_ack(Ack("car1", STREAM, 1)), b"\xc1"):
             try:
                 m.decode_experience(payload)
             except MessageError as e:
@@ -206,9 +207,9 @@ def test_rejections_count_by_reason_and_log_each_reason_once(caplog):
 # --- property: decoders never crash, only refuse ----------------------------------------
 
 DECODERS = (m.decode_experience, m.decode_policy, m.decode_ack, m.decode_telemetry, m.decode_replay_reply)
-GOOD = (m.encode_experience(make_batch(n=3)), m.encode_policy(make_weights()), m.encode_ack(Ack("car1", 5)),
+GOOD = (m.encode_experience(make_batch(n=3)), m.encode_policy(make_weights()), m.encode_ack(Ack("car1", STREAM, 5)),
         m.encode_telemetry(Telemetry("car1", 1, 1.0, (0.0, 0.0, 0.0), 1.0, 0.0, 0.0, False, 0)),
-        m.encode_replay_status(ReplayStatus("car1", 0, 10, 10)))
+        m.encode_replay_status(ReplayStatus("car1", STREAM, 0, 10, 10)))
 
 msgpack_values = st.recursive(
     st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=20)
@@ -222,7 +223,7 @@ def _only_refuses(decoder, payload):
         decoder(payload)
     except MessageError as e:
         assert e.reason in {"oversize", "malformed", "schema", "kind", "field", "type", "shape", "range",
-                            "non-finite", "sha256", "car"}
+                            "non-finite", "sha256", "car", "stream"}
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

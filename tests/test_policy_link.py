@@ -4,6 +4,7 @@
 import time
 
 import numpy as np
+import zenoh
 
 from learner.policy_publisher import PolicyPublisher
 from shared.keys import FleetKeys
@@ -37,7 +38,7 @@ def test_published_weights_are_taken_between_steps(tmp_path):
 def test_bad_stale_and_replayed_weights_are_refused_and_counted(tmp_path):
     with sessions(tmp_path) as (learner_s, actor_s):
         with PolicySubscriber(actor_s, CAR, current=make_weights(5)) as sub:
-            pub = learner_s.declare_publisher(CAR.policy)
+            pub = learner_s.declare_publisher(CAR.policy, congestion_control=zenoh.CongestionControl.BLOCK)
             wait_until(lambda: pub.matching_status.matching, what="the subscriber")
             good = make_weights(6)
             nan = make_weights(7)

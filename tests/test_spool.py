@@ -10,9 +10,10 @@ from vehicle.spool import Spool
 from wire_util import make_transitions
 
 
-def add(spool, n=10, car="car1"):
+def add(spool, n=10, car="car1", stream=None):
     seq = spool.allocate(n)
-    payload = encode_experience(ExperienceBatch.from_transitions(car, seq, make_transitions(n, seed=seq)))
+    payload = encode_experience(ExperienceBatch.from_transitions(car, stream or spool.stream, seq,
+                                                                 make_transitions(n, seed=seq)))
     spool.append(seq, n, payload)
     return seq
 
@@ -94,3 +95,40 @@ def test_unreadable_state_file_does_not_stop_the_spool(tmp_path):
 def test_bad_limits_are_refused(tmp_path):
     with pytest.raises(ValueError):
         Spool(tmp_path, max_batches=0)
+
+
+def test_a_spool_keeps_its_stream_and_a_wiped_one_starts_a_new_stream(tmp_path):
+    s = Spool(tmp_path / "a")
+    assert len(s.stream) == 16
+    add(s), add(s)
+    assert Spool(tmp_path / "a").stream == s.stream
+    (tmp_path / "a" / "state.json").unlink()                 # state lost: the batches name the stream
+    again = Spool(tmp_path / "a")
+    assert again.stream == s.stream and again.next_seq == 20
+    wiped = Spool(tmp_path / "b")
+    assert wiped.stream != s.stream and wiped.next_seq == 0
+
+
+def test_a_batch_of_another_stream_is_not_loaded(tmp_path):
+    s = Spool(tmp_path)
+    add(s)
+    add(s, stream="f" * 16)
+    s2 = Spool(tmp_path)
+    assert [b.seq for b in s2.batches] == [0] and s2.corrupt == 1
+
+
+def test_batches_the_disk_refuses_are_kept_in_memory(tmp_path, monkeypatch):
+    import vehicle.spool as spool_module
+    s = Spool(tmp_path, max_batches=3)
+    add(s)
+
+    def full_disk(path, data):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(spool_module, "write_atomic", full_disk)
+    for _ in range(3):
+        add(s)
+    assert s.write_errors == 6 and s.stats()["in_memory"] == 3          # 3 batches + 3 state files
+    assert [b.seq for b in s.batches] == [10, 20, 30] and s.lost_transitions == 10
+    assert [decode_experience(p).seq for _, p in s.get_range(0, 100)] == [10, 20, 30]
+    s.ack(29)
+    assert s.stats()["in_memory"] == 1 and [b.seq for b in s.batches] == [30]

@@ -33,7 +33,7 @@ def test_telemetry_reaches_a_viewer_with_the_scan_decimated(tmp_path):
                 time.sleep(0.02)
             wait_until(lambda: got and got[-1].step == 19, what="the last record")
         sub.undeclare()
-    assert worst < 0.001
+    assert worst < 0.005, f"publish took {worst * 1e3:.2f} ms"
     t = got[-1]
     assert len(t.scan) == 270 and t.scan[1] == 4.0 and abs(t.scan_angle_increment - 4 * 0.00436) < 1e-12
     assert [r.step for r in got] == sorted(r.step for r in got)

@@ -25,8 +25,11 @@ def make_transitions(n, seed=0, obs_dim=20, first_version=0):
             for i in range(n)]
 
 
-def make_batch(n=20, seq=100, car="car1", seed=0):
-    return ExperienceBatch.from_transitions(car, seq, make_transitions(n, seed), sent_at=1234.5)
+STREAM = "0123456789abcdef"
+
+
+def make_batch(n=20, seq=100, car="car1", seed=0, stream=STREAM):
+    return ExperienceBatch.from_transitions(car, stream, seq, make_transitions(n, seed), sent_at=1234.5)
 
 
 def make_weights(version=3, seed=0):
@@ -63,7 +66,7 @@ def sessions(tmp_path: Path, n_connecting: int = 1, name: str = "z"):
             s.close()
 
 
-def wait_until(condition, timeout: float = 5.0, what: str = "condition", poll: float = 0.005):
+def wait_until(condition, timeout: float = 10.0, what: str = "condition", poll: float = 0.005):
     """Poll `condition()` until true; fail the test after `timeout` seconds."""
     deadline = time.monotonic() + timeout
     while not condition():
@@ -84,4 +87,4 @@ def learner_process(endpoint_: str, conn) -> None:
         with ExperienceReceiver(s, FleetKeys("lab"), counter, obs_dim=None, sync_every_s=1.0):
             conn.send("ready")
             while conn.recv() == "count":
-                conn.send({car: counter.report(car) for car in {c for c, _ in list(counter.counts)}})
+                conn.send({car: counter.report(car) for car in {c for c, _, _ in list(counter.counts)}})

@@ -159,8 +159,9 @@ class ExperienceSender:
         if not items:
             return
         seq = self.spool.allocate(len(items))
-        payload = encode_experience(ExperienceBatch.from_transitions(self.keys.car, seq, items, time.time()))
-        self.spool.append(seq, len(items), payload)
+        payload = encode_experience(ExperienceBatch.from_transitions(self.keys.car, self.spool.stream, seq, items,
+                                                                     time.time()))
+        self.spool.append(seq, len(items), payload)      # on disk, or in memory if the disk refuses
         self._publish(seq, payload)
 
     def _publish(self, seq: int, payload: bytes) -> None:
@@ -184,6 +185,9 @@ class ExperienceSender:
             if ack.car != self.keys.car:
                 self.rejected.count(MessageError("car", f"ack for {ack.car!r}"), self.keys.ack)
                 continue
+            if ack.stream != self.spool.stream:         # for this car's earlier spool: nothing to delete
+                self.rejected.count(MessageError("stream", f"ack for stream {ack.stream}"), self.keys.ack)
+                continue
             highest = ack.seq if highest is None else max(highest, ack.seq)
         if highest is not None and highest > self.spool.acked:
             self.spool.ack(highest)
@@ -200,24 +204,32 @@ class ExperienceSender:
 
     def _answer(self, query: zenoh.Query) -> None:
         """Reply with the spooled batches overlapping [from, to] (at most `limit`), then a
-        ReplayStatus saying which seqs the reply covers."""
-        params = query.parameters
+        ReplayStatus saying which seqs the reply covers.  A query for another `stream`
+        (this car's earlier spool) gets the status alone."""
+        params, spool = query.parameters, self.spool
         first = _param_int(params, "from", 0)
-        last = _param_int(params, "to", self.spool.next_seq - 1)
-        limit = min(_param_int(params, "limit", self.replay_limit), self.replay_limit)
-        batches = self.spool.get_range(first, last, limit)
+        last = _param_int(params, "to", spool.next_seq - 1)
+        limit = max(1, min(_param_int(params, "limit", self.replay_limit), self.replay_limit))
+        asked = params.get("stream")
+        batches = spool.get_range(first, last, limit) if asked in (None, spool.stream) else []
         for _, payload in batches:
             query.reply(query.key_expr, payload, encoding=MSGPACK)
-        complete = len(batches) < limit or batches[-1][0].end > last
-        upto = min(last + 1, self.spool.next_seq) if complete else batches[-1][0].end
-        query.reply(query.key_expr, encode_replay_status(ReplayStatus(
-            self.keys.car, self.spool.first_seq, self.spool.next_seq, max(upto, 0))), encoding=MSGPACK)
+        if asked not in (None, spool.stream):
+            upto = 0
+        elif len(batches) < limit or batches[-1][0].end > last:
+            upto = min(last + 1, spool.next_seq)
+        else:
+            upto = batches[-1][0].end
+        status = ReplayStatus(self.keys.car, spool.stream, spool.first_seq, spool.next_seq, max(upto, 0))
+        query.reply(query.key_expr, encode_replay_status(status), encoding=MSGPACK)
         self.replays_served += 1
 
     def stats(self) -> dict:
         return {"transitions_put": self._puts, "queued": len(self._queue), "dropped_queue_full": self.dropped,
-                "batches_published": self.batches_published, "replays_served": self.replays_served, "publish_errors": self.publish_errors,
-                "acks_rejected": self.rejected.as_dict(), **{f"spool_{k}": v for k, v in self.spool.stats().items()}}
+                "batches_published": self.batches_published, "replays_served": self.replays_served,
+                "publish_errors": self.publish_errors,
+                "acks_rejected": self.rejected.as_dict(),
+                **{f"spool_{k}": v for k, v in self.spool.stats().items()}}
 
 
 def _param_int(params: zenoh.Parameters, name: str, default: int) -> int:
