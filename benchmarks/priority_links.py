@@ -34,7 +34,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vehicle.ros2.session import plain_config  # noqa: E402
+from shared.zenoh_session import make_config  # noqa: E402
 
 CAR_IP, LAPTOP_IP, PORT = "10.231.7.1", "10.231.7.2", 7447
 POLICY = 50_000           # bytes, about the paper's 20-100-100-1 actor in float32 with framing
@@ -82,7 +82,7 @@ def laptop(links: int, push: bool, seconds: float) -> None:
         endpoints = [f"tcp/{CAR_IP}:{PORT}"]
     else:
         endpoints = [f"tcp/{CAR_IP}:{PORT}?prio=1-5", f"tcp/{CAR_IP}:{PORT}?prio=6-7"]
-    session = zenoh.open(multi_link(plain_config("router", connect=endpoints)))
+    session = zenoh.open(multi_link(make_config("router", connect=endpoints, gossip=False)))
     try:
         pong = session.declare_publisher("bench/pong", priority=zenoh.Priority.REAL_TIME, express=True,
                                          congestion_control=zenoh.CongestionControl.DROP)
@@ -102,7 +102,7 @@ def laptop(links: int, push: bool, seconds: float) -> None:
 
 def car(link: Link, links: int, push: bool, seconds: float) -> dict:
     """The car's side: a router; ping every 20 ms, time the pongs."""
-    session = zenoh.open(multi_link(plain_config("router", listen=[f"tcp/{CAR_IP}:{PORT}"])))
+    session = zenoh.open(multi_link(make_config("router", listen=[f"tcp/{CAR_IP}:{PORT}"], gossip=False)))
     rtts, sent, received = [], {}, [0]
     lock = threading.Lock()
 

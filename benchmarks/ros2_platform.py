@@ -37,7 +37,7 @@ from vehicle.ros2 import Ros2Platform  # noqa: E402
 from vehicle.ros2 import cdr  # noqa: E402
 from vehicle.ros2.check import PursuitLoop  # noqa: E402
 from vehicle.ros2.fake_car import FakeCar, bridge_config  # noqa: E402
-from vehicle.ros2.session import plain_config  # noqa: E402
+from shared.zenoh_session import make_config  # noqa: E402
 
 
 def free_port() -> int:
@@ -90,7 +90,7 @@ def main() -> None:
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bridge = zenoh.open(bridge_config([endpoint]))
-    actor = zenoh.open(plain_config("client", connect=[endpoint]))
+    actor = zenoh.open(make_config("client", connect=[endpoint], gossip=False))
     stop = {"scan_stale": [], "pose_stale": [], "pose_jump": [], "loop_overrun": []}
     resume = {k: [] for k in stop}
     try:

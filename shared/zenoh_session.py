@@ -5,7 +5,7 @@ bridge read the same keys), with viable's own settings in Zenoh's free-form `met
 section:
 
     {
-      metadata: { viable: { fleet: "lab", car: "car1" } },
+      metadata: { viable: { fleet: "lab", car: "car1", ros2: { namespace: "" } } },
       mode: "peer",
       connect: { endpoints: ["tcp/192.168.1.10:7447"] },
       scouting: { multicast: { enabled: false } },
@@ -37,20 +37,25 @@ from shared.errors import InputError
 from shared.keys import DEFAULT_CAR, DEFAULT_FLEET, DEFAULT_ROOT, CarKeys, FleetKeys, check_name, check_root
 
 MODES = ("peer", "client", "router")
-VIABLE_SETTINGS = {"fleet", "car", "root"}
+VIABLE_SETTINGS = {"fleet", "car", "root", "ros2"}
 
 
 def make_config(mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
                 shared_memory: bool = False, lease_ms: int | None = None,
-                multicast_scouting: bool = False) -> zenoh.Config:
+                multicast_scouting: bool = False, gossip: bool = True) -> zenoh.Config:
     """A Zenoh config built key by key: explicit endpoints, multicast scouting off and
-    shared memory off by default (same-host shared memory hides the network path)."""
+    shared memory off by default (same-host shared memory hides the network path).
+    A router scouts for nothing, so it opens at once."""
     if mode not in MODES:
         raise InputError("mode", f"{mode!r} is not one of {', '.join(MODES)}")
     c = zenoh.Config()
     _insert(c, "mode", mode)
     _insert(c, "scouting/multicast/enabled", bool(multicast_scouting))
     _insert(c, "transport/shared_memory/enabled", bool(shared_memory))
+    if not gossip:
+        _insert(c, "scouting/gossip/enabled", False)
+    if mode == "router":
+        _insert(c, "scouting/delay", 0)
     if listen:
         _insert(c, "listen/endpoints", list(listen))
     if connect:
@@ -78,6 +83,7 @@ class NodeConfig:
     car: str = DEFAULT_CAR
     root: str = DEFAULT_ROOT
     path: str = ""
+    ros2: dict | None = None      # the car's ROS side (vehicle.ros2.config.Ros2Config fields)
 
     @property
     def car_keys(self) -> CarKeys:
@@ -92,6 +98,8 @@ def load_config(path: str | Path) -> NodeConfig:
     """Read a node's JSON5 config file; any problem is one `InputError` naming the file
     (and the line or field where Zenoh says so)."""
     path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
@@ -104,7 +112,7 @@ def load_config(path: str | Path) -> NodeConfig:
     if json.loads(cfg.get_json("scouting/multicast/enabled")) is None:
         _insert(cfg, "scouting/multicast/enabled", False, str(path))
     return NodeConfig(cfg, settings.get("fleet", DEFAULT_FLEET), settings.get("car", DEFAULT_CAR),
-                      settings.get("root", DEFAULT_ROOT), str(path))
+                      settings.get("root", DEFAULT_ROOT), str(path), settings.get("ros2"))
 
 
 def _viable_settings(cfg: zenoh.Config, path: Path) -> dict:

@@ -164,12 +164,13 @@ def test_the_committed_templates_hold_no_secrets():
 
 
 def test_a_namespace_moves_the_ros_keys_everywhere(tmp_path):
-    from vehicle.ros2.session import load_config, ros2_config_from
+    from shared.zenoh_session import load_config
+    from vehicle.ros2.config import Ros2Config
 
     assert make_certs(tmp_path, "--car-address", "car1.local", "--namespace", "car1").returncode == 0
     bridge = (tmp_path / "bridge.json5").read_text()
     assert 'namespace: "/car1"' in bridge and '"car1/drive"' in bridge and '"car1/scan"' in bridge
-    ros = ros2_config_from(load_config(tmp_path / "car.json5"))
+    ros = Ros2Config.from_node_config(load_config(tmp_path / "car.json5"))
     assert (ros.scan_key, ros.odom_key, ros.drive_key) == ("car1/scan", "car1/pf/pose/odom", "car1/drive")
     assert "tls/car1.local:7448" in (tmp_path / "laptop.json5").read_text()
 

@@ -91,9 +91,9 @@ def test_a_malformed_config_names_the_file(tmp_path):
     bad.write_text("{ mode: 'client', bogus: 1 }")
     r = viable("ros2-check", "--config", str(bad))
     assert r.returncode == 2 and str(bad) in r.stderr and "bogus" in r.stderr
-    bad.write_text("{ plugins: { viable: { ros2: { scan: 'sc an' } } } }")
+    bad.write_text("{ metadata: { viable: { ros2: { scan: 'sc an' } } } }")
     r = viable("ros2-check", "--config", str(bad))
-    assert r.returncode == 2 and "plugins.viable.ros2" in r.stderr and "scan" in r.stderr
+    assert r.returncode == 2 and "metadata.viable.ros2" in r.stderr and "scan" in r.stderr
 
 
 def test_help():

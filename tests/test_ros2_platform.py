@@ -19,7 +19,7 @@ from shared.vehicle_model import SPEED
 from vehicle.ros2.cdr import encode_drive, encode_odometry, encode_scan
 from vehicle.ros2.check import PursuitLoop
 from vehicle.ros2.fake_car import FakeCar, bridge_config
-from vehicle.ros2.session import plain_config
+from shared.zenoh_session import make_config
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def sessions(tmp_path):
     endpoint = f"unixsock-stream/{tmp_path}/bridge.sock"
     bridge = zenoh.open(bridge_config([endpoint]))
     try:
-        actor = zenoh.open(plain_config("client", connect=[endpoint]))
+        actor = zenoh.open(make_config("client", connect=[endpoint], gossip=False))
         try:
             yield bridge, actor
         finally:

@@ -80,7 +80,7 @@ def test_malformed_config_is_one_line_naming_the_file(tmp_path, text, says):
 
 
 def test_missing_config_file(tmp_path):
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="absent.json5: no such file"):
         load_config(tmp_path / "absent.json5")
 
 

@@ -59,6 +59,14 @@ class Ros2Config:
         except InputError as e:
             raise InputError(where, f"{e.where.rsplit('.', 1)[-1]}: {e.problem}") from None
 
+    @classmethod
+    def from_node_config(cls, config) -> "Ros2Config":
+        """The `metadata.viable.ros2` section of a loaded node config (F1Tenth defaults
+        when absent)."""
+        if config.ros2 is None:
+            return cls()
+        return cls.from_dict(config.ros2, where=f"{config.path}: metadata.viable.ros2")
+
     @property
     def scan_key(self) -> str:
         return bridge_key(self.scan, self.namespace)

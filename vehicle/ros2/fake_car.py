@@ -28,7 +28,7 @@ from shared.track import Track
 from shared.vehicle_model import YAW_RATE
 from vehicle.ros2.cdr import CdrError, decode_drive, encode_odometry, encode_scan
 from vehicle.ros2.config import Ros2Config
-from vehicle.ros2.session import plain_config
+from shared.zenoh_session import make_config
 from vehicle.sim.car import SimCar, SimConfig
 
 log = logging.getLogger(__name__)
@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 def bridge_config(listen: list[str]) -> zenoh.Config:
     """The Zenoh side of a stand-in bridge: a router on explicit endpoints (what
     zenoh-bridge-ros2dds is, minus ROS)."""
-    return plain_config("router", listen=listen)
+    return make_config("router", listen=listen, gossip=False)
 
 
 @dataclass(frozen=True)

@@ -42,14 +42,14 @@ def run(args) -> int:
 
     from shared.errors import InputError
     from vehicle.ros2.fake_car import FakeCar, FakeCarConfig, bridge_config
-    from vehicle.ros2.session import load_config, ros2_config_from
+    from shared.zenoh_session import load_config
     from vehicle.ros2.config import Ros2Config
 
     if args.rate <= 0 or args.seconds < 0 or args.pose_noise < 0:
         raise InputError("--rate/--seconds/--pose-noise", "must be positive")
     track = load_map(args.map)
     if args.config:
-        config = load_config(args.config)
+        config = load_config(args.config).zenoh
         if args.listen:
             config.insert_json5("listen/endpoints", json.dumps(args.listen))
         namespace = _bridge_namespace(config)

@@ -38,17 +38,17 @@ def run(args) -> int:
     from shared.errors import InputError
     from vehicle.ros2 import Ros2Platform, Ros2Config
     from vehicle.ros2.check import PursuitLoop
-    from vehicle.ros2.session import load_config, plain_config, ros2_config_from
+    from shared.zenoh_session import load_config, make_config
 
     if bool(args.config) == bool(args.connect):
         raise InputError("--config/--connect", "give exactly one")
     if not 0 <= args.speed <= 5 or args.seconds <= 0:
         raise InputError("--speed/--seconds", "speed must be in [0, 5] m/s and seconds > 0")
     if args.config:
-        config = load_config(args.config)
-        ros = ros2_config_from(config, where=args.config)
+        node = load_config(args.config)
+        config, ros = node.zenoh, Ros2Config.from_node_config(node)
     else:
-        config = plain_config("client", connect=[args.connect])
+        config = make_config("client", connect=[args.connect], gossip=False)
         ros = Ros2Config()
     if args.namespace is not None:
         ros = dataclasses.replace(ros, namespace=args.namespace)
