@@ -23,24 +23,19 @@ from typing import Callable
 
 import numpy as np
 
+from shared.messages import Transition as WireTransition
 from shared.policy import NumpyPolicy, PolicyWeights
 from vehicle.platform import Sensors
 
 
 @dataclass(frozen=True)
-class Transition:
-    """One step of experience, as the learner stores it."""
+class Transition(WireTransition):
+    """One step of experience: the wire's fields (obs, the agent's action in rad also when
+    the supervisor replaced it, reward, next_obs, terminal, intervened, lap,
+    policy_version) and what only the car knows."""
 
-    obs: np.ndarray             # float32 observation the action was chosen from
-    action: float               # the agent's steering (rad), also when the supervisor replaced it
-    reward: float
-    next_obs: np.ndarray
-    terminal: bool              # an intervention or a crash ended the episode here
-    intervened: bool
-    lap: bool                   # a lap was completed during this step
-    policy_version: int         # the policy that chose `action`
-    applied: float              # the steering that was driven (the supervisor's, after an intervention)
-    counterfactual: bool = False  # an action that was checked, not driven (see Actor.step)
+    applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention)
+    counterfactual: bool = False    # a candidate the supervisor rejected, never driven (Actor._counterfactuals)
 
 
 @dataclass(frozen=True)
