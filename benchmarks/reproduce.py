@@ -36,7 +36,9 @@ MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 # name -> (mode, steps, steps to evaluate at, recipe, changes to it)
 FAST = {"counterfactuals": 32, "counterfactual_spread": 0.25}
 METHODS = {
-    "paper": ("supervised", 6000, (3000, 6000), "paper", {}),
+    # the paper's training; the averaged actor is kept too (it does not change training) so
+    # that `paper+average` shows what averaging alone buys
+    "paper": ("supervised", 6000, (3000, 6000), "paper", {"td3": {"policy_average": 0.001}}),
     "ours": ("supervised", 3000, (3000,), "fast", {}),
     # the ablation: each of the fast recipe's three changes alone, on top of the paper's settings
     "utd": ("supervised", 3000, (3000,), "paper", {"td3": {"updates_per_step": 4.0}}),
@@ -79,10 +81,17 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
                            snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
     summary = train_inline(track, config, supervisor, run_dir)
     record["train"] = {k: v for k, v in summary.items() if k != "config"}
-    record["evals"] = {}
+    record["evals"], record["evals_other"] = {}, {}
     for at in eval_at:
-        policy = load_policy(run_dir if at == steps else run_dir / "policies" / f"step_{at:06d}.npz")
-        record["evals"][str(at)] = evaluate(track, policy_driver(NumpyPolicy(policy)), laps=laps, seed=seed).summary
+        stem = run_dir / "policy" if at == steps else run_dir / "policies" / f"step_{at:06d}"
+        files = {"averaged": Path(f"{stem}.npz"), "current": Path(f"{stem}_current.npz")}
+        if not files["current"].is_file():
+            files = {"current": files["averaged"]}
+        # the paper's method deploys the current actor; the fast recipe the averaged one
+        main = "current" if method == "paper" else "averaged" if "averaged" in files else "current"
+        for which, path in files.items():
+            ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(path))), laps=laps, seed=seed).summary
+            (record["evals"] if which == main else record["evals_other"])[str(at)] = ev
     record["wall_s"] = round(time.perf_counter() - t0, 1)
     return record
 
@@ -96,10 +105,14 @@ def _mean(values):
 def table(records: list[dict]) -> dict:
     """map -> "method@steps" -> success, lap time and smoothness over seeds."""
     out: dict = {}
+    other_name = {"paper": "paper+average", "ours": "ours-no-average"}
     for r in records:
         for at, ev in r["evals"].items():
             key = r["method"] if r["method"] == "pure-pursuit" else f"{r['method']}@{at}"
             out.setdefault(r["map"], {}).setdefault(key, []).append(ev)
+        for at, ev in r.get("evals_other", {}).items():
+            out.setdefault(r["map"], {}).setdefault(f"{other_name.get(r['method'], r['method'] + '-other')}@{at}",
+                                                     []).append(ev)
     result = {}
     for m, by in out.items():
         result[m] = {}

@@ -56,7 +56,7 @@ class TrainConfig:
 # compute and the supervisor's free labels (docs/learning.md has the ablation).
 RECIPES = {
     "paper": {"td3": {}, "train": {}},
-    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10},
+    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001},
              "train": {"counterfactuals": 32, "counterfactual_spread": 0.25}},
 }
 
@@ -151,8 +151,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                                     "" if tr is None else int(tr.lap), actor.policy_version, agent.updates))
             if out is not None and cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
                 (out / "policies").mkdir(exist_ok=True)
-                save_policy(out / "policies" / f"step_{step + 1:06d}.npz",
-                            agent.policy_weights(version, average=True))
+                _save_policies(out / "policies", f"step_{step + 1:06d}", agent, version)
             if (step + 1) % LOG_EVERY == 0:
                 row = {"step": step + 1, "reward": round(window_reward, 5), **window,
                        "laps": actor.stats.laps, "episodes": actor.stats.episodes, "updates": agent.updates,
@@ -187,8 +186,16 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         "config": cfg.to_dict(),
     }
     if out is not None:
-        save_policy(out / POLICY_FILE, weights)
+        _save_policies(out, POLICY_FILE.removesuffix(".npz"), agent, weights.version)
         save_checkpoint(out / "checkpoint.pt", agent, replay,
                         {"train_config": cfg.to_dict(), "policy_version": weights.version, "map": track.name})
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _save_policies(folder: Path, stem: str, agent: TD3, version: int) -> None:
+    """`stem.npz`: the trained policy (the averaged actor where one is kept), and then
+    `stem_current.npz`: the actor as it was driving."""
+    save_policy(folder / f"{stem}.npz", agent.policy_weights(version, average=True))
+    if agent.actor_average is not None:
+        save_policy(folder / f"{stem}_current.npz", agent.policy_weights(version, average=False))

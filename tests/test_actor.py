@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 
 from learner.replay import ReplayAdder, ReplayBuffer
 from shared.policy import PolicyWeights, layer_names, mlp_architecture
+from stub_supervisor import Decision
 from vehicle.actor import Actor, ActorConfig
 from vehicle.platform import Sensors
 from vehicle.sim import SimCar
@@ -25,14 +24,6 @@ def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:
     arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
     arrays["l2.bias"][0] = np.arctanh(action_rad / arch["scale"])
     return PolicyWeights(version, arch, arrays)
-
-
-@dataclass(frozen=True)
-class Decision:
-    action: float
-    intervened: bool
-    emergency: bool
-    reason: str
 
 
 class ScriptedSupervisor:
