@@ -75,7 +75,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
     if mode == "scripted":
         record["evals"] = {"0": evaluate(track, pure_pursuit_driver(track), laps=laps, seed=seed).summary}
         record["wall_s"] = round(time.perf_counter() - t0, 1)
-        return record
+        return _keep(record, steps, laps)
     supervisor = None if mode == "baseline" else load_supervisor(track)
     config = recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
                            snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
@@ -93,7 +93,24 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
             ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(path))), laps=laps, seed=seed).summary
             (record["evals"] if which == main else record["evals_other"])[str(at)] = ev
     record["wall_s"] = round(time.perf_counter() - t0, 1)
+    return _keep(record, steps, laps)
+
+
+def _keep(record: dict, steps: int, laps: int) -> dict:
+    """Write the record beside its run, so --resume can reuse it."""
+    record["steps"], record["laps"] = steps, laps
+    path = Path(record["run_dir"])
+    path.mkdir(parents=True, exist_ok=True)
+    (path / "record.json").write_text(json.dumps(record) + "\n")
     return record
+
+
+def _reusable(method: str, map_file: str, seed: int, steps: int, laps: int, out_dir: str) -> dict | None:
+    path = Path(out_dir) / f"{Path(map_file).stem}-{method}-s{seed}" / "record.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    return record if (record.get("steps"), record.get("laps")) == (steps, laps) else None
 
 
 # ------------------------------------------------------------------ tables
@@ -251,6 +268,8 @@ def main() -> None:
     ap.add_argument("--laps", type=int, default=None, help="evaluation laps (default 20; --quick: 5)")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--out", default="runs/reproduce")
+    ap.add_argument("--resume", action="store_true",
+                    help="reuse the runs already in --out (same steps and laps) instead of repeating them")
     args = ap.parse_args()
 
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
@@ -285,6 +304,10 @@ def main() -> None:
                 jobs.append((method, str(m), seed, steps, eval_at, laps, str(out)))
     jobs.sort(key=lambda j: -j[3])                 # longest first keeps the workers busy
     records = []
+    if args.resume:
+        kept = [(j, _reusable(*j[:4], j[5], j[6])) for j in jobs]
+        records = [r for _, r in kept if r is not None]
+        jobs = [j for j, r in kept if r is None]
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_job, *j) for j in jobs]
         for i, f in enumerate(as_completed(futures), 1):
@@ -293,6 +316,13 @@ def main() -> None:
             evs = ", ".join(f"@{k}: {v['laps_completed']}/{v['laps']}" for k, v in r["evals"].items())
             print(f"[{i}/{len(jobs)}] {r['map']} {r['method']} seed {r['seed']}: {evs} ({r['wall_s']} s)",
                   file=sys.stderr, flush=True)
+    # every run already in --out joins the table (methods run by an earlier invocation too)
+    seen = {(r["method"], r["map"], r["seed"]) for r in records}
+    for path in sorted(out.glob("*/record.json")):
+        r = json.loads(path.read_text())
+        if (r["method"], r["map"], r["seed"]) not in seen and r["map"] in {m.stem for m in maps} \
+                and r["seed"] in seeds and r.get("laps") == laps:
+            records.append(r)
     records.sort(key=lambda r: (r["map"], r["method"], r["seed"]))
     tab = table(records)
     result = {

@@ -128,8 +128,9 @@ class TD3:
             self.critic_target.params.lerp_(self.critic.params, cfg.tau)
             if self.actor_average is not None:
                 self.actor_average.params.lerp_(self.actor.params, cfg.policy_average)
-            self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
-                                "actor": float(-q_pi.mean())}
+            if self.updates % (10 * cfg.policy_delay) == 0:      # for the logs; .item() costs
+                self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
+                                    "actor": float(-q_pi.mean())}
 
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
         """n updates on batches sampled from the replay buffer."""
