@@ -226,6 +226,7 @@ class Transition:
     intervened: bool = False
     lap: bool = False
     policy_version: int = 0
+    counterfactual: bool = False    # a rejected candidate the supervisor labelled, not driven
 
 
 def new_stream_id() -> str:
@@ -254,6 +255,7 @@ class ExperienceBatch:
     terminal: np.ndarray            # bool (n,)
     intervened: np.ndarray          # bool (n,)
     lap: np.ndarray                 # bool (n,)
+    counterfactual: np.ndarray      # bool (n,): labelled by the supervisor, not driven
     sent_at: float = 0.0            # sender's wall clock (time.time()) when encoded
 
     @property
@@ -271,7 +273,8 @@ class ExperienceBatch:
         cut = slice(i, max(i, j))
         return ExperienceBatch(self.car, self.stream, self.seq + i, self.policy_version[cut], self.obs[cut],
                                self.action[cut], self.reward[cut], self.next_obs[cut],
-                               self.terminal[cut], self.intervened[cut], self.lap[cut], self.sent_at)
+                               self.terminal[cut], self.intervened[cut], self.lap[cut],
+                               self.counterfactual[cut], self.sent_at)
 
     @classmethod
     def from_transitions(cls, car: str, stream: str, seq: int, transitions: list,
@@ -287,11 +290,13 @@ class ExperienceBatch:
                    np.array([t.terminal for t in ts], dtype=bool),
                    np.array([t.intervened for t in ts], dtype=bool),
                    np.array([t.lap for t in ts], dtype=bool),
+                   np.array([getattr(t, "counterfactual", False) for t in ts], dtype=bool),
                    sent_at)
 
 
 _EXPERIENCE_FIELDS = ("car", "stream", "seq", "n", "obs_dim", "action_dim", "policy_version", "obs", "action",
-                      "reward", "next_obs", "terminal", "intervened", "lap", "sent_at")
+                      "reward", "next_obs", "terminal", "intervened", "lap", "counterfactual",
+                      "sent_at")
 
 
 def encode_experience(b: ExperienceBatch) -> bytes:
@@ -310,6 +315,7 @@ def encode_experience(b: ExperienceBatch) -> bytes:
         "terminal": np.ascontiguousarray(b.terminal, U8).tobytes(),
         "intervened": np.ascontiguousarray(b.intervened, U8).tobytes(),
         "lap": np.ascontiguousarray(b.lap, U8).tobytes(),
+        "counterfactual": np.ascontiguousarray(b.counterfactual, U8).tobytes(),
         "sent_at": float(b.sent_at),
     })
 
@@ -338,7 +344,7 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
         _array(m, "reward", F32, n, finite=True),
         _array(m, "next_obs", F32, n * d, finite=True).reshape(n, d),
         _flags(m, "terminal", n), _flags(m, "intervened", n), _flags(m, "lap", n),
-        _float(m, "sent_at"))
+        _flags(m, "counterfactual", n), _float(m, "sent_at"))
 
 
 # ---------------------------------------------------------------------------------------

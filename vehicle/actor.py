@@ -32,10 +32,10 @@ from vehicle.platform import Sensors
 class Transition(WireTransition):
     """One step of experience: the wire's fields (obs, the agent's action in rad also when
     the supervisor replaced it, reward, next_obs, terminal, intervened, lap,
-    policy_version) and what only the car knows."""
+    policy_version, counterfactual: a candidate the supervisor rejected, never driven, see
+    Actor._counterfactuals) and what only the car knows."""
 
     applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention)
-    counterfactual: bool = False    # a candidate the supervisor rejected, never driven (Actor._counterfactuals)
 
 
 @dataclass(frozen=True)
