@@ -174,7 +174,7 @@ class Actor:
                 self.stats.counterfactuals += 1
                 if self.adder is not None:
                     self.adder(Transition(obs, float(a), self.config.intervention_reward, obs, True, True, False,
-                                          self.policy.version, float(d.action), counterfactual=True))
+                                          self.policy.version, counterfactual=True, applied=float(d.action)))
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale
@@ -201,7 +201,8 @@ class Actor:
         if lap:
             reward += cfg.lap_reward
             self.stats.laps += 1
-        tr = Transition(p.obs, p.action, reward, obs, terminal, p.intervened, lap, p.policy_version, p.applied)
+        tr = Transition(p.obs, p.action, reward, obs, terminal, p.intervened, lap, p.policy_version,
+                        applied=p.applied)
         self._pending = None if terminal else self._pending
         self.stats.transitions += 1
         if self.adder is not None:
