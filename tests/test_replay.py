@@ -55,7 +55,7 @@ def _tr(i, reward=0.0, terminal=False, counterfactual=False):
     from vehicle.actor import Transition
 
     return Transition(np.full(3, i, np.float32), 0.2, reward, np.full(3, i + 1, np.float32), terminal,
-                      terminal, False, 0, 0.2, counterfactual)
+                      terminal, False, 0, counterfactual=counterfactual, applied=0.2)
 
 
 def test_n_step_adder_folds_rewards_and_flushes_at_the_episode_end():
