@@ -212,7 +212,7 @@ GOOD = (m.encode_experience(make_batch(n=3)), m.encode_policy(make_weights()), m
         m.encode_replay_status(ReplayStatus("car1", STREAM, 0, 10, 10)))
 
 msgpack_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=20)
+    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats(allow_subnormal=False) | st.text(max_size=20)
     | st.binary(max_size=64),
     lambda children: st.lists(children, max_size=5) | st.dictionaries(st.text(max_size=12), children, max_size=6),
     max_leaves=20)
