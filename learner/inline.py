@@ -77,6 +77,16 @@ LOG_COLUMNS = ("step", "reward", "interventions", "crashes", "laps", "episodes",
                "critic_loss", "actor_loss", "wall_s")
 
 
+def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorConfig:
+    """The actor's side of a training config (rewards, exploration, supervisor labels)."""
+    lap_reward = cfg.lap_reward if cfg.lap_reward is not None else (1.0 if cfg.baseline else 0.0)
+    return ActorConfig(speed=cfg.speed, exploration_noise=cfg.td3.exploration_noise,
+                       random_steps=cfg.random_steps, lap_reward=lap_reward,
+                       progress_reward=cfg.baseline, track_length=track.length,
+                       counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
+                       counterfactual_spread=cfg.counterfactual_spread, seed=cfg.seed + seed_offset)
+
+
 def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=None,
                  out_dir: str | Path | None = None,
                  on_step: Callable[[int, dict], None] | None = None) -> dict:
@@ -87,14 +97,9 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
     cfg, td3_cfg = config, config.td3.replace(seed=config.seed)
     agent = TD3(td3_cfg)
     replay = ReplayBuffer(td3_cfg.buffer_size, td3_cfg.obs_size)
-    lap_reward = cfg.lap_reward if cfg.lap_reward is not None else (1.0 if cfg.baseline else 0.0)
     actor = Actor(agent.policy_weights(version=0), None if cfg.baseline else supervisor,
                   ReplayAdder(replay, td3_cfg.action_scale, td3_cfg.n_step, td3_cfg.gamma),
-                  ActorConfig(speed=cfg.speed, exploration_noise=td3_cfg.exploration_noise,
-                              random_steps=cfg.random_steps, lap_reward=lap_reward,
-                              progress_reward=cfg.baseline, track_length=track.length,
-                              counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
-                              counterfactual_spread=cfg.counterfactual_spread, seed=cfg.seed + 2))
+                  actor_config(cfg, track))
     platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.speed)), seed=cfg.seed)
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()

@@ -1,6 +1,6 @@
-"""`viable train --sim --inline`: train TD3 on the simulated car, actor and learner in
-one deterministic process.  (`viable train --sim` alone will be the distributed main
-job: learner and car over Zenoh.)"""
+"""`viable train --sim`: the main job — a learner process and simulated cars over Zenoh,
+in real time, until the agent drives two supervisor-free laps (or a step limit).
+`--inline` runs actor and learner in one deterministic process, as fast as the CPU allows."""
 
 from __future__ import annotations
 
@@ -42,6 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluate the final policy for N laps without the supervisor (default: 0, skip)")
     p.add_argument("--out", metavar="RUN_DIR", default=None,
                    help="where the policy, checkpoint, logs and summary.json go (default: runs/<map>-<mode>-s<seed>)")
+    p.add_argument("--actors", type=positive_int, default=1, metavar="N",
+                   help="simulated cars feeding one learner (distributed only; default: 1)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                   help="run the simulated cars X times faster than real time (distributed only; default: 1)")
+    p.add_argument("--clean-laps", type=non_negative_int, default=2, metavar="N",
+                   help="stop once a car drives N laps in a row without an intervention (0: run all steps; "
+                        "distributed only; default: 2)")
+    p.add_argument("--rrd", action="store_true", default=True, help=argparse.SUPPRESS)
+    p.add_argument("--no-recording", dest="rrd", action="store_false",
+                   help="do not write RUN_DIR/recording.rrd (distributed only)")
+    p.add_argument("--rerun-connect", metavar="URL", default=None,
+                   help="also stream to a rerun viewer, e.g. rerun+http://laptop:9876/proxy (distributed only)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     return p
 
@@ -54,9 +66,6 @@ def run(args) -> int:
     if not args.sim:
         raise InputError("--sim", "only simulated training exists here; give --sim (the real car trains with "
                                   "viable actor and viable learner)")
-    if not args.inline:
-        raise InputError("--inline", "the distributed trainer (learner and car over Zenoh) is not built yet; "
-                                     "add --inline for the one-process loop")
     if args.speed <= 0:
         raise InputError("--speed", f"must be > 0, got {args.speed}")
     if args.updates_per_step is not None and args.updates_per_step < 0:
@@ -67,6 +76,8 @@ def run(args) -> int:
     if args.critics is not None and args.critics < 2:
         raise InputError("--critics", f"must be >= 2, got {args.critics}")
     track = load_map(args.map)
+    if not args.inline:
+        return _run_distributed(args, track)
     mode = "baseline" if args.baseline else "supervised"
     recipe = args.recipe or ("paper" if args.baseline else "fast")
     out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-{mode}-s{args.seed}"
@@ -109,4 +120,57 @@ def run(args) -> int:
             line += (f"\neval: {e['laps_completed']}/{e['laps']} laps, mean lap {e['mean_lap_time_s']} s "
                      f"(normalised {e['normalised_lap_time']})")
         print(line, file=sys.stdout)
+    return 0
+
+
+def _run_distributed(args, track) -> int:
+    from pathlib import Path
+
+    from learner.distributed import DistributedConfig, train_distributed
+    from shared.errors import InputError
+
+    if args.baseline:
+        raise InputError("--baseline", "the baseline crashes by design; it trains only with --inline")
+    if args.speedup <= 0:
+        raise InputError("--speedup", f"must be > 0, got {args.speedup}")
+    td3 = {k: v for k, v in (("updates_per_step", args.updates_per_step), ("n_step", args.n_step),
+                             ("n_critics", args.critics)) if v is not None}
+    cfg = DistributedConfig(map=args.map, kernel=args.kernel, steps=args.steps, clean_laps=args.clean_laps,
+                            actors=args.actors, speedup=args.speedup, seed=args.seed, recipe=args.recipe or "fast",
+                            eval_laps=args.eval_laps if args.eval_laps else 20, record=args.rrd,
+                            rerun_connect=args.rerun_connect, td3=td3)
+    out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-distributed-s{args.seed}"
+    cars: dict = {}
+    learner: dict = {}
+    window: dict = {}
+    with progress(args.steps * args.actors, "train") as bar:
+        def on_status(who, row):
+            if who == "learner":
+                learner.update(row)
+            else:
+                prev = cars.get(who, {"step": 0, "interventions": 0})
+                window[who] = row["interventions"] - prev["interventions"]
+                cars[who] = row
+                bar.update(sum(c["step"] for c in cars.values()) - bar.n)
+            bar.set_postfix(laps=sum(c["laps"] for c in cars.values()),
+                            int_per_20=2 * sum(window.values()),
+                            version=learner.get("policy_version", 0), lag=learner.get("lag_p50", 0),
+                            updates_s=learner.get("updates_per_s", 0), refresh=False)
+        summary = train_distributed(cfg, out, on_status)
+    summary["run_dir"] = str(out)
+    if summary["interrupted"]:
+        print(f"interrupted: what was learned so far is in {out}", file=sys.stderr)
+        if args.json:
+            emit_json(summary)
+        return 130
+    if args.json:
+        emit_json(summary)
+    else:
+        e = summary.get("eval", {})
+        cp, wl = summary["control_period_ms"], summary["weight_latency_ms"]
+        print(f"{summary['map']}: {summary['steps']} steps in {summary['wall_s']} s over Zenoh, "
+              f"{summary['laps']} laps, {summary['interventions']} interventions, {summary['collisions']} collisions; "
+              f"control period p99 {cp['p99']} ms, weights in use p50 {wl['p50']} ms, "
+              f"lag p50 {summary['policy_lag']['p50']}; "
+              f"eval {e.get('laps_completed')}/{e.get('laps')} laps -> {out}")
     return 0

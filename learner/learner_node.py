@@ -1,0 +1,301 @@
+"""The learner as a node: experience in from every car, TD3 continuously, weights out.
+
+    ExperienceReceiver -> per-car n-step adder -> replay -> TD3 updates -> PolicyPublisher
+
+One thread trains; the receiver's worker thread only appends validated batches to an
+inbox the training thread drains, so the replay buffer has one owner.  Updates are
+rate-limited to `updates_per_step` per stored (driven) transition — the same
+update-to-data ratio as the in-process loop — and new weights go out every
+`publish_every` updates.  Checkpoints (networks, optimisers, replay, each car's seq
+state and n-step window, the policy version) are written atomically on a timer and at
+the end; acks follow a checkpoint, so a car deletes experience only once it is safe
+on disk, and a learner killed at any moment resumes without losing or repeating a
+transition.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from learner.experience_receiver import ExperienceReceiver
+from learner.policy_publisher import PolicyPublisher
+from learner.replay import ReplayAdder, ReplayBuffer
+from learner.td3 import TD3, TD3Config, load_checkpoint, save_checkpoint
+from shared.errors import InputError
+from shared.keys import FleetKeys
+from shared.messages import ExperienceBatch, MessageError, Rejections, decode_telemetry
+from shared.policy import POLICY_FILE, save_policy
+
+log = logging.getLogger("viable.learner")
+
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class LearnerNodeConfig:
+    td3: TD3Config = field(default_factory=TD3Config)
+    publish_every: int = 0              # updates between published policies (0: 2 x updates_per_step)
+    checkpoint_every_s: float = 30.0
+    stats_every_s: float = 1.0
+    chunk: int = 8                      # updates between looks at the inbox
+    flat_out: bool = False              # train continuously, ignoring the update-to-data ratio
+    align_publish: bool = True          # time weight pushes to land just before the car's control step
+    export_average: bool = True         # the final policy.npz is the averaged actor, where one is kept
+
+    @property
+    def publish_interval(self) -> int:
+        return self.publish_every or max(1, int(round(2 * self.td3.updates_per_step)))
+
+
+@dataclass
+class LearnerStats:
+    stored: int = 0                     # transitions in replay (driven + labelled)
+    driven: int = 0                     # driven transitions (what the update-to-data ratio counts)
+    updates: int = 0
+    published: int = 0
+    checkpoints: int = 0
+    lag: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
+    by_car: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        lag = np.asarray(self.lag) if self.lag else np.zeros(1)
+        return {"transitions_stored": self.stored, "driven_transitions": self.driven,
+                "learner_updates": self.updates, "policies_published": self.published,
+                "checkpoints": self.checkpoints,
+                "policy_lag": {"p50": float(np.percentile(lag, 50)), "max": int(lag.max())},
+                "by_car": dict(self.by_car)}
+
+
+class LearnerNode:
+    """Build with an open session; `run(stop)` trains until the event is set."""
+
+    def __init__(self, session: zenoh.Session, fleet: FleetKeys, run_dir: str | Path,
+                 config: LearnerNodeConfig = LearnerNodeConfig(), *, resume: bool = True,
+                 recorder=None, on_stats: Callable[[dict], None] | None = None):
+        self.session, self.fleet, self.config = session, fleet, config
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.recorder, self.on_stats = recorder, on_stats
+        self.stats = LearnerStats()
+        self.version = 0
+        receiver_state, windows = None, {}
+        ckpt_path = self.run_dir / CHECKPOINT
+        if resume and ckpt_path.is_file():
+            ckpt = load_checkpoint(ckpt_path)
+            self.agent, self.replay = ckpt.agent, ckpt.replay
+            extra = ckpt.extra
+            self.version = int(extra.get("version", 0))
+            receiver_state = extra.get("receiver")
+            windows = extra.get("windows", {})
+            for k in ("stored", "driven"):
+                setattr(self.stats, k, int(extra.get(k, 0)))
+            self.stats.by_car = dict(extra.get("by_car", {}))
+            self.stats.updates = self.agent.updates
+            log.info("resumed from %s: version %d, %d transitions", ckpt_path, self.version, len(self.replay))
+        else:
+            cfg = config.td3
+            self.agent = TD3(cfg)
+            self.replay = ReplayBuffer(cfg.buffer_size, cfg.obs_size)
+        self.adders: dict[str, ReplayAdder] = {}
+        for car, rows in windows.items():
+            self._adder(car)._window.extend((np.asarray(o, np.float32), a, r, np.asarray(n, np.float32), t)
+                                            for o, a, r, n, t in rows)
+        self._owed = 0.0
+        self._inbox: collections.deque = collections.deque()
+        self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
+                                           ack="manual", state=receiver_state)
+        self.publisher = PolicyPublisher(session, fleet)
+        self._telemetry_rejections = Rejections("telemetry")
+        self.tick = TickClock()
+        self._due_since: float | None = None
+        self._telemetry_sub = session.declare_subscriber(fleet.all_telemetry, self._on_telemetry)
+
+    # --------------------------------------------------------------------- run
+    def run(self, stop: threading.Event) -> dict:
+        cfg = self.config
+        self.receiver.start()
+        self.publisher.start()
+        self._publish()                       # a late-starting actor gets the current policy at once
+        last_ckpt = last_stats = time.monotonic()
+        rate_t, rate_n = last_stats, self.stats.updates
+        try:
+            while not stop.is_set():
+                self._drain()
+                n = self._updates_due()
+                if n == 0:
+                    stop.wait(0.001)
+                else:
+                    self.agent.update_from(self.replay, n)
+                    before = self.stats.updates
+                    self.stats.updates = self.agent.updates
+                    if self._due_since is None and \
+                            self.stats.updates // cfg.publish_interval > before // cfg.publish_interval:
+                        self._due_since = time.time()
+                if self._due_since is not None and self._publish_now():
+                    self._publish()
+                now = time.monotonic()
+                if now - last_ckpt >= cfg.checkpoint_every_s:
+                    self.checkpoint()
+                    last_ckpt = now
+                if now - last_stats >= cfg.stats_every_s:
+                    ups = (self.stats.updates - rate_n) / (now - rate_t)
+                    rate_t, rate_n, last_stats = now, self.stats.updates, now
+                    self._report(ups)
+        finally:
+            self._drain()
+            self.checkpoint()
+            self.export()
+            if self._telemetry_sub is not None:
+                self._telemetry_sub.undeclare()
+            self.receiver.close()
+            self.publisher.close()
+        return self.summary()
+
+    def summary(self) -> dict:
+        return {**self.stats.summary(), "policy_version": self.version,
+                "receiver": self.receiver.stats(), "publisher": self.publisher.stats()}
+
+    # ----------------------------------------------------------- checkpointing
+    def checkpoint(self) -> None:
+        """Atomically save everything a restart needs, then ack what it holds."""
+        with self.receiver.lock:            # no batch is half-way between the receiver and replay
+            self._drain()
+            state = self.receiver.export_state()
+            extra = {"version": self.version, "receiver": state, "stored": self.stats.stored,
+                     "driven": self.stats.driven, "by_car": dict(self.stats.by_car),
+                     "windows": {car: [[np.asarray(o).tolist(), float(a_), float(r), np.asarray(n).tolist(), bool(t)]
+                                       for o, a_, r, n, t in a._window] for car, a in self.adders.items()}}
+            save_checkpoint(self.run_dir / CHECKPOINT, self.agent, self.replay, extra)
+        self.stats.checkpoints += 1
+        self.receiver.acknowledge(state)
+
+    def export(self) -> None:
+        """The trained policy as the car runs it (policy.npz) and the learner's figures."""
+        average = self.config.export_average and self.agent.actor_average is not None
+        save_policy(self.run_dir / POLICY_FILE, self.agent.policy_weights(self.version, average=average))
+
+    # --------------------------------------------------------------- internals
+    def _adder(self, car: str) -> ReplayAdder:
+        a = self.adders.get(car)
+        if a is None:
+            cfg = self.config.td3
+            a = self.adders[car] = ReplayAdder(self.replay, cfg.action_scale, cfg.n_step, cfg.gamma)
+        return a
+
+    def _drain(self) -> None:
+        while self._inbox:
+            self._store(self._inbox.popleft())
+
+    def _store(self, b: ExperienceBatch) -> None:
+        adder = self._adder(b.car)
+        for i in range(b.n):
+            adder(_Row(b.obs[i], float(b.action[i, 0]), float(b.reward[i]), b.next_obs[i], bool(b.terminal[i]),
+                       bool(b.counterfactual[i])))
+        driven = int(b.n - b.counterfactual.sum())
+        self.stats.stored += b.n
+        self.stats.driven += driven
+        self._owed += driven * self.config.td3.updates_per_step
+        self.stats.lag.extend((self.version - b.policy_version[~b.counterfactual]).tolist())
+        self.stats.by_car[b.car] = self.stats.by_car.get(b.car, 0) + b.n
+
+    def _updates_due(self) -> int:
+        if len(self.replay) < self.config.td3.learning_starts:
+            return 0
+        if self.config.flat_out:
+            return self.config.chunk
+        n = min(int(self._owed), self.config.chunk)
+        self._owed -= n
+        return n
+
+    def _publish_now(self) -> bool:
+        """Push due weights when they would be in use soonest: a few ms before the car's
+        next control step (what waits for a step is stale), or once they have waited a
+        whole period, or at once when the car's timing is unknown."""
+        if not self.config.align_publish:
+            return True
+        now = time.time()
+        ahead = self.tick.until_next(now)
+        if ahead is None or now - self._due_since >= self.tick.period:
+            return True
+        return TickClock.LEAD_MIN <= ahead <= TickClock.LEAD_MAX
+
+    def _publish(self) -> None:
+        self._due_since = None
+        self.version += 1
+        self.publisher.publish(self.agent.policy_weights(self.version))
+        self.stats.published += 1
+
+    def _report(self, updates_per_s: float) -> None:
+        losses = self.agent.last_losses
+        row = {"updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
+               "stored": self.stats.stored, "buffer_size": len(self.replay), "policy_version": self.version,
+               "critic_loss": losses["critic"], "actor_loss": losses["actor"],
+               "lag_p50": float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0}
+        if self.recorder is not None:
+            self.recorder.log_learner(self.stats.stored, row)
+        if self.on_stats is not None:
+            self.on_stats(row)
+
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        try:
+            t = decode_telemetry(sample.payload.to_bytes())
+        except MessageError as e:
+            self._telemetry_rejections.count(e, str(sample.key_expr))
+            return
+        self.tick.observe(t.car, t.time)
+        if self.recorder is None:
+            return
+        self.recorder.log_telemetry(t.car, {
+            "step": t.step, "wall": t.time, "pose": t.pose, "speed": t.speed, "agent_steering": t.steer_agent,
+            "applied_steering": t.steer_applied, "intervened": t.intervened, "emergency": bool(t.emergency),
+            "reward": t.reward, "policy_version": t.policy_version, "policy_lag": self.version - t.policy_version,
+            "ranges": t.scan, "angle_min": t.scan_angle_min, "angle_increment": t.scan_angle_increment})
+
+
+class TickClock:
+    """When the (first) car's next control step starts, from its telemetry time stamps
+    (the actor's wall clock: across machines this needs synchronised clocks, and
+    without them pushes are simply not aligned)."""
+
+    LEAD_MIN, LEAD_MAX = 0.002, 0.015   # s before the step: room for the transfer, little waiting
+
+    def __init__(self):
+        self.car: str | None = None
+        self.last: float | None = None
+        self.period = 0.1
+
+    def observe(self, car: str, t: float) -> None:
+        if self.car is None:
+            self.car = car
+        if car != self.car:
+            return
+        if self.last is not None and 0.0 < t - self.last < 0.5:
+            self.period += 0.1 * ((t - self.last) - self.period)
+        self.last = t
+
+    def until_next(self, now: float) -> float | None:
+        if self.last is None or now - self.last > 5 * self.period:
+            return None
+        return self.period - ((now - self.last) % self.period)
+
+
+@dataclass(frozen=True)
+class _Row:
+    """What ReplayAdder reads from a transition."""
+
+    obs: np.ndarray
+    action: float
+    reward: float
+    next_obs: np.ndarray
+    terminal: bool
+    counterfactual: bool

@@ -1,0 +1,144 @@
+"""The distributed actor-learner over Zenoh: processes spawned on this machine, faults
+injected into the learner, and the evidence that nothing is lost or stored twice."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from learner.distributed import DistributedConfig, LocalRun
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _drive_until(run: LocalRun, car: str, step: int, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for who, row in run.poll(0.1):
+            if who == car and row["step"] >= step:
+                return
+        assert run.process(car).is_alive(), f"{car} exited early"
+    raise AssertionError(f"{car} did not reach step {step}")
+
+
+def _finish(run: LocalRun) -> tuple[dict, dict]:
+    """Wait for the cars, stop the learner; the cars' and the learner's figures."""
+    deadline = time.monotonic() + 180
+    while run.cars_running() and time.monotonic() < deadline:
+        run.poll(0.2)
+    assert run.stop("learner") == 0
+    actors = {c: json.loads((run.run_dir / "actors" / f"{c}.json").read_text()) for c in run.cars}
+    return actors, json.loads((run.run_dir / "learner.json").read_text())
+
+
+def _assert_exactly_once(actors: dict, learner: dict) -> None:
+    for car, a in actors.items():
+        produced = a["transitions_produced"]
+        assert produced > 0
+        assert learner["by_car"][car] == produced, "every transition stored, none twice"
+        seqs = learner["receiver"]["cars"][car]
+        assert seqs["skipped"] == 0 and seqs["next"] == produced and not seqs["above"]
+        assert a["experience"]["spool_lost_transitions"] == 0 and a["experience"]["dropped_queue_full"] == 0
+    assert learner["transitions_stored"] == sum(a["transitions_produced"] for a in actors.values())
+
+
+def _config(**changes) -> DistributedConfig:
+    base = dict(steps=300, clean_laps=0, eval_laps=0, record=False, checkpoint_every_s=1.0)
+    return DistributedConfig(**{**base, **changes})
+
+
+def test_learner_killed_and_restarted_loses_and_repeats_nothing(tmp_path):
+    run = LocalRun(_config(steps=400, speedup=4.0), tmp_path)
+    try:
+        run.start_learner()
+        run.start_actor(0)
+        _drive_until(run, "car0", 150)
+        os.kill(run.process("learner").pid, signal.SIGKILL)
+        run.process("learner").join(10)
+        _drive_until(run, "car0", 200)             # driving on with no learner
+        run.start_learner()                        # resumes from its last checkpoint
+        actors, learner = _finish(run)
+    finally:
+        run.close()
+    _assert_exactly_once(actors, learner)
+    period = actors["car0"]["control_period_ms"]
+    assert period["p99"] <= 25.0 + 5.0 and actors["car0"]["crashes"] == 0
+    assert learner["receiver"]["cars"]["car0"]["pulls"] >= 1, "the lost batches came from the car's spool"
+
+
+def test_learner_paused_for_15_s_loses_nothing_and_the_control_loop_does_not_notice(tmp_path):
+    run = LocalRun(_config(steps=260), tmp_path)            # real time: 10 Hz
+    try:
+        run.start_learner()
+        run.start_actor(0)
+        _drive_until(run, "car0", 40)
+        learner = run.process("learner").pid
+        os.kill(learner, signal.SIGSTOP)
+        time.sleep(15.0)
+        os.kill(learner, signal.SIGCONT)
+        actors, learner = _finish(run)
+    finally:
+        run.close()
+    _assert_exactly_once(actors, learner)
+    period = actors["car0"]["control_period_ms"]
+    assert period["p99"] <= 105.0 and period["max"] <= 120.0 and period["overruns"] == 0
+
+
+def test_four_cars_feed_one_learner_without_loss(tmp_path):
+    run = LocalRun(_config(steps=150, actors=4, speedup=5.0), tmp_path)
+    try:
+        run.start_learner()
+        for i in range(4):
+            run.start_actor(i)
+        actors, learner = _finish(run)
+    finally:
+        run.close()
+    assert set(actors) == {"car0", "car1", "car2", "car3"}
+    _assert_exactly_once(actors, learner)
+
+
+def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "viable", "train", "--sim", "--steps", "120", "--speedup", "10",
+           "--clean-laps", "0", "--eval-laps", "2", "--json", "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout)
+    for key in ("steps", "wall_s", "laps", "interventions", "control_period_ms", "weight_latency_ms", "policy_lag",
+                "transitions_produced", "transitions_stored", "learner_updates", "eval"):
+        assert key in summary, key
+    assert summary["steps"] == 120 and summary["collisions"] == 0
+    assert summary["transitions_stored"] == summary["transitions_produced"]
+    assert summary["eval"]["laps"] == 2
+    for name in ("policy.npz", "checkpoint.pt", "recording.rrd", "summary.json"):
+        assert (out / name).is_file(), name
+
+    psutil = pytest.importorskip("psutil")
+    proc = subprocess.Popen([*cmd[:5], "1000", *cmd[6:-1], str(tmp_path / "stopped")], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        children = []
+        while time.monotonic() < deadline and len(children) < 2:
+            children = [c for c in psutil.Process(proc.pid).children(recursive=True)
+                        if "spawn_main" in " ".join(c.cmdline())]
+            time.sleep(0.5)
+        assert len(children) >= 2, "the learner and the car should be running"
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, f"orphans: {alive}"
+    assert json.loads((tmp_path / "stopped" / "summary.json").read_text())["interrupted"] is True

@@ -1,0 +1,169 @@
+"""The actor as a node: the 10 Hz control loop on a platform, linked to the learner.
+
+    sensors -> Actor (numpy policy + exploration, supervisor) -> drive
+
+Everything networked happens off this loop: a transition goes to the ExperienceSender
+(a deque append), new weights come from the PolicySubscriber (a reference read), the
+telemetry record is a reference assignment.  With no learner the car drives on the
+weights it has and the supervisor keeps it safe; its experience waits in the spool.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from shared.keys import CarKeys
+from shared.messages import Telemetry
+from shared.policy import PolicyWeights
+from vehicle.actor import Actor, ActorConfig, ActorStep
+from vehicle.experience_sender import ExperienceSender
+from vehicle.policy_subscriber import PolicySubscriber
+from vehicle.spool import Spool
+from vehicle.telemetry import TelemetryPublisher
+
+
+@dataclass(frozen=True)
+class ActorNodeConfig:
+    period_s: float = 0.1               # the control period (10 Hz on the car; shorter runs the sim faster)
+    steps: int = 0                      # stop after this many control steps (0: until stopped)
+    stop_after_clean_laps: int = 0      # stop after this many consecutive laps without an intervention
+    spool_dir: str = "spool"
+    spool_batches: int = 10_000         # the spool's bound (batches of `batch_size`)
+    batch_size: int = 20                # transitions per experience batch (or what waited `batch_delay_s`)
+    batch_delay_s: float = 0.02
+    fetch_timeout_s: float = 2.0        # how long to ask for the learner's current policy at start
+    scan_decimation: int = 4            # telemetry carries every n-th beam
+
+
+@dataclass
+class ControlTiming:
+    """Periods between control steps (ms) and deadline overruns."""
+
+    periods_ms: list
+    overruns: int = 0
+
+    def summary(self) -> dict:
+        p = np.asarray(self.periods_ms) if self.periods_ms else np.zeros(1)
+        return {"p50": round(float(np.percentile(p, 50)), 2), "p99": round(float(np.percentile(p, 99)), 2),
+                "max": round(float(p.max()), 2), "overruns": self.overruns}
+
+
+def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig,
+              stop: threading.Event, *, on_step: Callable[[int, ActorStep, dict], None] | None = None,
+              reset: Callable[[], None] | None = None) -> dict:
+    """Drive until `stop` is set, `config.steps` are done or the clean-lap goal is met;
+    returns the run's figures.  `reset` puts a crashed car back (the simulator)."""
+    spool = Spool(Path(config.spool_dir), max_batches=config.spool_batches)
+    sender = ExperienceSender(session, keys, spool, batch_size=config.batch_size, max_delay_s=config.batch_delay_s)
+    policies = PolicySubscriber(session, keys, current=None)
+    telemetry = TelemetryPublisher(session, keys, scan_decimation=config.scan_decimation)
+    sender.start()
+    telemetry.start()
+    actor.adder = sender.put
+    try:
+        policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
+        result = _loop(platform, actor, policies, telemetry, keys.car, config, stop, on_step, reset)
+        latency = list(policies.in_use_latency_ms)
+        return result | {"weight_latency_ms": _percentiles(latency), "weight_latency_ms_all": latency,
+                         "experience": sender.stats(), "policy": policies.stats()}
+    finally:
+        telemetry.close()
+        policies.close()
+        sender.close()
+
+
+def _warm_up(platform, actor: Actor) -> None:
+    """Call what the loop calls once before the clock starts (numba loads compiled code
+    on first use)."""
+    sensors = platform.sensors()
+    actor.policy.act(sensors.observation())
+    if actor.supervisor is not None:
+        actor.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=0.0)
+
+
+def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, reset) -> dict:
+    _warm_up(platform, actor)
+    timing = ControlTiming([])
+    speed = actor.config.speed
+    clean_laps = 0
+    lap_interventions = 0
+    step = 0
+    start = time.monotonic()
+    deadline = start
+    last = None
+    while not stop.is_set() and (config.steps == 0 or step < config.steps):
+        now = time.monotonic()
+        tick = time.time()                            # telemetry's stamp: when this step began
+        if last is not None:
+            timing.periods_ms.append((now - last) * 1000.0)
+        last = now
+
+        new = policies.take()
+        if new is not None:
+            actor.set_policy(new)
+        sensors = platform.sensors()
+        s = actor.step(sensors)
+        if s.crashed and reset is not None:          # the baseline's crash: put the car back
+            reset()
+            sensors = platform.sensors()
+            s = actor.step(sensors)
+        platform.drive(s.steering, speed)
+        info = platform.sensors().info
+        lap_interventions += s.intervened
+        if info.get("lap_completed"):
+            clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
+            lap_interventions = 0
+        telemetry.publish(_telemetry(car, step, tick, sensors, s, actor, info))
+        step += 1
+        if on_step is not None:
+            on_step(step, s, info)
+        if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
+            break
+
+        deadline += config.period_s
+        wait = deadline - time.monotonic()
+        if wait > 0:
+            stop.wait(wait)
+        else:                                         # late: count it, do not try to catch up
+            timing.overruns += 1
+            deadline = time.monotonic()
+    st = actor.stats
+    return {"steps": step, "wall_s": round(time.monotonic() - start, 3), "laps": st.laps,
+            "clean_laps": clean_laps, "interventions": st.interventions, "emergencies": st.emergencies,
+            "crashes": st.crashes, "transitions_produced": st.transitions + st.counterfactuals,
+            "policy_version": actor.policy_version, "policy_swaps": st.policy_swaps,
+            "control_period_ms": timing.summary()}
+
+
+def _percentiles(values: list) -> dict:
+    if not values:
+        return {"p50": None, "p99": None}
+    return {"p50": round(float(np.percentile(values, 50)), 2), "p99": round(float(np.percentile(values, 99)), 2)}
+
+
+def _telemetry(car: str, step: int, tick: float, sensors, s: ActorStep, actor: Actor, info: dict) -> Telemetry:
+    tr = s.transition
+    return Telemetry(car=car, step=step, time=tick, pose=tuple(map(float, sensors.pose)),
+                     speed=float(sensors.speed), steer_agent=float(s.agent_action), steer_applied=float(s.steering),
+                     intervened=bool(s.intervened), policy_version=int(actor.policy_version),
+                     reward=float(tr.reward) if tr is not None else 0.0, laps=int(actor.stats.laps),
+                     collision=bool(info.get("collision", False)),
+                     emergency="emergency" if s.emergency else "",
+                     scan=np.asarray(sensors.ranges, np.float32), scan_angle_min=float(sensors.angle_min),
+                     scan_angle_increment=float(sensors.angle_increment))
+
+
+def untrained_policy() -> PolicyWeights:
+    """Version 0, until the learner's first weights arrive: all zeros, so it steers
+    straight (plus exploration) and the supervisor does the rest."""
+    from shared.policy import layer_names, mlp_architecture
+
+    arch = mlp_architecture()
+    return PolicyWeights(0, arch, {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)})
