@@ -14,17 +14,12 @@ import json
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
-from shared.builtin_track import builtin_track
-from shared.track import load_track
+from tracks import MAPS_DIR, benchmark_tracks
 from vehicle.pure_pursuit import PurePursuit
 from vehicle.sim import SimCar
-
-MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
-
 
 def bench_track(track, steps: int) -> dict:
     car = SimCar(track)
@@ -59,14 +54,10 @@ def bench_track(track, steps: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--maps", default=str(Path(__file__).resolve().parents[2] / "shared" / "maps"))
+    ap.add_argument("--maps", default=str(MAPS_DIR))
     ap.add_argument("--steps", type=int, default=5000)
     args = ap.parse_args()
-    tracks = {"builtin": builtin_track()}
-    for name in MAPS:
-        path = Path(args.maps) / name / f"{name}.yaml"
-        if path.is_file():
-            tracks[name] = load_track(path)
+    tracks = benchmark_tracks(args.maps)
     results = {name: bench_track(t, args.steps) for name, t in tracks.items()}
     print(json.dumps({
         "benchmark": "sim_speed",

@@ -135,20 +135,16 @@ def derivatives(state, sv, acc, p, out):
 
 
 @numba.njit(cache=True)
-def physics_step(state, steer_target, speed_target, p, dt, integrator):
-    """One physics step in place: controllers, then RK4 or Euler with inputs held."""
+def _step(state, steer_target, speed_target, p, dt, integrator, k):
+    """One physics step in place, with k (5, 7) as scratch (so a loop allocates nothing)."""
     sv = steering_rate(steer_target, state[STEER], p, dt)
     acc = acceleration(speed_target, state[SPEED], p)
-    k1 = np.empty(STATE_SIZE)
+    k1, k2, k3, k4, tmp = k[0], k[1], k[2], k[3], k[4]
     derivatives(state, sv, acc, p, k1)
     if integrator == EULER:
         for i in range(STATE_SIZE):
             state[i] += dt * k1[i]
     else:
-        k2 = np.empty(STATE_SIZE)
-        k3 = np.empty(STATE_SIZE)
-        k4 = np.empty(STATE_SIZE)
-        tmp = np.empty(STATE_SIZE)
         for i in range(STATE_SIZE):
             tmp[i] = state[i] + 0.5 * dt * k1[i]
         derivatives(tmp, sv, acc, p, k2)
@@ -165,11 +161,27 @@ def physics_step(state, steer_target, speed_target, p, dt, integrator):
 
 
 @numba.njit(cache=True)
+def physics_step(state, steer_target, speed_target, p, dt, integrator):
+    """One physics step in place: controllers, then RK4 or Euler with inputs held."""
+    _step(state, steer_target, speed_target, p, dt, integrator, np.empty((5, STATE_SIZE)))
+
+
+@numba.njit(cache=True)
 def advance(state, steer_targets, speed_target, p, dt, integrator):
     """Run len(steer_targets) physics steps in place (one target per step, so a
     steering delay is just a shifted target sequence)."""
-    for k in range(steer_targets.shape[0]):
-        physics_step(state, steer_targets[k], speed_target, p, dt, integrator)
+    k = np.empty((5, STATE_SIZE))
+    for i in range(steer_targets.shape[0]):
+        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
+
+
+@numba.njit(cache=True)
+def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
+    """Run n_steps physics steps in place with one steering target (the supervisor's
+    prediction of an action held for a period)."""
+    k = np.empty((5, STATE_SIZE))
+    for _ in range(n_steps):
+        _step(state, steer_target, speed_target, p, dt, integrator, k)
 
 
 @numba.njit(cache=True)
@@ -177,14 +189,45 @@ def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """States after each of n_steps physics steps with a constant target: (n_steps, 7).
     `state` is not modified."""
     s = state.copy()
+    k = np.empty((5, STATE_SIZE))
     out = np.empty((n_steps, STATE_SIZE))
-    for k in range(n_steps):
-        physics_step(s, steer_target, speed_target, p, dt, integrator)
-        out[k] = s
+    for i in range(n_steps):
+        _step(s, steer_target, speed_target, p, dt, integrator, k)
+        out[i] = s
     return out
 
 
 def initial_state(x: float, y: float, yaw: float, speed: float = 0.0, steer: float = 0.0) -> np.ndarray:
     state = np.zeros(STATE_SIZE)
     state[X], state[Y], state[YAW], state[SPEED], state[STEER] = x, y, yaw, speed, steer
+    return state
+
+
+@numba.njit(cache=True)
+def steady_state(x, y, yaw, speed, steer, p):
+    """The full state of a car cornering steadily at `steer`: yaw rate and slip angle are the
+    ones the model settles to (they settle within ~0.05 s at 2 m/s).
+
+    A localiser reports pose, speed and steering but not yaw rate or slip; the kernel's
+    transitions and the supervisor's prediction both start from this state, so they agree.
+    """
+    state = np.zeros(STATE_SIZE)
+    state[X], state[Y], state[YAW], state[SPEED], state[STEER] = x, y, yaw, speed, steer
+    if abs(speed) < p[_VKIN]:
+        state[YAW_RATE] = speed / (p[_LF] + p[_LR]) * math.tan(steer)
+        return state
+    # yaw-rate and slip derivatives are affine in (yaw rate, slip): solve d/dt = 0
+    d0 = np.empty(STATE_SIZE)
+    dr = np.empty(STATE_SIZE)
+    db = np.empty(STATE_SIZE)
+    derivatives(state, 0.0, 0.0, p, d0)
+    state[YAW_RATE] = 1.0
+    derivatives(state, 0.0, 0.0, p, dr)
+    state[YAW_RATE], state[SLIP] = 0.0, 1.0
+    derivatives(state, 0.0, 0.0, p, db)
+    a11, a12 = dr[YAW_RATE] - d0[YAW_RATE], db[YAW_RATE] - d0[YAW_RATE]
+    a21, a22 = dr[SLIP] - d0[SLIP], db[SLIP] - d0[SLIP]
+    det = a11 * a22 - a12 * a21
+    state[YAW_RATE] = (-d0[YAW_RATE] * a22 + d0[SLIP] * a12) / det
+    state[SLIP] = (-d0[SLIP] * a11 + d0[YAW_RATE] * a21) / det
     return state

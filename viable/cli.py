@@ -13,6 +13,7 @@ from shared.errors import EXIT_BAD_INPUT, InputError
 
 # command -> (module with build_parser() and run(args), one-line help)
 COMMANDS = {
+    "kernel": ("viable.commands.kernel", "build, check or draw a viability kernel"),
     "sim": ("viable.commands.sim", "drive a simulated car with a scripted driver"),
     "track": ("viable.commands.track", "export the built-in track as map_server files"),
 }

@@ -1,0 +1,90 @@
+"""`viable kernel check`: an exhaustive verification of a kernel file against its map.
+
+- cells and table: the track cells and the transition table are rebuilt from the map and
+  the shared vehicle model and compared with the file's;
+- inside K0: every safe state's footprint is clear;
+- closed: every safe state has a mode whose checked points are all safe;
+- maximal: no removed state of K0 has a mode whose checked points are all safe (the
+  kernel cannot grow by one state);
+- greatest: closed and maximal do not rule out removed states that would keep each other
+  alive, so the fixed point is rebuilt from K0 and compared with the file, state for state.
+All of them test every state (64 at a time).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+from numba import prange
+
+from kernels.fixed_point import greatest_fixed_point
+from kernels.footprint import safe_footprints
+from kernels.grid import cell_grid, popcount
+from kernels.kernel import Kernel
+from kernels.lattice import Lattice, count_bits, open_bits, scatter_states
+from kernels.transitions import transition_table
+from shared.track import Track
+
+
+@numba.njit(parallel=True, cache=True)
+def _tally(safe, k0, S, active, plane_words, offset, shift, valid):
+    """Per state class, over all words: (safe states with no safe mode, removed states of
+    K0 with a safe mode, safe states outside K0).  k0 is per heading."""
+    planes = offset.shape[0]
+    out = np.zeros((planes, 3), dtype=np.int64)
+    for p in prange(planes):
+        base = p * plane_words
+        k0_base = (p // S) * plane_words
+        for a in range(active.shape[0]):
+            j = active[a]
+            live, free = safe[base + j], k0[k0_base + j]
+            if live != 0:
+                out[p, 0] += popcount(live & ~open_bits(live, safe, p, j, offset, shift, valid))
+                out[p, 2] += popcount(live & ~free)
+            removed = free & ~live
+            if removed != 0:
+                out[p, 1] += popcount(open_bits(removed, safe, p, j, offset, shift, valid))
+    return out.sum(axis=0)
+
+
+@numba.njit(parallel=True, cache=True)
+def _differ(a, b):
+    n = a.shape[0]
+    chunks = 64
+    out = np.zeros(chunks, dtype=np.int64)
+    step = (n + chunks - 1) // chunks
+    for c in prange(chunks):
+        for i in range(c * step, min(n, (c + 1) * step)):
+            out[c] += popcount(a[i] ^ b[i])
+    return out.sum()
+
+
+def check_kernel(kernel: Kernel, track: Track) -> dict:
+    """Verify `kernel` against `track` (already matched by digest); returns the findings."""
+    start = time.perf_counter()
+    p, S = kernel.params, kernel.params.steering_states
+    grid = cell_grid(track, p.cell)
+    cells_match = (grid.rows, grid.cols) == (kernel.rows, kernel.cols) and np.array_equal(grid.track,
+                                                                                          kernel.track_mask())
+    table_matches = transition_table(p, kernel.vehicle).equal(kernel.table)
+    result = {"states": kernel.n_states, "safe_states": kernel.safe_states, "cells_match": bool(cells_match),
+              "table_matches_model": bool(table_matches)}
+    if not cells_match:
+        return {**result, "closed": False, "maximal": False, "greatest": False, "inside_k0": False,
+                "seconds": round(time.perf_counter() - start, 3)}
+    lattice = Lattice.of(grid, kernel.table)
+    k0 = safe_footprints(grid, p, kernel.vehicle, lattice).ravel()
+    safe = np.zeros(lattice.planes * lattice.plane_words, dtype=np.uint64)
+    packed = np.zeros(kernel.n_states // 64 + 2, dtype=np.uint64)
+    packed.view(np.uint8)[:kernel.safe.size] = kernel.safe
+    scatter_states(packed, lattice.track, lattice.active, lattice.plane_words, lattice.planes, safe)
+    closure_violations, could_be_added, safe_outside_k0 = (int(v) for v in _tally(
+        safe, k0, S, lattice.active, lattice.plane_words, *lattice.evaluation()))
+    differ = int(_differ(greatest_fixed_point(k0, lattice), safe))
+    return {**result, "closed": closure_violations == 0, "maximal": could_be_added == 0, "greatest": differ == 0,
+            "inside_k0": safe_outside_k0 == 0, "k0_states": count_bits(k0) * S,
+            "closure_violations": closure_violations, "removed_with_a_safe_mode": could_be_added,
+            "states_differing_from_the_fixed_point": differ, "safe_outside_k0": safe_outside_k0,
+            "seconds": round(time.perf_counter() - start, 3)}

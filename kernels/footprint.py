@@ -1,0 +1,129 @@
+"""K0: the (cell, heading) states where the car's footprint, plus a margin, touches no wall
+wherever in the cell and heading bin the car actually is.
+
+The footprint is the car's rectangle (length x width, plus `margin` on every side), grown
+to cover every pose of the cell and bin (`covering_footprint`: +3 to +4 cm at the paper's
+2.5 cm cells and 41 headings), centred on the cell centre and turned to the bin's heading.
+It is safe when its interior overlaps no wall cell (a cell over an occupied pixel or past
+the map edge); that is exact on the map's pixels when a pixel is a whole number of cells,
+and conservative by under a cell otherwise.
+
+Rather than testing every state, each run of wall cells next to the track "paints" the cells from
+which a car at that heading would overlap it: a per-heading stencil of row intervals
+(the rectangle is convex).  A footprint that overlaps any wall also overlaps one next to a
+free cell of the same region (follow the segment from the centre), so wall cells next to
+track cells are enough.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+from kernels.grid import CellGrid
+from kernels.lattice import Lattice
+from kernels.params import KernelParams
+from shared.vehicle_model import VehicleParams
+
+
+def covering_footprint(params: KernelParams, vehicle: VehicleParams) -> tuple[float, float]:
+    """Half length and half width of the rectangle, at a cell centre and a bin's heading,
+    that holds the car's footprint plus the margin at *every* pose of that cell and bin.
+
+    Turning a rectangle (a, b) by up to half a bin d stays inside (a cos d + b sin d,
+    b cos d + a sin d); moving its centre anywhere in the cell shifts it by at most
+    cell / sqrt(2) along either of its axes.  So a state of K0 is safe for the car however
+    it sits in its cell and bin, not just at the centre.
+    """
+    a = 0.5 * vehicle.length + params.margin
+    b = 0.5 * vehicle.width + params.margin
+    d = 0.5 * params.heading_bin
+    shift = params.cell / math.sqrt(2.0)
+    return a * math.cos(d) + b * math.sin(d) + shift, b * math.cos(d) + a * math.sin(d) + shift
+
+
+def stencils(params: KernelParams, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray, int]:
+    """Column intervals lo[h, r], hi[h, r] (r = row offset + D) of cells whose square
+    overlaps the covering footprint's interior when the car sits at the centre of cell
+    (0, 0).  Empty rows have lo > hi.  Returns (lo, hi, D)."""
+    e = params.cell
+    a, b = covering_footprint(params, vehicle)
+    reach = math.hypot(a, b) + e
+    D = int(math.ceil(reach / e)) + 1
+    offsets = np.arange(-D, D + 1)
+    cx, cy = np.meshgrid(offsets * e, offsets * e)           # [row, col] cell centre offsets
+    half = 0.5 * e
+    H = params.headings
+    lo = np.full((H, 2 * D + 1), 1, dtype=np.int32)
+    hi = np.full((H, 2 * D + 1), 0, dtype=np.int32)
+    for h in range(H):
+        th = h * params.heading_bin
+        ux, uy = math.cos(th), math.sin(th)
+        ext_x = a * abs(ux) + b * abs(uy)
+        ext_y = a * abs(uy) + b * abs(ux)
+        cell_u = half * (abs(ux) + abs(uy))
+        # separating-axis test between each cell square and the rectangle (strict: touching is not overlap)
+        overlap = ((np.abs(cx) < ext_x + half) & (np.abs(cy) < ext_y + half)
+                   & (np.abs(cx * ux + cy * uy) < a + cell_u)
+                   & (np.abs(-cx * uy + cy * ux) < b + cell_u))
+        for r in range(2 * D + 1):
+            cols = np.nonzero(overlap[r])[0]
+            if cols.size:
+                lo[h, r], hi[h, r] = cols[0] - D, cols[-1] - D
+    return lo, hi, D
+
+
+def boundary_walls(grid: CellGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wall cells (the ring just off the grid included) 4-adjacent to a track cell, as
+    runs along rows: (row, first col, last col)."""
+    t = np.pad(grid.track, 1)
+    near = np.zeros_like(t)
+    near[1:, :] |= t[:-1, :]
+    near[:-1, :] |= t[1:, :]
+    near[:, 1:] |= t[:, :-1]
+    near[:, :-1] |= t[:, 1:]
+    walls = near & np.pad(grid.wall, 1, constant_values=True)
+    edges = np.diff(np.pad(walls, ((0, 0), (1, 1))).astype(np.int8), axis=1)
+    r0, c0 = np.nonzero(edges == 1)
+    r1, c1 = np.nonzero(edges == -1)          # same rows, same order: runs never overlap
+    return (r0 - 1).astype(np.int32), (c0 - 1).astype(np.int32), (c1 - 2).astype(np.int32)
+
+
+@numba.njit(parallel=True, cache=True)
+def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, pad_rows, pad_cols, out):
+    """out[h] = the track bits less the cells some wall run's stencil covers at heading h."""
+    H = lo.shape[0]
+    width = words * 64
+    for h in prange(H):
+        plane = out[h]
+        plane[:] = track
+        for b in range(run_r.shape[0]):
+            for k in range(2 * D + 1):
+                a, z = lo[h, k], hi[h, k]
+                r = run_r[b] + k - D + pad_rows
+                if a > z or r < 0 or r >= rows:
+                    continue
+                c0 = max(0, run_c0[b] + a + pad_cols)
+                c1 = min(width - 1, run_c1[b] + z + pad_cols)
+                if c0 > c1:
+                    continue
+                w0, w1 = c0 >> 6, c1 >> 6
+                for w in range(w0, w1 + 1):
+                    m = ~np.uint64(0)
+                    if w == w0:
+                        m &= ~np.uint64(0) << np.uint64(c0 & 63)
+                    if w == w1 and (c1 & 63) != 63:
+                        m &= (np.uint64(1) << np.uint64((c1 & 63) + 1)) - np.uint64(1)
+                    plane[r * words + w] &= ~m
+
+
+def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams, lattice: Lattice) -> np.ndarray:
+    """K0 as bitmaps, uint64 [heading, plane_words] on the lattice's padded grid."""
+    lo, hi, D = stencils(params, vehicle)
+    runs = boundary_walls(grid)
+    out = np.empty((params.headings, lattice.plane_words), dtype=np.uint64)
+    _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.pad_rows, lattice.pad_cols, out)
+    return out

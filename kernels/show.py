@@ -1,0 +1,59 @@
+"""`viable kernel show`: one heading's slice of the kernel drawn over the track (like
+Fig. 4 of the paper): walls dark, track cells where a car at that heading is doomed (or
+does not fit) light, safe cells coloured, an arrow for the heading."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from kernels.kernel import Kernel
+from kernels.transitions import heading_bin, steering_state
+
+WALL = (40, 40, 40)
+UNSAFE = (235, 225, 215)
+SAFE = (30, 120, 210)
+
+
+def heading_slice(kernel: Kernel, heading: float, steering: float = 0.0) -> tuple[np.ndarray, int, int]:
+    """bool (rows, cols) of the cells safe at world `heading`, and the heading bin and
+    steering state used."""
+    p = kernel.params
+    h = heading_bin(heading - kernel.map.origin[2], p.headings)
+    s = steering_state(steering, p) if p.steering else 0
+    plane = h * p.steering_states + s
+    n = kernel.n_cells
+    bits = np.unpackbits(kernel.safe, count=kernel.n_states, bitorder="little")[plane * n:(plane + 1) * n]
+    track = kernel.track_mask()
+    out = np.zeros_like(track)
+    out[track] = bits.astype(bool)
+    return out, h, s
+
+
+def render(kernel: Kernel, heading: float, steering: float = 0.0, scale: int = 1) -> tuple[Image.Image, dict]:
+    """The picture, and what it shows (heading bin, safe cells)."""
+    safe, h, s = heading_slice(kernel, heading, steering)
+    track = kernel.track_mask()
+    rgb = np.empty(track.shape + (3,), dtype=np.uint8)
+    rgb[:] = WALL
+    rgb[track] = UNSAFE
+    rgb[safe] = SAFE
+    image = Image.fromarray(np.flipud(rgb))          # row 0 is the bottom of the map
+    if scale > 1:
+        image = image.resize((image.width * scale, image.height * scale), Image.NEAREST)
+    # the heading, as an arrow in the top-left corner
+    draw = ImageDraw.Draw(image)
+    size = max(12, min(image.size) // 12)
+    cx, cy = size + 4, size + 4
+    th = h * kernel.params.heading_bin                 # map frame: the picture's axes
+    tip = (cx + size * math.cos(th), cy - size * math.sin(th))
+    draw.ellipse((cx - size - 2, cy - size - 2, cx + size + 2, cy + size + 2), fill=(255, 255, 255))
+    draw.line((cx - size * math.cos(th), cy + size * math.sin(th)) + tip, fill=(200, 30, 30), width=3)
+    for side in (2.6, -2.6):
+        draw.line(tip + (tip[0] + 0.4 * size * math.cos(th + side), tip[1] - 0.4 * size * math.sin(th + side)),
+                  fill=(200, 30, 30), width=3)
+    info = {"heading_bin": h, "heading": round(th + kernel.map.origin[2], 6), "steering_state": s,
+            "safe_cells": int(safe.sum()), "track_cells": int(track.sum())}
+    return image, info
