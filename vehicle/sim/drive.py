@@ -1,41 +1,62 @@
 """Drive one simulated car with a driver for a number of steps and report what happened.
 
-A collision ends the episode: the car is put back at the start and the count goes up.
+A collision ends the episode: the car is put back at the start (or wherever `start`
+says) and the count goes up.  With a supervisor, every action the driver picks is checked
+first and the applied action may be the supervisor's; the report then counts its
+interventions and emergencies.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from typing import Callable
 
 from vehicle.sim.car import SimCar
 
 
 def drive(car: SimCar, driver, steps: int, seed: int | None = None,
-          on_step: Callable[[int], None] | None = None) -> dict:
-    """Run `steps` agent steps; returns collisions, laps, lap times and progress."""
-    obs, info = car.reset(seed=seed)
-    driver.reset()
+          on_step: Callable[[int], None] | None = None, supervisor=None,
+          start: Callable[[], dict] | None = None) -> dict:
+    """Run `steps` agent steps; returns collisions, laps, lap times and progress (and, with a
+    supervisor, interventions, emergencies and why).  `start()` gives the reset options of
+    each episode (e.g. a random pose in the kernel); None starts at the track's start pose."""
+
+    def reset(seed=None):
+        out = car.reset(seed=seed, options=start() if start is not None else None)
+        driver.reset()
+        if supervisor is not None:
+            supervisor.reset()
+        return out
+
+    obs, info = reset(seed)
     collisions = 0
     lap_times: list[float] = []
     progress = 0.0          # metres along the centerline, summed over episodes
     laps = 0
-    start = time.perf_counter()
+    reasons: Counter[str] = Counter()
+    emergencies = 0
+    begin = time.perf_counter()
     for step in range(steps):
-        obs, _, terminated, truncated, info = car.step(driver.act(obs, info))
+        action = driver.act(obs, info)
+        if supervisor is not None:
+            decision = supervisor.check(info["pose"], info["speed"], info["steering"], action)
+            reasons[decision.reason] += 1
+            emergencies += decision.emergency
+            action = decision.action
+        obs, _, terminated, truncated, info = car.step(action)
         if info["lap_completed"]:
             laps += 1
             lap_times.append(round(info["lap_time_s"], 3))
         if terminated or truncated:
             collisions += int(terminated)
             progress += info["progress_m"]
-            obs, info = car.reset()
-            driver.reset()
+            obs, info = reset()
         if on_step is not None:
             on_step(step)
     progress += info["progress_m"]
-    wall = time.perf_counter() - start
-    return {
+    wall = time.perf_counter() - begin
+    result = {
         "steps": steps,
         "collisions": collisions,
         "laps": laps,
@@ -45,3 +66,14 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
         "wall_s": round(wall, 3),
         "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
     }
+    if supervisor is not None:
+        interventions = steps - reasons["safe"]
+        laps_driven = steps * car.config.speed * car.config.agent_dt / car.track.length   # track lengths driven
+        result.update({
+            "interventions": interventions,
+            "interventions_per_lap": round(interventions / laps_driven, 2) if laps_driven > 0 else None,
+            "emergencies": emergencies,
+            "agent_action_fraction": round(reasons["safe"] / steps, 4) if steps else None,
+            "reasons": dict(reasons),
+        })
+    return result

@@ -1,41 +1,95 @@
-"""`viable sim`: drive one simulated car with a scripted driver and report what happened."""
+"""`viable sim`: drive one simulated car with a scripted driver and report what happened,
+optionally under the supervisor, with the faults a real car has (noise, less grip)."""
 
 from __future__ import annotations
 
 import argparse
+import math
 
 from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, positive_int,
                                     progress)
 
 
+def _non_negative(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = Parser(description="Drive a simulated car and report collisions, laps and lap times.")
+    p = Parser(description="Drive a simulated car and report collisions, laps and lap times "
+                           "(and, with --supervisor, interventions and emergencies).")
     add_map_argument(p)
     from vehicle.drivers import DRIVERS
     p.add_argument("--policy", choices=DRIVERS, default="pure-pursuit", help="the driver (default: pure-pursuit)")
     p.add_argument("--steps", type=positive_int, default=3000, help="agent steps at 10 Hz (default: 3000)")
     p.add_argument("--seed", type=int, default=0, help="seed for noise and random drivers (default: 0)")
-    p.add_argument("--speed", type=float, default=2.0, help="constant speed target, m/s (default: 2.0)")
+    p.add_argument("--speed", type=_positive, default=2.0, help="constant speed target, m/s (default: 2.0)")
+    p.add_argument("--supervisor", metavar="M.kernel", default=None,
+                   help="check every action against this kernel (built for the same map) and replace unsafe ones")
+    p.add_argument("--start-in-kernel", action="store_true",
+                   help="start each episode at a random pose of the kernel (needs --supervisor)")
+    faults = p.add_argument_group("faults of a real car")
+    faults.add_argument("--pose-noise", type=_non_negative, default=0.0, help="m, Gaussian on the reported position")
+    faults.add_argument("--heading-noise", type=_non_negative, default=0.0,
+                        help="rad, Gaussian on the reported heading")
+    faults.add_argument("--lidar-noise", type=_non_negative, default=0.01, help="m, Gaussian (default: 0.01)")
+    faults.add_argument("--friction-scale", type=_positive, default=1.0,
+                        help="the car's tyre friction relative to the model's (default: 1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
 
 def run(args) -> int:
+    from shared.errors import InputError
     from vehicle.drivers import make_driver
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.drive import drive
 
     track = load_map(args.map)
-    car = SimCar(track, SimConfig(speed=args.speed))
+    config = SimConfig(speed=args.speed, pose_noise=args.pose_noise, heading_noise=args.heading_noise,
+                       lidar_noise=args.lidar_noise, friction_scale=args.friction_scale)
+    supervisor, start = None, None
+    if args.supervisor is not None:
+        import numpy as np
+
+        from kernels import load_kernel
+        from vehicle.supervisor import Supervisor
+
+        kernel = load_kernel(args.supervisor, track=track)
+        if abs(kernel.params.speed - args.speed) > 1e-9:
+            raise InputError(args.supervisor, f"built for {kernel.params.speed} m/s, but --speed is {args.speed}")
+        supervisor = Supervisor(kernel, track)
+        if args.start_in_kernel:
+            rng = np.random.default_rng(args.seed)
+            start = lambda: {"pose": kernel.random_pose(rng)}          # noqa: E731
+    elif args.start_in_kernel:
+        raise InputError("--start-in-kernel", "needs --supervisor (the kernel to start in)")
+    car = SimCar(track, config)
     driver = make_driver(args.policy, track, seed=args.seed)
     with progress(args.steps, "sim", enabled=True) as bar:
-        result = drive(car, driver, args.steps, seed=args.seed, on_step=lambda _: bar.update())
+        result = drive(car, driver, args.steps, seed=args.seed, on_step=lambda _: bar.update(),
+                       supervisor=supervisor, start=start)
     result = {"map": map_name(args.map), "policy": args.policy, "seed": args.seed,
-              "track_length_m": round(track.length, 3), **result}
+              "track_length_m": round(track.length, 3), "supervisor": args.supervisor,
+              "faults": {"pose_noise": args.pose_noise, "heading_noise": args.heading_noise,
+                         "lidar_noise": args.lidar_noise, "friction_scale": args.friction_scale}, **result}
     if args.json:
         emit_json(result)
     else:
         lap = f", mean lap {result['mean_lap_time_s']} s" if result["laps"] else ""
         print(f"{result['map']}: {args.policy}, {result['steps']} steps, {result['collisions']} collisions, "
               f"{result['laps']} laps{lap}, {result['progress_m']} m")
+        if supervisor is not None:
+            print(f"supervisor: {result['interventions']} interventions ({result['interventions_per_lap']} per lap), "
+                  f"{result['emergencies']} emergencies, agent's own action {100 * result['agent_action_fraction']:.1f} %"
+                  " of steps")
     return 0

@@ -1,0 +1,78 @@
+"""Supervisor speed: the time of one `Supervisor.check` call, through the public Python
+API, on the actions of agents meant to break it (a realistic mix of safe actions, pure
+pursuit, mode fallbacks and, with pose noise, emergencies).
+
+    python benchmarks/supervisor_speed.py [--maps DIR] [--steps N]
+
+Prints one JSON object.  For each map: `random` and `bang-bang` drive the simulated car
+(pose noise 0.02 m, 10 % less grip) for N steps each under the supervisor; every check is
+timed with perf_counter_ns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections import Counter
+import numpy as np
+
+from kernels import build_kernel
+from tracks import MAPS_DIR, benchmark_tracks
+from vehicle.drivers import make_driver
+from vehicle.sim import SimCar, SimConfig
+from vehicle.supervisor import Supervisor
+
+def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int) -> tuple[list[float], Counter]:
+    car = SimCar(track, SimConfig(pose_noise=0.02, friction_scale=0.9))
+    driver = make_driver(agent, track, seed=seed)
+    obs, info = car.reset(seed=seed)
+    supervisor.reset()
+    times, reasons = [], Counter()
+    for _ in range(steps):
+        action = driver.act(obs, info)
+        start = time.perf_counter_ns()
+        decision = supervisor.check(info["pose"], info["speed"], info["steering"], action)
+        times.append((time.perf_counter_ns() - start) / 1000)
+        reasons[decision.reason] += 1
+        obs, _, terminated, _, info = car.step(decision.action)
+        if terminated:
+            obs, info = car.reset()
+            supervisor.reset()
+    return times, reasons
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", default=str(MAPS_DIR))
+    ap.add_argument("--steps", type=int, default=10000, help="steps per agent and map")
+    args = ap.parse_args()
+    tracks = benchmark_tracks(args.maps)
+    per_map, everything, reasons = {}, [], Counter()
+    for name, track in tracks.items():
+        supervisor = Supervisor(build_kernel(track), track)
+        time_checks(track, supervisor, "random", 200, seed=99)          # compile / warm up
+        times = []
+        for seed, agent in enumerate(("random", "bang-bang")):
+            t, r = time_checks(track, supervisor, agent, args.steps, seed)
+            times += t
+            reasons += r
+        per_map[name] = {"median_us": round(float(np.median(times)), 2),
+                         "p99_us": round(float(np.percentile(times, 99)), 2),
+                         "max_us": round(float(np.max(times)), 1), "checks": len(times)}
+        everything += times
+    print(json.dumps({
+        "benchmark": "supervisor_speed", "python": platform.python_version(), "machine": platform.machine(),
+        "conditions": {"agents": ["random", "bang-bang"], "pose_noise": 0.02, "friction_scale": 0.9},
+        "bar": {"median_us_max": 20, "p99_us_max": 100},
+        "median_us": round(float(np.median(everything)), 2),
+        "p99_us": round(float(np.percentile(everything, 99)), 2),
+        "checks_per_s": round(1e6 / float(np.mean(everything))),
+        "reasons": {k: round(v / sum(reasons.values()), 4) for k, v in reasons.most_common()},
+        "maps": per_map,
+    }))
+
+
+if __name__ == "__main__":
+    main()

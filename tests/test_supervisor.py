@@ -1,0 +1,184 @@
+"""The supervisor: each branch of the decision, an agent that aims at a wall, a short
+adversarial safety run, and `viable sim --supervisor`."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from kernels import build_kernel, save_kernel
+from shared.builtin_track import builtin_track, export_builtin
+from shared.errors import InputError
+from shared.track import Track
+from tests.conftest import ring_track
+from vehicle.drivers import make_driver
+from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.drive import drive
+from vehicle.supervisor import Supervisor, SupervisorConfig
+
+
+@pytest.fixture(scope="module")
+def builtin():
+    track = builtin_track()
+    return track, build_kernel(track)
+
+
+@pytest.fixture(scope="module")
+def ring():
+    track = ring_track(3.0, 1.6)             # a 1.4 m corridor round a circle of radius 2.3 m
+    return track, build_kernel(track)
+
+
+def _on_ring(angle: float, radius: float, towards: float = 0.0):
+    """A pose on the ring at polar `angle`, driving counter-clockwise, turned `towards` rad
+    to the left (outwards is negative)."""
+    return radius * math.cos(angle), radius * math.sin(angle), angle + math.pi / 2 + towards
+
+
+# ------------------------------------------------------------------ each branch
+def test_a_safe_action_passes(ring):
+    track, kernel = ring
+    sup = Supervisor(kernel, track)
+    pose = _on_ring(0.0, 2.3)
+    steer = math.atan(sup.vehicle.wheelbase / 2.3)                # the ring's own curvature
+    d = sup.check(pose, 2.0, steer, steer)
+    assert (d.action, d.intervened, d.emergency, d.reason) == (steer, False, False, "safe")
+
+
+def test_an_unsafe_action_gets_pure_pursuit(ring):
+    """Near the outer wall, turned towards it, the agent steers further out: pure pursuit
+    (whose prediction is checked) takes over."""
+    track, kernel = ring
+    sup = Supervisor(kernel, track)
+    pose = _on_ring(0.0, 2.55, towards=-0.25)
+    assert kernel.contains(*pose, 0.0)
+    d = sup.check(pose, 2.0, 0.0, -0.4)
+    assert d.intervened and not d.emergency and d.reason == "pure-pursuit"
+    assert d.action > 0.1                          # back to the left, towards the centerline
+
+
+def test_when_pure_pursuit_is_unsafe_the_closest_safe_mode_is_used(ring):
+    """With a reference path drawn along the outer wall, pure pursuit itself heads for the
+    wall; the supervisor checks it and falls back to a kernel mode."""
+    track, kernel = ring
+    wall_hugging = track.centerline * (2.95 / 2.3)
+    bad = Track(track.name, track.free, track.resolution, track.origin, wall_hugging, track.widths)
+    sup = Supervisor(kernel, bad)
+    pose = _on_ring(0.0, 2.55, towards=-0.25)
+    d = sup.check(pose, 2.0, 0.0, -0.4)
+    assert d.intervened and not d.emergency and d.reason == "mode"
+    assert any(abs(d.action - m) < 1e-12 for m in kernel.mode_angles())
+
+
+def test_outside_the_kernel_is_an_emergency_with_the_best_recovery(ring):
+    """Right at the outer wall, turned into it: no state of the kernel.  The supervisor
+    flags an emergency and turns away as hard as it can."""
+    track, kernel = ring
+    sup = Supervisor(kernel, track)
+    pose = _on_ring(0.0, 2.75, towards=-0.6)
+    assert not kernel.contains(*pose, 0.0)
+    d = sup.check(pose, 2.0, 0.0, -0.4)
+    assert d.intervened and d.emergency and d.reason == "emergency"
+    assert d.action >= 0.3
+
+
+def test_a_kernel_for_another_map_or_car_is_refused(ring, builtin):
+    track, kernel = ring
+    with pytest.raises(InputError, match="built for map"):
+        Supervisor(kernel, builtin[0])
+    from shared.vehicle_model import VehicleParams
+    with pytest.raises(InputError, match="vehicle parameters"):
+        Supervisor(kernel, track, vehicle=VehicleParams(mu=0.8))
+
+
+def test_a_broken_action_is_just_unsafe(ring):
+    track, kernel = ring
+    d = Supervisor(kernel, track).check(_on_ring(0.0, 2.3), 2.0, 0.0, float("nan"))
+    assert math.isfinite(d.action)
+
+
+# ------------------------------------------------------------- adversarial agents
+def test_an_agent_that_drives_at_the_wall_is_stopped(builtin):
+    """Wheels straight for a minute: without the supervisor the car hits the hairpin
+    within seconds; with it, not once."""
+    track, kernel = builtin
+    alone = drive(SimCar(track), make_driver("straight", track), 600, seed=0)
+    assert alone["collisions"] > 0
+    supervised = drive(SimCar(track), make_driver("straight", track), 600, seed=0,
+                       supervisor=Supervisor(kernel, track))
+    assert supervised["collisions"] == 0 and supervised["emergencies"] == 0
+    assert supervised["interventions"] > 0 and supervised["laps"] >= 1
+
+
+@pytest.mark.parametrize("agent", ["random", "bang-bang"])
+def test_adversarial_agents_never_crash(builtin, agent):
+    """A short version of benchmarks/supervisor_safety.py: the nominal car has no
+    emergency, and a car with pose noise and 10 % less grip than the model never crashes."""
+    track, kernel = builtin
+    sup = Supervisor(kernel, track)
+    nominal = drive(SimCar(track), make_driver(agent, track, seed=3), 2000, seed=3, supervisor=sup)
+    assert nominal["collisions"] == 0 and nominal["emergencies"] == 0
+    faulty = SimCar(track, SimConfig(pose_noise=0.02, friction_scale=0.9))
+    result = drive(faulty, make_driver(agent, track, seed=4), 2000, seed=4, supervisor=sup)
+    assert result["collisions"] == 0
+    assert 0.3 < result["agent_action_fraction"] < 1.0 and result["interventions_per_lap"] > 10
+
+
+def test_random_starts_anywhere_in_the_kernel_are_safe(builtin):
+    track, kernel = builtin
+    rng = np.random.default_rng(5)
+    result = drive(SimCar(track), make_driver("random", track, seed=5), 1500, seed=5,
+                   supervisor=Supervisor(kernel, track), start=lambda: {"pose": kernel.random_pose(rng)})
+    assert result["collisions"] == 0
+
+
+def test_check_is_fast(builtin):
+    """The bar (benchmarks/supervisor_speed.py) is a 20 us median; here, loosely, on a
+    shared machine."""
+    track, kernel = builtin
+    sup = Supervisor(kernel, track, config=SupervisorConfig())
+    car, driver = SimCar(track), make_driver("random", track, seed=0)
+    obs, info = car.reset(seed=0)
+    times = []
+    for _ in range(500):
+        a = driver.act(obs, info)
+        t = time.perf_counter()
+        d = sup.check(info["pose"], info["speed"], info["steering"], a)
+        times.append(time.perf_counter() - t)
+        obs, _, _, _, info = car.step(d.action)
+    assert np.median(times) < 100e-6
+
+
+# ------------------------------------------------------------------- viable sim
+def _viable(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_viable_sim_with_the_supervisor(tmp_path, builtin):
+    track, kernel = builtin
+    yaml_path = export_builtin(tmp_path / "map")
+    path = tmp_path / "builtin.kernel"
+    save_kernel(kernel, path)
+    run = _viable("sim", "--supervisor", str(path), "--policy", "bang-bang", "--steps", "400",
+                  "--pose-noise", "0.02", "--friction-scale", "0.9", "--start-in-kernel", "--json")
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout)
+    for key in ("interventions", "interventions_per_lap", "emergencies", "agent_action_fraction"):
+        assert key in result
+    assert result["collisions"] == 0 and result["steps"] == 400
+    other = tmp_path / "other.kernel"
+    save_kernel(build_kernel(ring_track(3.0, 1.6)), other)
+    for args in (("--supervisor", str(other)),                                        # another map
+                 ("--supervisor", str(path), "--map", str(yaml_path)),                   # files, not the code's
+                 ("--supervisor", str(path), "--speed", "3"),
+                 ("--start-in-kernel",),
+                 ("--supervisor", str(tmp_path / "missing.kernel"))):
+        bad = _viable("sim", "--steps", "10", *args)
+        assert bad.returncode == 2, (args, bad.stderr)
+        assert len(bad.stderr.strip().splitlines()) == 1 and "error" in bad.stderr
