@@ -9,10 +9,12 @@ is one step of the recursion for those 64 states.
 One rule: a word is tested again only if a word it reads has lost states.  When a word
 loses states, the words that read it are found through the translation-invariant reverse
 table (per target plane: the source planes and offsets that read it) and marked.
-- *Sweeps*, on both cores (numba `prange` over planes), in place: while whole layers die
-  at once (the first passes kill over 1/FULL_PAYS of the live states each) every word is
-  tested and nothing is marked; then one more full pass marks, and the next passes test
-  only the marked words.  Threads may read a word another
+- *Sweeps*, on both cores (numba `prange` over planes), in place, alternately forwards and
+  backwards (a state sees the deaths of states tested before it in the same pass; turning
+  left and turning right depend on opposite neighbours): while whole layers die at once
+  (the first passes kill over 1/FULL_PAYS of the live states each) every word is tested
+  and nothing is marked; then one more full pass marks, and the next passes test only the
+  marked words.  Threads may read a word another
   is changing; a stale read only delays a death (the reader is marked again), and dead
   states never come back, so the result is the same fixed point.
 - A *worklist* of words once fewer than MIN_SWEEP words are marked: the same rule, one
@@ -56,15 +58,23 @@ def _mark_readers(bits, x, lost, plane_words, rev_start, rev_plane, rev_offset, 
 
 
 @numba.njit(parallel=True, cache=True)
-def _sweep(bits, todo, marks, everything, mark, active, plane_words, offset, shift, valid,
+def _sweep(bits, todo, marks, everything, mark, backward, active, plane_words, offset, shift, valid,
            rev_start, rev_plane, rev_offset, rev_shift):
     """Test in place every word (`everything`) or those set in `todo`; with `mark`, mark in
-    `marks` the readers of words that lost states.  Returns the number of dead states."""
+    `marks` the readers of words that lost states.  `backward` runs planes and words in
+    reverse order.  Returns the number of dead states."""
     planes = offset.shape[0]
+    n = active.shape[0]
     deaths = np.zeros(planes, dtype=np.int64)
-    for p in prange(planes):
+    for q in prange(planes):
+        p = np.int64(q)
+        if backward:
+            p = planes - 1 - p
         base = p * plane_words
-        for a in range(active.shape[0]):
+        for b in range(n):
+            a = np.int64(b)
+            if backward:
+                a = n - 1 - a
             x = base + active[a]
             if not everything and todo[x] == 0:
                 continue
@@ -135,9 +145,10 @@ def greatest_fixed_point(k0: np.ndarray, lattice: Lattice, on_sweep=None) -> np.
     arrays = (lattice.active, lattice.plane_words, *lattice.evaluation(), *lattice.predecessors())
     live = count_bits(k0) * S
     # full passes while whole layers die; then one full pass that marks; then marked passes
-    everything, mark = True, False
+    everything, mark, backward = True, False, False
     while True:
-        deaths = int(_sweep(bits, todo, marks, everything, mark, *arrays))
+        deaths = int(_sweep(bits, todo, marks, everything, mark, backward, *arrays))
+        backward = not backward
         live -= deaths
         if on_sweep is not None:
             on_sweep(deaths)

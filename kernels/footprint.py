@@ -93,7 +93,7 @@ def boundary_walls(grid: CellGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @numba.njit(parallel=True, cache=True)
-def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, pad_rows, pad_cols, out):
+def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, out):
     """out[h] = the track bits less the cells some wall run's stencil covers at heading h."""
     H = lo.shape[0]
     width = words * 64
@@ -103,11 +103,11 @@ def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, pad_rows, pad_c
         for b in range(run_r.shape[0]):
             for k in range(2 * D + 1):
                 a, z = lo[h, k], hi[h, k]
-                r = run_r[b] + k - D + pad_rows
+                r = run_r[b] + k - D - row0
                 if a > z or r < 0 or r >= rows:
                     continue
-                c0 = max(0, run_c0[b] + a + pad_cols)
-                c1 = min(width - 1, run_c1[b] + z + pad_cols)
+                c0 = max(0, run_c0[b] + a - col0)
+                c1 = min(width - 1, run_c1[b] + z - col0)
                 if c0 > c1:
                     continue
                 w0, w1 = c0 >> 6, c1 >> 6
@@ -125,5 +125,5 @@ def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams
     lo, hi, D = stencils(params, vehicle)
     runs = boundary_walls(grid)
     out = np.empty((params.headings, lattice.plane_words), dtype=np.uint64)
-    _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.pad_rows, lattice.pad_cols, out)
+    _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.row0, lattice.col0, out)
     return out

@@ -1,8 +1,9 @@
 """State sets as bitmaps: one bit per (plane, cell) on a padded grid, 64 cells per word.
 
-plane = heading * S + steering.  Each plane is a grid of `rows` x `words` uint64 words,
-padded all round so that every checked point of a track cell stays inside it; padding
-bits are 0, i.e. off the map is unsafe (never clamped onto the edge).
+plane = heading * S + steering.  Each plane is a grid of `rows` x `words` uint64 words
+over the track cells' bounding box, padded all round so that every checked point of a
+track cell stays inside it; padding bits are 0, i.e. off the map is unsafe (never
+clamped onto the edge).
 
 The transition table becomes word offsets: mode u's k-th checked point from a cell of
 plane p lies in plane t at (row + dr, col + dc), so the 64 cells of a word read 64
@@ -25,8 +26,8 @@ from kernels.grid import CellGrid, count_bits, popcount  # noqa: F401  (count_bi
 class Lattice:
     rows: int                  # padded rows
     words: int                 # words per padded row
-    pad_rows: int              # grid row r is padded row r + pad_rows
-    pad_cols: int              # grid col c is bit c + pad_cols of its padded row (a multiple of 64)
+    row0: int                  # grid row r is padded row r - row0
+    col0: int                  # grid col c is bit c - col0 of its padded row
     planes: int
     track: np.ndarray          # uint64 [rows * words]: the track cells
     active: np.ndarray         # int64 [n]: in-plane index (row * words + word) of every word with a track cell
@@ -49,10 +50,12 @@ class Lattice:
         reach_c = int(np.abs(table.d_col).max(initial=0))
         pad_rows = reach_r + 1
         pad_cols = 64 * (reach_c // 64 + 1)
-        rows = grid.rows + 2 * pad_rows
-        words = (pad_cols + grid.cols + pad_cols + 63) // 64
+        r, c = np.nonzero(grid.track)
+        r0, r1, c0, c1 = (int(r.min()), int(r.max()), int(c.min()), int(c.max())) if r.size else (0, 0, 0, 0)
+        rows = (r1 - r0 + 1) + 2 * pad_rows
+        words = (pad_cols + (c1 - c0 + 1) + pad_cols + 63) // 64
         dense = np.zeros((rows, words * 64), dtype=bool)
-        dense[pad_rows:pad_rows + grid.rows, pad_cols:pad_cols + grid.cols] = grid.track
+        dense[pad_rows:pad_rows + r1 - r0 + 1, pad_cols:pad_cols + c1 - c0 + 1] = grid.track[r0:r1 + 1, c0:c1 + 1]
         track = np.packbits(dense, axis=1, bitorder="little").view(np.uint64).reshape(-1).copy()
         active = np.flatnonzero(track).astype(np.int64)
         P = H * S
@@ -72,7 +75,7 @@ class Lattice:
         keep = np.broadcast_to(valid[:, :, None], (P, M, C))
         key = np.unique(np.stack([target[keep], src[keep], dr[keep], dc[keep]], axis=1), axis=0)
         rev_start = np.searchsorted(key[:, 0], np.arange(P + 1)).astype(np.int64)
-        return cls(rows=rows, words=words, pad_rows=pad_rows, pad_cols=pad_cols, planes=P, track=track,
+        return cls(rows=rows, words=words, row0=r0 - pad_rows, col0=c0 - pad_cols, planes=P, track=track,
                    active=active, offset=np.ascontiguousarray(offset[first]),
                    shift=np.ascontiguousarray(shift[first]), valid=np.ascontiguousarray(valid[:, order]),
                    rev_start=rev_start,
@@ -196,8 +199,12 @@ def _ctz(x):
 
 
 def dense_planes(bits: np.ndarray, lattice: Lattice, grid_rows: int, grid_cols: int) -> np.ndarray:
-    """Bitmaps -> bool [plane, row, col] on the unpadded grid (for tests and pictures)."""
+    """Bitmaps -> bool [plane, row, col] on the whole grid (for tests)."""
     planes = bits.size // lattice.plane_words
     raw = bits.reshape(planes, lattice.rows, lattice.words).view(np.uint8)
     flags = np.unpackbits(raw, axis=2, bitorder="little").astype(bool)
-    return flags[:, lattice.pad_rows:lattice.pad_rows + grid_rows, lattice.pad_cols:lattice.pad_cols + grid_cols]
+    out = np.zeros((planes, grid_rows, grid_cols), dtype=bool)
+    r0, c0 = max(0, lattice.row0), max(0, lattice.col0)
+    r1, c1 = min(grid_rows, lattice.row0 + lattice.rows), min(grid_cols, lattice.col0 + lattice.words * 64)
+    out[:, r0:r1, c0:c1] = flags[:, r0 - lattice.row0:r1 - lattice.row0, c0 - lattice.col0:c1 - lattice.col0]
+    return out
