@@ -27,7 +27,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from kernels import KernelParams, build_kernel, save_kernel
+from kernels import KernelParams, build_kernel, load_kernel, save_kernel
 from kernels.build import STAGES
 from kernels.transitions import transition_table
 from shared.track import load_track
@@ -53,8 +53,15 @@ def repeat(yaml_path: Path, params: KernelParams, out: Path, n: int) -> dict:
     runs = [timed_build(yaml_path, params, out) for _ in range(n)]
     best = min(runs, key=lambda r: r["seconds"])
     best = {k: v for k, v in best.items() if k != "seconds"}
+    track = load_track(yaml_path)
+    loads = []
+    for _ in range(max(3, n)):                               # the car's side: load and verify the file
+        start = time.perf_counter()
+        load_kernel(out, track=track)
+        loads.append(time.perf_counter() - start)
     return {**best, "seconds_best": round(min(r["seconds"] for r in runs), 4),
-            "seconds_median": round(statistics.median(r["seconds"] for r in runs), 4)}
+            "seconds_median": round(statistics.median(r["seconds"] for r in runs), 4),
+            "load_ms_best": round(1000 * min(loads), 1)}
 
 
 def cold_build(yaml_path: Path) -> float:
