@@ -52,23 +52,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _local_stop(parent_stop) -> threading.Event:
-    """This node's stop: set by SIGTERM/SIGINT or when the parent sets `parent_stop`.
-
-    A signal handler must not set the multiprocessing event itself: it runs in the main
-    thread, which may be inside that event's wait(), and the two deadlock.
-    """
-    local = threading.Event()
+def _stop_on_signals() -> threading.Event:
+    """This node's stop, set by SIGTERM (how the parent stops a node) or SIGINT (Ctrl-C
+    reaches the whole process group).  No multiprocessing primitive is shared: one held
+    by a node that dies (or is killed, as the fault tests do) would hang the others."""
+    stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: local.set())
-
-    def mirror():
-        while not local.is_set():
-            if parent_stop.wait(0.2):
-                local.set()
-
-    threading.Thread(target=mirror, name="stop-mirror", daemon=True).start()
-    return local
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
 
 
 def _train_config(cfg: DistributedConfig):
@@ -78,11 +69,11 @@ def _train_config(cfg: DistributedConfig):
 
 
 # ---------------------------------------------------------------------- processes
-def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, stop, status) -> None:
+def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
     """The learner node (a spawned process).  On a shared machine it yields the CPU to
     the cars (nice 10), and it hands the GIL over often so its network threads are not
     held up behind training."""
-    stop = _local_stop(stop)
+    stop = _stop_on_signals()
     import os
     import sys
 
@@ -113,9 +104,9 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, stop, s
 
 
 def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str, car: str, index: int,
-                  stop, status) -> None:
+                  status) -> None:
     """One simulated car's actor node (a spawned process; it imports no torch)."""
-    stop = _local_stop(stop)
+    stop = _stop_on_signals()
     from learner.supervision import load_supervisor
     from shared.keys import CarKeys
     from shared.zenoh_session import make_config, session
@@ -147,7 +138,7 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
 # ------------------------------------------------------------------------ parent
 class LocalRun:
     """The learner and the simulated cars as spawned processes on this machine, each
-    with its own stop event and status queue (a killed process cannot jam another's)."""
+    with its own status queue; a node is stopped with SIGTERM."""
 
     def __init__(self, cfg: DistributedConfig, run_dir: str | Path):
         from learner.inline import actor_config
@@ -164,7 +155,7 @@ class LocalRun:
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.ctx = mp.get_context("spawn")
         self.cars = [f"car{i}" for i in range(cfg.actors)]
-        self.procs: dict[str, tuple] = {}             # name -> (process, stop event, status queue)
+        self.procs: dict[str, tuple] = {}             # name -> (process, status queue)
 
     def start_learner(self):
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
@@ -177,10 +168,10 @@ class LocalRun:
         return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), self.endpoint, car, i))
 
     def _start(self, name: str, target, args):
-        stop, status = self.ctx.Event(), self.ctx.Queue()
-        proc = self.ctx.Process(target=target, args=(*args, stop, status), name=f"viable-{name}")
+        status = self.ctx.Queue()
+        proc = self.ctx.Process(target=target, args=(*args, status), name=f"viable-{name}")
         proc.start()
-        self.procs[name] = (proc, stop, status)
+        self.procs[name] = (proc, status)
         return proc
 
     def process(self, name: str):
@@ -191,7 +182,9 @@ class LocalRun:
         deadline = time.monotonic() + timeout
         rows = []
         while True:
-            for _, _, q in self.procs.values():
+            for proc, q in self.procs.values():
+                if proc.exitcode is not None and proc.exitcode < 0:
+                    continue            # killed: its queue may end in half a message
                 try:
                     while True:
                         rows.append(q.get_nowait())
@@ -205,12 +198,13 @@ class LocalRun:
         return any(self.procs[c][0].is_alive() for c in self.cars if c in self.procs)
 
     def stop(self, name: str, timeout: float = 60.0) -> int | None:
-        """Ask a node to finish (it saves what it has) and wait for it."""
-        proc, stop, _ = self.procs[name]
-        stop.set()
-        proc.join(timeout)
+        """Ask a node to finish (SIGTERM: it saves what it has) and wait; kill it if it hangs."""
+        proc, _ = self.procs[name]
         if proc.is_alive():
             proc.terminate()
+        proc.join(timeout)
+        if proc.is_alive():
+            proc.kill()
             proc.join(5)
         return proc.exitcode
 
@@ -219,7 +213,7 @@ class LocalRun:
         for name in [*self.cars, "learner"]:
             if name in self.procs:
                 self.stop(name, timeout=30)
-        for _, _, q in self.procs.values():
+        for _, q in self.procs.values():
             q.close()
 
 
@@ -251,7 +245,7 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
         run.close()
         signal.signal(signal.SIGTERM, previous)
     timeline["done"] = time.monotonic() - start
-    failed = [p.name for p, _, _ in run.procs.values() if p.exitcode not in (0, None)]
+    failed = [p.name for p, _ in run.procs.values() if p.exitcode not in (0, None)]
     if failed and not interrupted:
         raise RuntimeError(f"{', '.join(failed)} failed; see the log above")
     return _summarise(cfg, run.run_dir, run.track, run.cars, {k: round(v, 2) for k, v in timeline.items()},

@@ -46,6 +46,7 @@ class LearnerNodeConfig:
     td3: TD3Config = field(default_factory=TD3Config)
     publish_every: int = 0              # updates between published policies (0: 2 x updates_per_step)
     checkpoint_every_s: float = 30.0
+    checkpoint_when_quiet_s: float = 1.0    # also checkpoint (and ack) once no experience came for this long
     stats_every_s: float = 1.0
     chunk: int = 8                      # updates between looks at the inbox
     flat_out: bool = False              # train continuously, ignoring the update-to-data ratio
@@ -126,7 +127,8 @@ class LearnerNode:
         self.receiver.start()
         self.publisher.start()
         self._publish()                       # a late-starting actor gets the current policy at once
-        last_ckpt = last_stats = time.monotonic()
+        last_ckpt = last_stats = self._last_data = time.monotonic()
+        checkpointed = self.stats.stored
         rate_t, rate_n = last_stats, self.stats.updates
         try:
             while not stop.is_set():
@@ -144,9 +146,10 @@ class LearnerNode:
                 if self._due_since is not None and self._publish_now():
                     self._publish()
                 now = time.monotonic()
-                if now - last_ckpt >= cfg.checkpoint_every_s:
+                quiet = now - self._last_data >= cfg.checkpoint_when_quiet_s and self.stats.stored > checkpointed
+                if quiet or now - last_ckpt >= cfg.checkpoint_every_s:
                     self.checkpoint()
-                    last_ckpt = now
+                    last_ckpt, checkpointed = now, self.stats.stored
                 if now - last_stats >= cfg.stats_every_s:
                     ups = (self.stats.updates - rate_n) / (now - rate_t)
                     rate_t, rate_n, last_stats = now, self.stats.updates, now
@@ -193,6 +196,8 @@ class LearnerNode:
         return a
 
     def _drain(self) -> None:
+        if self._inbox:
+            self._last_data = time.monotonic()
         while self._inbox:
             self._store(self._inbox.popleft())
 

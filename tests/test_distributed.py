@@ -121,7 +121,7 @@ def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path)
         assert (out / name).is_file(), name
 
     psutil = pytest.importorskip("psutil")
-    proc = subprocess.Popen([*cmd[:5], "1000", *cmd[6:-1], str(tmp_path / "stopped")], cwd=ROOT,
+    proc = subprocess.Popen([*cmd[:6], "1000", *cmd[7:-1], str(tmp_path / "stopped")], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60

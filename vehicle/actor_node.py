@@ -39,6 +39,7 @@ class ActorNodeConfig:
     batch_size: int = 20                # transitions per experience batch (or what waited `batch_delay_s`)
     batch_delay_s: float = 0.02
     fetch_timeout_s: float = 2.0        # how long to ask for the learner's current policy at start
+    drain_timeout_s: float = 15.0       # after driving, wait this long for the learner to ack everything
     scan_decimation: int = 4            # telemetry carries every n-th beam
 
 
@@ -70,6 +71,7 @@ def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, con
     try:
         policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
         result = _loop(platform, actor, policies, telemetry, keys.car, config, stop, on_step, reset)
+        result["unacked_at_exit"] = _drain(sender, config.drain_timeout_s)
         latency = list(policies.in_use_latency_ms)
         return result | {"weight_latency_ms": _percentiles(latency), "weight_latency_ms_all": latency,
                          "experience": sender.stats(), "policy": policies.stats()}
@@ -77,6 +79,19 @@ def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, con
         telemetry.close()
         policies.close()
         sender.close()
+
+
+def _drain(sender: ExperienceSender, timeout: float) -> int:
+    """Wait (bounded) until the learner has acknowledged every transition, so a finished
+    run leaves nothing only this car's spool holds; returns how many are still unacked
+    (they stay in the spool for the next run)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        st = sender.stats()
+        unacked = st["queued"] + max(0, st["spool_next_seq"] - 1 - st["spool_acked"])
+        if unacked == 0 or time.monotonic() >= deadline:
+            return unacked
+        time.sleep(0.05)
 
 
 def _warm_up(platform, actor: Actor) -> None:
