@@ -41,6 +41,7 @@ class TrainConfig:
     random_steps: int = 0               # uniform random actions before the policy drives
     counterfactuals: int = 0            # candidate actions the supervisor labels per step (supervised)
     counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
+    safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -57,7 +58,7 @@ class TrainConfig:
 RECIPES = {
     "paper": {"td3": {}, "train": {}},
     "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001},
-             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25}},
+             "train": {"counterfactuals": 16, "counterfactual_spread": 0.25, "safe_labels": True}},
 }
 
 
@@ -94,7 +95,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
                               random_steps=cfg.random_steps, lap_reward=lap_reward,
                               progress_reward=cfg.baseline, track_length=track.length,
                               counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
-                              counterfactual_spread=cfg.counterfactual_spread, seed=cfg.seed + 2))
+                              counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
+                              seed=cfg.seed + 2))
     platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.speed)), seed=cfg.seed)
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()

@@ -178,3 +178,17 @@ def test_counterfactual_labels_are_rejected_candidates_only_and_never_driven():
     assert labels and len(labels) == actor.stats.counterfactuals
     assert all(t.action > 0.1 and t.reward == -1.0 and t.terminal and t.intervened for t in labels)
     assert actor.stats.interventions == 0                     # checking a candidate is not an intervention
+
+
+def test_safe_labels_give_accepted_candidates_value_zero():
+    stored = []
+    actor = Actor(constant_policy(0.0), ThresholdSupervisor(0.1), stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=10, counterfactual_spread=0.5, safe_labels=True,
+                              seed=2))
+    for _ in range(3):
+        actor.step(_sensors())
+    labels = [t for t in stored if t.counterfactual]
+    assert len(labels) == 30 and all(t.terminal for t in labels)      # every candidate is a label
+    for t in labels:
+        assert (t.reward, t.intervened) == ((-1.0, True) if t.action > 0.1 else (0.0, False))
+    assert {t.intervened for t in labels} == {True, False}

@@ -50,6 +50,7 @@ class ActorConfig:
     track_length: float = 0.0           # needed when progress_reward is on
     counterfactuals: int = 0            # extra candidate actions the supervisor checks per step
     counterfactual_spread: float = 0.0  # > 0: half the candidates ~ N(agent's action, spread x range)
+    safe_labels: bool = False           # also label the candidates the supervisor accepts (value 0)
     seed: int | None = None
 
 
@@ -170,10 +171,11 @@ class Actor:
         for a in np.clip(candidates, -scale, scale):
             d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                       action=float(a))
-            if d.intervened:
+            if d.intervened or cfg.safe_labels:
                 self.stats.counterfactuals += 1
                 if self.adder is not None:
-                    self.adder(Transition(obs, float(a), self.config.intervention_reward, obs, True, True, False,
+                    reward = cfg.intervention_reward if d.intervened else 0.0
+                    self.adder(Transition(obs, float(a), reward, obs, True, bool(d.intervened), False,
                                           self.policy.version, float(d.action), counterfactual=True))
 
     def _choose(self, obs: np.ndarray) -> float:
