@@ -257,6 +257,42 @@ def plot_results(tab: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def markdown(result: dict) -> str:
+    """The README / docs tables from a results.json."""
+    tab, train = result["table"], result.get("training", {})
+    maps = sorted(tab)
+    order = ["ours@3000", "ours-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
+             "paper@3000", "paper@6000", "baseline@40000", "baseline@10000", "pure-pursuit"]
+    keys = [k for k in order if any(k in tab[m] for m in maps)]
+
+    def cell(m, k, field, fmt):
+        v = tab[m].get(k, {}).get(field)
+        return "–" if v is None else fmt.format(v)
+
+    lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+    for k in keys:
+        lines.append(f"| {k} | " + " | ".join(
+            f"{cell(m, k, 'success_rate_mean', '{:.0%}')} (min {cell(m, k, 'success_rate_min', '{:.0%}')}), "
+            f"{cell(m, k, 'mean_lap_time_s', '{:.1f}')} s" for m in maps) + " |")
+    out = ["Success rate over seeds (mean, min) and mean lap time:", "", *lines, ""]
+    lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+    for k in keys:
+        lines.append(f"| {k} | " + " | ".join(
+            f"{cell(m, k, 'normalised_lap_time', '{:.3f}')} / {cell(m, k, 'mean_abs_steering_rad', '{:.3f}')} / "
+            f"{cell(m, k, 'total_curvature', '{:.0f}')}" for m in maps) + " |")
+    out += ["Normalised lap time / mean |steering| (rad) / total curvature (1/m):", "", *lines, ""]
+    methods = sorted({k for m in train for k in train[m]})
+    if methods:
+        lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+        for k in methods:
+            lines.append(f"| {k} | " + " | ".join(
+                "–" if k not in train.get(m, {}) else
+                f"{train[m][k]['interventions_mean']:.0f} int., {train[m][k]['crashes_mean']:.0f} crashes, "
+                f"{train[m][k]['wall_s_mean']:.0f} s" for m in maps) + " |")
+        out += ["Training (mean over seeds): interventions, crashes, wall time:", "", *lines, ""]
+    return "\n".join(out)
+
+
 # -------------------------------------------------------------------- main
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -270,7 +306,12 @@ def main() -> None:
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--resume", action="store_true",
                     help="reuse the runs already in --out (same steps and laps) instead of repeating them")
+    ap.add_argument("--report", metavar="results.json", default=None,
+                    help="print the markdown tables of an earlier run and exit")
     args = ap.parse_args()
+    if args.report:
+        print(markdown(json.loads(Path(args.report).read_text())))
+        return
 
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     default_methods = "paper,ours,baseline,pure-pursuit" if args.quick else ",".join(METHODS)

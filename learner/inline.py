@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -111,20 +111,15 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         log_csv.writerow(LOG_COLUMNS)
     version, owed, window_reward = 0, 0.0, 0.0
     window = {"interventions": 0, "crashes": 0}
-    first_all_clear = None          # first step after which no intervention happened again
     last_intervention = -1
     start = time.perf_counter()
     update_time = 0.0
     try:
         for step in range(cfg.steps):
             s: ActorStep = actor.step(platform.sensors())
-            if s.crashed:                       # the baseline crashed: reset, then act
-                crash_tr = s.transition
+            if s.crashed:                       # the baseline crashed: back to the start, then act
                 platform.reset()
-                if supervisor is not None and hasattr(supervisor, "reset"):
-                    supervisor.reset()
-                s = actor.step(platform.sensors())
-                s = ActorStep(s.steering, s.agent_action, s.intervened, s.emergency, crash_tr, crashed=True)
+                s = replace(actor.step(platform.sensors()), transition=s.transition, crashed=True)
             x, y, _ = platform.sensors().pose
             platform.drive(s.steering, cfg.speed)
 
@@ -171,8 +166,6 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
             steps_file.close()
             log_file.close()
     wall = time.perf_counter() - start
-    if last_intervention < cfg.steps - 1:
-        first_all_clear = last_intervention + 1
 
     weights = agent.policy_weights(version + 1, average=True)
     st = actor.stats
@@ -183,7 +176,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         "laps": st.laps, "interventions": st.interventions, "emergencies": st.emergencies, "crashes": st.crashes,
         "episodes": st.episodes, "transitions_stored": replay.added, "counterfactual_labels": st.counterfactuals,
         "last_intervention_step": last_intervention if last_intervention >= 0 else None,
-        "intervention_free_from_step": first_all_clear,
+        "intervention_free_from_step": last_intervention + 1 if last_intervention < cfg.steps - 1 else None,
         "policy_version": weights.version, "policy_sha256": weights.digest(),
         "config": cfg.to_dict(),
     }
