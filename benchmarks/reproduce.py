@@ -357,12 +357,12 @@ def main() -> None:
             evs = ", ".join(f"@{k}: {v['laps_completed']}/{v['laps']}" for k, v in r["evals"].items())
             print(f"[{i}/{len(jobs)}] {r['map']} {r['method']} seed {r['seed']}: {evs} ({r['wall_s']} s)",
                   file=sys.stderr, flush=True)
-    # every run already in --out joins the table (methods run by an earlier invocation too)
+    # every run already in --out on these maps joins the table (other methods and seeds too)
     seen = {(r["method"], r["map"], r["seed"]) for r in records}
     for path in sorted(out.glob("*/record.json")):
         r = json.loads(path.read_text())
         if (r["method"], r["map"], r["seed"]) not in seen and r["map"] in {m.stem for m in maps} \
-                and r["seed"] in seeds and r.get("laps") == laps:
+                and r.get("laps") == laps:
             records.append(r)
     records.sort(key=lambda r: (r["map"], r["method"], r["seed"]))
     tab = table(records)
