@@ -58,7 +58,7 @@ class TrainConfig:
 RECIPES = {
     "paper": {"td3": {}, "train": {}},
     "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001},
-             "train": {"counterfactuals": 16, "counterfactual_spread": 0.25, "safe_labels": True}},
+             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True}},
 }
 
 

@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
     p.add_argument("--recipe", choices=("fast", "paper"), default=None,
-                   help="fast: 4 updates/step, 10-step returns, 16 supervisor labels/step, averaged actor (default, "
+                   help="fast: 4 updates/step, 10-step returns, 32 supervisor labels/step, averaged actor (default, "
                         "supervised); "
                         "paper: the paper's settings (default with --baseline)")
     p.add_argument("--updates-per-step", type=float, default=None, metavar="X",
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-step", type=positive_int, default=None, metavar="N",
                    help="n-step returns (fast: 10, paper: 1)")
     p.add_argument("--counterfactuals", type=non_negative_int, default=None, metavar="K",
-                   help="candidate actions the supervisor labels per step (fast: 16, paper: 0)")
+                   help="candidate actions the supervisor labels per step (fast: 32, paper: 0)")
     p.add_argument("--critics", type=positive_int, default=None, metavar="N",
                    help="critics in the ensemble (default: 2, TD3's twins; more: REDQ-style)")
     p.add_argument("--random-steps", type=non_negative_int, default=0, metavar="N",
