@@ -13,6 +13,7 @@ import json
 import os
 from pathlib import Path
 
+from shared.errors import InputError
 from shared.track import Track
 
 
@@ -44,7 +45,10 @@ def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float
     folder = Path(cache) if cache is not None else cache_dir()
     path = folder / f"{track.name}-{_track_digest(track)}-{key}.kernel"
     if path.is_file():
-        return load_kernel(path, track)
+        try:
+            return load_kernel(path, track)
+        except InputError:          # a stale cache entry (another format or build): build anew
+            path.unlink(missing_ok=True)
     kernel = build_kernel(track, params, on_stage=on_stage)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
