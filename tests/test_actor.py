@@ -10,20 +10,11 @@ import numpy as np
 import pytest
 
 from learner.replay import ReplayAdder, ReplayBuffer
-from shared.policy import PolicyWeights, layer_names, mlp_architecture
-from stub_supervisor import Decision
+from fakes import Decision, constant_policy
 from vehicle.actor import Actor, ActorConfig
 from vehicle.platform import Sensors
 from vehicle.sim import SimCar
 from vehicle.sim.platform import SimPlatform
-
-
-def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:
-    """A policy whose action is `action_rad` whatever it sees."""
-    arch = mlp_architecture()
-    arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
-    arrays["l2.bias"][0] = np.arctanh(action_rad / arch["scale"])
-    return PolicyWeights(version, arch, arrays)
 
 
 class ScriptedSupervisor:

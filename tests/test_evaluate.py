@@ -13,7 +13,7 @@ import pytest
 from learner.evaluate import evaluate, path_curvature, plot_paths, pure_pursuit_driver
 from learner.td3 import TD3
 from shared.policy import save_policy
-from stub_supervisor import LookaheadSupervisor
+from fakes import LookaheadSupervisor
 
 
 def test_curvature_of_a_circle_is_one_over_the_radius():

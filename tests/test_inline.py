@@ -11,7 +11,7 @@ import numpy as np
 from learner.inline import TrainConfig, train_inline
 from learner.td3 import TD3Config, load_checkpoint
 from shared.policy import load_policy
-from stub_supervisor import LookaheadSupervisor
+from fakes import LookaheadSupervisor
 
 FAST = TD3Config(learning_starts=100, updates_per_step=1)
 

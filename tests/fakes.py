@@ -1,9 +1,9 @@
-"""A stand-in supervisor for the learning tests: the interface of
-`vehicle.supervisor.Supervisor`, with a look-ahead check instead of a kernel lookup.
+"""Stand-ins for the learning tests: a fixed policy, and a supervisor with the interface
+of `vehicle.supervisor.Supervisor` that needs no kernel.
 
-The agent's action is safe when, holding it for one 0.1 s step and then following pure
-pursuit for `horizon` more steps, the car's footprint (plus `margin`) never touches a
-wall; otherwise pure pursuit's action replaces it.
+`LookaheadSupervisor` calls the agent's action safe when, holding it for one 0.1 s step
+and then following pure pursuit for `horizon` more steps, the car's footprint (plus
+`margin`) never touches a wall; otherwise pure pursuit's action replaces it.
 """
 
 from __future__ import annotations
@@ -12,9 +12,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.policy import PolicyWeights, layer_names, mlp_architecture
 from shared.vehicle_model import RK4, VehicleParams, advance, initial_state
 from vehicle.pure_pursuit import PurePursuit
 from vehicle.sim.collision import footprint_collides
+
+
+def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:
+    """A policy whose action is `action_rad` whatever it sees."""
+    arch = mlp_architecture()
+    arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
+    arrays["l2.bias"][0] = np.arctanh(action_rad / arch["scale"])
+    return PolicyWeights(version, arch, arrays)
 
 
 @dataclass(frozen=True)
