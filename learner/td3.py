@@ -34,8 +34,7 @@ class TD3Config:
     obs_size: int = 20
     hidden: tuple[int, ...] = (100, 100)
     action_scale: float = 0.4           # rad at tanh = 1
-    learning_rate: float = 1e-3         # Adam, critics (and the actor unless actor_learning_rate)
-    actor_learning_rate: float | None = None
+    learning_rate: float = 1e-3         # Adam, actor and critics
     batch_size: int = 100
     gamma: float = 0.99
     tau: float = 0.005                  # target network step
@@ -82,7 +81,7 @@ class TD3:
         self.critic = BatchedMLP([cfg.obs_size + 1, *cfg.hidden, 1], cfg.n_critics, "linear", init)
         self.actor_target, self.critic_target = self.actor.clone(), self.critic.clone()
         self.actor_average = self.actor.clone() if cfg.policy_average > 0 else None
-        self.actor_opt = Adam(self.actor.params, cfg.actor_learning_rate or cfg.learning_rate)
+        self.actor_opt = Adam(self.actor.params, cfg.learning_rate)
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
         self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
