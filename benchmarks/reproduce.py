@@ -185,7 +185,7 @@ def _log_curve(run_dir: Path, column: str):
     return [int(r["step"]) for r in rows], [float(r[column]) for r in rows]
 
 
-def plot_training(records: list[dict], path: Path) -> None:
+def plot_training(records: list[dict], path: Path, out: Path) -> None:
     """Fig. 5: failures per 100 steps while training (interventions under the supervisor,
     crashes for the baseline), mean over seeds, one panel per map."""
     import matplotlib
@@ -205,7 +205,7 @@ def plot_training(records: list[dict], path: Path) -> None:
             runs = [r for r in records if r["map"] == m and r["method"] == method and "train" in r]
             if not runs:
                 continue
-            curves = [_log_curve(Path(r["run_dir"]), column) for r in runs]
+            curves = [_log_curve(out / Path(r["run_dir"]).name, column) for r in runs]
             n = min(len(c[0]) for c in curves)
             steps = np.array(curves[0][0][:n])
             y = np.mean([c[1][:n] for c in curves], axis=0) * 5          # per 20 steps -> per 100
@@ -375,7 +375,7 @@ def main() -> None:
         "table": tab, "training": training_stats(records), "bars": bars(tab),
     }
     (out / "results.json").write_text(json.dumps({**result, "runs": records}, indent=1) + "\n")
-    plot_training(records, out / "fig5_training.png")
+    plot_training(records, out / "fig5_training.png", out)
     plot_results(tab, out / "fig6_results.png")
     print(json.dumps(result))
 
