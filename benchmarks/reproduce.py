@@ -328,11 +328,6 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()
-    if any(METHODS[m][0] == "supervised" for m in methods):      # build (or find) each kernel once, here
-        from learner.supervision import kernel_for
-        from shared.track import load_track
-        for m in maps:
-            kernel_for(load_track(m))
 
     jobs = []
     for method in methods:
@@ -349,6 +344,11 @@ def main() -> None:
         kept = [(j, _reusable(*j[:4], j[5], j[6])) for j in jobs]
         records = [r for _, r in kept if r is not None]
         jobs = [j for j, r in kept if r is None]
+    if any(METHODS[j[0]][0] == "supervised" for j in jobs):      # build (or find) each kernel once, here
+        from learner.supervision import kernel_for
+        from shared.track import load_track
+        for m in sorted({j[1] for j in jobs if METHODS[j[0]][0] == "supervised"}):
+            kernel_for(load_track(m))
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_job, *j) for j in jobs]
         for i, f in enumerate(as_completed(futures), 1):
@@ -372,6 +372,7 @@ def main() -> None:
         "method_settings": {m: {"mode": METHODS[m][0], "steps": METHODS[m][1], "recipe": METHODS[m][3],
                                 "changes": METHODS[m][4]} for m in methods},
         "wall_s": round(time.perf_counter() - start, 1),
+        "run_wall_s_total": round(sum(r.get("wall_s", 0.0) for r in records), 1),
         "table": tab, "training": training_stats(records), "bars": bars(tab),
     }
     (out / "results.json").write_text(json.dumps({**result, "runs": records}, indent=1) + "\n")
