@@ -13,6 +13,7 @@ from shared.errors import EXIT_BAD_INPUT, InputError
 
 # command -> (module with build_parser() and run(args), one-line help)
 COMMANDS = {
+    "kernel": ("viable.commands.kernel", "build, check or draw a viability kernel"),
     "sim": ("viable.commands.sim", "drive a simulated car with a scripted driver"),
     "train": ("viable.commands.train", "train TD3 on the simulated car (supervised or --baseline)"),
     "eval": ("viable.commands.eval", "evaluate a policy for N laps without the supervisor"),
