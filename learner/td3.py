@@ -48,7 +48,6 @@ class TD3Config:
     n_step: int = 1                     # n-step returns (the paper: 1)
     policy_average: float = 0.0         # > 0: also keep an average of the actor (Polyak rate per actor
                                         # update) and export that as the trained policy
-    action_penalty: float = 0.0         # > 0: the actor also minimises this x mean(action^2) (smoother steering)
     n_critics: int = 2                  # > 2: a REDQ-style ensemble
     critic_subset: int = 2              # members whose minimum forms the target
     seed: int = 0
@@ -122,10 +121,7 @@ class TD3:
             q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
             d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
                                            inputs=True)
-            d_action = d_input[:, :, -1:].sum(dim=0, keepdim=True)
-            if cfg.action_penalty > 0:
-                d_action = d_action + (2.0 * cfg.action_penalty / batch) * new_action
-            self.actor.backward(d_action)
+            self.actor.backward(d_input[:, :, -1:].sum(dim=0, keepdim=True))
             self.actor_opt.step(self.actor.grad)
             self.actor_target.params.lerp_(self.actor.params, cfg.tau)
             self.critic_target.params.lerp_(self.critic.params, cfg.tau)
