@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from learner.replay import ReplayBuffer
-from learner.td3 import TD3, TD3Config
+from learner.td3 import TD3, TD3Config, flush_denormals
 
 CONFIGS = {
     "td3 (paper), 1 thread": TD3Config(threads=1),
@@ -33,7 +33,8 @@ CONFIGS = {
 
 class AutogradTD3:
     """The textbook update for comparison: nn.Linear networks, two separate critics,
-    autograd and torch.optim.Adam (CleanRL's TD3), same sizes and hyperparameters."""
+    autograd and torch.optim.Adam (CleanRL's TD3), same sizes and hyperparameters, and
+    denormals flushed as in ours."""
 
     def __init__(self, cfg: TD3Config):
         from torch import nn
@@ -54,6 +55,10 @@ class AutogradTD3:
         self.rng, self.updates = np.random.default_rng(0), 0
 
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
+        with flush_denormals():
+            self._updates(replay, n)
+
+    def _updates(self, replay: ReplayBuffer, n: int) -> None:
         c, cfg = replay.cols, self.cfg
         for _ in range(n):
             rows = torch.from_numpy(replay.sample_rows(cfg.batch_size, self.rng))

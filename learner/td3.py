@@ -15,6 +15,7 @@ compute on a higher update-to-data ratio.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -66,6 +67,18 @@ class TD3Config:
         return cls(**{**d, "hidden": tuple(d["hidden"])})
 
 
+@contextmanager
+def flush_denormals():
+    """Denormal floats (Adam's tiny second moments) make every element-wise call slow;
+    flush them to zero while updating, and give the process its floating point state
+    back afterwards (other code, e.g. hypothesis, relies on IEEE subnormals)."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 class TD3:
     """Actor, twin critics, their targets and optimisers; `update_from(replay, n)` trains."""
 
@@ -73,7 +86,6 @@ class TD3:
         cfg = self.config = config
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)      # deliberate: see the module docstring
-        torch.set_flush_denormal(True)              # Adam's tiny second moments are slow as denormals
         if not 2 <= cfg.critic_subset <= cfg.n_critics:
             raise ValueError("need 2 <= critic_subset <= n_critics")
         init = torch.Generator().manual_seed(cfg.seed)
@@ -134,10 +146,11 @@ class TD3:
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
         """n updates on batches sampled from the replay buffer."""
         c = replay.cols
-        for _ in range(n):
-            rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
-            self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]],
-                        rows[:, c["next_obs"]], rows[:, c["terminal"]], rows[:, c["steps"]] if self.multi_step else None)
+        with flush_denormals():
+            for _ in range(n):
+                rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
+                self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]], rows[:, c["next_obs"]],
+                            rows[:, c["terminal"]], rows[:, c["steps"]] if self.multi_step else None)
 
     # ------------------------------------------------------------------ export
     def act(self, obs: np.ndarray) -> float:
