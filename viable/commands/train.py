@@ -18,7 +18,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inline", action="store_true",
                    help="actor and learner in one process, synchronously, as fast as the CPU allows")
     add_map_argument(p)
-    p.add_argument("--steps", type=positive_int, default=6000, help="agent steps (0.1 s each) (default: 6000)")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="agent steps (0.1 s each) (default: 3000 supervised, 40000 --baseline)")
     p.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: 0)")
     p.add_argument("--baseline", action="store_true",
                    help="conventional TD3: no supervisor, progress reward, crash -> reset to the start")
@@ -74,14 +75,15 @@ def run(args) -> int:
     td3 = {k: v for k, v in (("updates_per_step", args.updates_per_step), ("n_step", args.n_step),
                              ("n_critics", args.critics)) if v is not None}
     train = {"counterfactuals": args.counterfactuals} if args.counterfactuals is not None else {}
-    config = recipe_config(recipe, steps=args.steps, seed=args.seed, baseline=args.baseline, speed=args.speed,
+    steps = args.steps or (40000 if args.baseline else 3000)
+    config = recipe_config(recipe, steps=steps, seed=args.seed, baseline=args.baseline, speed=args.speed,
                            random_steps=args.random_steps, td3=td3, **train)
     supervisor = None
     if not args.baseline:
         from learner.supervision import load_supervisor
         supervisor = load_supervisor(track, args.kernel, speed=args.speed)
 
-    with progress(args.steps, f"train {mode}") as bar:
+    with progress(steps, f"train {mode}") as bar:
         def on_step(step, row):
             bar.update(step - bar.n)
             bar.set_postfix(laps=row["laps"], interventions_20=row["interventions"], crashes_20=row["crashes"],
