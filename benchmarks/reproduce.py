@@ -6,8 +6,8 @@
 On each map and seed (DESIGN.md §1, §4):
 - `paper`:        supervised TD3 with the paper's settings (2 updates per step), 6,000 steps,
                   evaluated at 3,000 and 6,000 steps;
-- `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns
-                  and 32 counterfactual supervisor labels per step, 3,000 steps;
+- `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns,
+                  32 supervisor labels per step and an averaged actor, 3,000 steps;
 - `utd`, `nstep`, `labels`: each of those three changes alone, 3,000 steps (the ablation);
 - `baseline`:     conventional crash-and-reset TD3, 40,000 steps;
 - `pure-pursuit`: the scripted driver on the centerline.
@@ -34,7 +34,7 @@ MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
 # name -> (mode, steps, steps to evaluate at, recipe, changes to it)
-FAST = {"counterfactuals": 32, "counterfactual_spread": 0.25}
+FAST = {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True}
 METHODS = {
     # the paper's training; the averaged actor is kept too (it does not change training) so
     # that `paper+average` shows what averaging alone buys
@@ -185,7 +185,7 @@ def _log_curve(run_dir: Path, column: str):
     return [int(r["step"]) for r in rows], [float(r[column]) for r in rows]
 
 
-def plot_training(records: list[dict], path: Path) -> None:
+def plot_training(records: list[dict], path: Path, out: Path) -> None:
     """Fig. 5: failures per 100 steps while training (interventions under the supervisor,
     crashes for the baseline), mean over seeds, one panel per map."""
     import matplotlib
@@ -205,7 +205,7 @@ def plot_training(records: list[dict], path: Path) -> None:
             runs = [r for r in records if r["map"] == m and r["method"] == method and "train" in r]
             if not runs:
                 continue
-            curves = [_log_curve(Path(r["run_dir"]), column) for r in runs]
+            curves = [_log_curve(out / Path(r["run_dir"]).name, column) for r in runs]
             n = min(len(c[0]) for c in curves)
             steps = np.array(curves[0][0][:n])
             y = np.mean([c[1][:n] for c in curves], axis=0) * 5          # per 20 steps -> per 100
@@ -257,6 +257,42 @@ def plot_results(tab: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def markdown(result: dict) -> str:
+    """The README / docs tables from a results.json."""
+    tab, train = result["table"], result.get("training", {})
+    maps = sorted(tab)
+    order = ["ours@3000", "ours-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
+             "paper@3000", "paper@6000", "baseline@40000", "baseline@10000", "pure-pursuit"]
+    keys = [k for k in order if any(k in tab[m] for m in maps)]
+
+    def cell(m, k, field, fmt):
+        v = tab[m].get(k, {}).get(field)
+        return "–" if v is None else fmt.format(v)
+
+    lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+    for k in keys:
+        lines.append(f"| {k} | " + " | ".join(
+            f"{cell(m, k, 'success_rate_mean', '{:.0%}')} (min {cell(m, k, 'success_rate_min', '{:.0%}')}), "
+            f"{cell(m, k, 'mean_lap_time_s', '{:.1f}')} s" for m in maps) + " |")
+    out = ["Success rate over seeds (mean, min) and mean lap time:", "", *lines, ""]
+    lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+    for k in keys:
+        lines.append(f"| {k} | " + " | ".join(
+            f"{cell(m, k, 'normalised_lap_time', '{:.3f}')} / {cell(m, k, 'mean_abs_steering_rad', '{:.3f}')} / "
+            f"{cell(m, k, 'total_curvature', '{:.0f}')}" for m in maps) + " |")
+    out += ["Normalised lap time / mean |steering| (rad) / total curvature (1/m):", "", *lines, ""]
+    methods = sorted({k for m in train for k in train[m]})
+    if methods:
+        lines = ["| method | " + " | ".join(maps) + " |", "|---|" + "---|" * len(maps)]
+        for k in methods:
+            lines.append(f"| {k} | " + " | ".join(
+                "–" if k not in train.get(m, {}) else
+                f"{train[m][k]['interventions_mean']:.0f} int., {train[m][k]['crashes_mean']:.0f} crashes, "
+                f"{train[m][k]['wall_s_mean']:.0f} s" for m in maps) + " |")
+        out += ["Training (mean over seeds): interventions, crashes, wall time:", "", *lines, ""]
+    return "\n".join(out)
+
+
 # -------------------------------------------------------------------- main
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -270,7 +306,12 @@ def main() -> None:
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--resume", action="store_true",
                     help="reuse the runs already in --out (same steps and laps) instead of repeating them")
+    ap.add_argument("--report", metavar="results.json", default=None,
+                    help="print the markdown tables of an earlier run and exit")
     args = ap.parse_args()
+    if args.report:
+        print(markdown(json.loads(Path(args.report).read_text())))
+        return
 
     seeds = [int(s) for s in (args.seeds or ("0" if args.quick else "0,1,2")).split(",")]
     default_methods = "paper,ours,baseline,pure-pursuit" if args.quick else ",".join(METHODS)
@@ -287,11 +328,6 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()
-    if any(METHODS[m][0] == "supervised" for m in methods):      # build (or find) each kernel once, here
-        from learner.supervision import kernel_for
-        from shared.track import load_track
-        for m in maps:
-            kernel_for(load_track(m))
 
     jobs = []
     for method in methods:
@@ -308,6 +344,11 @@ def main() -> None:
         kept = [(j, _reusable(*j[:4], j[5], j[6])) for j in jobs]
         records = [r for _, r in kept if r is not None]
         jobs = [j for j, r in kept if r is None]
+    if any(METHODS[j[0]][0] == "supervised" for j in jobs):      # build (or find) each kernel once, here
+        from learner.supervision import kernel_for
+        from shared.track import load_track
+        for m in sorted({j[1] for j in jobs if METHODS[j[0]][0] == "supervised"}):
+            kernel_for(load_track(m))
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(run_job, *j) for j in jobs]
         for i, f in enumerate(as_completed(futures), 1):
@@ -316,12 +357,12 @@ def main() -> None:
             evs = ", ".join(f"@{k}: {v['laps_completed']}/{v['laps']}" for k, v in r["evals"].items())
             print(f"[{i}/{len(jobs)}] {r['map']} {r['method']} seed {r['seed']}: {evs} ({r['wall_s']} s)",
                   file=sys.stderr, flush=True)
-    # every run already in --out joins the table (methods run by an earlier invocation too)
+    # every run already in --out on these maps joins the table (other methods and seeds too)
     seen = {(r["method"], r["map"], r["seed"]) for r in records}
     for path in sorted(out.glob("*/record.json")):
         r = json.loads(path.read_text())
         if (r["method"], r["map"], r["seed"]) not in seen and r["map"] in {m.stem for m in maps} \
-                and r["seed"] in seeds and r.get("laps") == laps:
+                and r.get("laps") == laps:
             records.append(r)
     records.sort(key=lambda r: (r["map"], r["method"], r["seed"]))
     tab = table(records)
@@ -331,10 +372,11 @@ def main() -> None:
         "method_settings": {m: {"mode": METHODS[m][0], "steps": METHODS[m][1], "recipe": METHODS[m][3],
                                 "changes": METHODS[m][4]} for m in methods},
         "wall_s": round(time.perf_counter() - start, 1),
+        "run_wall_s_total": round(sum(r.get("wall_s", 0.0) for r in records), 1),
         "table": tab, "training": training_stats(records), "bars": bars(tab),
     }
     (out / "results.json").write_text(json.dumps({**result, "runs": records}, indent=1) + "\n")
-    plot_training(records, out / "fig5_training.png")
+    plot_training(records, out / "fig5_training.png", out)
     plot_results(tab, out / "fig6_results.png")
     print(json.dumps(result))
 

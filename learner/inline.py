@@ -17,7 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -41,6 +41,7 @@ class TrainConfig:
     random_steps: int = 0               # uniform random actions before the policy drives
     counterfactuals: int = 0            # candidate actions the supervisor labels per step (supervised)
     counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
+    safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -57,7 +58,7 @@ class TrainConfig:
 RECIPES = {
     "paper": {"td3": {}, "train": {}},
     "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001},
-             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25}},
+             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True}},
 }
 
 
@@ -84,7 +85,8 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        random_steps=cfg.random_steps, lap_reward=lap_reward,
                        progress_reward=cfg.baseline, track_length=track.length,
                        counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
-                       counterfactual_spread=cfg.counterfactual_spread, seed=cfg.seed + seed_offset)
+                       counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
+                       seed=cfg.seed + seed_offset)
 
 
 def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=None,
@@ -114,20 +116,15 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         log_csv.writerow(LOG_COLUMNS)
     version, owed, window_reward = 0, 0.0, 0.0
     window = {"interventions": 0, "crashes": 0}
-    first_all_clear = None          # first step after which no intervention happened again
     last_intervention = -1
     start = time.perf_counter()
     update_time = 0.0
     try:
         for step in range(cfg.steps):
             s: ActorStep = actor.step(platform.sensors())
-            if s.crashed:                       # the baseline crashed: reset, then act
-                crash_tr = s.transition
+            if s.crashed:                       # the baseline crashed: back to the start, then act
                 platform.reset()
-                if supervisor is not None and hasattr(supervisor, "reset"):
-                    supervisor.reset()
-                s = actor.step(platform.sensors())
-                s = ActorStep(s.steering, s.agent_action, s.intervened, s.emergency, crash_tr, crashed=True)
+                s = replace(actor.step(platform.sensors()), transition=s.transition, crashed=True)
             x, y, _ = platform.sensors().pose
             platform.drive(s.steering, cfg.speed)
 
@@ -174,8 +171,6 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
             steps_file.close()
             log_file.close()
     wall = time.perf_counter() - start
-    if last_intervention < cfg.steps - 1:
-        first_all_clear = last_intervention + 1
 
     weights = agent.policy_weights(version + 1, average=True)
     st = actor.stats
@@ -186,7 +181,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         "laps": st.laps, "interventions": st.interventions, "emergencies": st.emergencies, "crashes": st.crashes,
         "episodes": st.episodes, "transitions_stored": replay.added, "counterfactual_labels": st.counterfactuals,
         "last_intervention_step": last_intervention if last_intervention >= 0 else None,
-        "intervention_free_from_step": first_all_clear,
+        "intervention_free_from_step": last_intervention + 1 if last_intervention < cfg.steps - 1 else None,
         "policy_version": weights.version, "policy_sha256": weights.digest(),
         "config": cfg.to_dict(),
     }

@@ -10,20 +10,11 @@ import numpy as np
 import pytest
 
 from learner.replay import ReplayAdder, ReplayBuffer
-from shared.policy import PolicyWeights, layer_names, mlp_architecture
-from stub_supervisor import Decision
+from fakes import Decision, constant_policy
 from vehicle.actor import Actor, ActorConfig
 from vehicle.platform import Sensors
 from vehicle.sim import SimCar
 from vehicle.sim.platform import SimPlatform
-
-
-def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:
-    """A policy whose action is `action_rad` whatever it sees."""
-    arch = mlp_architecture()
-    arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
-    arrays["l2.bias"][0] = np.arctanh(action_rad / arch["scale"])
-    return PolicyWeights(version, arch, arrays)
 
 
 class ScriptedSupervisor:
@@ -178,3 +169,17 @@ def test_counterfactual_labels_are_rejected_candidates_only_and_never_driven():
     assert labels and len(labels) == actor.stats.counterfactuals
     assert all(t.action > 0.1 and t.reward == -1.0 and t.terminal and t.intervened for t in labels)
     assert actor.stats.interventions == 0                     # checking a candidate is not an intervention
+
+
+def test_safe_labels_give_accepted_candidates_value_zero():
+    stored = []
+    actor = Actor(constant_policy(0.0), ThresholdSupervisor(0.1), stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=10, counterfactual_spread=0.5, safe_labels=True,
+                              seed=2))
+    for _ in range(3):
+        actor.step(_sensors())
+    labels = [t for t in stored if t.counterfactual]
+    assert len(labels) == 30 and all(t.terminal for t in labels)      # every candidate is a label
+    for t in labels:
+        assert (t.reward, t.intervened) == ((-1.0, True) if t.action > 0.1 else (0.0, False))
+    assert {t.intervened for t in labels} == {True, False}
