@@ -80,7 +80,7 @@ def test_viable_eval_json_and_plot(tmp_path):
     (("eval", "--policy", "nowhere"), "nowhere"),
     (("eval", "--policy", "pure-pursuit", "--laps", "0"), "--laps"),
     (("eval", "--policy", "pure-pursuit", "--map", "missing.yaml"), "missing.yaml"),
-    (("train", "--sim", "--steps", "5"), "--inline"),
+    (("train", "--sim", "--speedup", "0", "--steps", "5"), "--speedup"),
     (("train", "--inline", "--steps", "5"), "--sim"),
     (("train", "--sim", "--inline", "--steps", "-3"), "--steps"),
 ])
