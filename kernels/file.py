@@ -29,6 +29,7 @@ import numpy as np
 from kernels.kernel import Kernel, MapInfo
 from kernels.params import KernelParams
 from kernels.transitions import Transitions
+from shared.atomic import write_atomic
 from shared.errors import InputError
 from shared.vehicle_model import VehicleParams
 
@@ -53,7 +54,8 @@ def _sections(kernel: Kernel) -> dict[str, np.ndarray]:
 
 
 def save_kernel(kernel: Kernel, path: str | Path) -> int:
-    """Write `kernel` to `path` (atomically: a temporary file, then a rename); returns its size."""
+    """Write `kernel` to `path` atomically (write, fsync, rename, fsync the directory);
+    returns its size."""
     path = Path(path)
     arrays = {name: np.ascontiguousarray(a, dtype=_SECTIONS[name]) for name, a in _sections(kernel).items()}
     layout, offset, end = {}, 0, 0
@@ -71,17 +73,18 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
     }
     head = json.dumps(header, indent=1).encode()
     start = -(-(_PREAMBLE.size + len(head)) // _ALIGN) * _ALIGN
-    tmp = path.with_name(path.name + ".tmp")
+
+    def write(f) -> None:
+        f.write(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(head), hashlib.sha256(head).digest()))
+        f.write(head)
+        f.write(b"\0" * (start - f.tell()))
+        for name, a in arrays.items():
+            f.seek(start + layout[name]["offset"])
+            f.write(a.tobytes())
+        f.truncate(start + end)
+
     try:
-        with open(tmp, "wb") as f:
-            f.write(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(head), hashlib.sha256(head).digest()))
-            f.write(head)
-            f.write(b"\0" * (start - f.tell()))
-            for name, a in arrays.items():
-                f.seek(start + layout[name]["offset"])
-                f.write(a.tobytes())
-            f.truncate(start + end)
-        tmp.replace(path)
+        write_atomic(path, write)
     except OSError as e:
         raise InputError(path, f"cannot write the kernel file ({e.strerror or e})") from None
     return start + end

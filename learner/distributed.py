@@ -24,6 +24,8 @@ from typing import Callable
 
 import numpy as np
 
+from shared.atomic import write_json
+
 SUMMARY = "summary.json"
 FLEET = "sim"
 
@@ -42,6 +44,7 @@ class DistributedConfig:
     record: bool = True                 # RUN_DIR/recording.rrd
     rerun_connect: str | None = None
     checkpoint_every_s: float = 30.0
+    spool_batches: int = 10_000         # each car's spool bound (batches)
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
     td3: dict = field(default_factory=dict)     # TD3Config changes over the recipe
 
@@ -100,7 +103,7 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     finally:
         if recorder is not None:
             recorder.close()
-    (Path(run_dir) / "learner.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    write_json(Path(run_dir) / "learner.json", summary)
 
 
 def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str, car: str, index: int,
@@ -121,7 +124,7 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
     platform = SimPlatform(SimCar(track, SimConfig(speed=actor_cfg.speed)), seed=cfg.seed + 1000 * index)
     actor = Actor(untrained_policy(), supervisor, None, actor_cfg)
     node = ActorNodeConfig(period_s=0.1 / cfg.speedup, steps=cfg.steps, stop_after_clean_laps=cfg.clean_laps,
-                           spool_dir=str(Path(run_dir) / "spool" / car))
+                           spool_dir=str(Path(run_dir) / "spool" / car), spool_batches=cfg.spool_batches)
 
     def on_step(step, s, info):
         if step % 10 == 0 or step == 1:
@@ -132,7 +135,7 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
         result = run_actor(platform, actor, s, CarKeys(FLEET, car), node, stop, on_step=on_step,
                            reset=platform.reset)
     (Path(run_dir) / "actors").mkdir(exist_ok=True)
-    (Path(run_dir) / "actors" / f"{car}.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    write_json(Path(run_dir) / "actors" / f"{car}.json", result)
 
 
 # ------------------------------------------------------------------------ parent
@@ -160,12 +163,14 @@ class LocalRun:
     def start_learner(self):
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
 
-    def start_actor(self, i: int):
+    def start_actor(self, i: int, endpoint: str | None = None):
+        """Start car i (again, after it was stopped or killed: its spool is still there),
+        connecting to the learner's endpoint or to `endpoint` (e.g. a relay in between)."""
         from dataclasses import replace
 
         car = self.cars[i]
         cfg = replace(self._actor_config, seed=self._actor_config.seed + 1000 * i)
-        return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), self.endpoint, car, i))
+        return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), endpoint or self.endpoint, car, i))
 
     def _start(self, name: str, target, args):
         status = self.ctx.Queue()
@@ -283,6 +288,11 @@ def _summarise(cfg: DistributedConfig, run_dir: Path, track, cars: list[str], ti
         "policy_lag": learner["policy_lag"],
         "transitions_produced": sum(a["transitions_produced"] for a in actors.values()),
         "transitions_stored": learner["transitions_stored"],
+        # what never reached the learner, counted at the cars (their spools' bound, their
+        # full queues) and, as the gaps it could not fill, at the learner
+        "transitions_lost": {"spool_full": sum(a["experience"]["spool_lost_transitions"] for a in actors.values()),
+                             "unspooled": sum(a["experience"]["spool_unspooled"] for a in actors.values()),
+                             "learner_skipped": learner.get("transitions_skipped", 0)},
         "learner_updates": learner["learner_updates"],
         "policy_version": learner["policy_version"],
         "cars": {car: {k: a[k] for k in ("steps", "laps", "clean_laps", "interventions", "control_period_ms")}
@@ -296,5 +306,5 @@ def _summarise(cfg: DistributedConfig, run_dir: Path, track, cars: list[str], ti
 
         policy = NumpyPolicy(load_policy(run_dir))
         summary["eval"] = evaluate(track, policy_driver(policy), laps=cfg.eval_laps, seed=cfg.seed).summary
-    (run_dir / SUMMARY).write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    write_json(run_dir / SUMMARY, summary)
     return summary

@@ -15,7 +15,6 @@ Two training modes (DESIGN.md §4):
 from __future__ import annotations
 
 import csv
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Callable
 
 from learner.replay import ReplayAdder, ReplayBuffer
 from learner.td3 import TD3, TD3Config, save_checkpoint
+from shared.atomic import write_json
 from shared.policy import NumpyPolicy, POLICY_FILE, save_policy
 from shared.track import Track
 from vehicle.actor import Actor, ActorConfig, ActorStep
@@ -189,7 +189,7 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         _save_policies(out, POLICY_FILE.removesuffix(".npz"), agent, weights.version)
         save_checkpoint(out / "checkpoint.pt", agent, replay,
                         {"train_config": cfg.to_dict(), "policy_version": weights.version, "map": track.name})
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(out / "summary.json", summary)
     return summary
 
 

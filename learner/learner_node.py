@@ -8,9 +8,13 @@ rate-limited to `updates_per_step` per stored (driven) transition — the same
 update-to-data ratio as the in-process loop — and new weights go out every
 `publish_every` updates.  Checkpoints (networks, optimisers, replay, each car's seq
 state and n-step window, the policy version) are written atomically on a timer and at
-the end; acks follow a checkpoint, so a car deletes experience only once it is safe
-on disk, and a learner killed at any moment resumes without losing or repeating a
-transition.
+the end, the one before kept beside the latest (checkpoint.prev.pt).  Acks follow a
+checkpoint and cover only what *both* files hold (the previous checkpoint's state), so
+a car deletes experience only once two checkpoints have it: a learner killed at any
+moment resumes without losing or repeating a transition, and one whose latest file
+turns out damaged falls back to the previous one and pulls the rest from the spools.
+A restarted learner numbers its policies above any version a car reports running, so
+the cars, which refuse older versions, take its weights at once.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import zenoh
 from learner.experience_receiver import ExperienceReceiver
 from learner.policy_publisher import PolicyPublisher
 from learner.replay import ReplayAdder, ReplayBuffer
-from learner.td3 import TD3, TD3Config, load_checkpoint, save_checkpoint
+from learner.td3 import TD3, Checkpoint, TD3Config, load_checkpoint, previous_checkpoint, save_checkpoint
 from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import ExperienceBatch, MessageError, Rejections, decode_telemetry
@@ -65,6 +69,7 @@ class LearnerStats:
     updates: int = 0
     published: int = 0
     checkpoints: int = 0
+    checkpoint_errors: int = 0          # saves that failed (disk full, gone): nothing acknowledged for them
     lag: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
     by_car: dict = field(default_factory=dict)
 
@@ -72,7 +77,7 @@ class LearnerStats:
         lag = np.asarray(self.lag) if self.lag else np.zeros(1)
         return {"transitions_stored": self.stored, "driven_transitions": self.driven,
                 "learner_updates": self.updates, "policies_published": self.published,
-                "checkpoints": self.checkpoints,
+                "checkpoints": self.checkpoints, "checkpoint_errors": self.checkpoint_errors,
                 "policy_lag": {"p50": float(np.percentile(lag, 50)), "max": int(lag.max())},
                 "by_car": dict(self.by_car)}
 
@@ -89,10 +94,13 @@ class LearnerNode:
         self.recorder, self.on_stats = recorder, on_stats
         self.stats = LearnerStats()
         self.version = 0
+        self.fleet_version = -1             # the newest policy version a car reported running
         receiver_state, windows = None, {}
         ckpt_path = self.run_dir / CHECKPOINT
-        if resume and ckpt_path.is_file():
-            ckpt = load_checkpoint(ckpt_path)
+        self.resumed_from: str | None = None
+        self.checkpoint_problems: list[str] = []
+        ckpt = self._resume(ckpt_path) if resume else None
+        if ckpt is not None:
             self.agent, self.replay = ckpt.agent, ckpt.replay
             extra = ckpt.extra
             self.version = int(extra.get("version", 0))
@@ -102,7 +110,8 @@ class LearnerNode:
                 setattr(self.stats, k, int(extra.get(k, 0)))
             self.stats.by_car = dict(extra.get("by_car", {}))
             self.stats.updates = self.agent.updates
-            log.info("resumed from %s: version %d, %d transitions", ckpt_path, self.version, len(self.replay))
+            log.info("resumed from %s: version %d, %d transitions", self.resumed_from, self.version,
+                     len(self.replay))
         else:
             cfg = config.td3
             self.agent = TD3(cfg)
@@ -115,6 +124,9 @@ class LearnerNode:
         self._inbox: collections.deque = collections.deque()
         self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
                                            ack="manual", state=receiver_state)
+        # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
+        self._unacked = (receiver_state, self.stats.stored) if receiver_state is not None else None
+        self._acked_stored = 0
         self.publisher = PolicyPublisher(session, fleet)
         self._telemetry_rejections = Rejections("telemetry")
         self.tick = TickClock()
@@ -128,7 +140,6 @@ class LearnerNode:
         self.publisher.start()
         self._publish()                       # a late-starting actor gets the current policy at once
         last_ckpt = last_stats = self._last_data = time.monotonic()
-        checkpointed = self.stats.stored
         rate_t, rate_n = last_stats, self.stats.updates
         try:
             while not stop.is_set():
@@ -143,13 +154,18 @@ class LearnerNode:
                     if self._due_since is None and \
                             self.stats.updates // cfg.publish_interval > before // cfg.publish_interval:
                         self._due_since = time.time()
+                if self._due_since is None and self.fleet_version >= self.version:
+                    self._due_since = time.time()       # a car runs weights we never sent: renumber, resend
                 if self._due_since is not None and self._publish_now():
                     self._publish()
                 now = time.monotonic()
-                quiet = now - self._last_data >= cfg.checkpoint_when_quiet_s and self.stats.stored > checkpointed
+                # When the data stops: checkpoint, and once more a moment later, so the
+                # previous checkpoint holds everything too and all of it is acknowledged.
+                quiet = (now - max(self._last_data, last_ckpt) >= cfg.checkpoint_when_quiet_s
+                         and self.stats.stored > self._acked_stored)
                 if quiet or now - last_ckpt >= cfg.checkpoint_every_s:
                     self.checkpoint()
-                    last_ckpt, checkpointed = now, self.stats.stored
+                    last_ckpt = now
                 if now - last_stats >= cfg.stats_every_s:
                     ups = (self.stats.updates - rate_n) / (now - rate_t)
                     rate_t, rate_n, last_stats = now, self.stats.updates, now
@@ -165,12 +181,17 @@ class LearnerNode:
         return self.summary()
 
     def summary(self) -> dict:
+        receiver = self.receiver.stats()
         return {**self.stats.summary(), "policy_version": self.version,
-                "receiver": self.receiver.stats(), "publisher": self.publisher.stats()}
+                "transitions_skipped": receiver["skipped"],
+                "resumed_from": self.resumed_from, "checkpoint_problems": list(self.checkpoint_problems),
+                "receiver": receiver, "publisher": self.publisher.stats()}
 
     # ----------------------------------------------------------- checkpointing
     def checkpoint(self) -> None:
-        """Atomically save everything a restart needs, then ack what it holds."""
+        """Atomically save everything a restart needs (the previous file kept), then ack
+        what the previous checkpoint held: it is now in both files.  A failed save is
+        counted and acknowledges nothing; training goes on."""
         with self.receiver.lock:            # no batch is half-way between the receiver and replay
             self._drain()
             state = self.receiver.export_state()
@@ -178,9 +199,37 @@ class LearnerNode:
                      "driven": self.stats.driven, "by_car": dict(self.stats.by_car),
                      "windows": {car: [[np.asarray(o).tolist(), float(a_), float(r), np.asarray(n).tolist(), bool(t)]
                                        for o, a_, r, n, t in a._window] for car, a in self.adders.items()}}
-            save_checkpoint(self.run_dir / CHECKPOINT, self.agent, self.replay, extra)
+            try:
+                save_checkpoint(self.run_dir / CHECKPOINT, self.agent, self.replay, extra, keep_previous=True)
+            except OSError as e:
+                self.stats.checkpoint_errors += 1
+                log.error("checkpoint failed (%s); nothing more is acknowledged until one succeeds", e)
+                return
         self.stats.checkpoints += 1
-        self.receiver.acknowledge(state)
+        if self._unacked is not None:
+            held, self._acked_stored = self._unacked
+            self.receiver.acknowledge(held)
+        self._unacked = (state, self.stats.stored)
+
+    def _resume(self, path: Path) -> Checkpoint | None:
+        """The newest checkpoint that loads: the latest, else the previous one (the cars'
+        spools hold everything after it).  A file that does not load is counted, logged
+        and moved aside (`.corrupt`), so the next save does not rotate it into the
+        fallback's place; with neither, training starts afresh and the receiver counts
+        what the spools no longer hold as skipped."""
+        for candidate in (path, previous_checkpoint(path)):
+            if not candidate.is_file():
+                continue
+            try:
+                ckpt = load_checkpoint(candidate)
+            except InputError as e:
+                self.checkpoint_problems.append(str(e))
+                log.error("%s; moved aside, trying the previous checkpoint", e)
+                candidate.replace(candidate.with_name(candidate.name + ".corrupt"))
+                continue
+            self.resumed_from = candidate.name
+            return ckpt
+        return None
 
     def export(self) -> None:
         """The trained policy as the car runs it (policy.npz) and the learner's figures."""
@@ -236,7 +285,7 @@ class LearnerNode:
 
     def _publish(self) -> None:
         self._due_since = None
-        self.version += 1
+        self.version = max(self.version, self.fleet_version) + 1     # above what any car runs
         self.publisher.publish(self.agent.policy_weights(self.version))
         self.stats.published += 1
 
@@ -258,6 +307,8 @@ class LearnerNode:
             self._telemetry_rejections.count(e, str(sample.key_expr))
             return
         self.tick.observe(t.car, t.time)
+        if self.fleet_version < t.policy_version < 1 << 62:     # e.g. a lost learner's last weights
+            self.fleet_version = t.policy_version
         if self.recorder is None:
             return
         self.recorder.log_telemetry(t.car, {

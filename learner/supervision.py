@@ -51,9 +51,7 @@ def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float
             path.unlink(missing_ok=True)
     kernel = build_kernel(track, params, on_stage=on_stage)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    save_kernel(kernel, tmp)
-    tmp.replace(path)
+    save_kernel(kernel, path)           # atomic: a concurrent builder's file is whole too
     return kernel
 
 

@@ -15,8 +15,11 @@ compute on a higher update-to-data ratio.
 
 from __future__ import annotations
 
+import hashlib
+import io
+import struct
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +27,7 @@ import torch
 
 from learner.nets import Adam, BatchedMLP
 from learner.replay import ReplayBuffer
+from shared.atomic import replace_atomic, write_atomic
 from shared.policy import PolicyWeights, layer_names, mlp_architecture
 
 
@@ -64,7 +68,19 @@ class TD3Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TD3Config":
-        return cls(**{**d, "hidden": tuple(d["hidden"])})
+        """The inverse of `to_dict` (a missing field takes its default); an unknown field
+        or a value of the wrong type is a ValueError."""
+        names = {f.name: f for f in fields(cls)}
+        if not isinstance(d, dict) or not set(d) <= set(names):
+            raise ValueError(f"unknown TD3 config fields {sorted(set(d) - set(names)) if isinstance(d, dict) else d!r}")
+        for name, value in d.items():
+            want = names[name].type
+            ok = (isinstance(value, list) if name == "hidden" else
+                  type(value) is int if want == "int" else
+                  type(value) in (int, float) if want == "float" else True)
+            if not ok:
+                raise ValueError(f"TD3 config field {name} = {value!r} has the wrong type")
+        return cls(**{**d, "hidden": tuple(d.get("hidden", cls.hidden))})
 
 
 @contextmanager
@@ -195,16 +211,54 @@ class TD3:
         self.updates = int(state["updates"])
 
 
-def save_checkpoint(path: str | Path, agent: TD3, replay: ReplayBuffer, extra: dict | None = None) -> None:
-    """Networks, optimisers, noise and sampling state, the replay buffer and the caller's
-    own state (`extra`), in one torch file written atomically."""
+# ------------------------------------------------------------------ checkpoint files
+# A checkpoint is a torch file (tensors and plain values only: loading runs no code from
+# it) inside a small envelope that lets a damaged file be refused before anything is
+# used: torch itself reads a flipped bit in a tensor without complaint.
+#
+#     8 bytes   magic b"VIABLECK"
+#     4 bytes   envelope version (uint32, 2)
+#     8 bytes   payload length (uint64)
+#    32 bytes   sha256 of the payload
+#     payload   torch.save({"format": "viable-td3-checkpoint", "version": 1, "agent", "replay", "extra"})
+#
+# Version 1 files (the bare torch file) still load, unverified.
+CHECKPOINT_MAGIC = b"VIABLECK"
+CHECKPOINT_VERSION = 2
+_ENVELOPE = struct.Struct("<8sIQ32s")
+MAX_BUFFER = 100_000_000                # replay rows a checkpoint may ask for
+MAX_WIDTH = 1 << 16
+
+
+def previous_checkpoint(path: str | Path) -> Path:
+    """Where `save_checkpoint(..., keep_previous=True)` keeps the checkpoint before the
+    latest: `checkpoint.pt` -> `checkpoint.prev.pt`."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    return path.with_name(f"{path.stem}.prev{path.suffix}")
+
+
+def save_checkpoint(path: str | Path, agent: TD3, replay: ReplayBuffer, extra: dict | None = None, *,
+                    keep_previous: bool = False) -> None:
+    """Networks, optimisers, noise and sampling state, the replay buffer and the caller's
+    own state (`extra`), in one file written atomically (write, fsync, rename, fsync the
+    directory) with a sha256 of its contents.  `keep_previous`: first move the current
+    file to `previous_checkpoint(path)`, so a latest file found damaged has a fallback."""
+    path = Path(path)
     r = replay.state_dict()
     r["rows"] = torch.from_numpy(r["rows"])      # tensors only, so loading needs no pickle
+    buffer = io.BytesIO()
     torch.save({"format": "viable-td3-checkpoint", "version": 1, "agent": agent.state_dict(),
-                "replay": r, "extra": extra or {}}, tmp)
-    tmp.replace(path)
+                "replay": r, "extra": extra or {}}, buffer)
+    payload = buffer.getbuffer()
+    head = _ENVELOPE.pack(CHECKPOINT_MAGIC, CHECKPOINT_VERSION, len(payload), hashlib.sha256(payload).digest())
+    if keep_previous and path.is_file():
+        replace_atomic(path, previous_checkpoint(path))
+
+    def write(f) -> None:
+        f.write(head)
+        f.write(payload)
+
+    write_atomic(path, write)
 
 
 @dataclass
@@ -215,18 +269,63 @@ class Checkpoint:
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
-    """Rebuild the agent and replay buffer from `save_checkpoint`'s file."""
+    """Rebuild the agent and replay buffer from `save_checkpoint`'s file.  Anything wrong
+    with the file (missing, truncated, damaged, not a checkpoint, inconsistent contents)
+    is one `InputError` naming it; nothing half-loaded is returned."""
     from shared.errors import InputError
 
+    path = Path(path)
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)   # no code from the file runs
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read checkpoint: {e.strerror or e}") from None
+    if data[:len(CHECKPOINT_MAGIC)] == CHECKPOINT_MAGIC:
+        if len(data) < _ENVELOPE.size:
+            raise InputError(path, f"truncated checkpoint ({len(data)} bytes)")
+        _, version, size, digest = _ENVELOPE.unpack_from(data)
+        if version != CHECKPOINT_VERSION:
+            raise InputError(path, f"checkpoint format {version}, this viable reads {CHECKPOINT_VERSION}")
+        payload = memoryview(data)[_ENVELOPE.size:]
+        if len(payload) != size:
+            raise InputError(path, f"truncated checkpoint ({len(payload)} of {size} payload bytes)")
+        if hashlib.sha256(payload).digest() != digest:
+            raise InputError(path, "corrupted checkpoint (sha256 mismatch)")
+    elif data[:4] == b"PK\x03\x04":               # a version 1 file: the bare torch file
+        payload = memoryview(data)
+    else:
+        raise InputError(path, "not a viable TD3 checkpoint")
+    try:
+        state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)   # no code runs
     except Exception as e:      # torch raises pickle, zip, runtime and OS errors alike
         raise InputError(path, f"cannot read checkpoint: {str(e).splitlines()[0][:200]}") from None
     if not isinstance(state, dict) or state.get("format") != "viable-td3-checkpoint":
         raise InputError(path, "not a viable TD3 checkpoint")
-    agent = TD3(TD3Config.from_dict(state["agent"]["config"]))
-    agent.load_state_dict(state["agent"])
+    try:
+        return _restore(state)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
+        raise InputError(path, f"malformed checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") \
+            from None
+
+
+def _restore(state: dict) -> Checkpoint:
+    """The checkpoint's objects, every size checked before anything is allocated."""
+    cfg = TD3Config.from_dict(state["agent"]["config"])
+    if not (1 <= cfg.obs_size <= MAX_WIDTH and 1 <= len(cfg.hidden) <= 16
+            and all(type(h) is int and 1 <= h <= MAX_WIDTH for h in cfg.hidden)
+            and 1 <= cfg.buffer_size <= MAX_BUFFER and 2 <= cfg.n_critics <= 64 and 0 <= cfg.threads <= 256
+            and cfg.policy_delay >= 1 and cfg.n_step >= 1 and cfg.batch_size >= 1):
+        raise ValueError("network or buffer sizes out of range")
     r = state["replay"]
-    replay = ReplayBuffer(r["capacity"], r["obs_size"], r["action_size"])
-    replay.load_state_dict({**r, "rows": r["rows"].numpy()})
+    capacity, obs_size, action_size = (int(r[k]) for k in ("capacity", "obs_size", "action_size"))
+    rows = r["rows"]
+    if not (1 <= capacity <= MAX_BUFFER and obs_size == cfg.obs_size and action_size == 1
+            and isinstance(rows, torch.Tensor) and rows.dtype == torch.float32 and rows.ndim == 2
+            and rows.shape[0] <= capacity and rows.shape[1] == 2 * obs_size + action_size + 3):
+        raise ValueError("replay buffer of the wrong size or shape")
+    if not isinstance(state["extra"], dict):
+        raise TypeError("extra is not a map")
+    agent = TD3(cfg)
+    agent.load_state_dict(state["agent"])
+    replay = ReplayBuffer(capacity, obs_size, action_size)
+    replay.load_state_dict({**r, "rows": rows.numpy()})
     return Checkpoint(agent, replay, state["extra"])

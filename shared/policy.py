@@ -94,19 +94,18 @@ _FILE_VERSION = 1
 
 def save_policy(path, weights: PolicyWeights) -> None:
     """Write weights as an .npz: one float32 array per layer name plus a JSON header
-    (format, version, policy version, architecture, sha256).  No pickle either way."""
+    (format, version, policy version, architecture, sha256), atomically (write, fsync,
+    rename).  No pickle either way; `load_policy` verifies the sha256."""
     import json
     from pathlib import Path
+
+    from shared.atomic import write_atomic
 
     weights.validate()
     header = json.dumps({"format": _FILE_FORMAT, "format_version": _FILE_VERSION, "version": weights.version,
                          "architecture": weights.architecture, "sha256": weights.digest()})
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, header=np.array(header),
-                 **{name: np.asarray(weights.arrays[name], np.float32) for name, _ in layer_names(weights.architecture)})
-    tmp.replace(path)
+    arrays = {name: np.asarray(weights.arrays[name], np.float32) for name, _ in layer_names(weights.architecture)}
+    write_atomic(Path(path), lambda f: np.savez(f, header=np.array(header), **arrays))
 
 
 def load_policy(path) -> PolicyWeights:

@@ -7,10 +7,13 @@ thread does everything that can wait (batching, the spool's fsyncs, the network)
     sender.close()
 
 `put` never blocks and takes no lock: when the deque is full (the sender thread is
-stuck behind a stalled link) the oldest transition is dropped and counted.  The sender
+stuck behind a stalled link) the oldest transition is dropped and counted; it also
+stores the running count in the spool's memory-mapped `produced` counter, so a restart
+after a kill can count what had not reached the spool.  The sender
 thread groups transitions into batches (`batch_size` of them, or whatever has waited
 `max_delay_s`), numbers them, writes them to the spool, and publishes them with a
-reliable, blocking publisher, so a congested link slows this thread only.  It also
+reliable, blocking publisher, so a congested link slows this thread only.  Dropped
+transitions get seqs too (`Spool.skip`), so the learner sees and counts the gap.  It also
 applies the learner's acks (deleting acknowledged batches from the spool), serves the
 `experience/replay` queryable from the spool (the learner pulls what it lacks; the
 sender never guesses), and holds the actor's liveliness token `<car>/alive/actor`.
@@ -51,6 +54,9 @@ class ExperienceSender:
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
         self._puts = 0              # written by the control loop only
         self._taken = 0             # written by the sender thread only
+        self._skipped = 0           # drops given seqs (sender thread)
+        self._base = spool.next_seq             # the seq of the first transition put
+        self._produced = spool.produced_counter()
         self._oldest_at = 0.0       # when the oldest waiting transition arrived (sender thread)
         self._acks: collections.deque = collections.deque()      # from the ack callback
         self._queries: collections.deque = collections.deque()   # from the replay queryable
@@ -75,6 +81,8 @@ class ExperienceSender:
         """Queue one transition (see `shared.messages.Transition`).  Never blocks."""
         self._queue.append(transition)
         self._puts += 1
+        if self._produced is not None:
+            self._produced.set(self._base + self._puts)
 
     @property
     def queued(self) -> int:
@@ -88,8 +96,11 @@ class ExperienceSender:
 
     @property
     def dropped(self) -> int:
-        """Transitions dropped from the in-memory queue because it was full (never spooled)."""
-        return max(0, self._puts - self._taken - len(self._queue))
+        """Transitions dropped from the in-memory queue because it was full (never spooled).
+        (`_puts` is read before the queue's length, so a concurrent put can only make this
+        lag, never overcount.)"""
+        puts = self._puts
+        return max(0, puts - self._taken - len(self._queue))
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -118,6 +129,8 @@ class ExperienceSender:
                 pass                                    # the session was closed first
         while self._queries:                            # finalize queries nobody will answer
             self._queries.popleft().drop()
+        if self._produced is not None:
+            self._produced.close()
 
     def __enter__(self) -> "ExperienceSender":
         return self.start()
@@ -138,6 +151,7 @@ class ExperienceSender:
             try:
                 while self._queue:
                     self._send_batch()
+                self._skip_dropped()
             except Exception:
                 log.exception("experience sender: flush at close failed")
 
@@ -151,7 +165,15 @@ class ExperienceSender:
             self._send_batch()
             self._oldest_at = now if self._queue else 0.0
 
+    def _skip_dropped(self) -> None:
+        """Give the transitions dropped from the full queue seqs of their own (see the spool)."""
+        n = self.dropped - self._skipped
+        if n > 0:
+            self.spool.skip(n)
+            self._skipped += n
+
     def _send_batch(self) -> None:
+        self._skip_dropped()
         items = []
         while self._queue and len(items) < self.batch_size:
             items.append(self._queue.popleft())

@@ -7,11 +7,14 @@ deletes it here.  The spool survives an actor restart: it reloads its batches an
 continues numbering after the highest seq it ever assigned.
 
 Files (one directory per car):
-    <seq:020d>-<n:06d>.batch   one encoded experience batch (seqs seq .. seq+n-1)
-    state.json                 {"stream", "next_seq", "acked", "lost_batches", "lost_transitions"}
-Each is written atomically (write a temporary file, fsync, rename, fsync the directory),
-so a crash leaves either the old or the new file, never a torn one.  Batches are
-verified (decoded) on load; a corrupt one is removed and counted.
+    <seq:020d>-<n:06d>.batch   one encoded experience batch (seqs seq .. seq+n-1) and the
+                               sha256 of it (32 bytes at the end)
+    state.json                 {"stream", "next_seq", "acked", loss counters}
+    produced                   how many transitions the control loop handed over (below)
+Batches and the state are written atomically (`shared.atomic.write_atomic`: write,
+fsync, rename, fsync the directory), so a crash leaves either the old or the new file,
+never a torn one.  Batches are verified on load and when replayed (the sha256, then a
+full decode); a corrupt one is removed and counted, its transitions as lost.
 
 Seqs count within a `stream`, a random id the spool takes when it starts empty and
 keeps while it exists.  If the directory is wiped, numbering restarts at 0 in a new
@@ -24,25 +27,40 @@ the disk refuses a write (full, gone), the batch is kept in memory instead, with
 same bounds, and counted in `write_errors`: it can still be replayed, but not after a
 restart.
 
+Seqs number every transition the control loop produced, also the ones that never got
+here: transitions the sender dropped from its full queue, and those still in its queue
+when the process was killed, are skipped over (`skip`) and counted in `unspooled`.  The
+learner sees them as a gap the spool cannot fill and counts them as skipped, so every
+loss shows at both ends.  The killed process's count comes from `produced`, an 8-byte
+counter the control loop updates through a memory map (a store to memory: no system
+call, no waiting on the disk) that outlives the process.
+
 Not thread-safe: one thread (the sender's) owns it.  It does disk I/O and fsyncs, so it
 must never be called from the control loop.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
-import os
+import mmap
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
+from shared.atomic import write_atomic
 from shared.messages import MessageError, decode_experience, is_stream_id, new_stream_id
 
 log = logging.getLogger("viable.spool")
 
 _BATCH = re.compile(r"(\d{20})-(\d{6})\.batch")
 STATE = "state.json"
+PRODUCED = "produced"
+_DIGEST = 32                                        # sha256 bytes after each batch
+_COUNTERS = ("next_seq", "acked", "lost_batches", "lost_transitions", "unspooled")
 
 
 @dataclass(frozen=True)
@@ -60,19 +78,54 @@ class SpooledBatch:
         return f"{self.seq:020d}-{self.n:06d}.batch"
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write, fsync, rename, fsync the directory."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _sealed(payload: bytes) -> bytes:
+    return payload + hashlib.sha256(payload).digest()
+
+
+def _unsealed(data: bytes) -> bytes | None:
+    """The batch in a file's bytes, or None if its sha256 does not match."""
+    payload = data[:-_DIGEST]
+    if len(data) > _DIGEST and hashlib.sha256(payload).digest() == data[-_DIGEST:]:
+        return payload
+    return None
+
+
+class ProducedCounter:
+    """The number of transitions the control loop handed over in a stream, kept in a
+    memory-mapped file (the stream id, then an int64): `set` is a store to memory the
+    kernel writes back by itself, so it costs the control loop nothing, and it survives
+    the process being killed (not a power cut: then it may be a little behind)."""
+
+    SIZE = 24
+
+    def __init__(self, path: Path, stream: str, value: int):
+        with open(path, "a+b") as f:
+            f.truncate(self.SIZE)
+            self._map = mmap.mmap(f.fileno(), self.SIZE)
+        self._map[:16] = stream.encode()
+        self._value = np.frombuffer(self._map, dtype="<i8", count=1, offset=16)
+        self.set(value)
+
+    def set(self, value: int) -> None:
+        self._value[0] = value
+
+    @staticmethod
+    def read(path: Path, stream: str) -> int | None:
+        """The count left in `path` for `stream`, if any."""
+        try:
+            data = path.read_bytes()
+        except OSError:
+            return None
+        if len(data) != ProducedCounter.SIZE or data[:16] != stream.encode():
+            return None
+        return int(np.frombuffer(data, dtype="<i8", count=1, offset=16)[0])
+
+    def close(self) -> None:
+        self._value = None
+        try:
+            self._map.close()
+        except BufferError:                             # a view is still alive: the map goes with it
+            pass
 
 
 class Spool:
@@ -90,6 +143,7 @@ class Spool:
         self.acked = -1
         self.lost_batches = 0
         self.lost_transitions = 0
+        self.unspooled = 0                          # produced, but never reached the spool (see `skip`)
         self.corrupt = 0
         self.write_errors = 0
         self._in_memory: dict[int, bytes] = {}     # seq -> payload the disk refused
@@ -104,6 +158,7 @@ class Spool:
         self.acked = state.get("acked", -1)
         self.lost_batches = state.get("lost_batches", 0)
         self.lost_transitions = state.get("lost_transitions", 0)
+        self.unspooled = state.get("unspooled", 0)
         for tmp in self.dir.glob("*.tmp"):              # a write that never reached its rename
             tmp.unlink()
         found = []
@@ -126,6 +181,11 @@ class Spool:
             self.next_seq = max(self.next_seq, b.end)
         if not self.stream:                             # a new spool (or its state was lost with no batches)
             self.stream, self.next_seq, self.acked = new_stream_id(), 0, -1
+        produced = ProducedCounter.read(self.dir / PRODUCED, self.stream)
+        if produced is not None and produced > self.next_seq:      # handed over, then the process died
+            log.warning("spool %s: %d transitions were produced but not spooled before the actor stopped "
+                        "(counted as lost)", self.dir, produced - self.next_seq)
+            self.skip(produced - self.next_seq)
         self._write_state()
 
     def _read_state(self) -> dict:
@@ -136,8 +196,7 @@ class Spool:
             state = json.loads(path.read_text())
             if not isinstance(state, dict) or not is_stream_id(state.get("stream")):
                 raise ValueError("no valid stream id")
-            if not all(isinstance(state.get(k, 0), int) for k in ("next_seq", "acked", "lost_batches",
-                                                                    "lost_transitions")):
+            if not all(type(state.get(k, 0)) is int for k in _COUNTERS):
                 raise ValueError("non-integer field")
             return state
         except (ValueError, OSError) as e:
@@ -150,8 +209,11 @@ class Spool:
         """The file decodes, matches its name, this car and this spool's stream (the first
         good batch names the stream when the state file was lost)."""
         try:
-            batch = decode_experience(path.read_bytes())
+            payload = self._payload(path.read_bytes())
+            batch = decode_experience(payload) if payload is not None else None
         except (MessageError, OSError):
+            return False
+        if batch is None:
             return False
         if batch.seq != entry.seq or batch.n != entry.n or (self.car is not None and batch.car != self.car):
             return False
@@ -159,10 +221,28 @@ class Spool:
             self.stream = batch.stream
         return batch.stream == self.stream
 
+    @staticmethod
+    def _payload(data: bytes) -> bytes | None:
+        """The batch in a file, if its sha256 matches (or, for a file written before batches
+        carried one, if it is exactly one message: a damaged sealed file is never that)."""
+        payload = _unsealed(data)
+        if payload is None and _decodes(data):
+            payload = data
+        return payload
+
     def _write_state(self) -> None:
-        self._write(self.dir / STATE, json.dumps({
-            "stream": self.stream, "next_seq": self.next_seq, "acked": self.acked,
-            "lost_batches": self.lost_batches, "lost_transitions": self.lost_transitions}).encode())
+        self._write(self.dir / STATE, json.dumps({"stream": self.stream, **{k: getattr(self, k)
+                                                                             for k in _COUNTERS}}).encode())
+
+    def produced_counter(self) -> ProducedCounter | None:
+        """The control loop's count of handed-over transitions (starting at `next_seq`),
+        or None if the file cannot be made."""
+        try:
+            return ProducedCounter(self.dir / PRODUCED, self.stream, self.next_seq)
+        except (OSError, ValueError) as e:
+            log.warning("spool %s: no produced-transition counter (%s); a kill would lose up to a batch "
+                        "uncounted", self.dir, e)
+            return None
 
     def _write(self, path: Path, data: bytes) -> bool:
         try:
@@ -189,12 +269,20 @@ class Spool:
         while self.batches and (len(self.batches) >= self.max_batches
                                 or self.bytes + entry.size > self.max_bytes):
             self._drop_oldest()
-        if not self._write(self.dir / entry.name, payload):
+        if not self._write(self.dir / entry.name, _sealed(payload)):
             self._in_memory[seq] = payload
         self.batches.append(entry)
         self.bytes += entry.size
         self.next_seq = max(self.next_seq, entry.end)
         self._write_state()
+
+    def skip(self, n: int) -> None:
+        """`n` transitions were produced but will never be spooled: give them seqs anyway,
+        so the learner sees the gap and counts it."""
+        if n > 0:
+            self.next_seq += n
+            self.unspooled += n
+            self._write_state()
 
     def _drop_oldest(self) -> None:
         b = self.batches.pop(0)
@@ -227,17 +315,31 @@ class Spool:
     def get_range(self, first: int, last: int, limit: int | None = None) -> list[tuple[SpooledBatch, bytes]]:
         """The stored batches holding any seq in [first, last], oldest first (at most
         `limit` of them), with their encoded bytes."""
-        out = []
+        out, damaged = [], []
         for b in self.batches:
             if b.end <= first:
                 continue
             if b.seq > last or (limit is not None and len(out) >= limit):
                 break
             payload = self._in_memory.get(b.seq)
-            try:
-                out.append((b, payload if payload is not None else (self.dir / b.name).read_bytes()))
-            except OSError as e:                        # deleted under us: report, carry on
-                log.warning("spool %s: cannot read %s: %s", self.dir, b.name, e)
+            if payload is None:
+                try:
+                    payload = self._payload((self.dir / b.name).read_bytes())
+                except OSError as e:
+                    log.warning("spool %s: cannot read %s: %s", self.dir, b.name, e)
+                if payload is None:
+                    damaged.append(b)
+                    continue
+            out.append((b, payload))
+        for b in damaged:                               # gone or damaged since it was written: lost, counted
+            self.corrupt += 1
+            self.lost_transitions += b.n
+            self.batches.remove(b)
+            self.bytes -= b.size
+            (self.dir / b.name).unlink(missing_ok=True)
+            log.warning("spool %s: batch %s is damaged; its %d transitions are lost", self.dir, b.name, b.n)
+        if damaged:
+            self._write_state()
         return out
 
     @property
@@ -252,4 +354,12 @@ class Spool:
         return {"stream": self.stream, "batches": len(self.batches), "in_memory": len(self._in_memory),
                 "bytes": self.bytes, "first_seq": self.first_seq, "next_seq": self.next_seq, "acked": self.acked,
                 "lost_batches": self.lost_batches, "lost_transitions": self.lost_transitions,
-                "corrupt_files": self.corrupt, "write_errors": self.write_errors}
+                "unspooled": self.unspooled, "corrupt_files": self.corrupt, "write_errors": self.write_errors}
+
+
+def _decodes(data: bytes) -> bool:
+    try:
+        decode_experience(data)
+        return True
+    except MessageError:
+        return False

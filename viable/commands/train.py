@@ -103,15 +103,14 @@ def run(args) -> int:
     summary["run_dir"] = str(out)
     summary["recipe"] = recipe
     if args.eval_laps:
-        import json
-
         from learner.evaluate import evaluate, policy_driver
+        from shared.atomic import write_json
         from shared.policy import NumpyPolicy, load_policy
 
         ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(out))), laps=args.eval_laps, speed=args.speed,
                       seed=args.seed)
         summary["eval"] = ev.summary
-        (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items()}, indent=2) + "\n")
+        write_json(out / "summary.json", summary)
     if args.json:
         emit_json(summary)
     else:

@@ -1,0 +1,80 @@
+"""Faults injected into a running actor-learner pair (spawned processes over Zenoh):
+the link cut and restored, the actor killed and restarted, the spool filled past its
+bound, the learner's latest checkpoint damaged.  For each: the car drives on safely at
+its control period, training resumes, and every transition is stored exactly once, or
+its loss is counted at the car and, as the same number, at the learner.
+
+(Killing the learner and pausing it for 15 s: tests/test_distributed.py.)"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.fault_scenarios import FaultPlan, loss_counted, lossless, run_fault
+
+
+def _assert_drove_safely(f: dict) -> None:
+    assert f["collisions"] == 0
+    period = f["control_period_ms"]
+    # the fault never reaches the control loop: the period holds (its tail has slack for a
+    # loaded 2-core machine; a loop that waited on the fault would stall for seconds)
+    assert period["p50"] <= f["period_ms"] * 1.05, period
+    assert period["p99"] <= f["period_ms"] * 2.0 and period["max"] < 1000.0, period
+    assert f["learner_exit_code"] == 0
+
+
+def _assert_training_resumed(f: dict) -> None:
+    assert f["learner_updates"]["final"] > f["learner_updates"]["at_fault"]
+    assert f["car_policy_version"]["final"] > f["car_policy_version"]["at_fault"], \
+        "the car took new weights after the fault"
+
+
+def test_link_cut_and_restored_loses_nothing(tmp_path):
+    f = run_fault(FaultPlan("link_cut", down_s=4.0), tmp_path)
+    _assert_drove_safely(f)
+    _assert_training_resumed(f)
+    assert f["relay_connections"] >= 2, "the car reconnected through the restored link"
+    assert lossless(f), f
+
+
+def test_actor_killed_and_restarted_continues_its_stream_and_loses_nothing_uncounted(tmp_path):
+    f = run_fault(FaultPlan("actor_killed", steps=200, down_s=2.0), tmp_path)
+    _assert_drove_safely(f)
+    _assert_training_resumed(f)
+    assert f["streams"] == 1, "the restarted actor continued the spool's stream"
+    assert f["transitions_assigned"] >= 80 + 200, "seqs continued after the restart"
+    # a kill -9 can catch transitions in the sender's queue, not yet spooled: the
+    # produced counter (memory-mapped) lets the restarted spool count them
+    per_step = f["transitions_produced_by_last_actor"] / f["steps"]     # driven + counterfactual
+    assert f["lost_at_car"]["unspooled"] <= 3 * per_step, "a kill loses at most the last steps, counted"
+    assert loss_counted(f), f
+
+
+def test_spool_filled_past_its_bound_counts_the_loss_at_both_ends(tmp_path):
+    f = run_fault(FaultPlan("spool_full", spool_batches=20, down_s=5.0), tmp_path)
+    _assert_drove_safely(f)
+    _assert_training_resumed(f)
+    assert f["lost_at_car"]["spool_full"] > 0, "the spool's bound forced a drop"
+    assert f["skipped_at_learner"] > 0, "the learner saw the gap and counted it"
+    assert loss_counted(f), f
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_previous_one_and_the_spool(tmp_path):
+    f = run_fault(FaultPlan("checkpoint_corrupt", down_s=1.0), tmp_path)
+    _assert_drove_safely(f)
+    _assert_training_resumed(f)
+    assert f["learner_resumed_from"] == "checkpoint.prev.pt"
+    assert len(f["checkpoint_problems"]) == 1 and "sha256" in f["checkpoint_problems"][0]
+    assert (tmp_path / "checkpoint.pt.corrupt").is_file(), "the damaged file is kept aside"
+    assert f["pulls"] >= 1, "what the fallback lacked came from the car's spool"
+    assert lossless(f), f
+
+
+@pytest.mark.parametrize("fault", ["learner_killed", "learner_paused"])
+@pytest.mark.slow
+def test_learner_faults_through_the_scenarios(tmp_path, fault):
+    """The two learner faults of tests/test_distributed.py, run the benchmark's way."""
+    f = run_fault(FaultPlan(fault), tmp_path)
+    _assert_drove_safely(f)
+    _assert_training_resumed(f)
+    assert lossless(f), f
