@@ -128,8 +128,10 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
 
     def on_step(step, s, info):
         if step % 10 == 0 or step == 1:
+            sender = actor.adder.__self__                  # the actor's adder is its ExperienceSender's put
             status.put((car, {"step": step, "laps": actor.stats.laps, "interventions": actor.stats.interventions,
-                              "version": actor.policy_version}))
+                              "version": actor.policy_version, "queued": sender.queued,
+                              "spool_batches": len(sender.spool.batches)}))
 
     with session(make_config("peer", connect=[endpoint])) as s:
         result = run_actor(platform, actor, s, CarKeys(FLEET, car), node, stop, on_step=on_step,

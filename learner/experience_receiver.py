@@ -415,6 +415,11 @@ class ExperienceReceiver:
         if st is not None:
             st.acked = max(st.acked, seq)
 
+    @property
+    def queued(self) -> int:
+        """Messages waiting for the worker thread (bounded by `queue_size`)."""
+        return self._queue.qsize()
+
     def stats(self) -> dict:
         """Counters, and per car: its current stream's seqs, and totals over its streams."""
         with self.lock:

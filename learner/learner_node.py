@@ -293,6 +293,7 @@ class LearnerNode:
         losses = self.agent.last_losses
         row = {"updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
                "stored": self.stats.stored, "buffer_size": len(self.replay), "policy_version": self.version,
+               "receiver_queued": self.receiver.queued, "inbox": len(self._inbox),
                "critic_loss": losses["critic"], "actor_loss": losses["actor"],
                "lag_p50": float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0}
         if self.recorder is not None:

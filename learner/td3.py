@@ -297,13 +297,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     try:
         state = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)   # no code runs
     except Exception as e:      # torch raises pickle, zip, runtime and OS errors alike
-        raise InputError(path, f"cannot read checkpoint: {str(e).splitlines()[0][:200]}") from None
+        raise InputError(path, f"cannot read checkpoint: {(str(e).splitlines() or [type(e).__name__])[0][:200]}") \
+            from None
     if not isinstance(state, dict) or state.get("format") != "viable-td3-checkpoint":
         raise InputError(path, "not a viable TD3 checkpoint")
     try:
         return _restore(state)
-    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
-        raise InputError(path, f"malformed checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") \
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError, ArithmeticError) as e:
+        raise InputError(path, f"malformed checkpoint ({type(e).__name__}: {(str(e).splitlines() or [''])[0][:200]})") \
             from None
 
 
@@ -324,6 +325,9 @@ def _restore(state: dict) -> Checkpoint:
         raise ValueError("replay buffer of the wrong size or shape")
     if not isinstance(state["extra"], dict):
         raise TypeError("extra is not a map")
+    if not all(torch.isfinite(state["agent"][name]).all() for name in ("actor", "critic", "actor_target",
+                                                                        "critic_target")):
+        raise ValueError("non-finite network weights")
     agent = TD3(cfg)
     agent.load_state_dict(state["agent"])
     replay = ReplayBuffer(capacity, obs_size, action_size)

@@ -113,6 +113,7 @@ def load_policy(path) -> PolicyWeights:
     malformed, tampered or wrongly shaped file raises InputError naming it."""
     import json
     import zipfile
+    import zlib
     from pathlib import Path
 
     from shared.errors import InputError
@@ -134,7 +135,8 @@ def load_policy(path) -> PolicyWeights:
             weights = PolicyWeights(int(header["version"]), arch, arrays)
     except InputError:
         raise
-    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, zipfile.BadZipFile,
+            zlib.error) as e:                           # what numpy and zipfile raise on a damaged file
         raise InputError(path, f"cannot read policy: {e}") from None
     try:
         weights.validate()

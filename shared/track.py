@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import math
+import struct
+import zlib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -240,8 +242,10 @@ def read_map_yaml(path: Path) -> dict:
         origin = ()
     if len(origin) != 3 or not all(map(math.isfinite, origin)):
         raise InputError(path, f"'origin' must be [x, y, yaw], got {meta['origin']!r}")
-    return {"image": str(meta["image"]), "resolution": res, "origin": origin,
-            "negate": int(meta.get("negate", 0) or 0)}
+    negate = meta.get("negate", 0) or 0
+    if type(negate) is not int and not (isinstance(negate, float) and negate in (0.0, 1.0)):
+        raise InputError(path, f"'negate' must be 0 or 1, got {meta['negate']!r}")
+    return {"image": str(meta["image"]), "resolution": res, "origin": origin, "negate": int(negate)}
 
 
 def read_occupancy(image_path: Path, negate: int) -> np.ndarray:
@@ -251,7 +255,8 @@ def read_occupancy(image_path: Path, negate: int) -> np.ndarray:
     try:
         with Image.open(image_path) as im:
             pixels = np.asarray(im.convert("L"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError) as e:
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError, struct.error, zlib.error,
+            Image.DecompressionBombError, MemoryError) as e:       # what Pillow raises on a damaged file
         raise InputError(image_path, f"unreadable image ({e.__class__.__name__})") from None
     if negate:
         pixels = 255 - pixels

@@ -103,7 +103,7 @@ def load_config(path: str | Path) -> NodeConfig:
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e.strerror or e}") from None
+        raise InputError(path, f"cannot read: {getattr(e, 'strerror', None) or e}") from None
     try:
         cfg = zenoh.Config.from_json5(text)
     except zenoh.ZError as e:
