@@ -86,15 +86,18 @@ def export_builtin(directory: str | Path) -> Path:
     """Write the built-in track as map_server files (YAML, PNG, centerline CSV); returns the YAML."""
     from PIL import Image
 
+    from shared.atomic import write_atomic
+
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     center, free, origin = _build()
-    Image.fromarray(np.flipud(np.where(free, 255, 0).astype(np.uint8))).save(directory / f"{NAME}.png")
+    image = Image.fromarray(np.flipud(np.where(free, 255, 0).astype(np.uint8)))
+    write_atomic(directory / f"{NAME}.png", lambda f: image.save(f, format="PNG"))
     yaml_path = directory / f"{NAME}.yaml"
-    yaml_path.write_text(
+    write_atomic(yaml_path, (
         f"image: {NAME}.png\nresolution: {RESOLUTION}\norigin: [{origin[0]!r}, {origin[1]!r}, 0.0]\n"
-        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n")
-    np.savetxt(directory / f"{NAME}_centerline.csv",
-               np.column_stack([center, np.full((len(center), 2), WIDTH / 2)]),
-               delimiter=",", fmt="%.6f", header="x_m, y_m, w_tr_right_m, w_tr_left_m")
+        "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n").encode())
+    write_atomic(directory / f"{NAME}_centerline.csv", lambda f: np.savetxt(
+        f, np.column_stack([center, np.full((len(center), 2), WIDTH / 2)]),
+        delimiter=",", fmt="%.6f", header="x_m, y_m, w_tr_right_m, w_tr_left_m"))
     return yaml_path
