@@ -74,7 +74,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous_one_and_the_spool(
 @pytest.mark.slow
 def test_learner_faults_through_the_scenarios(tmp_path, fault):
     """The two learner faults of tests/test_distributed.py, run the benchmark's way."""
-    f = run_fault(FaultPlan(fault), tmp_path)
+    f = run_fault(FaultPlan(fault, steps=600, down_s=15.0 if fault == "learner_paused" else 4.0), tmp_path)
     _assert_drove_safely(f)
     _assert_training_resumed(f)
     assert lossless(f), f

@@ -137,3 +137,30 @@ def _encoded(spool: Spool, seq: int, n: int) -> bytes:
     from shared.messages import encode_experience
 
     return encode_experience(make_batch(n=n, seq=seq, stream=spool.stream))
+
+
+def test_a_checkpoint_the_disk_refuses_is_counted_and_acknowledges_nothing(tmp_path, monkeypatch):
+    import zenoh
+
+    import learner.learner_node as node_module
+    from learner.learner_node import LearnerNode, LearnerNodeConfig
+    from learner.td3 import TD3Config
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config
+
+    cfg = LearnerNodeConfig(td3=TD3Config(hidden=(8, 8), buffer_size=64))
+    with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
+        node = LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
+        acked = []
+        monkeypatch.setattr(node.receiver, "acknowledge", acked.append)
+        node.checkpoint()
+        node.checkpoint()                          # the first one's state is in both files: acknowledged
+        assert len(acked) == 1
+
+        def disk_full(*a, **k):
+            raise OSError(28, "No space left on device")
+        monkeypatch.setattr(node_module, "save_checkpoint", disk_full)
+        node.checkpoint()
+        node.receiver.close()
+    assert node.stats.checkpoint_errors == 1 and node.stats.checkpoints == 2
+    assert len(acked) == 1, "nothing acknowledged for a checkpoint that was not written"
