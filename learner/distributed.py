@@ -133,7 +133,12 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
                               "version": actor.policy_version, "queued": sender.queued,
                               "spool_batches": len(sender.spool.batches)}))
 
-    with session(make_config("peer", connect=[endpoint])) as s:
+    # The car dials the learner's endpoint and nothing else: no listener (a peer opens one
+    # on a random port by default) and no gossip (which would dial the learner's own
+    # address too), so `endpoint` -- e.g. a relay a test can cut -- is its one path.
+    config = make_config("peer", connect=[endpoint], gossip=False)
+    config.insert_json5("listen/endpoints", "[]")
+    with session(config) as s:
         result = run_actor(platform, actor, s, CarKeys(FLEET, car), node, stop, on_step=on_step,
                            reset=platform.reset)
     (Path(run_dir) / "actors").mkdir(exist_ok=True)

@@ -75,6 +75,10 @@ class TcpRelay:
     def cut(self) -> None:
         listener, self._listener = self._listener, None
         if listener is not None:
+            try:                                 # wakes the blocked accept(): a bare close() would not,
+                listener.shutdown(socket.SHUT_RDWR)     # and the socket would go on accepting
+            except OSError:
+                pass
             listener.close()
         with self._lock:
             socks, self._socks = self._socks, set()
@@ -198,6 +202,7 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         _inject(plan, run, relay)
         watch.sleep(plan.down_s)
         t_recover = watch.now()
+        car_at_recover = watch.last(CAR)
         during = [r["stored"] for t, w, r in watch.rows if w == "learner" and t_fault + 1.0 <= t <= t_recover]
         _recover(plan, run, relay)
         deadline = time.monotonic() + 300
@@ -213,7 +218,8 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
     learner = json.loads((run.run_dir / "learner.json").read_text())
     exp, seqs = actor["experience"], learner["receiver"]["cars"][CAR]
     assigned = exp["spool_next_seq"]                # every transition produced in the car's stream got a seq
-    later = watch.first_time(CAR, t_recover, lambda r: r["version"] > car_before["version"])
+    # training resumed: the car takes weights newer than those it ran when the fault ended
+    later = watch.first_time(CAR, t_recover, lambda r: r["version"] > car_at_recover["version"])
     return {
         "fault": plan.fault,
         "plan": asdict(plan),
@@ -237,7 +243,8 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         "streams": seqs["streams"],
         "spool_corrupt_files": exp["spool_corrupt_files"],
         # training
-        "car_policy_version": {"at_fault": car_before["version"], "final": actor["policy_version"]},
+        "car_policy_version": {"at_fault": car_before["version"], "at_recovery": car_at_recover["version"],
+                               "final": actor["policy_version"]},
         "resume_s": None if later is None else round(later - t_recover, 2),
         "learner_updates": {"at_fault": learner_before["updates"], "final": learner["learner_updates"]},
         # what the learner stored while the fault lasted (from 1 s in; it drains what it had received)
