@@ -170,9 +170,11 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
         sec = _field(layout, path, name, kind=dict)
         try:
             offset, nbytes, shape, digest = int(sec["offset"]), int(sec["bytes"]), tuple(sec["shape"]), sec["sha256"]
-        except (KeyError, TypeError, ValueError):
+            if not all(type(n) is int and 0 <= n < 1 << 40 for n in shape) or not isinstance(digest, str):
+                raise ValueError("shape")
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise InputError(path, f"kernel section '{name}' is malformed") from None
-        if sec.get("dtype") != dtype or nbytes != int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize:
+        if sec.get("dtype") != dtype or nbytes != math.prod(shape) * np.dtype(dtype).itemsize:
             raise InputError(path, f"kernel section '{name}' has the wrong type or size")
         lo, hi = start + offset, start + offset + nbytes
         if offset < 0 or hi > len(data):

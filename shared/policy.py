@@ -135,8 +135,8 @@ def load_policy(path) -> PolicyWeights:
             weights = PolicyWeights(int(header["version"]), arch, arrays)
     except InputError:
         raise
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, zipfile.BadZipFile,
-            zlib.error) as e:                           # what numpy and zipfile raise on a damaged file
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, NotImplementedError,
+            ArithmeticError, zipfile.BadZipFile, zlib.error) as e:   # what numpy and zipfile raise on a damaged file
         raise InputError(path, f"cannot read policy: {e}") from None
     try:
         weights.validate()
