@@ -6,6 +6,11 @@ Everything networked happens off this loop: a transition goes to the ExperienceS
 (a deque append), new weights come from the PolicySubscriber (a reference read), the
 telemetry record is a reference assignment.  With no learner the car drives on the
 weights it has and the supervisor keeps it safe; its experience waits in the spool.
+
+While the platform holds the car (`sensors().info["stop"]`: the real car's watchdog
+saw a stale scan or pose, a jump, an overrun) the actor does not act: it commands
+speed 0, ends the episode, and records nothing, because what happens to a held car
+says nothing about the action that was chosen before.
 """
 
 from __future__ import annotations
@@ -58,9 +63,10 @@ class ControlTiming:
 
 def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig,
               stop: threading.Event, *, on_step: Callable[[int, ActorStep, dict], None] | None = None,
-              reset: Callable[[], None] | None = None) -> dict:
+              reset: Callable[[], None] | None = None, park: Callable[[], None] | None = None) -> dict:
     """Drive until `stop` is set, `config.steps` are done or the clean-lap goal is met;
-    returns the run's figures.  `reset` puts a crashed car back (the simulator)."""
+    returns the run's figures.  `reset` puts a crashed car back (the simulator); `park`
+    stops a real car once driving ends, before waiting for the learner's acks."""
     spool = Spool(Path(config.spool_dir), max_batches=config.spool_batches)
     sender = ExperienceSender(session, keys, spool, batch_size=config.batch_size, max_delay_s=config.batch_delay_s)
     policies = PolicySubscriber(session, keys, current=None)
@@ -71,6 +77,8 @@ def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, con
     try:
         policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
         result = _loop(platform, actor, policies, telemetry, keys.car, config, stop, on_step, reset)
+        if park is not None:
+            park()
         result["unacked_at_exit"] = _drain(sender, config.drain_timeout_s)
         latency = list(policies.in_use_latency_ms)
         return result | {"weight_latency_ms": _percentiles(latency), "weight_latency_ms_all": latency,
@@ -110,6 +118,8 @@ def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, rese
     clean_laps = 0
     lap_interventions = 0
     step = 0
+    held, holds = 0, {}                               # iterations the platform held the car, by reason
+    steering = 0.0                                    # the last steering commanded
     start = time.monotonic()
     deadline = start
     last = None
@@ -124,23 +134,33 @@ def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, rese
         if new is not None:
             actor.set_policy(new)
         sensors = platform.sensors()
-        s = actor.step(sensors)
-        if s.crashed and reset is not None:          # the baseline's crash: put the car back
-            reset()
-            sensors = platform.sensors()
+        hold = sensors.info.get("stop")
+        if hold:                                      # the platform holds the car: no action, no experience
+            actor.end_episode()
+            held += 1
+            kind = hold.split(":", 1)[0]
+            holds[kind] = holds.get(kind, 0) + 1
+            platform.drive(steering, 0.0)             # keeps the command fresh, so the car may go on
+            telemetry.publish(_telemetry(car, step, tick, sensors, None, actor, hold))
+        else:
             s = actor.step(sensors)
-        platform.drive(s.steering, speed)
-        info = platform.sensors().info
-        lap_interventions += s.intervened
-        if info.get("lap_completed"):
-            clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
-            lap_interventions = 0
-        telemetry.publish(_telemetry(car, step, tick, sensors, s, actor, info))
-        step += 1
-        if on_step is not None:
-            on_step(step, s, info)
-        if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
-            break
+            closed = s.transition
+            if s.crashed and reset is not None:      # the baseline's crash: put the car back
+                reset()
+                sensors = platform.sensors()
+                s = actor.step(sensors)
+            steering = s.steering
+            platform.drive(steering, speed)
+            if closed is not None and closed.lap:     # the lap the actor just counted
+                clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
+                lap_interventions = 0
+            lap_interventions += s.intervened
+            telemetry.publish(_telemetry(car, step, tick, sensors, s, actor))
+            step += 1
+            if on_step is not None:
+                on_step(step, s, sensors.info)
+            if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
+                break
 
         deadline += config.period_s
         wait = deadline - time.monotonic()
@@ -154,7 +174,7 @@ def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, rese
             "clean_laps": clean_laps, "interventions": st.interventions, "emergencies": st.emergencies,
             "crashes": st.crashes, "transitions_produced": st.transitions + st.counterfactuals,
             "policy_version": actor.policy_version, "policy_swaps": st.policy_swaps,
-            "control_period_ms": timing.summary()}
+            "held_steps": held, "held_by_reason": holds, "control_period_ms": timing.summary()}
 
 
 def _percentiles(values: list) -> dict:
@@ -163,14 +183,19 @@ def _percentiles(values: list) -> dict:
     return {"p50": round(float(np.percentile(values, 50)), 2), "p99": round(float(np.percentile(values, 99)), 2)}
 
 
-def _telemetry(car: str, step: int, tick: float, sensors, s: ActorStep, actor: Actor, info: dict) -> Telemetry:
-    tr = s.transition
+def _telemetry(car: str, step: int, tick: float, sensors, s: ActorStep | None, actor: Actor,
+               hold: str = "") -> Telemetry:
+    """The step as viewers see it; `s` is None while the platform holds the car (`hold`
+    says why, in the record's `emergency`)."""
+    tr = s.transition if s is not None else None
+    applied = float(s.steering) if s is not None else float(sensors.steering)
+    emergency = hold or ("emergency" if s is not None and s.emergency else "")
     return Telemetry(car=car, step=step, time=tick, pose=tuple(map(float, sensors.pose)),
-                     speed=float(sensors.speed), steer_agent=float(s.agent_action), steer_applied=float(s.steering),
-                     intervened=bool(s.intervened), policy_version=int(actor.policy_version),
+                     speed=float(sensors.speed), steer_agent=float(s.agent_action) if s is not None else applied,
+                     steer_applied=applied, intervened=bool(s is not None and s.intervened),
+                     policy_version=int(actor.policy_version),
                      reward=float(tr.reward) if tr is not None else 0.0, laps=int(actor.stats.laps),
-                     collision=bool(info.get("collision", False)),
-                     emergency="emergency" if s.emergency else "",
+                     collision=bool(sensors.info.get("collision", False)), emergency=emergency,
                      scan=np.asarray(sensors.ranges, np.float32), scan_angle_min=float(sensors.angle_min),
                      scan_angle_increment=float(sensors.angle_increment))
 

@@ -18,6 +18,8 @@ COMMANDS = {
     "train": ("viable.commands.train", "train TD3 on the simulated car (supervised or --baseline)"),
     "eval": ("viable.commands.eval", "evaluate a policy for N laps without the supervisor"),
     "track": ("viable.commands.track", "export the built-in track as map_server files"),
+    "learner": ("viable.commands.learner", "the learner for cars over Zenoh: TD3 on their experience, weights back"),
+    "actor": ("viable.commands.actor", "drive a car (ros2 or sim) under the supervisor, training with viable learner"),
     "fake-car": ("viable.commands.fake_car", "the simulator as a ROS 2 car behind a stand-in zenoh-bridge-ros2dds"),
     "ros2-check": ("viable.commands.ros2_check", "check the car's ROS 2 path: scans and poses in, /drive out"),
 }

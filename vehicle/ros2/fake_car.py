@@ -7,6 +7,10 @@ and drives from the CDR AckermannDriveStamped it receives on `drive`: it holds t
 last command and, like ackermann_mux, stops when none has come for 0.2 s.  So
 `Ros2Platform` runs its real code path end to end over Zenoh on one machine.
 
+With `speedup` the simulated clock runs faster than the wall clock (a tick still
+simulates 1/rate_hz s, ticks come `speedup` times as often), so a test drives more
+steps per second with the car's timing unchanged in its own time.
+
 Collisions are counted, logged, and end the episode (the car is put back at the
 start, standing).  Tests can pause either sensor (`publish_scan`, `publish_pose`) or
 shift the reported pose (`pose_offset`) to fake a localisation jump.
@@ -50,6 +54,12 @@ class FakeCarConfig:
     heading_noise: float = 0.0     # rad
     lidar_noise: float = 0.01      # m
     friction_scale: float = 1.0
+    speedup: float = 1.0           # simulated seconds per wall second: a faster car with the same
+                                   # sensor rates and latencies in its own time (tests); 1 = real time
+
+    def __post_init__(self):
+        if not self.speedup > 0:
+            raise ValueError("speedup must be > 0")
 
     def sim_config(self) -> SimConfig:
         return SimConfig(physics_dt=self.physics_dt, agent_dt=1.0 / self.rate_hz,
@@ -140,7 +150,8 @@ class FakeCar:
 
     # ------------------------------------------------------------------ the car
     def _run(self) -> None:
-        period = 1.0 / self.config.rate_hz
+        period = 1.0 / self.config.rate_hz                  # simulated time per tick
+        wall_period = period / self.config.speedup
         lidar = self.car.lidar
         steering = 0.0
         due = time.monotonic()
@@ -172,9 +183,9 @@ class FakeCar:
                             info["progress_m"])
                 self._progress += self.car.laps.total
                 self.car.reset(options={"speed": self.config.start_speed})
-            due += period
+            due += wall_period
             wait = due - time.monotonic()
-            if wait < -period:       # fell behind (a loaded machine): count it, don't race to catch up
+            if wait < -wall_period:       # fell behind (a loaded machine): count it, don't race to catch up
                 self.late_ticks += 1
                 due = time.monotonic()
             elif wait > 0:

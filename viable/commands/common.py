@@ -58,3 +58,37 @@ def positive_int(text: str) -> int:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
     return value
+
+
+class Status:
+    """Live progress of a long-running node on stderr: a bar on a terminal, else one
+    plain line every `every_s` seconds (what a log such as journalctl keeps)."""
+
+    def __init__(self, desc: str, total: int | None = None, unit: str = "step", every_s: float = 10.0):
+        import time
+
+        self.desc, self.every_s, self._clock = desc, every_s, time.monotonic
+        self.tty = sys.stderr.isatty()
+        self._bar = progress(total, desc) if self.tty else None
+        if self._bar is not None:
+            self._bar.unit = unit
+        self._last = self._clock()
+
+    def update(self, n: int, **fields) -> None:
+        if self._bar is not None:
+            self._bar.update(n - self._bar.n)
+            self._bar.set_postfix(fields, refresh=False)
+        elif self._clock() - self._last >= self.every_s:
+            self._last = self._clock()
+            print(f"{self.desc}: {n} " + " ".join(f"{k}={v}" for k, v in fields.items()), file=sys.stderr,
+                  flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+    def __enter__(self) -> "Status":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the bridge's ROS namespace: keys become NS/scan ... (default: none, or --config's)")
     p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: 0 = until Ctrl-C)")
     p.add_argument("--rate", type=float, default=40.0, help="scan and pose rate, Hz (default: 40)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                   help="run the simulated car X times faster than real time (sensor rates scale with it; "
+                        "drive it with `viable actor --speedup X`; default: 1)")
     p.add_argument("--pose-noise", type=float, default=0.0, help="σ of the reported position, m (default: 0)")
     p.add_argument("--seed", type=int, default=0, help="seed for the sensor noise (default: 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
@@ -45,8 +48,8 @@ def run(args) -> int:
     from shared.zenoh_session import load_config
     from vehicle.ros2.config import Ros2Config
 
-    if args.rate <= 0 or args.seconds < 0 or args.pose_noise < 0:
-        raise InputError("--rate/--seconds/--pose-noise", "must be positive")
+    if args.rate <= 0 or args.seconds < 0 or args.pose_noise < 0 or args.speedup <= 0:
+        raise InputError("--rate/--seconds/--pose-noise/--speedup", "must be positive")
     track = load_map(args.map)
     if args.config:
         config = load_config(args.config).zenoh
@@ -58,7 +61,8 @@ def run(args) -> int:
         namespace = ""
     ros = Ros2Config(namespace=args.namespace if args.namespace is not None else namespace)
     try:
-        fake = FakeCarConfig(rate_hz=args.rate, physics_dt=1.0 / args.rate / 5, pose_noise=args.pose_noise)
+        fake = FakeCarConfig(rate_hz=args.rate, physics_dt=1.0 / args.rate / 5, pose_noise=args.pose_noise,
+                             speedup=args.speedup)
     except ValueError as e:
         raise InputError("--rate", str(e)) from None
 

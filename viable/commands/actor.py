@@ -1,0 +1,164 @@
+"""`viable actor`: the car's half of training — the 10 Hz control loop under the supervisor.
+
+Opens the Zenoh session a config file describes (deploy/car.json5, or a plain
+loopback config from deploy/loopback/), takes the fleet and car from its
+`metadata.viable`, and runs `run_actor` on a platform:
+- `--platform ros2`: the real car through zenoh-bridge-ros2dds (`Ros2Platform`, the
+  config's `metadata.viable.ros2` topics), or `viable fake-car` standing in for it; the
+  supervisor checks every action from the particle filter's pose, and while the
+  platform's watchdog holds the car at speed 0 the actor records nothing;
+- `--platform sim`: the simulated car, in real time (10 Hz) or `--speedup` times faster.
+Experience goes to the learner, weights come back; without a learner the car drives on
+under the supervisor.  It stops on SIGTERM or Ctrl-C (or after `--steps`): the car is
+parked at speed 0, the learner gets a few seconds to acknowledge what it was sent (the
+rest stays in the spool for the next run), and it exits 0.  Car side: no torch, no rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import sys
+from pathlib import Path
+
+from viable.commands.common import Parser, Status, emit_json, load_map, map_name, non_negative_int
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(description="Drive a car under the viability-kernel supervisor, streaming experience to "
+                           "`viable learner` and taking its weights, until Ctrl-C or SIGTERM.")
+    p.add_argument("--platform", choices=("sim", "ros2"), required=True,
+                   help="ros2: the car through zenoh-bridge-ros2dds (or `viable fake-car`); sim: the simulator")
+    p.add_argument("--config", required=True, metavar="CAR.json5",
+                   help="the actor's Zenoh config (deploy/car.json5 from make-certs.sh, or deploy/loopback/*.json5)")
+    p.add_argument("--kernel", metavar="M.kernel", default=None,
+                   help="the map's viability kernel (required with ros2; sim default: built for the map, cached)")
+    p.add_argument("--map", metavar="M.yaml", default=None,
+                   help="the map the kernel was built for, the one the particle filter localises in "
+                        "(default: the built-in track)")
+    p.add_argument("--steps", type=non_negative_int, default=0,
+                   help="stop after N control steps (default: 0 = until stopped)")
+    p.add_argument("--clean-laps", type=non_negative_int, default=0, metavar="N",
+                   help="stop after N laps in a row without an intervention (default: 0 = never)")
+    p.add_argument("--speed", type=float, default=2.0, help="speed, m/s: the kernel's (default: 2.0)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+                   help="run the control loop X times faster: the simulator, or a `viable fake-car --speedup X`; "
+                        "never a real car (default: 1 = 10 Hz)")
+    p.add_argument("--recipe", choices=("fast", "paper"), default="fast",
+                   help="what the actor labels per step; the learner's recipe (default: fast)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the exploration noise (and the simulator)")
+    p.add_argument("--spool", metavar="DIR", default=None,
+                   help="where unacknowledged experience waits, kept across restarts "
+                        "(default: $VIABLE_CACHE/spool/<fleet>/<car>, VIABLE_CACHE=~/.cache/viable)")
+    p.add_argument("--drain", type=float, default=3.0, metavar="S",
+                   help="at the end, wait up to S seconds for the learner to acknowledge everything (default: 3)")
+    p.add_argument("--wait-ready", type=float, default=30.0, metavar="S",
+                   help="ros2: give up if no scan and pose arrive within S seconds (default: 30)")
+    p.add_argument("--json", action="store_true", help="print one JSON object when it stops")
+    return p
+
+
+def run(args) -> int:
+    from shared.errors import InputError
+    from shared.zenoh_session import load_config, session, shutdown_on_signals
+    from vehicle.actor import Actor
+    from vehicle.actor_node import ActorNodeConfig, run_actor, untrained_policy
+    from vehicle.recipes import actor_recipe
+
+    if not 0 < args.speed <= 10:
+        raise InputError("--speed", f"must be in (0, 10] m/s, got {args.speed}")
+    if not args.speedup > 0 or args.drain < 0 or not args.wait_ready > 0:
+        raise InputError("--speedup/--drain/--wait-ready", "must be positive")
+    node_config = load_config(args.config)
+    track = load_map(args.map)
+    supervisor = _supervisor(args, track)
+    actor = Actor(untrained_policy(), supervisor, None,
+                  actor_recipe(args.recipe, speed=args.speed, seed=args.seed, track_length=track.length))
+    keys = node_config.car_keys
+    spool = Path(args.spool) if args.spool else (Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" /
+                                                                     "viable")) / "spool" / keys.fleet / keys.car)
+    loop = ActorNodeConfig(period_s=0.1 / args.speedup, steps=args.steps, stop_after_clean_laps=args.clean_laps,
+                           spool_dir=str(spool), drain_timeout_s=args.drain)
+    stop = shutdown_on_signals()
+
+    with session(node_config) as s:
+        platform = _platform(args, s, node_config, track)
+        try:
+            if args.platform == "ros2" and not _wait_ready(platform, args.wait_ready, stop):
+                print(f"viable actor: error: no scan and pose from the car within {args.wait_ready:g} s; "
+                      f"check the bridge with `viable ros2-check --config {args.config}`", file=sys.stderr)
+                return 1
+            print(f"viable actor: car {keys.car!r} of fleet {keys.fleet!r} on {args.platform} "
+                  f"({map_name(args.map)}), spool {spool}; Ctrl-C to stop", file=sys.stderr, flush=True)
+            interventions = collections.deque(maxlen=21)        # the count at each of the last 20 steps
+
+            with Status("actor", total=args.steps or None) as status:
+                def on_step(step, _s, _info):
+                    interventions.append(actor.stats.interventions)
+                    held = getattr(platform, "stop", None)
+                    status.update(step, laps=actor.stats.laps, int_per_20=interventions[-1] - interventions[0],
+                                  version=actor.policy_version, **({"held": held.kind} if held else {}))
+
+                result = run_actor(platform, actor, s, keys, loop, stop, on_step=on_step,
+                                   reset=platform.reset if args.platform == "sim" else None,
+                                   park=platform.close if args.platform == "ros2" else None)
+            extra = {"ros2": platform.stats()} if args.platform == "ros2" else {}
+        finally:
+            platform.close()
+    result.pop("weight_latency_ms_all", None)
+    summary = json.loads(json.dumps({"fleet": keys.fleet, "car": keys.car, "platform": args.platform,
+                                     "map": map_name(args.map), "spool": str(spool), **result, **extra},
+                                    default=float))
+    if args.json:
+        emit_json(summary)
+    else:
+        print(f"actor {keys.car}: {summary['steps']} steps, {summary['laps']} laps, {summary['interventions']} "
+              f"interventions, {summary['transitions_produced']} transitions "
+              f"({summary['unacked_at_exit']} unacknowledged, kept in the spool), policy version "
+              f"{summary['policy_version']}; control period p99 {summary['control_period_ms']['p99']} ms")
+    return 0
+
+
+def _supervisor(args, track):
+    """The kernel file (checked against the map and the speed), or, for the simulator,
+    one built for the map and cached."""
+    from shared.errors import InputError
+    from vehicle.supervisor import Supervisor
+
+    if args.kernel is None:
+        if args.platform == "ros2":
+            raise InputError("--kernel", "the car needs its map's kernel: viable kernel build --map M.yaml "
+                                         "-o M.kernel")
+        from learner.supervision import load_supervisor     # builds on the laptop; imports no torch
+
+        return load_supervisor(track, None, speed=args.speed)
+    from kernels.file import load_kernel
+
+    kernel = load_kernel(args.kernel, track)
+    if abs(kernel.params.speed - args.speed) > 1e-9:
+        raise InputError("--speed", f"{args.kernel} was built for {kernel.params.speed:g} m/s, not {args.speed:g}")
+    return Supervisor(kernel, track)
+
+
+def _platform(args, session, node_config, track):
+    if args.platform == "sim":
+        from vehicle.sim import SimCar, SimConfig
+        from vehicle.sim.platform import SimPlatform
+
+        return SimPlatform(SimCar(track, SimConfig(speed=args.speed)), seed=args.seed)
+    from vehicle.laps import LapCounting
+    from vehicle.ros2 import Ros2Config, Ros2Platform
+
+    return LapCounting(Ros2Platform(session, Ros2Config.from_node_config(node_config)), track)
+
+
+def _wait_ready(platform, timeout: float, stop) -> bool:
+    """Until a scan and a pose have arrived (or the timeout, or a stop)."""
+    waited = 0.0
+    while not stop.is_set() and waited < timeout:
+        if platform.wait_ready(min(0.5, timeout - waited)):
+            return True
+        waited += 0.5
+    return stop.is_set()

@@ -1,0 +1,102 @@
+"""`viable learner`: the laptop's half of training on a car — the learner node on its own.
+
+Opens the Zenoh session a config file describes (deploy/laptop.json5, or a plain
+loopback config from deploy/loopback/), takes the fleet from its `metadata.viable`,
+and runs `LearnerNode`: experience in from every car of the fleet, TD3 continuously,
+weights out, checkpoints in RUN_DIR.  A RUN_DIR that holds a checkpoint is resumed.
+It runs until SIGTERM or Ctrl-C, then writes its final checkpoint and policy.npz and
+exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from viable.commands.common import Parser, Status, emit_json, load_map, map_name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(description="Train TD3 on the experience the fleet's cars send over Zenoh and push them new "
+                           "weights, until Ctrl-C or SIGTERM (final checkpoint and policy.npz in RUN_DIR). "
+                           "Resumes from RUN_DIR's checkpoint.")
+    p.add_argument("--config", required=True, metavar="LAPTOP.json5",
+                   help="the learner's Zenoh config (deploy/laptop.json5 from make-certs.sh, or "
+                        "deploy/loopback/laptop.json5)")
+    p.add_argument("--run-dir", metavar="RUN_DIR", default=None,
+                   help="checkpoint.pt, policy.npz, recording.rrd and learner.json; resumed when it holds a "
+                        "checkpoint (default: runs/<fleet>-learner)")
+    p.add_argument("--map", metavar="M.yaml", default=None,
+                   help="the track the recording draws the cars on (default: the built-in track)")
+    p.add_argument("--recipe", choices=("fast", "paper"), default="fast",
+                   help="TD3 settings; give the actor the same one (default: fast)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the networks and replay sampling (default: 0)")
+    p.add_argument("--flat-out", action="store_true",
+                   help="train continuously instead of at the recipe's updates per driven step (a load test)")
+    p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S",
+                   help="seconds between checkpoints while experience flows (default: 30)")
+    p.add_argument("--no-recording", dest="record", action="store_false",
+                   help="do not write RUN_DIR/recording.rrd")
+    p.add_argument("--rerun-connect", metavar="URL", default=None,
+                   help="also stream to a rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--json", action="store_true", help="print one JSON object when it stops")
+    return p
+
+
+def run(args) -> int:
+    from shared.errors import InputError
+    from shared.zenoh_session import load_config, session, shutdown_on_signals
+
+    if not args.checkpoint_every > 0:
+        raise InputError("--checkpoint-every", f"must be > 0, got {args.checkpoint_every}")
+    node_config = load_config(args.config)
+    track = load_map(args.map)
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / f"{node_config.fleet}-learner"
+    stop = shutdown_on_signals()
+
+    from learner.inline import recipe_config
+    from learner.learner_node import CHECKPOINT, LearnerNode, LearnerNodeConfig
+
+    # hand the GIL over often, so the receiver's and publisher's threads are not held up
+    # behind a training chunk (weights reach the car sooner, acks go out on time)
+    sys.setswitchinterval(0.0005)
+    td3 = recipe_config(args.recipe, seed=args.seed).td3.replace(seed=args.seed)
+    config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
+    resumed = (run_dir / CHECKPOINT).is_file()
+    recorder = None
+    if args.record or args.rerun_connect:
+        from learner.recorder import Recorder
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        recorder = Recorder(track, rrd_path=str(run_dir / "recording.rrd") if args.record else None,
+                            connect_url=args.rerun_connect)
+    start = time.monotonic()
+    try:
+        with session(node_config) as s, Status("learner", unit="update") as status:
+            def on_stats(row: dict) -> None:
+                status.update(row["updates"], stored=row["stored"], updates_s=row["updates_per_s"],
+                              version=row["policy_version"], lag=row["lag_p50"])
+
+            node = LearnerNode(s, node_config.fleet_keys, run_dir, config, recorder=recorder, on_stats=on_stats)
+            print(f"viable learner: fleet {node_config.fleet!r}, "
+                  + (f"resumed from {run_dir / CHECKPOINT} (version {node.version}, {len(node.replay)} "
+                     f"transitions)" if resumed else f"a new run in {run_dir}")
+                  + "; Ctrl-C to stop", file=sys.stderr, flush=True)
+            summary = node.run(stop)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir), "resumed": resumed,
+                                     "map": map_name(args.map), "wall_s": round(time.monotonic() - start, 2),
+                                     **summary}, default=float))
+    (run_dir / "learner.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        emit_json(summary)
+    else:
+        print(f"learner: {summary['transitions_stored']} transitions from {len(summary['by_car'])} car(s), "
+              f"{summary['learner_updates']} updates, policy version {summary['policy_version']}, "
+              f"lag p50 {summary['policy_lag']['p50']} -> {run_dir}")
+    return 0
