@@ -140,7 +140,7 @@ def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, kernel_file, s
         procs.append(learner)
         actor = start(["actor", "--platform", "ros2", "--config", str(car_cfg), "--kernel", str(kernel_file),
                        "--steps", str(steps), "--speedup", str(speedup), "--spool", str(tmp_path / "spool"),
-                       "--json"], python=CAR_PYTHON)
+                       "--drain", "15", "--json"], python=CAR_PYTHON)   # acks follow a checkpoint: slow under load
         procs.append(actor)
         driven = finish(actor, timeout=steps / 10 / speedup + 60)
         stored, _ = stop_in_time(learner, within=5.0)
