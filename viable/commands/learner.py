@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
+    from shared.atomic import write_json
     from shared.errors import InputError
     from shared.zenoh_session import load_config, session, shutdown_on_signals
 
@@ -58,14 +59,13 @@ def run(args) -> int:
     stop = shutdown_on_signals()
 
     from learner.inline import recipe_config
-    from learner.learner_node import CHECKPOINT, LearnerNode, LearnerNodeConfig
+    from learner.learner_node import LearnerNode, LearnerNodeConfig
 
     # hand the GIL over often, so the receiver's and publisher's threads are not held up
     # behind a training chunk (weights reach the car sooner, acks go out on time)
     sys.setswitchinterval(0.0005)
     td3 = recipe_config(args.recipe, seed=args.seed).td3.replace(seed=args.seed)
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
-    resumed = (run_dir / CHECKPOINT).is_file()
     recorder = None
     if args.record or args.rerun_connect:
         from learner.recorder import Recorder
@@ -81,8 +81,9 @@ def run(args) -> int:
                               version=row["policy_version"], lag=row["lag_p50"])
 
             node = LearnerNode(s, node_config.fleet_keys, run_dir, config, recorder=recorder, on_stats=on_stats)
+            resumed = node.resumed_from is not None     # the latest checkpoint, or the one before if damaged
             print(f"viable learner: fleet {node_config.fleet!r}, "
-                  + (f"resumed from {run_dir / CHECKPOINT} (version {node.version}, {len(node.replay)} "
+                  + (f"resumed from {run_dir / node.resumed_from} (version {node.version}, {len(node.replay)} "
                      f"transitions)" if resumed else f"a new run in {run_dir}")
                   + "; Ctrl-C to stop", file=sys.stderr, flush=True)
             summary = node.run(stop)
@@ -92,7 +93,7 @@ def run(args) -> int:
     summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir), "resumed": resumed,
                                      "map": map_name(args.map), "wall_s": round(time.monotonic() - start, 2),
                                      **summary}, default=float))
-    (run_dir / "learner.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(run_dir / "learner.json", summary)
     if args.json:
         emit_json(summary)
     else:
