@@ -8,6 +8,7 @@ On each map and seed (DESIGN.md §1, §4):
                   evaluated at 3,000 and 6,000 steps;
 - `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns,
                   32 supervisor labels per step and an averaged actor, 3,000 steps;
+- `ours-v1`:      the first `fast` recipe (labels partly near the agent's action), 3,000 steps;
 - `utd`, `nstep`, `labels`: each of those three changes alone, 3,000 steps (the ablation);
 - `baseline`:     conventional crash-and-reset TD3, 40,000 steps;
 - `pure-pursuit`: the scripted driver on the centerline.
@@ -40,6 +41,9 @@ METHODS = {
     # that `paper+average` shows what averaging alone buys
     "paper": ("supervised", 6000, (3000, 6000), "paper", {"td3": {"policy_average": 0.001}}),
     "ours": ("supervised", 3000, (3000,), "fast", {}),
+    # the first fast recipe: half the labels drawn near the agent's own action, exploration 0.1
+    "ours-v1": ("supervised", 3000, (3000,), "fast", {"counterfactual_spread": 0.25,
+                                                      "td3": {"exploration_noise": 0.1}}),
     # the ablation: each of the fast recipe's three changes alone, on top of the paper's settings
     "utd": ("supervised", 3000, (3000,), "paper", {"td3": {"updates_per_step": 4.0}}),
     "nstep": ("supervised", 3000, (3000,), "paper", {"td3": {"n_step": 10}}),
@@ -47,12 +51,23 @@ METHODS = {
     "baseline": ("baseline", 40000, (40000,), "paper", {}),
     "pure-pursuit": ("scripted", 0, (0,), None, {}),
 }
-QUICK_STEPS = {"paper": 3000, "ours": 3000, "utd": 3000, "nstep": 3000, "labels": 3000, "baseline": 10000}
+QUICK_STEPS = {"paper": 3000, "ours": 3000, "ours-v1": 3000, "utd": 3000, "nstep": 3000, "labels": 3000, "baseline": 10000}
 
 
 def map_path(name: str, maps_dir: Path) -> Path:
     p = Path(name)
     return p if p.suffix == ".yaml" else maps_dir / name / f"{name}.yaml"
+
+
+def job_config(method: str, steps: int, seed: int, eval_at: tuple[int, ...]):
+    """The TrainConfig a (method, steps, seed) run trains with (None: the scripted driver)."""
+    from learner.inline import recipe_config
+
+    mode, _, _, recipe, changes = METHODS[method]
+    if mode == "scripted":
+        return None
+    return recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
+                         snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
 
 
 def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
@@ -61,7 +76,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
     import torch
 
     from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
-    from learner.inline import recipe_config, train_inline
+    from learner.inline import train_inline
     from learner.supervision import load_supervisor
     from shared.policy import NumpyPolicy, load_policy
     from shared.track import load_track
@@ -77,8 +92,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         return _keep(record, steps, laps)
     supervisor = None if mode == "baseline" else load_supervisor(track)
-    config = recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
-                           snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
+    config = job_config(method, steps, seed, eval_at)
     summary = train_inline(track, config, supervisor, run_dir)
     record["train"] = {k: v for k, v in summary.items() if k != "config"}
     record["evals"], record["evals_other"] = {}, {}
@@ -105,12 +119,29 @@ def _keep(record: dict, steps: int, laps: int) -> dict:
     return record
 
 
-def _reusable(method: str, map_file: str, seed: int, steps: int, laps: int, out_dir: str) -> dict | None:
-    path = Path(out_dir) / f"{Path(map_file).stem}-{method}-s{seed}" / "record.json"
-    if not path.is_file():
+def _with_defaults(config: dict) -> dict:
+    """A stored config in today's fields: options added since it was written at their
+    defaults, options dropped since (unset then) left out."""
+    from learner.inline import TrainConfig
+    from learner.td3 import TD3Config
+
+    def fill(default: dict, stored: dict) -> dict:
+        return {k: stored.get(k, v) for k, v in default.items()}
+
+    return {**fill(TrainConfig().to_dict(), config), "td3": fill(TD3Config().to_dict(), config["td3"])}
+
+
+def _reusable(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
+              out_dir: str) -> dict | None:
+    """The run's earlier record, if it trained with the same config and was evaluated alike."""
+    run_dir = Path(out_dir) / f"{Path(map_file).stem}-{method}-s{seed}"
+    if not (run_dir / "record.json").is_file():
         return None
-    record = json.loads(path.read_text())
-    return record if (record.get("steps"), record.get("laps")) == (steps, laps) else None
+    record = json.loads((run_dir / "record.json").read_text())
+    config = job_config(method, steps, seed, eval_at)
+    same = config is None or _with_defaults(json.loads((run_dir / "summary.json").read_text())["config"]) \
+        == config.to_dict()
+    return record if same and (record.get("steps"), record.get("laps")) == (steps, laps) else None
 
 
 # ------------------------------------------------------------------ tables
@@ -122,7 +153,7 @@ def _mean(values):
 def table(records: list[dict]) -> dict:
     """map -> "method@steps" -> success, lap time and smoothness over seeds."""
     out: dict = {}
-    other_name = {"paper": "paper+average", "ours": "ours-no-average"}
+    other_name = {"paper": "paper+average", "ours": "ours-no-average", "ours-v1": "ours-v1-no-average"}
     for r in records:
         for at, ev in r["evals"].items():
             key = r["method"] if r["method"] == "pure-pursuit" else f"{r['method']}@{at}"
@@ -261,7 +292,7 @@ def markdown(result: dict) -> str:
     """The README / docs tables from a results.json."""
     tab, train = result["table"], result.get("training", {})
     maps = sorted(tab)
-    order = ["ours@3000", "ours-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
+    order = ["ours@3000", "ours-no-average@3000", "ours-v1@3000", "ours-v1-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
              "paper@3000", "paper@6000", "baseline@40000", "baseline@10000", "pure-pursuit"]
     keys = [k for k in order if any(k in tab[m] for m in maps)]
 
@@ -305,7 +336,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--resume", action="store_true",
-                    help="reuse the runs already in --out (same steps and laps) instead of repeating them")
+                    help="reuse the runs already in --out (same config, steps and laps) instead of repeating them")
     ap.add_argument("--report", metavar="results.json", default=None,
                     help="print the markdown tables of an earlier run and exit")
     args = ap.parse_args()
@@ -341,7 +372,7 @@ def main() -> None:
     jobs.sort(key=lambda j: -j[3])                 # longest first keeps the workers busy
     records = []
     if args.resume:
-        kept = [(j, _reusable(*j[:4], j[5], j[6])) for j in jobs]
+        kept = [(j, _reusable(*j)) for j in jobs]
         records = [r for _, r in kept if r is not None]
         jobs = [j for j, r in kept if r is None]
     if any(METHODS[j[0]][0] == "supervised" for j in jobs):      # build (or find) each kernel once, here

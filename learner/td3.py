@@ -50,6 +50,10 @@ class TD3Config:
     policy_average: float = 0.0         # > 0: also keep an average of the actor (Polyak rate per actor
                                         # update) and export that as the trained policy
     n_critics: int = 2                  # > 2: a REDQ-style ensemble
+    smooth_temporal: float = 0.0        # > 0: penalise |pi(s) - pi(s')| on the car's own transitions (CAPS)
+    smooth_spatial: float = 0.0         # > 0: penalise |pi(s) - pi(s + eps)|, eps ~ N(0, smooth_sigma)
+    smooth_sigma: float = 0.02          # the spatial term's observation noise (observation units: 10 m)
+    smooth_power: int = 1               # 1: |difference| (CAPS), 2: difference squared
     critic_subset: int = 2              # members whose minimum forms the target
     seed: int = 0
     threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
@@ -128,12 +132,23 @@ class TD3:
         # Delayed policy update: ascend Q1 (an ensemble: the members' mean) through the
         # actor's action, then move the target networks.
         if self.updates % cfg.policy_delay == 0:
-            new_action = self.actor(obs)[0]
+            smooth = cfg.smooth_temporal > 0 or cfg.smooth_spatial > 0
+            if smooth:      # one actor pass over obs | next_obs | obs + noise
+                noisy = torch.randn(obs.shape, generator=self.generator).mul_(cfg.smooth_sigma).add_(obs)
+                actions = self.actor(torch.cat([obs, next_obs, noisy]))[0]
+                new_action = actions[:batch]
+            else:
+                new_action = self.actor(obs)[0]
             members = 1 if cfg.n_critics == 2 else cfg.n_critics
             q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
             d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
                                            inputs=True)
-            self.actor.backward(d_input[:, :, -1:].sum(dim=0, keepdim=True))
+            d_action = d_input[:, :, -1:].sum(dim=0, keepdim=True)
+            if smooth:
+                d_smooth = self._smoothness_grad(actions, terminal)
+                d_smooth[:batch] += d_action[0]
+                d_action = d_smooth.unsqueeze(0)
+            self.actor.backward(d_action)
             self.actor_opt.step(self.actor.grad)
             self.actor_target.params.lerp_(self.actor.params, cfg.tau)
             self.critic_target.params.lerp_(self.critic.params, cfg.tau)
@@ -142,6 +157,30 @@ class TD3:
             if self.updates % (10 * cfg.policy_delay) == 0:      # for the logs; .item() costs
                 self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
                                     "actor": float(-q_pi.mean())}
+
+    def _smoothness_grad(self, actions: torch.Tensor, terminal: torch.Tensor) -> torch.Tensor:
+        """dLoss/d(action) of the CAPS regulariser (Mysore et al. 2021): a term of the
+        actor's loss, not of the reward.  actions: the actor's outputs for
+        obs | next_obs | obs + eps, (3B, 1).  Loss, mean over the batch:
+        smooth_temporal |pi(s) - pi(s')| over the car's own transitions (terminal rows are
+        interventions and supervisor labels, whose next observation is not one the car
+        reached) + smooth_spatial |pi(s) - pi(s + eps)|."""
+        cfg = self.config
+        b = actions.shape[0] // 3
+        a, a_next, a_noisy = actions[:b], actions[b:2 * b], actions[2 * b:]
+        grad = torch.zeros_like(actions)
+        if cfg.smooth_temporal > 0:
+            g = self._norm_grad(a - a_next).mul_(1.0 - terminal).mul_(cfg.smooth_temporal / b)
+            grad[:b] += g
+            grad[b:2 * b] -= g
+        if cfg.smooth_spatial > 0:
+            g = self._norm_grad(a - a_noisy).mul_(cfg.smooth_spatial / b)
+            grad[:b] += g
+            grad[2 * b:] -= g
+        return grad
+
+    def _norm_grad(self, diff: torch.Tensor) -> torch.Tensor:
+        return torch.sign(diff) if self.config.smooth_power == 1 else diff * 2.0
 
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
         """n updates on batches sampled from the replay buffer."""

@@ -166,3 +166,32 @@ def test_policy_average_is_exported_and_checkpointed(tmp_path):
     back = load_checkpoint(tmp_path / "ck.pt").agent
     assert back.policy_weights(1, average=True).digest() == averaged.digest()
     assert TD3().policy_weights(0, average=True).digest() == TD3().policy_weights(0).digest()   # off: the actor
+
+
+@pytest.mark.parametrize("temporal,spatial,power", [(0.5, 0.0, 1), (0.0, 0.7, 1), (0.3, 0.4, 2)])
+def test_smoothness_regulariser_gradient_matches_autograd(temporal, spatial, power):
+    """The actor's step with the CAPS terms is autograd's gradient of
+    -mean Q1(s, pi(s)) + temporal mean(|pi(s) - pi(s')| (1 - terminal)) + spatial mean(|pi(s) - pi(s + eps)|)."""
+    gen = torch.Generator().manual_seed(3)
+    b = 64
+    obs, nxt = torch.rand(b, 20, generator=gen), torch.rand(b, 20, generator=gen)
+    act, rew = torch.rand(b, 1, generator=gen) * 2 - 1, torch.zeros(b, 1)
+    term = (torch.rand(b, 1, generator=gen) < 0.3).float()
+    cfg = TD3Config(seed=0, policy_delay=1, smooth_temporal=temporal, smooth_spatial=spatial, smooth_power=power)
+    agent = TD3(cfg)
+    noise_gen = torch.Generator().set_state(agent.generator.get_state())
+    torch.randn(act.shape, generator=noise_gen)                       # the target-policy noise comes first
+    eps = torch.randn(obs.shape, generator=noise_gen) * cfg.smooth_sigma
+
+    ws, bs, actor = _autograd_mlp(agent.actor)
+    agent.update(obs, act, rew, nxt, term)                           # critic step, then the actor's
+    a = actor(obs, 1)[0]
+    _, _, critic = _autograd_mlp(agent.critic)                       # the critic after its step
+    norm = (lambda d: d.abs()) if power == 1 else (lambda d: d.square())
+    loss = (-critic(torch.cat([obs, a], dim=1), 1).mean()
+            + temporal * (norm(a - actor(nxt, 1)[0]) * (1 - term)).mean()
+            + spatial * norm(a - actor(obs + eps, 1)[0]).mean())
+    loss.backward()
+    expected = torch.cat([t.grad.reshape(-1) for pair in zip(ws, bs) for t in pair])
+    got = torch.cat([t.reshape(-1) for pair in zip(agent.actor.grad_weights, agent.actor.grad_biases) for t in pair])
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-6)

@@ -1,0 +1,128 @@
+"""Lap-time ablation: which supervised-training choice moves lap time, on the hard cases.
+
+    python benchmarks/laptime_ablation.py [--variants fast-v1,no-near-labels,...]
+                                          [--cases f1_aut:1,f1_mco:2,...] [--laps 5] [--jobs 2]
+
+Each variant is the `fast` recipe with some changes; each is trained for 3,000 steps on
+every (map, seed) case under the real supervisor and its exported policy (and the current
+actor) evaluated without the supervisor.  The default cases are the six (map, seed) pairs
+where the first `fast` recipe lapped slowest against pure pursuit.  Prints one JSON object:
+per variant and case the laps completed, mean lap time, lap time / pure pursuit's, mean
+|steering|; and per variant the means.  Runs are deterministic for their seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
+HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
+
+# name -> changes to the fast recipe (TrainConfig fields; TD3Config fields under "td3")
+V1 = {"counterfactual_spread": 0.25, "td3": {"exploration_noise": 0.1}}      # the first fast recipe
+VARIANTS = {
+    "fast-v1": V1,
+    "temporal-smoothness": {**V1, "td3": {**V1["td3"], "smooth_temporal": 1.0}},
+    "spatial-smoothness": {**V1, "td3": {**V1["td3"], "smooth_spatial": 1.0}},
+    "near-spread-0.1": {**V1, "counterfactual_spread": 0.1},
+    "target-noise-0.05": {**V1, "td3": {**V1["td3"], "policy_noise": 0.05}},
+    "exploration-0.05": {**V1, "td3": {"exploration_noise": 0.05}},
+    "no-near-labels": {**V1, "counterfactual_spread": 0.0},
+    "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
+    "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
+    "no-near-labels+exploration-0.05+spatial": {"counterfactual_spread": 0.0,
+                                                "td3": {"exploration_noise": 0.05, "smooth_spatial": 1.0}},
+    "rejected-labels-only": {**V1, "counterfactual_spread": 0.0, "safe_labels": False},
+    "fewer-labels-8": {**V1, "counterfactual_spread": 0.0, "counterfactuals": 8},
+    "fast": {},                                                                 # the recipe as it is
+}
+
+
+def run_case(variant: str, map_file: str, seed: int, laps: int, out_dir: str) -> dict:
+    import torch
+
+    from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
+    from learner.inline import recipe_config, train_inline
+    from learner.supervision import load_supervisor
+    from shared.policy import NumpyPolicy, load_policy
+    from shared.track import load_track
+
+    torch.set_num_threads(1)
+    track = load_track(map_file)
+    changes = json.loads(json.dumps(VARIANTS[variant]))
+    config = recipe_config("fast", steps=3000, seed=seed, **changes)
+    run_dir = Path(out_dir) / variant / f"{track.name}-s{seed}"
+    t0 = time.perf_counter()
+    summary = train_inline(track, config, load_supervisor(track), run_dir)
+    pp = evaluate(track, pure_pursuit_driver(track), laps=laps, seed=seed).summary["mean_lap_time_s"]
+    record = {"variant": variant, "map": track.name, "seed": seed, "interventions": summary["interventions"],
+              "emergencies": summary["emergencies"], "train_wall_s": round(time.perf_counter() - t0, 1)}
+    for which in ("policy", "policy_current"):
+        path = run_dir / f"{which}.npz"
+        if path.is_file():
+            ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(path))), laps=laps, seed=seed).summary
+            t = ev["mean_lap_time_s"]
+            record[which] = {"laps_completed": ev["laps_completed"], "laps": ev["laps"], "mean_lap_time_s": t,
+                             "vs_pure_pursuit": round(t / pp, 4) if t else None,
+                             "mean_abs_steering_rad": ev["mean_abs_steering_rad"]}
+    return record
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, from {','.join(VARIANTS)}")
+    ap.add_argument("--cases", default=HARD_CASES, help="comma-separated map:seed pairs")
+    ap.add_argument("--laps", type=int, default=5)
+    ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--maps-dir", default=str(MAPS_DIR))
+    ap.add_argument("--out", default="runs/laptime")
+    args = ap.parse_args()
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        sys.exit(f"laptime_ablation: error: --variants: unknown {unknown}; choose from {list(VARIANTS)}")
+    cases = []
+    for c in args.cases.split(","):
+        name, _, seed = c.partition(":")
+        path = Path(args.maps_dir) / name / f"{name}.yaml"
+        if not path.is_file() or not seed.isdigit():
+            sys.exit(f"laptime_ablation: error: --cases: {c!r} is not map:seed with a map in {args.maps_dir}")
+        cases.append((str(path), int(seed)))
+
+    from learner.supervision import kernel_for
+    from shared.track import load_track
+    for path in sorted({p for p, _ in cases}):          # build (or find) each kernel once, here
+        kernel_for(load_track(path))
+    records = []
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_case, v, p, s, args.laps, args.out) for v in variants for p, s in cases]
+        for f in as_completed(futures):
+            r = f.result()
+            records.append(r)
+            print(f"{r['variant']} {r['map']} seed {r['seed']}: {r['policy']['laps_completed']}/{args.laps}, "
+                  f"x{r['policy']['vs_pure_pursuit']} of pure pursuit", file=sys.stderr, flush=True)
+    summary = {}
+    for v in variants:
+        rs = [r for r in records if r["variant"] == v]
+        ratios = [r["policy"]["vs_pure_pursuit"] for r in rs if r["policy"]["vs_pure_pursuit"]]
+        summary[v] = {"laps_completed": sum(r["policy"]["laps_completed"] for r in rs), "laps": args.laps * len(rs),
+                      "lap_time_vs_pure_pursuit_mean": round(statistics.fmean(ratios), 4) if ratios else None,
+                      "lap_time_vs_pure_pursuit_max": max(ratios) if ratios else None,
+                      "mean_abs_steering_rad": round(statistics.fmean(r["policy"]["mean_abs_steering_rad"]
+                                                                      for r in rs), 4),
+                      "interventions_mean": round(statistics.fmean(r["interventions"] for r in rs), 1)}
+    records.sort(key=lambda r: (r["variant"], r["map"], r["seed"]))
+    print(json.dumps({"benchmark": "laptime_ablation", "cases": args.cases, "laps": args.laps,
+                      "variants": summary, "runs": records}))
+
+
+if __name__ == "__main__":
+    main()
