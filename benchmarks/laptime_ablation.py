@@ -1,12 +1,12 @@
 """Lap-time ablation: which supervised-training choice moves lap time, on the hard cases.
 
-    python benchmarks/laptime_ablation.py [--variants fast-v1,no-near-labels,...]
+    python benchmarks/laptime_ablation.py [--variants fast,no-near-labels,...]
                                           [--cases f1_aut:1,f1_mco:2,...] [--laps 5] [--jobs 2]
 
 Each variant is the `fast` recipe with some changes; each is trained for 3,000 steps on
 every (map, seed) case under the real supervisor and its exported policy (and the current
 actor) evaluated without the supervisor.  The default cases are the six (map, seed) pairs
-where the first `fast` recipe lapped slowest against pure pursuit.  Prints one JSON object:
+where the `fast` recipe lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
 per variant and case the laps completed, mean lap time, lap time / pure pursuit's, mean
 |steering|; and per variant the means.  Runs are deterministic for their seeds.
 """
@@ -27,22 +27,19 @@ MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
 # name -> changes to the fast recipe (TrainConfig fields; TD3Config fields under "td3")
-V1 = {"counterfactual_spread": 0.25, "td3": {"exploration_noise": 0.1}}      # the first fast recipe
 VARIANTS = {
-    "fast-v1": V1,
-    "temporal-smoothness": {**V1, "td3": {**V1["td3"], "smooth_temporal": 1.0}},
-    "spatial-smoothness": {**V1, "td3": {**V1["td3"], "smooth_spatial": 1.0}},
-    "near-spread-0.1": {**V1, "counterfactual_spread": 0.1},
-    "target-noise-0.05": {**V1, "td3": {**V1["td3"], "policy_noise": 0.05}},
-    "exploration-0.05": {**V1, "td3": {"exploration_noise": 0.05}},
-    "no-near-labels": {**V1, "counterfactual_spread": 0.0},
+    "fast": {},
+    "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
+    "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
+    "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
+    "spatial-smoothness-0.1": {"td3": {"smooth_spatial": 0.1}},
+    "target-noise-0.05": {"td3": {"policy_noise": 0.05}},
+    "exploration-0.05": {"td3": {"exploration_noise": 0.05}},
+    "near-spread-0.1": {"counterfactual_spread": 0.1},
+    "no-near-labels": {"counterfactual_spread": 0.0},
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
-    "no-near-labels+exploration-0.05+spatial": {"counterfactual_spread": 0.0,
-                                                "td3": {"exploration_noise": 0.05, "smooth_spatial": 1.0}},
-    "rejected-labels-only": {**V1, "counterfactual_spread": 0.0, "safe_labels": False},
-    "fewer-labels-8": {**V1, "counterfactual_spread": 0.0, "counterfactuals": 8},
-    "fast": {},                                                                 # the recipe as it is
+    "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
 }
 
 

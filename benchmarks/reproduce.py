@@ -8,7 +8,6 @@ On each map and seed (DESIGN.md §1, §4):
                   evaluated at 3,000 and 6,000 steps;
 - `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns,
                   32 supervisor labels per step and an averaged actor, 3,000 steps;
-- `ours-v1`:      the first `fast` recipe (labels partly near the agent's action), 3,000 steps;
 - `utd`, `nstep`, `labels`: each of those three changes alone, 3,000 steps (the ablation);
 - `baseline`:     conventional crash-and-reset TD3, 40,000 steps;
 - `pure-pursuit`: the scripted driver on the centerline.
@@ -41,9 +40,6 @@ METHODS = {
     # that `paper+average` shows what averaging alone buys
     "paper": ("supervised", 6000, (3000, 6000), "paper", {"td3": {"policy_average": 0.001}}),
     "ours": ("supervised", 3000, (3000,), "fast", {}),
-    # the first fast recipe: half the labels drawn near the agent's own action, exploration 0.1
-    "ours-v1": ("supervised", 3000, (3000,), "fast", {"counterfactual_spread": 0.25,
-                                                      "td3": {"exploration_noise": 0.1}}),
     # the ablation: each of the fast recipe's three changes alone, on top of the paper's settings
     "utd": ("supervised", 3000, (3000,), "paper", {"td3": {"updates_per_step": 4.0}}),
     "nstep": ("supervised", 3000, (3000,), "paper", {"td3": {"n_step": 10}}),
@@ -51,7 +47,7 @@ METHODS = {
     "baseline": ("baseline", 40000, (40000,), "paper", {}),
     "pure-pursuit": ("scripted", 0, (0,), None, {}),
 }
-QUICK_STEPS = {"paper": 3000, "ours": 3000, "ours-v1": 3000, "utd": 3000, "nstep": 3000, "labels": 3000, "baseline": 10000}
+QUICK_STEPS = {"paper": 3000, "ours": 3000, "utd": 3000, "nstep": 3000, "labels": 3000, "baseline": 10000}
 
 
 def map_path(name: str, maps_dir: Path) -> Path:
@@ -153,7 +149,7 @@ def _mean(values):
 def table(records: list[dict]) -> dict:
     """map -> "method@steps" -> success, lap time and smoothness over seeds."""
     out: dict = {}
-    other_name = {"paper": "paper+average", "ours": "ours-no-average", "ours-v1": "ours-v1-no-average"}
+    other_name = {"paper": "paper+average", "ours": "ours-no-average"}
     for r in records:
         for at, ev in r["evals"].items():
             key = r["method"] if r["method"] == "pure-pursuit" else f"{r['method']}@{at}"
@@ -292,7 +288,7 @@ def markdown(result: dict) -> str:
     """The README / docs tables from a results.json."""
     tab, train = result["table"], result.get("training", {})
     maps = sorted(tab)
-    order = ["ours@3000", "ours-no-average@3000", "ours-v1@3000", "ours-v1-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
+    order = ["ours@3000", "ours-no-average@3000", "labels@3000", "nstep@3000", "utd@3000", "paper+average@3000",
              "paper@3000", "paper@6000", "baseline@40000", "baseline@10000", "pure-pursuit"]
     keys = [k for k in order if any(k in tab[m] for m in maps)]
 
