@@ -55,13 +55,24 @@ def map_path(name: str, maps_dir: Path) -> Path:
     return p if p.suffix == ".yaml" else maps_dir / name / f"{name}.yaml"
 
 
+def job_config(method: str, steps: int, seed: int, eval_at: tuple[int, ...]):
+    """The TrainConfig a (method, steps, seed) run trains with (None: the scripted driver)."""
+    from learner.inline import recipe_config
+
+    mode, _, _, recipe, changes = METHODS[method]
+    if mode == "scripted":
+        return None
+    return recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
+                         snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
+
+
 def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
             out_dir: str) -> dict:
     """One training run and its evaluations (in a worker process)."""
     import torch
 
     from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
-    from learner.inline import recipe_config, train_inline
+    from learner.inline import train_inline
     from learner.supervision import load_supervisor
     from shared.policy import NumpyPolicy, load_policy
     from shared.track import load_track
@@ -77,8 +88,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         return _keep(record, steps, laps)
     supervisor = None if mode == "baseline" else load_supervisor(track)
-    config = recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
-                           snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
+    config = job_config(method, steps, seed, eval_at)
     summary = train_inline(track, config, supervisor, run_dir)
     record["train"] = {k: v for k, v in summary.items() if k != "config"}
     record["evals"], record["evals_other"] = {}, {}
@@ -105,12 +115,29 @@ def _keep(record: dict, steps: int, laps: int) -> dict:
     return record
 
 
-def _reusable(method: str, map_file: str, seed: int, steps: int, laps: int, out_dir: str) -> dict | None:
-    path = Path(out_dir) / f"{Path(map_file).stem}-{method}-s{seed}" / "record.json"
-    if not path.is_file():
+def _with_defaults(config: dict) -> dict:
+    """A stored config in today's fields: options added since it was written at their
+    defaults, options dropped since (unset then) left out."""
+    from learner.inline import TrainConfig
+    from learner.td3 import TD3Config
+
+    def fill(default: dict, stored: dict) -> dict:
+        return {k: stored.get(k, v) for k, v in default.items()}
+
+    return {**fill(TrainConfig().to_dict(), config), "td3": fill(TD3Config().to_dict(), config["td3"])}
+
+
+def _reusable(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
+              out_dir: str) -> dict | None:
+    """The run's earlier record, if it trained with the same config and was evaluated alike."""
+    run_dir = Path(out_dir) / f"{Path(map_file).stem}-{method}-s{seed}"
+    if not (run_dir / "record.json").is_file():
         return None
-    record = json.loads(path.read_text())
-    return record if (record.get("steps"), record.get("laps")) == (steps, laps) else None
+    record = json.loads((run_dir / "record.json").read_text())
+    config = job_config(method, steps, seed, eval_at)
+    same = config is None or _with_defaults(json.loads((run_dir / "summary.json").read_text())["config"]) \
+        == config.to_dict()
+    return record if same and (record.get("steps"), record.get("laps")) == (steps, laps) else None
 
 
 # ------------------------------------------------------------------ tables
@@ -305,7 +332,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     ap.add_argument("--out", default="runs/reproduce")
     ap.add_argument("--resume", action="store_true",
-                    help="reuse the runs already in --out (same steps and laps) instead of repeating them")
+                    help="reuse the runs already in --out (same config, steps and laps) instead of repeating them")
     ap.add_argument("--report", metavar="results.json", default=None,
                     help="print the markdown tables of an earlier run and exit")
     args = ap.parse_args()
@@ -341,7 +368,7 @@ def main() -> None:
     jobs.sort(key=lambda j: -j[3])                 # longest first keeps the workers busy
     records = []
     if args.resume:
-        kept = [(j, _reusable(*j[:4], j[5], j[6])) for j in jobs]
+        kept = [(j, _reusable(*j)) for j in jobs]
         records = [r for _, r in kept if r is not None]
         jobs = [j for j, r in kept if r is None]
     if any(METHODS[j[0]][0] == "supervised" for j in jobs):      # build (or find) each kernel once, here
