@@ -244,7 +244,7 @@ class LearnerNode:
         losses = self.agent.last_losses
         row = {"updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
                "stored": self.stats.stored, "buffer_size": len(self.replay), "policy_version": self.version,
-               "critic_loss": losses["critic"], "actor_loss": losses["actor"],
+               "critic_loss": losses["critic"], "actor_loss": losses["actor"], "q": losses.get("q"),
                "lag_p50": float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0}
         if self.recorder is not None:
             self.recorder.log_learner(self.stats.stored, row)
@@ -260,11 +260,7 @@ class LearnerNode:
         self.tick.observe(t.car, t.time)
         if self.recorder is None:
             return
-        self.recorder.log_telemetry(t.car, {
-            "step": t.step, "wall": t.time, "pose": t.pose, "speed": t.speed, "agent_steering": t.steer_agent,
-            "applied_steering": t.steer_applied, "intervened": t.intervened, "emergency": bool(t.emergency),
-            "reward": t.reward, "policy_version": t.policy_version, "policy_lag": self.version - t.policy_version,
-            "ranges": t.scan, "angle_min": t.scan_angle_min, "angle_increment": t.scan_angle_increment})
+        self.recorder.log_telemetry(t, learner_version=self.version)
 
 
 class TickClock:

@@ -99,7 +99,7 @@ class TD3:
         self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
         self.multi_step = cfg.n_step > 1
         self.updates = 0
-        self.last_losses = {"critic": float("nan"), "actor": float("nan")}
+        self.last_losses = {"critic": float("nan"), "actor": float("nan"), "q": float("nan")}
 
     # ----------------------------------------------------------------- learning
     def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
@@ -141,7 +141,8 @@ class TD3:
                 self.actor_average.params.lerp_(self.actor.params, cfg.policy_average)
             if self.updates % (10 * cfg.policy_delay) == 0:      # for the logs; .item() costs
                 self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
-                                    "actor": float(-q_pi.mean())}
+                                    "actor": float(-q_pi.mean()),
+                                    "q": float(q.mean())}       # mean Q of the batch, over critics
 
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
         """n updates on batches sampled from the replay buffer."""

@@ -11,18 +11,20 @@ pytest.importorskip("rerun")
 
 from rerun.chunk import RrdReader  # noqa: E402
 
-from learner.recorder import Recorder  # noqa: E402
+from learner.recorder import Recorder, RecorderStats  # noqa: E402
 from shared.builtin_track import builtin_track  # noqa: E402
+from shared.messages import Telemetry  # noqa: E402
 
 
-def _frame(step: int, intervened: bool, emergency: bool = False) -> dict:
-    return dict(step=step, pose=(0.2 * step, 0.1, 0.0), speed=2.0, agent_steering=0.3,
-                applied_steering=-0.1 if intervened else 0.3, intervened=intervened, emergency=emergency,
-                reward=-1.0 if intervened else 0.0, policy_version=step // 10, policy_lag=1,
-                ranges=np.full(1080, 4.0, np.float32), angle_min=-2.35, angle_increment=4.7 / 1079)
+def telemetry(car: str, step: int, intervened: bool = False, emergency: str = "") -> Telemetry:
+    return Telemetry(car, step, 1_700_000_000.0 + 0.1 * step, (0.2 * step, 0.1, 0.0), 2.0, 0.3,
+                     -0.1 if intervened else 0.3, intervened, step // 10, reward=-1.0 if intervened else 0.1,
+                     emergency=emergency, scan=np.full(1080, 4.0, np.float32), scan_angle_min=-2.35,
+                     scan_angle_increment=4.7 / 1079)
 
 
-def _rows(path) -> tuple[dict, dict]:
+def read(path) -> tuple[dict, dict]:
+    """Rows per entity and the timelines each entity's temporal rows carry."""
     rows, timelines = {}, {}
     for chunk in RrdReader(str(path)).stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
@@ -30,49 +32,79 @@ def _rows(path) -> tuple[dict, dict]:
     return rows, timelines
 
 
+def temporal_rows(path, entity: str) -> int:
+    return sum(c.num_rows for c in RrdReader(str(path)).stream() if c.entity_path == entity and not c.is_static)
+
+
 def test_recording_has_the_track_cars_plots_and_one_marker_per_intervention(tmp_path):
     path = tmp_path / "recording.rrd"
     rng = np.random.default_rng(0)
     interventions = {"car0": 0, "car1": 0}
-    with Recorder(builtin_track(), rrd_path=path) as rec:
+    with Recorder(builtin_track(), rrd_path=path, tick_s=0.02) as rec:
         for step in range(60):
             for car in interventions:
                 hit = bool(rng.random() < 0.2)
                 interventions[car] += hit
-                rec.log_telemetry(car, _frame(step, hit, emergency=(car == "car1" and step == 7)))
+                rec.log_telemetry(telemetry(car, step, hit, "stale policy" if car == "car1" and step == 7 else ""),
+                                  learner_version=step // 10 + 1)
             rec.log_learner(step * 2, {"updates": step * 4, "critic_loss": 0.1, "actor_loss": -0.2,
-                                       "q": -0.3, "updates_per_s": 1000.0, "buffer_size": step * 2})
-    rows, timelines = _rows(path)
+                                       "q": -0.3, "updates_per_s": 1000.0, "buffer_size": step * 2,
+                                       "policy_version": step // 10 + 1})
+            if step % 20 == 0:
+                time.sleep(0.05)             # several drains, as in a live run
+    rows, timelines = read(path)
     for entity in ("/map/occupancy", "/map/centerline"):
         assert rows[entity] == 1
+    assert rec.stats.interventions == sum(interventions.values()) and rec.stats.errors == 0
     for car, count in interventions.items():
-        assert rows[f"/map/cars/{car}/pose"] == 60
-        assert rows.get(f"/map/cars/{car}/interventions", 0) == count
-        assert rows[f"/plots/{car}/steering/agent"] >= 60
-        assert rows[f"/plots/{car}/reward_per_20"] == 3
+        assert temporal_rows(path, f"/map/cars/{car}/pose") == 60
+        assert temporal_rows(path, f"/map/history/{car}/interventions") == count
+        assert temporal_rows(path, f"/plots/steering/{car}/agent") == 60
+        assert temporal_rows(path, f"/plots/steering/{car}/applied") == 60
+        assert temporal_rows(path, f"/plots/reward_per_20/{car}") == 2      # blocks 0-19, 20-39 are complete
+        assert temporal_rows(path, f"/plots/policy_lag/{car}") == 60
+        assert temporal_rows(path, f"/map/cars/{car}/scan") == 30          # every second step
         assert {"step", "wall"} <= timelines[f"/map/cars/{car}/pose"]
-        assert f"/map/cars/{car}/scan" in rows and f"/plots/{car}/policy_lag" in rows
-    assert rows["/map/cars/car1/emergencies"] == 1 and "/map/cars/car0/emergencies" not in rows
-    for key in ("critic_loss", "actor_loss", "q", "updates_per_s", "buffer_size"):
-        assert rows[f"/learner/{key}"] == 60
-    assert {"step", "updates", "wall"} <= timelines["/learner/q"]
+        assert f"/map/cars/{car}/trail" in rows and f"/map/history/{car}/path" in rows
+    assert temporal_rows(path, "/map/history/car1/emergencies") == 1
+    assert temporal_rows(path, "/map/history/car0/emergencies") == 0
+    for key in ("critic_loss", "actor_loss", "q", "updates_per_s", "buffer_size", "policy_version"):
+        assert temporal_rows(path, f"/learner/{key}") == 60
+    assert {"step", "wall"} <= timelines["/learner/q"]
+
+
+def test_the_scan_is_in_the_world_frame(tmp_path):
+    """A beam straight ahead of a car at (x, y) facing +x hits at (x + r, y)."""
+    track = builtin_track()
+    rec = Recorder(track, tick_s=0.02)
+    try:
+        t = Telemetry("car0", 0, 0.0, (1.0, 0.5, 0.0), 1.0, 0.0, 0.0, False, 0, scan=np.array([3.0], np.float32),
+                      scan_angle_min=0.0, scan_angle_increment=0.1)
+        hits = rec._scan_hits(t)
+        assert np.allclose(hits, rec._px(4.0, 0.5)[None], atol=1e-4)
+    finally:
+        rec.close()
 
 
 def test_unreachable_viewer_does_not_stall_the_caller(tmp_path):
-    rec = Recorder(builtin_track(), rrd_path=tmp_path / "r.rrd", connect_url="rerun+http://127.0.0.1:9/proxy")
+    rec = Recorder(builtin_track(), rrd_path=tmp_path / "r.rrd", connect_url="rerun+http://127.0.0.1:9/proxy",
+                   tick_s=0.02)
     try:
         start = time.perf_counter()
         for step in range(200):
-            rec.log_telemetry("car0", _frame(step, step % 7 == 0))
+            rec.log_telemetry(telemetry("car0", step, step % 7 == 0))
         assert time.perf_counter() - start < 0.5
     finally:
+        start = time.perf_counter()
         rec.close(timeout=1.0)
-    rows, _ = _rows(tmp_path / "r.rrd")
-    assert rows["/map/cars/car0/pose"] == 200
+        assert time.perf_counter() - start < 3.0
+    assert temporal_rows(tmp_path / "r.rrd", "/map/cars/car0/pose") == 200
 
 
 def test_a_malformed_frame_is_counted_not_fatal(tmp_path):
     with Recorder(builtin_track(), rrd_path=tmp_path / "r.rrd") as rec:
-        rec.log_telemetry("car0", {"step": 1})          # no pose
-        rec.log_telemetry("car0", _frame(2, False))
+        rec.log_telemetry(Telemetry("car0", 1, 0.0, (float("nan"),), 1.0, 0.0, 0.0, False, 0))   # no pose
+        time.sleep(0.3)
+        rec.log_telemetry(telemetry("car0", 2))
     assert rec.stats.errors == 1 and rec.stats.frames == 1
+    assert isinstance(rec.stats, RecorderStats)
