@@ -57,3 +57,51 @@ def render(kernel: Kernel, heading: float, steering: float = 0.0, scale: int = 1
     info = {"heading_bin": h, "heading": round(th + kernel.map.origin[2], 6), "steering_state": s,
             "safe_cells": int(safe.sum()), "track_cells": int(track.sum())}
     return image, info
+
+
+def log_rrd(kernel: Kernel, path: str, steering: float = 0.0) -> dict:
+    """The safe set of every heading to an .rrd file, two ways: one 3-D point cloud
+    (`kernel/safe_set`: x, y in metres in the map frame, up = heading, one colour per
+    heading, a full turn as tall as half the map), and one image per heading on the
+    `heading_bin` timeline (`kernel/slice`: scrub it to leaf through the headings)."""
+    import io
+
+    import rerun as rr
+
+    p = kernel.params
+    track = kernel.track_mask()
+    rows, cols = np.nonzero(track)
+    x, y = (cols + 0.5) * p.cell, (rows + 0.5) * p.cell     # map frame (before the origin's rotation)
+    height = 0.5 * max(kernel.rows, kernel.cols) * p.cell
+    rec = rr.RecordingStream("viable-kernel")
+    rec.save(path)
+    try:
+        clouds, colours = [], []
+        for h in range(p.headings):
+            heading = h * p.heading_bin + kernel.map.origin[2]
+            safe, _, _ = heading_slice(kernel, heading, steering)
+            keep = safe[rows, cols]
+            z = np.full(int(keep.sum()), height * h / p.headings)
+            clouds.append(np.stack([x[keep], y[keep], z], axis=1))
+            rgb = (np.array(_hue(h / p.headings)) * 255).astype(np.uint8)
+            colours.append(np.broadcast_to(rgb, (int(keep.sum()), 3)))
+            image, _ = render(kernel, heading, steering)
+            png = io.BytesIO()
+            image.save(png, format="PNG")
+            rec.set_time("heading_bin", sequence=h)
+            rec.log("kernel/slice", rr.EncodedImage(contents=png.getvalue(), media_type="image/png"))
+        points = np.concatenate(clouds).astype(np.float32)
+        rec.log("kernel/safe_set", rr.Points3D(points, colors=np.concatenate(colours), radii=0.4 * p.cell),
+                static=True)
+        rec.log("kernel/track", rr.Points3D(np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float32),
+                                            colors=[[90, 90, 90]], radii=0.2 * p.cell), static=True)
+        rec.flush(timeout_sec=10.0)
+    finally:
+        rec.disconnect()
+    return {"rrd": path, "headings": p.headings, "safe_points": int(len(points)), "track_cells": int(len(x))}
+
+
+def _hue(f: float) -> tuple[float, float, float]:
+    import colorsys
+
+    return colorsys.hsv_to_rgb(f % 1.0, 0.85, 0.9)

@@ -100,6 +100,8 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     finally:
         if recorder is not None:
             recorder.close()
+    if recorder is not None:
+        summary["recording"] = recorder.stats.as_dict()
     (Path(run_dir) / "learner.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
 
 

@@ -20,6 +20,7 @@ COMMANDS = {
     "track": ("viable.commands.track", "export the built-in track as map_server files"),
     "fake-car": ("viable.commands.fake_car", "the simulator as a ROS 2 car behind a stand-in zenoh-bridge-ros2dds"),
     "ros2-check": ("viable.commands.ros2_check", "check the car's ROS 2 path: scans and poses in, /drive out"),
+    "view": ("viable.commands.view", "record or view the cars' telemetry in rerun, without the learner"),
 }
 
 USAGE = "usage: viable <command> [options]   (viable <command> --help for its options)"

@@ -58,10 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_map_argument(c)
     c.add_argument("--json", action="store_true", help="print one JSON object")
 
-    s = sub.add_parser("show", help="draw one heading's safe set over the track", description=(
-        "Draw the cells where a car at one heading is safe, over the track."))
+    s = sub.add_parser("show", help="draw one heading's safe set over the track, or every heading's to rerun",
+                       description="Draw the cells where a car at one heading is safe, over the track (--png); "
+                                   "or log every heading's safe set to a rerun recording (--rrd).")
     s.add_argument("kernel", metavar="M.kernel")
-    s.add_argument("--png", required=True, metavar="OUT.png", help="image to write")
+    s.add_argument("--png", metavar="OUT.png", help="image of one heading's safe set to write")
+    s.add_argument("--rrd", metavar="OUT.rrd", help="rerun recording of every heading's safe set: a 3-D point "
+                   "cloud (x, y, heading) and one image per heading on the heading_bin timeline")
     s.add_argument("--heading", type=_finite, default=0.0, help="world heading, rad (default 0)")
     s.add_argument("--steering", type=_finite, default=0.0,
                    help="steering held, rad, for a kernel that tracks it (default 0)")
@@ -151,16 +154,31 @@ def _show(args) -> int:
     from kernels.show import render
     from shared.errors import InputError
 
+    if not (args.png or args.rrd):
+        raise InputError("--png/--rrd", "give at least one output")
     kernel = load_kernel(args.kernel)
-    image, info = render(kernel, args.heading, args.steering, args.scale)
-    try:
-        image.save(args.png, format="PNG")
-    except OSError as e:
-        raise InputError(args.png, f"cannot write the image ({e.strerror or e})") from None
-    result = {"kernel": args.kernel, "png": args.png, **info}
+    result = {"kernel": args.kernel}
+    if args.png:
+        image, info = render(kernel, args.heading, args.steering, args.scale)
+        try:
+            image.save(args.png, format="PNG")
+        except OSError as e:
+            raise InputError(args.png, f"cannot write the image ({e.strerror or e})") from None
+        result.update(png=args.png, **info)
+        if not args.json:
+            print(f"{args.png}: heading bin {info['heading_bin']} ({info['heading']:.3f} rad), "
+                  f"{info['safe_cells']} of {info['track_cells']} track cells safe")
+    if args.rrd:
+        from kernels.show import log_rrd
+
+        parent = Path(args.rrd).resolve().parent
+        if not parent.is_dir():
+            raise InputError(args.rrd, "its folder does not exist")
+        info = log_rrd(kernel, args.rrd, args.steering)
+        result.update(safe_points=info["safe_points"], headings=info["headings"], rrd=args.rrd)
+        if not args.json:
+            print(f"{args.rrd}: {info['safe_points']} safe (cell, heading) points over {info['headings']} headings "
+                  f"(open it with: rerun {args.rrd})")
     if args.json:
         emit_json(result)
-    else:
-        print(f"{args.png}: heading bin {info['heading_bin']} ({info['heading']:.3f} rad), "
-              f"{info['safe_cells']} of {info['track_cells']} track cells safe")
     return 0

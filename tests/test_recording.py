@@ -1,0 +1,129 @@
+"""Recordings made by the commands, read back with rerun's own reader: `viable view`
+against a telemetry publisher, `viable kernel show --rrd`, and a real `viable train
+--sim` run whose recording holds one intervention marker per intervention."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+pytest.importorskip("rerun")
+
+from rerun.chunk import RrdReader  # noqa: E402
+
+from kernels import KernelParams, build_kernel, save_kernel  # noqa: E402
+from learner.distributed import DistributedConfig, LocalRun  # noqa: E402
+from shared.builtin_track import builtin_track  # noqa: E402
+from shared.keys import CarKeys  # noqa: E402
+from shared.messages import encode_telemetry  # noqa: E402
+from tests.test_recorder import telemetry, temporal_rows  # noqa: E402
+from tests.wire_util import endpoint, listen_config, wait_until  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def viable(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "viable", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_view_records_every_car_of_a_fleet_from_a_telemetry_publisher(tmp_path):
+    rrd = tmp_path / "view.rrd"
+    interventions = {"car0": 0, "car1": 0}
+    with zenoh.open(listen_config(tmp_path)) as s:
+        proc = viable("view", "--connect", endpoint(tmp_path), "--fleet", "lab", "--rrd", str(rrd), "--json")
+        try:
+            pubs = {car: s.declare_publisher(CarKeys("lab", car).telemetry) for car in interventions}
+            wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=30,
+                       what="viable view to subscribe")
+            for step in range(40):
+                for car, pub in pubs.items():
+                    hit = (step + len(car) * (car == "car1")) % 6 == 0
+                    interventions[car] += hit
+                    pub.put(encode_telemetry(telemetry(car, step, hit)))
+                time.sleep(0.002)
+            pubs["car0"].put(b"\x93not telemetry")
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    result = json.loads(out)
+    assert result["frames"] == 80 and result["log_errors"] == 0
+    assert result["interventions"] == sum(interventions.values())
+    assert sum(result["rejected"].values()) == 1
+    for car, n in interventions.items():
+        assert temporal_rows(rrd, f"/map/cars/{car}/pose") == 40
+        assert temporal_rows(rrd, f"/map/history/{car}/interventions") == n
+    entities = {c.entity_path for c in RrdReader(str(rrd)).stream()}
+    assert {"/map/occupancy", "/map/centerline"} <= entities
+
+
+def test_view_refuses_bad_input_in_one_line(tmp_path):
+    for args in (("--rrd", str(tmp_path / "x.rrd")),                                      # no Zenoh
+                 ("--connect", endpoint(tmp_path)),                                      # no sink
+                 ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--fleet", "a/b"),  # bad fleet
+                 ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--map", str(tmp_path / "no.yaml"))):
+        proc = viable("view", *args)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 2, (args, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("viable view: error"), err
+
+
+def test_kernel_show_rrd_logs_every_heading(tmp_path):
+    kernel = build_kernel(builtin_track(), KernelParams.paper(cells_per_m=10, headings=16, modes=5))
+    path, rrd = tmp_path / "k.kernel", tmp_path / "k.rrd"
+    save_kernel(kernel, path)
+    proc = viable("kernel", "show", str(path), "--rrd", str(rrd), "--json")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert json.loads(out)["safe_points"] == kernel.safe_states      # one point per safe (cell, heading)
+    chunks = list(RrdReader(str(rrd)).stream())
+    cloud = [c for c in chunks if c.entity_path == "/kernel/safe_set"]
+    assert cloud and cloud[0].is_static
+    slices = [c for c in chunks if c.entity_path == "/kernel/slice"]
+    assert sum(c.num_rows for c in slices) == 16 and all("heading_bin" in c.timeline_names for c in slices)
+
+
+def test_a_training_run_records_one_marker_per_intervention(tmp_path):
+    """The car starts once the learner is up (before that its telemetry has no one to
+    reach), so every step it drives is in the recording."""
+    run = LocalRun(DistributedConfig(steps=200, speedup=4.0, clean_laps=0, eval_laps=0), tmp_path)
+    try:
+        run.start_learner()
+        deadline = time.monotonic() + 120
+        while not any(who == "learner" for who, _ in run.poll(0.2)):
+            assert run.process("learner").is_alive() and time.monotonic() < deadline, "the learner did not start"
+        run.start_actor(0)
+        while run.cars_running() and time.monotonic() < deadline + 60:
+            run.poll(0.2)
+        assert run.stop("learner") == 0
+    finally:
+        run.close()
+    actor = json.loads((tmp_path / "actors" / "car0.json").read_text())
+    recording = json.loads((tmp_path / "learner.json").read_text())["recording"]
+    rrd = tmp_path / "recording.rrd"
+    chunks = list(RrdReader(str(rrd)).stream())
+    entities = {c.entity_path for c in chunks}
+    for entity in ("/map/occupancy", "/map/centerline", "/map/cars/car0/pose", "/map/cars/car0/scan",
+                   "/map/cars/car0/trail", "/map/history/car0/path", "/plots/steering/car0/agent",
+                   "/plots/steering/car0/applied", "/plots/reward_per_20/car0", "/plots/policy_version/car0",
+                   "/plots/policy_lag/car0", "/learner/buffer_size", "/learner/updates_per_s"):
+        assert entity in entities, entity
+    timelines = set().union(*(c.timeline_names for c in chunks if c.entity_path == "/map/cars/car0/pose"))
+    assert {"step", "wall"} <= timelines
+    assert recording["missed"] == 0 and recording["errors"] == 0
+    assert temporal_rows(rrd, "/map/cars/car0/pose") == actor["steps"]      # every step arrived
+    assert actor["interventions"] > 0
+    assert temporal_rows(rrd, "/map/history/car0/interventions") == actor["interventions"]
