@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import signal
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -108,3 +110,49 @@ def test_a_malformed_frame_is_counted_not_fatal(tmp_path):
         rec.log_telemetry(telemetry("car0", 2))
     assert rec.stats.errors == 1 and rec.stats.frames == 1
     assert isinstance(rec.stats, RecorderStats)
+
+
+def wait_for_rows(path, entity: str, n: int, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")       # no footer yet: the file is still being written
+                if temporal_rows(path, entity) >= n:
+                    return
+        except Exception:  # noqa: BLE001 - a half-written chunk
+            pass
+        time.sleep(0.2)
+
+
+def test_a_viewer_that_connects_late_to_the_server_gets_the_whole_run(tmp_path):
+    import shutil
+    import socket
+    import subprocess
+
+    cli = shutil.which("rerun")
+    if cli is None:
+        pytest.skip("the rerun command is not installed")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = Recorder(builtin_track(), serve=True, serve_port=port, tick_s=0.02)
+    viewer = None
+    try:
+        for step in range(30):
+            rec.log_telemetry(telemetry("car0", step, step % 3 == 0))
+        time.sleep(0.3)                                   # logged before any viewer exists
+        viewer = subprocess.Popen([cli, rec.url, "--save", str(tmp_path / "late.rrd")],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wait_for_rows(tmp_path / "late.rrd", "/map/cars/car0/pose", 30)
+    finally:
+        if viewer is not None:
+            viewer.send_signal(signal.SIGINT)             # the receiver saves what it got and exits
+            try:
+                viewer.wait(timeout=20)
+            finally:
+                if viewer.poll() is None:
+                    viewer.kill()
+        rec.close()
+    assert temporal_rows(tmp_path / "late.rrd", "/map/history/car0/interventions") == 10
+    assert temporal_rows(tmp_path / "late.rrd", "/map/cars/car0/pose") == 30

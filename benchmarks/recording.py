@@ -1,0 +1,253 @@
+"""Recording cost: does rerun logging slow the learner, and does its memory stay bounded?
+
+    python benchmarks/recording.py [--seconds S] [--trials N] [--rate HZ]
+                                   [--minutes M] [--cars C] [--speedup X] [--real-steps N]
+
+1. Learner slow-down.  The learner's training thread runs TD3 updates (the `fast`
+   recipe's networks, batch 100, replay of 20,000 transitions) for S seconds while a
+   second thread delivers decoded telemetry at HZ frames/s, as the learner's Zenoh
+   callback does, and stats rows every second.  With recording the frames and rows go
+   to a Recorder saving an .rrd; without it they are dropped.  Trials alternate
+   off/on, N of each; updates/s are reported best-of-N (other work on the machine only
+   slows a trial down) and median.
+2. Memory of a recording process (what `viable view` is): C cars' telemetry at 10 Hz
+   per car, X times faster than real time, for M simulated minutes, logged to an .rrd
+   in a fresh process without torch; its RSS and the file size are sampled every
+   simulated minute.
+3. With --real-steps N: a real `viable train --sim` learner/car pair (LocalRun, one
+   car, speed-up X) driving N steps; the learner process's RSS and the recording's
+   size are sampled every 5 s.  The learner's RSS also holds the replay buffer filling.
+
+Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb(pid: int | str = "self") -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def frames(track, car: str, n: int, start: int = 0, t0: float = 0.0, period: float = 0.1):
+    """Telemetry as a car sends it (270 beams: the actor's 4x decimated 1080), driving the centerline."""
+    from shared.messages import Telemetry
+
+    line = track.centerline
+    scan = np.random.default_rng(0).uniform(0.5, 8.0, 270).astype(np.float32)
+    for i in range(start, start + n):
+        a, b = line[i % len(line)], line[(i + 1) % len(line)]
+        yaw = float(np.arctan2(b[1] - a[1], b[0] - a[0]))
+        yield Telemetry(car, i, t0 + i * period, (float(a[0]), float(a[1]), yaw), 2.0, 0.1, 0.1 if i % 9 else -0.2,
+                        i % 9 == 0, i // 50, reward=-1.0 if i % 9 == 0 else 0.0, scan=scan, scan_angle_min=-2.35,
+                        scan_angle_increment=4.7 / 269)
+
+
+# ------------------------------------------------------------------ 1. slow-down
+def slowdown_trial(agent, replay, track, record: bool, seconds: float, rate: float, out_dir: str) -> dict:
+    from learner.recorder import Recorder
+
+    recorder = Recorder(track, rrd_path=os.path.join(out_dir, f"trial-{time.monotonic_ns()}.rrd")) if record else None
+    stop = threading.Event()
+
+    def feed():
+        period, nxt = 1.0 / rate, time.monotonic()
+        for t in frames(track, "car0", 10**9, t0=time.time()):
+            if stop.is_set():
+                return
+            if recorder is not None:
+                recorder.log_telemetry(t, learner_version=t.policy_version + 1)
+            nxt += period
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    updates, start = 0, time.perf_counter()
+    last_row = start
+    while (now := time.perf_counter()) - start < seconds:
+        agent.update_from(replay, 8)
+        updates += 8
+        if now - last_row >= 1.0 and recorder is not None:
+            last_row = now
+            losses = agent.last_losses
+            recorder.log_learner(updates, {"updates": updates, "critic_loss": losses["critic"],
+                                           "actor_loss": losses["actor"], "q": losses["q"],
+                                           "updates_per_s": updates / (now - start), "buffer_size": len(replay),
+                                           "policy_version": updates // 16, "wall": time.time()})
+    elapsed = time.perf_counter() - start
+    stop.set()
+    feeder.join()
+    result = {"updates_per_s": updates / elapsed}
+    if recorder is not None:
+        recorder.close()
+        result.update(frames=recorder.stats.frames, dropped=recorder.stats.dropped, errors=recorder.stats.errors)
+    return result
+
+
+def slowdown(seconds: float, trials: int, rate: float) -> dict:
+    import torch
+
+    from learner.inline import recipe_config
+    from learner.replay import ReplayBuffer
+    from learner.td3 import TD3
+    from shared.builtin_track import builtin_track
+
+    cfg = recipe_config("fast").td3
+    agent = TD3(cfg)
+    replay = ReplayBuffer(20_000, cfg.obs_size)
+    rng = np.random.default_rng(0)
+    n = 20_000
+    replay.add_batch(rng.random((n, cfg.obs_size), np.float32), rng.uniform(-1, 1, (n, 1)).astype(np.float32),
+                     -(rng.random(n) < 0.05).astype(np.float32), rng.random((n, cfg.obs_size), np.float32),
+                     (rng.random(n) < 0.05).astype(np.float32))
+    track = builtin_track()
+    agent.update_from(replay, 500)                      # warm-up
+    off, on, logged = [], [], []
+    with tempfile.TemporaryDirectory() as d:
+        for _ in range(trials):
+            off.append(slowdown_trial(agent, replay, track, False, seconds, rate, d)["updates_per_s"])
+            r = slowdown_trial(agent, replay, track, True, seconds, rate, d)
+            on.append(r["updates_per_s"])
+            logged.append(r)
+    best_off, best_on = max(off), max(on)
+    return {"telemetry_hz": rate, "seconds_per_trial": seconds, "trials_each": trials,
+            "torch_threads": torch.get_num_threads(),
+            "updates_per_s_without": {"best": round(best_off, 1), "median": round(statistics.median(off), 1),
+                                      "all": [round(v, 1) for v in off]},
+            "updates_per_s_with": {"best": round(best_on, 1), "median": round(statistics.median(on), 1),
+                                   "all": [round(v, 1) for v in on]},
+            "slowdown_best_pct": round(100 * (1 - best_on / best_off), 2),
+            "slowdown_median_pct": round(100 * (1 - statistics.median(on) / statistics.median(off)), 2),
+            "frames_logged_per_trial": [r["frames"] for r in logged],
+            "dropped": sum(r["dropped"] for r in logged), "errors": sum(r["errors"] for r in logged)}
+
+
+# ------------------------------------------------------------------ 2. memory
+def memory_process(minutes: float, cars: int, speedup: float, path: str, conn) -> None:
+    """A recording process (no torch): feed, sample RSS and file size every simulated minute."""
+    import sys
+
+    from learner.recorder import Recorder
+    from shared.builtin_track import builtin_track
+
+    track = builtin_track()
+    recorder = Recorder(track, rrd_path=path)
+    per_minute = 600                                    # steps of one car at 10 Hz
+    samples = [{"minute": 0, "rss_mb": round(rss_mb(), 1), "rrd_bytes": 0}]
+    start = time.monotonic()
+    t0 = time.time()
+    streams = [frames(track, f"car{c}", int(minutes * per_minute), t0=t0) for c in range(cars)]
+    step_wall = 0.1 / speedup
+    for step in range(int(minutes * per_minute)):
+        for s in streams:
+            recorder.log_telemetry(next(s), learner_version=step // 50 + 1)
+        if step % 10 == 0:
+            recorder.log_learner(step, {"updates": step * 8, "critic_loss": 0.1, "actor_loss": -0.1, "q": -0.5,
+                                        "updates_per_s": 1500.0, "buffer_size": step, "policy_version": step // 50})
+        wait = start + (step + 1) * step_wall - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        if (step + 1) % per_minute == 0:
+            samples.append({"minute": (step + 1) // per_minute, "rss_mb": round(rss_mb(), 1),
+                            "rrd_bytes": os.path.getsize(path) if os.path.exists(path) else 0})
+    wall = time.monotonic() - start
+    recorder.close()
+    conn.send({"samples": samples, "wall_s": round(wall, 1), "final_rrd_bytes": os.path.getsize(path),
+               "frames": recorder.stats.frames, "dropped": recorder.stats.dropped})
+    conn.close()
+    sys.exit(0)
+
+
+def memory(minutes: float, cars: int, speedup: float) -> dict:
+    ctx = mp.get_context("spawn")
+    with tempfile.TemporaryDirectory() as d:
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=memory_process, args=(minutes, cars, speedup, os.path.join(d, "m.rrd"), child))
+        proc.start()
+        r = parent.recv()
+        proc.join(60)
+    s = r["samples"]
+    warm = [x for x in s if x["minute"] >= 2]
+    sim_s = minutes * 60
+    return {"cars": cars, "simulated_minutes": minutes, "speedup": speedup, "wall_s": r["wall_s"],
+            "frames": r["frames"], "dropped": r["dropped"],
+            "rss_mb_by_minute": [x["rss_mb"] for x in s],
+            "rss_growth_after_minute_2_mb": round(warm[-1]["rss_mb"] - warm[0]["rss_mb"], 1) if len(warm) > 1 else None,
+            "rss_peak_mb": max(x["rss_mb"] for x in s),
+            "rrd_bytes": r["final_rrd_bytes"],
+            "rrd_kb_per_car_per_simulated_s": round(r["final_rrd_bytes"] / 1024 / cars / sim_s, 2)}
+
+
+# ------------------------------------------------------------------ 3. real run
+def real_run(steps: int, speedup: float) -> dict:
+    from learner.distributed import DistributedConfig, LocalRun
+
+    with tempfile.TemporaryDirectory() as d:
+        run = LocalRun(DistributedConfig(steps=steps, speedup=speedup, clean_laps=0, eval_laps=0), d)
+        samples = []
+        try:
+            learner = run.start_learner()
+            while not any(who == "learner" for who, _ in run.poll(0.2)):
+                if not learner.is_alive():
+                    raise RuntimeError("the learner did not start")
+            run.start_actor(0)
+            start = last = time.monotonic()
+            rrd = Path(d) / "recording.rrd"
+            while run.cars_running():
+                run.poll(0.2)
+                if time.monotonic() - last >= 5.0:
+                    last = time.monotonic()
+                    samples.append({"t_s": round(last - start, 1), "learner_rss_mb": round(rss_mb(learner.pid), 1),
+                                    "rrd_bytes": rrd.stat().st_size if rrd.exists() else 0})
+            run.stop("learner")
+        finally:
+            run.close()
+        learner_json = json.loads((Path(d) / "learner.json").read_text())
+        final = (Path(d) / "recording.rrd").stat().st_size
+    driven_s = steps * 0.1
+    return {"steps": steps, "speedup": speedup, "simulated_minutes": round(driven_s / 60, 1),
+            "samples": samples, "rrd_bytes": final,
+            "rrd_kb_per_car_per_simulated_s": round(final / 1024 / driven_s, 2),
+            "recorder": learner_json.get("recording"),
+            "transitions_stored": learner_json.get("transitions_stored")}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=15.0)
+    p.add_argument("--trials", type=int, default=3)
+    p.add_argument("--rate", type=float, default=100.0, help="telemetry frames/s (10 cars, or 1 car at 10x)")
+    p.add_argument("--minutes", type=float, default=20.0)
+    p.add_argument("--cars", type=int, default=2)
+    p.add_argument("--speedup", type=float, default=20.0)
+    p.add_argument("--real-steps", type=int, default=0)
+    p.add_argument("--skip", choices=("slowdown", "memory"), action="append", default=[])
+    args = p.parse_args()
+    out = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"}
+    if "slowdown" not in args.skip:
+        out["slowdown"] = slowdown(args.seconds, args.trials, args.rate)
+    if "memory" not in args.skip:
+        out["memory"] = memory(args.minutes, args.cars, args.speedup)
+    if args.real_steps:
+        out["real_run"] = real_run(args.real_steps, args.speedup)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
