@@ -33,7 +33,8 @@ from learner.replay import ReplayAdder, ReplayBuffer
 from learner.td3 import TD3, TD3Config, load_checkpoint, save_checkpoint
 from shared.errors import InputError
 from shared.keys import FleetKeys
-from shared.messages import ExperienceBatch, MessageError, Rejections, decode_telemetry
+from shared.messages import (ExperienceBatch, LearnerReport, MessageError, Rejections, decode_telemetry,
+                             encode_learner_stats)
 from shared.policy import POLICY_FILE, save_policy
 
 log = logging.getLogger("viable.learner")
@@ -120,6 +121,8 @@ class LearnerNode:
         self.tick = TickClock()
         self._due_since: float | None = None
         self._telemetry_sub = session.declare_subscriber(fleet.all_telemetry, self._on_telemetry)
+        self._stats_pub = session.declare_publisher(fleet.learner_stats, congestion_control=zenoh.CongestionControl.DROP,
+                                                    priority=zenoh.Priority.DATA_LOW)
 
     # --------------------------------------------------------------------- run
     def run(self, stop: threading.Event) -> dict:
@@ -160,6 +163,7 @@ class LearnerNode:
             self.export()
             if self._telemetry_sub is not None:
                 self._telemetry_sub.undeclare()
+            self._stats_pub.undeclare()
             self.receiver.close()
             self.publisher.close()
         return self.summary()
@@ -248,6 +252,12 @@ class LearnerNode:
                "lag_p50": float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0}
         if self.recorder is not None:
             self.recorder.log_learner(self.stats.stored, row)
+        try:                                # for `viable view`; dropped when congested
+            self._stats_pub.put(encode_learner_stats(LearnerReport(
+                time.time(), row["updates"], row["updates_per_s"], row["stored"], row["buffer_size"],
+                row["policy_version"], row["critic_loss"], row["actor_loss"], row["q"])))
+        except zenoh.ZError as e:
+            log.debug("learner stats not sent: %s", e)
         if self.on_stats is not None:
             self.on_stats(row)
 

@@ -137,6 +137,11 @@ class FleetKeys:
         return f"{self.prefix}/*/telemetry"
 
     @property
+    def learner_stats(self) -> str:
+        """learner → viewers: its statistics, about once a second."""
+        return f"{self.prefix}/learner/stats"
+
+    @property
     def all_alive_actors(self) -> str:
         return f"{self.prefix}/*/alive/actor"
 

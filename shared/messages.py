@@ -37,6 +37,7 @@ MAX_POLICY_BYTES = 32 << 20           # the paper's 20-100-100-1 actor is ~49 KB
 MAX_ACK_BYTES = 256
 MAX_REPLAY_STATUS_BYTES = 256
 MAX_TELEMETRY_BYTES = 64 << 10        # a full 1080-beam scan is 4.3 KB
+MAX_LEARNER_STATS_BYTES = 512
 
 MAX_BATCH = 4096                      # transitions per experience batch
 MAX_OBS_DIM = 4096
@@ -548,3 +549,51 @@ def decode_telemetry(payload: bytes) -> Telemetry:
                      _int(m, "policy_version", 0), _float(m, "reward"), _int(m, "laps", 0),
                      _bool(m, "collision"), _text(m, "emergency"), scan, _float(m, "scan_angle_min"),
                      _float(m, "scan_angle_increment"))
+
+
+# ---------------------------------------------------------------------------------------
+# Learner statistics (for viewers)
+
+
+@dataclass(frozen=True)
+class LearnerReport:
+    """The learner's figures at `time` (its wall clock); a loss or Q is None until the
+    first update computed it."""
+
+    time: float
+    updates: int
+    updates_per_s: float
+    stored: int                         # transitions stored so far
+    buffer_size: int                    # transitions in replay now
+    policy_version: int
+    critic_loss: float | None = None
+    actor_loss: float | None = None
+    q: float | None = None
+
+    def row(self) -> dict:
+        """As `Recorder.log_learner` takes it."""
+        return {"updates": self.updates, "updates_per_s": self.updates_per_s, "buffer_size": self.buffer_size,
+                "policy_version": self.policy_version, "critic_loss": self.critic_loss,
+                "actor_loss": self.actor_loss, "q": self.q, "wall": self.time}
+
+
+_LEARNER_STATS_FIELDS = ("time", "updates", "updates_per_s", "stored", "buffer_size", "policy_version",
+                         "critic_loss", "actor_loss", "q")
+_OPTIONAL = ("critic_loss", "actor_loss", "q")
+
+
+def encode_learner_stats(r: LearnerReport) -> bytes:
+    def opt(v):
+        return float(v) if v is not None and math.isfinite(float(v)) else None
+
+    return _pack({"schema": SCHEMA_VERSION, "kind": "learner_stats", "time": float(r.time),
+                  "updates": int(r.updates), "updates_per_s": float(r.updates_per_s), "stored": int(r.stored),
+                  "buffer_size": int(r.buffer_size), "policy_version": int(r.policy_version),
+                  **{name: opt(getattr(r, name)) for name in _OPTIONAL}})
+
+
+def decode_learner_stats(payload: bytes) -> LearnerReport:
+    m = _unpack(payload, MAX_LEARNER_STATS_BYTES, "learner_stats", _LEARNER_STATS_FIELDS)
+    optional = {name: None if m[name] is None else _float(m, name) for name in _OPTIONAL}
+    return LearnerReport(_float(m, "time"), _int(m, "updates", 0), _float(m, "updates_per_s"), _int(m, "stored", 0),
+                         _int(m, "buffer_size", 0), _int(m, "policy_version", 0), **optional)

@@ -22,8 +22,9 @@ from rerun.chunk import RrdReader  # noqa: E402
 from kernels import KernelParams, build_kernel, save_kernel  # noqa: E402
 from learner.distributed import DistributedConfig, LocalRun  # noqa: E402
 from shared.builtin_track import builtin_track  # noqa: E402
-from shared.keys import CarKeys  # noqa: E402
-from shared.messages import encode_telemetry  # noqa: E402
+from shared.keys import CarKeys, FleetKeys  # noqa: E402
+from shared.messages import (LearnerReport, MessageError, decode_learner_stats, encode_learner_stats,  # noqa: E402
+                             encode_telemetry)
 from tests.test_recorder import telemetry, temporal_rows  # noqa: E402
 from tests.wire_util import endpoint, listen_config, wait_until  # noqa: E402
 
@@ -42,13 +43,17 @@ def test_view_records_every_car_of_a_fleet_from_a_telemetry_publisher(tmp_path):
         proc = viable("view", "--connect", endpoint(tmp_path), "--fleet", "lab", "--rrd", str(rrd), "--json")
         try:
             pubs = {car: s.declare_publisher(CarKeys("lab", car).telemetry) for car in interventions}
-            wait_until(lambda: all(p.matching_status.matching for p in pubs.values()), timeout=30,
+            learner = s.declare_publisher(FleetKeys("lab").learner_stats)
+            wait_until(lambda: all(p.matching_status.matching for p in [*pubs.values(), learner]), timeout=30,
                        what="viable view to subscribe")
             for step in range(40):
                 for car, pub in pubs.items():
                     hit = (step + len(car) * (car == "car1")) % 6 == 0
                     interventions[car] += hit
                     pub.put(encode_telemetry(telemetry(car, step, hit)))
+                if step % 10 == 0:
+                    learner.put(encode_learner_stats(LearnerReport(time.time(), step * 8, 900.0, step * 2, step * 2,
+                                                                   step // 10, None if step == 0 else 0.5, -0.2, -1.5)))
                 time.sleep(0.002)
             pubs["car0"].put(b"\x93not telemetry")
             time.sleep(0.5)
@@ -61,12 +66,28 @@ def test_view_records_every_car_of_a_fleet_from_a_telemetry_publisher(tmp_path):
     result = json.loads(out)
     assert result["frames"] == 80 and result["log_errors"] == 0
     assert result["interventions"] == sum(interventions.values())
-    assert sum(result["rejected"].values()) == 1
+    assert sum(result["rejected"].values()) == 1 and result["learner_rows"] == 4
+    assert temporal_rows(rrd, "/learner/q") == 4 and temporal_rows(rrd, "/learner/critic_loss") == 3
     for car, n in interventions.items():
         assert temporal_rows(rrd, f"/map/cars/{car}/pose") == 40
         assert temporal_rows(rrd, f"/map/history/{car}/interventions") == n
     entities = {c.entity_path for c in RrdReader(str(rrd)).stream()}
     assert {"/map/occupancy", "/map/centerline"} <= entities
+
+
+def test_learner_stats_round_trip_and_refuse_bad_fields():
+    report = LearnerReport(1.5, 800, 1234.5, 2000, 1990, 17, float("nan"), -0.25, -3.0)
+    back = decode_learner_stats(encode_learner_stats(report))
+    assert back.critic_loss is None and back.q == -3.0 and back.updates == 800 and back.policy_version == 17
+    import msgpack
+    good = msgpack.unpackb(encode_learner_stats(report))
+    for change, reason in (({"updates": -1}, "range"), ({"q": float("inf")}, "non-finite"),
+                           ({"time": "now"}, "type"), ({"extra": 1}, "field"), ({"kind": "telemetry"}, "kind")):
+        with pytest.raises(MessageError) as e:
+            decode_learner_stats(msgpack.packb({**good, **change}))
+        assert e.value.reason == reason
+    with pytest.raises(MessageError):
+        decode_learner_stats(b"x" * 1000)
 
 
 def test_view_refuses_bad_input_in_one_line(tmp_path):

@@ -1,6 +1,7 @@
 """`viable view`: the rerun recorder on its own, fed by the cars' telemetry over Zenoh.
 
-Subscribes to `<root>/<fleet>/*/telemetry` (or the `--car`s named), logs every frame
+Subscribes to `<root>/<fleet>/*/telemetry` (or the `--car`s named) and to the
+learner's statistics (`<root>/<fleet>/learner/stats`, where a learner runs), logs every frame
 with `learner.recorder.Recorder`, and saves it (`--rrd`), streams it to a viewer on
 another machine (`--rerun-connect`), and/or serves it for viewers that connect later
 (`--serve`).  Runs until Ctrl-C / SIGTERM, or for `--seconds`.  The Zenoh callback only
@@ -43,7 +44,7 @@ def run(args) -> int:
     from learner.recorder import DEFAULT_PORT, Recorder
     from shared.errors import InputError
     from shared.keys import DEFAULT_FLEET, FleetKeys, check_name
-    from shared.messages import MessageError, Rejections, decode_telemetry
+    from shared.messages import MessageError, Rejections, decode_learner_stats, decode_telemetry
     from shared.zenoh_session import load_config, make_config, session, shutdown_on_signals
 
     if sum(bool(v) for v in (args.config, args.connect, args.listen)) != 1:
@@ -70,6 +71,7 @@ def run(args) -> int:
 
     stop = shutdown_on_signals()
     rejected = Rejections("telemetry")
+    rejected_stats = Rejections("learner_stats")
     recorder = Recorder(track, rrd_path=args.rrd, connect_url=args.rerun_connect, serve=args.serve,
                         serve_port=args.port if args.port is not None else DEFAULT_PORT)
 
@@ -79,10 +81,19 @@ def run(args) -> int:
         except MessageError as e:
             rejected.count(e, str(sample.key_expr))
 
+    def on_learner_stats(sample) -> None:
+        try:
+            report = decode_learner_stats(sample.payload.to_bytes())
+        except MessageError as e:
+            rejected_stats.count(e, str(sample.key_expr))
+            return
+        recorder.log_learner(report.stored, report.row())
+
     start = time.monotonic()
     try:
         with session(config) as s:
             subscribers = [s.declare_subscriber(key, on_telemetry) for key in keys]
+            subscribers.append(s.declare_subscriber(fleet.learner_stats, on_learner_stats))
             if recorder.url:
                 print(f"serving the recording: open it with  rerun {recorder.url}", file=sys.stderr, flush=True)
             print(f"recording {', '.join(keys)} (Ctrl-C to stop)", file=sys.stderr, flush=True)
@@ -106,7 +117,8 @@ def run(args) -> int:
               "rrd": args.rrd, "served_at": recorder.url, "rerun_connect": args.rerun_connect,
               "frames": st.frames, "cars": st.by_car, "interventions": st.interventions,
               "emergencies": st.emergencies, "missed_steps": st.missed, "dropped": st.dropped,
-              "log_errors": st.errors, "viewer": st.viewer or None, "rejected": rejected.as_dict()}
+              "learner_rows": st.learner_rows, "log_errors": st.errors, "viewer": st.viewer or None,
+              "rejected": {**rejected.as_dict(), **{f"learner_stats {k}": v for k, v in rejected_stats.as_dict().items()}}}
     if args.json:
         emit_json(result)
     else:
