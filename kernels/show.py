@@ -59,46 +59,50 @@ def render(kernel: Kernel, heading: float, steering: float = 0.0, scale: int = 1
     return image, info
 
 
-def log_rrd(kernel: Kernel, path: str, steering: float = 0.0) -> dict:
+def log_rrd(kernel: Kernel, path: str, steering: float = 0.0, max_points: int = 2_000_000) -> dict:
     """The safe set of every heading to an .rrd file, two ways: one 3-D point cloud
     (`kernel/safe_set`: x, y in metres in the map frame, up = heading, one colour per
     heading, a full turn as tall as half the map), and one image per heading on the
-    `heading_bin` timeline (`kernel/slice`: scrub it to leaf through the headings)."""
+    `heading_bin` timeline (`kernel/slice`: scrub it to leaf through the headings).
+    A cloud of more than `max_points` keeps every k-th cell row and column (`stride`)."""
     import io
 
     import rerun as rr
 
     p = kernel.params
     track = kernel.track_mask()
-    rows, cols = np.nonzero(track)
+    slices = [heading_slice(kernel, h * p.heading_bin + kernel.map.origin[2], steering)[0] for h in range(p.headings)]
+    total = int(sum(int(s.sum()) for s in slices))
+    stride = max(1, math.ceil(math.sqrt(total / max_points)))
+    grid = np.zeros_like(track)
+    grid[::stride, ::stride] = True
+    rows, cols = np.nonzero(track & grid)
     x, y = (cols + 0.5) * p.cell, (rows + 0.5) * p.cell     # map frame (before the origin's rotation)
     height = 0.5 * max(kernel.rows, kernel.cols) * p.cell
     rec = rr.RecordingStream("viable-kernel")
     rec.save(path)
     try:
         clouds, colours = [], []
-        for h in range(p.headings):
-            heading = h * p.heading_bin + kernel.map.origin[2]
-            safe, _, _ = heading_slice(kernel, heading, steering)
+        for h, safe in enumerate(slices):
             keep = safe[rows, cols]
-            z = np.full(int(keep.sum()), height * h / p.headings)
-            clouds.append(np.stack([x[keep], y[keep], z], axis=1))
+            clouds.append(np.stack([x[keep], y[keep], np.full(int(keep.sum()), height * h / p.headings)], axis=1))
             rgb = (np.array(_hue(h / p.headings)) * 255).astype(np.uint8)
             colours.append(np.broadcast_to(rgb, (int(keep.sum()), 3)))
-            image, _ = render(kernel, heading, steering)
+            image, _ = render(kernel, h * p.heading_bin + kernel.map.origin[2], steering)
             png = io.BytesIO()
             image.save(png, format="PNG")
             rec.set_time("heading_bin", sequence=h)
             rec.log("kernel/slice", rr.EncodedImage(contents=png.getvalue(), media_type="image/png"))
         points = np.concatenate(clouds).astype(np.float32)
-        rec.log("kernel/safe_set", rr.Points3D(points, colors=np.concatenate(colours), radii=0.4 * p.cell),
+        rec.log("kernel/safe_set", rr.Points3D(points, colors=np.concatenate(colours), radii=0.4 * p.cell * stride),
                 static=True)
         rec.log("kernel/track", rr.Points3D(np.stack([x, y, np.zeros_like(x)], axis=1).astype(np.float32),
-                                            colors=[[90, 90, 90]], radii=0.2 * p.cell), static=True)
-        rec.flush(timeout_sec=10.0)
+                                            colors=[[90, 90, 90]], radii=0.2 * p.cell * stride), static=True)
+        rec.flush(timeout_sec=30.0)
     finally:
         rec.disconnect()
-    return {"rrd": path, "headings": p.headings, "safe_points": int(len(points)), "track_cells": int(len(x))}
+    return {"rrd": path, "headings": p.headings, "safe_cells_all_headings": total, "points": int(len(points)),
+            "stride": stride}
 
 
 def _hue(f: float) -> tuple[float, float, float]:

@@ -109,7 +109,8 @@ def test_kernel_show_rrd_logs_every_heading(tmp_path):
     proc = viable("kernel", "show", str(path), "--rrd", str(rrd), "--json")
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
-    assert json.loads(out)["safe_points"] == kernel.safe_states      # one point per safe (cell, heading)
+    result = json.loads(out)
+    assert result["stride"] == 1 and result["points"] == kernel.safe_states      # one point per safe (cell, heading)
     chunks = list(RrdReader(str(rrd)).stream())
     cloud = [c for c in chunks if c.entity_path == "/kernel/safe_set"]
     assert cloud and cloud[0].is_static

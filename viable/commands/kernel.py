@@ -175,9 +175,10 @@ def _show(args) -> int:
         if not parent.is_dir():
             raise InputError(args.rrd, "its folder does not exist")
         info = log_rrd(kernel, args.rrd, args.steering)
-        result.update(safe_points=info["safe_points"], headings=info["headings"], rrd=args.rrd)
+        result.update(info)
         if not args.json:
-            print(f"{args.rrd}: {info['safe_points']} safe (cell, heading) points over {info['headings']} headings "
+            every = f", every {info['stride']}th cell" if info["stride"] > 1 else ""
+            print(f"{args.rrd}: {info['points']} safe (cell, heading) points over {info['headings']} headings{every} "
                   f"(open it with: rerun {args.rrd})")
     if args.json:
         emit_json(result)
