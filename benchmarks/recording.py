@@ -13,7 +13,8 @@
 2. Memory of a recording process (what `viable view` is): C cars' telemetry at 10 Hz
    per car, X times faster than real time, for M simulated minutes, logged to an .rrd
    in a fresh process without torch; its RSS and the file size are sampled every
-   simulated minute.
+   simulated minute.  The recorder's own clocks are sped up alike, so its chunks are
+   as they would be in real time (--batch-s: its batch_s, in real-time seconds).
 3. With --real-steps N: a real `viable train --sim` learner/car pair (LocalRun, one
    car, speed-up X) driving N steps; the learner process's RSS and the recording's
    size are sampled every 5 s.  The learner's RSS also holds the replay buffer filling.
@@ -139,15 +140,18 @@ def slowdown(seconds: float, trials: int, rate: float) -> dict:
 
 
 # ------------------------------------------------------------------ 2. memory
-def memory_process(minutes: float, cars: int, speedup: float, path: str, conn) -> None:
-    """A recording process (no torch): feed, sample RSS and file size every simulated minute."""
+def memory_process(minutes: float, cars: int, speedup: float, batch_s: float, path: str, conn) -> None:
+    """A recording process (no torch): feed, sample RSS and file size every simulated
+    minute.  The recorder's clocks run `speedup` times faster too, so its chunks hold
+    the rows they would in real time (what the file and the memory grow with)."""
     import sys
 
     from learner.recorder import Recorder
     from shared.builtin_track import builtin_track
 
     track = builtin_track()
-    recorder = Recorder(track, rrd_path=path)
+    recorder = Recorder(track, rrd_path=path, tick_s=0.1 / speedup, batch_s=batch_s / speedup,
+                        learner_batch_s=5 * batch_s / speedup, trail_every_s=0.5 / speedup)
     per_minute = 600                                    # steps of one car at 10 Hz
     samples = [{"minute": 0, "rss_mb": round(rss_mb(), 1), "rrd_bytes": 0}]
     start = time.monotonic()
@@ -174,18 +178,18 @@ def memory_process(minutes: float, cars: int, speedup: float, path: str, conn) -
     sys.exit(0)
 
 
-def memory(minutes: float, cars: int, speedup: float) -> dict:
+def memory(minutes: float, cars: int, speedup: float, batch_s: float) -> dict:
     ctx = mp.get_context("spawn")
     with tempfile.TemporaryDirectory() as d:
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=memory_process, args=(minutes, cars, speedup, os.path.join(d, "m.rrd"), child))
+        proc = ctx.Process(target=memory_process, args=(minutes, cars, speedup, batch_s, os.path.join(d, "m.rrd"), child))
         proc.start()
         r = parent.recv()
         proc.join(60)
     s = r["samples"]
     warm = [x for x in s if x["minute"] >= 2]
     sim_s = minutes * 60
-    return {"cars": cars, "simulated_minutes": minutes, "speedup": speedup, "wall_s": r["wall_s"],
+    return {"cars": cars, "simulated_minutes": minutes, "speedup": speedup, "batch_s": batch_s, "wall_s": r["wall_s"],
             "frames": r["frames"], "dropped": r["dropped"],
             "rss_mb_by_minute": [x["rss_mb"] for x in s],
             "rss_growth_after_minute_2_mb": round(warm[-1]["rss_mb"] - warm[0]["rss_mb"], 1) if len(warm) > 1 else None,
@@ -236,6 +240,7 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=20.0)
     p.add_argument("--cars", type=int, default=2)
     p.add_argument("--speedup", type=float, default=20.0)
+    p.add_argument("--batch-s", type=float, default=1.0, help="the recorder's batch_s (real-time seconds)")
     p.add_argument("--real-steps", type=int, default=0)
     p.add_argument("--skip", choices=("slowdown", "memory"), action="append", default=[])
     args = p.parse_args()
@@ -243,7 +248,7 @@ def main() -> None:
     if "slowdown" not in args.skip:
         out["slowdown"] = slowdown(args.seconds, args.trials, args.rate)
     if "memory" not in args.skip:
-        out["memory"] = memory(args.minutes, args.cars, args.speedup)
+        out["memory"] = memory(args.minutes, args.cars, args.speedup, args.batch_s)
     if args.real_steps:
         out["real_run"] = real_run(args.real_steps, args.speedup)
     print(json.dumps(out))

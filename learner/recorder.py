@@ -2,7 +2,9 @@
 
 Laptop side only (rerun stays off the car).  Callers hand over what they have from any
 thread (a deque append, nothing more); a worker thread wakes every `tick_s`, turns what
-arrived into a few column-wise rerun calls per car, and sends them to every sink.  So
+a car sent in the last `batch_s` into a few column-wise rerun calls, and sends them to
+every sink (so the live view lags by up to `batch_s`: fewer, larger chunks keep the
+file and the process small).  So
 logging costs the training thread little, and a slow or unreachable viewer never stalls
 it: the viewer gets its own stream, connected from its own thread, and is given up
 (memory freed) if it stays unreachable.
@@ -100,11 +102,14 @@ class Recorder:
     def __init__(self, track: Track, *, rrd_path: str | None = None, connect_url: str | None = None,
                  serve: bool = False, serve_port: int | None = None, serve_memory: str = "256MiB",
                  recording_id: str | None = None, trail: int = 200, scan_every: int = 2, scan_stride: int = 2,
-                 tick_s: float = 0.1, trail_every_s: float = 0.5, queue_size: int = 20_000,
-                 viewer_give_up_s: float = 30.0):
+                 tick_s: float = 0.1, batch_s: float = 1.0, learner_batch_s: float = 5.0,
+                 trail_every_s: float = 0.5, queue_size: int = 20_000, viewer_give_up_s: float = 30.0):
         self.track = track
         self.trail, self.scan_every, self.scan_stride = trail, max(1, scan_every), max(1, scan_stride)
         self.tick_s, self.trail_every_s = tick_s, trail_every_s
+        self.batch_s, self.learner_batch_s = batch_s, learner_batch_s
+        self._held: dict[str, list] = {}            # car (or "" for the learner) -> items not sent yet
+        self._held_since: dict[str, float] = {}
         self.stats = RecorderStats()
         self.url: str | None = None
         self.recording_id = recording_id or str(uuid.uuid4())
@@ -183,22 +188,34 @@ class Recorder:
                 return
 
     def _drain(self, final: bool = False) -> None:
-        """Log everything queued: one batch of column-wise calls per car."""
-        cars: dict[str, list] = {}
-        learner: list = []
+        """Log what has waited long enough: one batch of column-wise calls per car.
+        Every call makes one chunk per entity, and each chunk costs about 1 kB in the
+        file and in memory whatever its rows, so a car's frames are held for `batch_s`
+        (the learner's rows for `learner_batch_s`) and sent together."""
+        now = time.monotonic()
         while self._queue:
             kind, a, b = self._queue.popleft()
-            if kind == "car":
-                cars.setdefault(a.car, []).append((a, b))
-            else:
-                learner.append((a, b))
+            key = a.car if kind == "car" else ""
+            if key not in self._held:
+                self._held[key], self._held_since[key] = [], now
+            self._held[key].append((a, b))
+        cars: dict[str, list] = {}
+        learner: list = []
+        for key in list(self._held):
+            wait = self.learner_batch_s if key == "" else self.batch_s
+            if final or now - self._held_since[key] >= wait:
+                items = self._held.pop(key)
+                del self._held_since[key]
+                if key == "":
+                    learner = items
+                else:
+                    cars[key] = items
         out = _Batch()
         for car, frames in cars.items():
             try:
                 self._car_batch(out, car, frames)
             except Exception as e:          # noqa: BLE001 - a malformed frame is counted, never fatal
                 self._error(e)
-        now = time.monotonic()
         for car, state in self._cars.items():
             if state.trail_dirty and len(state.trail) > 1 and (final or now - state.trail_logged >= self.trail_every_s):
                 out.static(f"map/cars/{car}/trail", rr.LineStrips2D([np.array(state.trail)]))
@@ -270,6 +287,9 @@ class Recorder:
         return state
 
     def _car_batch(self, out: "_Batch", car: str, frames: list) -> None:
+        frames = [f for f in frames if self._loggable(f[0])]
+        if not frames:
+            return
         msgs = [t for t, _ in frames]
         steps = np.array([t.step for t in msgs], dtype=np.int64)
         walls = np.array([t.time for t in msgs], dtype=np.float64)
@@ -328,6 +348,18 @@ class Recorder:
         self._blocks(out, car, state, msgs)
         self.stats.frames += len(msgs)
         by_car["frames"] += len(msgs)
+
+    def _loggable(self, t: Telemetry) -> bool:
+        """What decode_telemetry guarantees, for frames handed over in-process."""
+        try:
+            ok = (len(t.pose) == 3 and all(math.isfinite(float(v)) for v in t.pose) and int(t.step) >= 0
+                  and math.isfinite(float(t.time)))
+        except (TypeError, ValueError) as e:
+            self._error(e)
+            return False
+        if not ok:
+            self._error(ValueError(f"{t.car} step {t.step}: pose or time not finite"))
+        return ok
 
     def _blocks(self, out: "_Batch", car: str, state: _Car, msgs: list[Telemetry]) -> None:
         """Reward and interventions summed over blocks of 20 steps (0-19, 20-39, ...),
