@@ -9,7 +9,11 @@
    callback does, and stats rows every second.  With recording the frames and rows go
    to a Recorder saving an .rrd; without it they are dropped.  Trials alternate
    off/on, N of each; updates/s are reported best-of-N (other work on the machine only
-   slows a trial down) and median.
+   slows a trial down) and median.  Because a loaded machine makes wall-clock rates
+   noisy, the CPU the recording costs is reported too: the whole process's CPU
+   (cores) with and without it, the recorder thread's own CPU (the time it can hold
+   the GIL, an upper bound on what it takes from the training thread), and updates
+   per CPU second of the training thread.
 2. Memory of a recording process (what `viable view` is): C cars' telemetry at 10 Hz
    per car, X times faster than real time, for M simulated minutes, logged to an .rrd
    in a fresh process without torch; its RSS and the file size are sampled every
@@ -60,6 +64,13 @@ def frames(track, car: str, n: int, start: int = 0, t0: float = 0.0, period: flo
                         scan_angle_increment=4.7 / 269)
 
 
+def thread_cpu_s(native_id: int) -> float:
+    """CPU seconds (user + system) of one thread of this process."""
+    with open(f"/proc/self/task/{native_id}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 # ------------------------------------------------------------------ 1. slow-down
 def slowdown_trial(agent, replay, track, record: bool, seconds: float, rate: float, out_dir: str) -> dict:
     from learner.recorder import Recorder
@@ -79,6 +90,9 @@ def slowdown_trial(agent, replay, track, record: bool, seconds: float, rate: flo
 
     feeder = threading.Thread(target=feed, daemon=True)
     feeder.start()
+    worker = recorder._thread.native_id if recorder is not None else None
+    worker_cpu0 = thread_cpu_s(worker) if worker else 0.0
+    cpu0, train_cpu0 = time.process_time(), time.thread_time()
     updates, start = 0, time.perf_counter()
     last_row = start
     while (now := time.perf_counter()) - start < seconds:
@@ -92,9 +106,13 @@ def slowdown_trial(agent, replay, track, record: bool, seconds: float, rate: flo
                                            "updates_per_s": updates / (now - start), "buffer_size": len(replay),
                                            "policy_version": updates // 16, "wall": time.time()})
     elapsed = time.perf_counter() - start
+    cpu, train_cpu = time.process_time() - cpu0, time.thread_time() - train_cpu0
+    worker_cpu = thread_cpu_s(worker) - worker_cpu0 if worker else 0.0
     stop.set()
     feeder.join()
-    result = {"updates_per_s": updates / elapsed}
+    result = {"updates_per_s": updates / elapsed, "updates_per_train_cpu_s": updates / train_cpu,
+              "process_cpu_per_s": cpu / elapsed, "worker_cpu_per_s": worker_cpu / elapsed,
+              "other_cpu_per_s": (cpu - train_cpu) / elapsed}
     if recorder is not None:
         recorder.close()
         result.update(frames=recorder.stats.frames, dropped=recorder.stats.dropped, errors=recorder.stats.errors)
@@ -119,14 +137,17 @@ def slowdown(seconds: float, trials: int, rate: float) -> dict:
                      (rng.random(n) < 0.05).astype(np.float32))
     track = builtin_track()
     agent.update_from(replay, 500)                      # warm-up
-    off, on, logged = [], [], []
+    off, on, logged, baseline = [], [], [], []
     with tempfile.TemporaryDirectory() as d:
         for _ in range(trials):
-            off.append(slowdown_trial(agent, replay, track, False, seconds, rate, d)["updates_per_s"])
+            b = slowdown_trial(agent, replay, track, False, seconds, rate, d)
+            off.append(b["updates_per_s"])
+            baseline.append(b)
             r = slowdown_trial(agent, replay, track, True, seconds, rate, d)
             on.append(r["updates_per_s"])
             logged.append(r)
     best_off, best_on = max(off), max(on)
+    med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
     return {"telemetry_hz": rate, "seconds_per_trial": seconds, "trials_each": trials,
             "torch_threads": torch.get_num_threads(),
             "updates_per_s_without": {"best": round(best_off, 1), "median": round(statistics.median(off), 1),
@@ -135,6 +156,13 @@ def slowdown(seconds: float, trials: int, rate: float) -> dict:
                                    "all": [round(v, 1) for v in on]},
             "slowdown_best_pct": round(100 * (1 - best_on / best_off), 2),
             "slowdown_median_pct": round(100 * (1 - statistics.median(on) / statistics.median(off)), 2),
+            "updates_per_train_thread_cpu_s_median": {"without": round(med(baseline, "updates_per_train_cpu_s"), 1),
+                                                      "with": round(med(logged, "updates_per_train_cpu_s"), 1)},
+            "process_cpu_cores_median": {"without": round(med(baseline, "process_cpu_per_s"), 3),
+                                         "with": round(med(logged, "process_cpu_per_s"), 3)},
+            "recorder_thread_cpu_cores_median": round(med(logged, "worker_cpu_per_s"), 4),
+            "cpu_besides_training_cores_median": {"without": round(med(baseline, "other_cpu_per_s"), 4),
+                                                  "with": round(med(logged, "other_cpu_per_s"), 4)},
             "frames_logged_per_trial": [r["frames"] for r in logged],
             "dropped": sum(r["dropped"] for r in logged), "errors": sum(r["errors"] for r in logged)}
 
