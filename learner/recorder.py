@@ -35,6 +35,7 @@ import collections
 import io
 import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -122,6 +123,8 @@ class Recorder:
         self._viewer: _ViewerLink | None = None
 
         sinks = []
+        if rrd_path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(rrd_path))):
+            raise InputError(str(rrd_path), "cannot record there: its folder does not exist")
         if rrd_path is not None:
             sinks.append(rr.FileSink(str(rrd_path)))
         if serve:
@@ -131,7 +134,11 @@ class Recorder:
             self.url = f"rerun+http://127.0.0.1:{port}/proxy"
         if sinks:
             rec = self._new_stream()
-            rec.set_sinks(*sinks, default_blueprint=blueprint())   # all at once: set_sinks replaces
+            try:
+                rec.set_sinks(*sinks, default_blueprint=blueprint())   # all at once: set_sinks replaces
+            except RuntimeError as e:       # e.g. the file's folder does not exist
+                raise InputError(str(rrd_path) if rrd_path is not None else "--serve",
+                                 f"cannot record there: {e}") from None
             self._log_track(rec)
             self._streams.append(rec)
         if connect_url:

@@ -94,7 +94,8 @@ def test_view_refuses_bad_input_in_one_line(tmp_path):
     for args in (("--rrd", str(tmp_path / "x.rrd")),                                      # no Zenoh
                  ("--connect", endpoint(tmp_path)),                                      # no sink
                  ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--fleet", "a/b"),  # bad fleet
-                 ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--map", str(tmp_path / "no.yaml"))):
+                 ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--map", str(tmp_path / "no.yaml")),
+                 ("--connect", endpoint(tmp_path), "--rrd", str(tmp_path / "no" / "x.rrd"))):
         proc = viable("view", *args)
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 2, (args, err)
