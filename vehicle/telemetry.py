@@ -4,14 +4,16 @@
     telemetry.publish(Telemetry(...))      # in the loop: one reference assignment
     telemetry.close()
 
-`publish` only stores the newest record; a publisher thread decimates the scan,
-encodes and puts it with congestion control DROP at a low priority, so telemetry can
-neither stall the control loop nor delay experience or weights.  A record replaced
-before the thread sent it is skipped (telemetry is a live view, not a log).
+`publish` appends the record to a short bounded queue; a publisher thread decimates
+the scan, encodes and puts each with congestion control DROP at a low priority, so
+telemetry can neither stall the control loop nor delay experience or weights.  Every
+step reaches a recorder (one intervention marker per intervention) unless more than
+`backlog` records wait -- then the oldest go (telemetry is a live view, not a log).
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import threading
@@ -27,11 +29,11 @@ log = logging.getLogger("viable.telemetry")
 
 class TelemetryPublisher:
     def __init__(self, session: zenoh.Session, keys: CarKeys, *, scan_decimation: int = 1,
-                 poll_s: float = 0.01):
+                 poll_s: float = 0.01, backlog: int = 50):
         if scan_decimation < 1:
             raise ValueError(f"scan_decimation must be >= 1, got {scan_decimation}")
         self.keys, self.scan_decimation, self.poll_s = keys, scan_decimation, poll_s
-        self._pending: Telemetry | None = None
+        self._pending: collections.deque = collections.deque(maxlen=max(1, backlog))
         self.published = 0
         self.errors = 0
         self._stop = threading.Event()
@@ -50,23 +52,25 @@ class TelemetryPublisher:
         return self._pub is not None and self._pub.matching_status.matching
 
     def publish(self, record: Telemetry) -> None:
-        """Offer the newest record.  Never blocks."""
-        self._pending = record
+        """Queue a record (a deque append; the oldest goes when `backlog` wait).  Never blocks."""
+        self._pending.append(record)
 
     def _run(self) -> None:
-        sent = None
-        while not self._stop.wait(self.poll_s):
-            record = self._pending
-            if record is None or record is sent:
-                continue
-            sent = record
-            try:
-                self._pub.put(encode_telemetry(self._decimated(record)))
-                self.published += 1
-            except Exception as e:
-                self.errors += 1
-                if self.errors == 1:
-                    log.warning("telemetry: put failed (later failures are only counted): %s", e)
+        while True:
+            stopping = self._stop.wait(self.poll_s)
+            while self._pending:                    # at close too: the last steps go out
+                self._send(self._pending.popleft())
+            if stopping:
+                return
+
+    def _send(self, record: Telemetry) -> None:
+        try:
+            self._pub.put(encode_telemetry(self._decimated(record)))
+            self.published += 1
+        except Exception as e:
+            self.errors += 1
+            if self.errors == 1:
+                log.warning("telemetry: put failed (later failures are only counted): %s", e)
 
     def _decimated(self, t: Telemetry) -> Telemetry:
         k = self.scan_decimation
