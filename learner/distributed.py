@@ -25,6 +25,7 @@ from typing import Callable
 import numpy as np
 
 SUMMARY = "summary.json"
+RECORDING = "recording.rrd"
 FLEET = "sim"
 
 
@@ -85,24 +86,38 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     from viable.commands.common import load_map
 
     train = _train_config(cfg)
-    recorder = None
-    if cfg.record or cfg.rerun_connect:
-        from learner.recorder import Recorder
-        recorder = Recorder(load_map(cfg.map), rrd_path=str(Path(run_dir) / "recording.rrd") if cfg.record else None,
-                            connect_url=cfg.rerun_connect)
-    try:
-        with session(make_config("peer", listen=[endpoint])) as s:
-            node = LearnerNode(s, FleetKeys(FLEET), run_dir,
-                               LearnerNodeConfig(td3=train.td3.replace(seed=cfg.seed),
-                                                 checkpoint_every_s=cfg.checkpoint_every_s, flat_out=cfg.flat_out),
-                               recorder=recorder, on_stats=lambda row: status.put(("learner", row)))
-            summary = node.run(stop)
-    finally:
-        if recorder is not None:
-            recorder.close()
-    if recorder is not None:
-        summary["recording"] = recorder.stats.as_dict()
+    with session(make_config("peer", listen=[endpoint])) as s:
+        node = LearnerNode(s, FleetKeys(FLEET), run_dir,
+                           LearnerNodeConfig(td3=train.td3.replace(seed=cfg.seed),
+                                             checkpoint_every_s=cfg.checkpoint_every_s, flat_out=cfg.flat_out),
+                           on_stats=lambda row: status.put(("learner", row)))
+        summary = node.run(stop)
     (Path(run_dir) / "learner.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
+    """The rerun recorder (a spawned process, as `viable view` is): the cars' telemetry
+    and the learner's statistics from Zenoh to RUN_DIR/recording.rrd and/or a viewer.
+    In its own process it takes no GIL from the training thread."""
+    stop = _stop_on_signals()
+    from learner.recorder import FleetSubscription, Recorder
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config, session
+    from viable.commands.common import load_map
+
+    recorder = Recorder(load_map(cfg.map), rrd_path=str(Path(run_dir) / RECORDING) if cfg.record else None,
+                        connect_url=cfg.rerun_connect)
+    try:
+        with session(make_config("peer", connect=[endpoint])) as s:
+            feed = FleetSubscription(s, FleetKeys(FLEET), recorder)
+            status.put(("recorder", {"ready": True}))
+            stop.wait()
+            feed.close()
+            rejected = feed.rejected()
+    finally:
+        recorder.close()
+    (Path(run_dir) / "recording.json").write_text(
+        json.dumps({**recorder.stats.as_dict(), "rejected": rejected}, indent=2) + "\n")
 
 
 def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str, car: str, index: int,
@@ -162,6 +177,9 @@ class LocalRun:
     def start_learner(self):
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
 
+    def start_recorder(self):
+        return self._start("recorder", recorder_process, (self.cfg, str(self.run_dir), self.endpoint))
+
     def start_actor(self, i: int):
         from dataclasses import replace
 
@@ -211,8 +229,9 @@ class LocalRun:
         return proc.exitcode
 
     def close(self) -> None:
-        """Stop every node: the cars first, then the learner (so it stores their last batches)."""
-        for name in [*self.cars, "learner"]:
+        """Stop every node: the cars first, then the learner (so it stores their last
+        batches), then the recorder (so it logs the last of both)."""
+        for name in [*self.cars, "learner", "recorder"]:
             if name in self.procs:
                 self.stop(name, timeout=30)
         for _, q in self.procs.values():
@@ -230,13 +249,15 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM unwinds like Ctrl-C
     try:
         run.start_learner()
+        if cfg.record or cfg.rerun_connect:
+            run.start_recorder()
         for i in range(cfg.actors):
             run.start_actor(i)
         while run.cars_running():
             for who, row in run.poll():
-                if who != "learner":
+                if who in run.cars:
                     timeline.setdefault("drive", time.monotonic() - start)
-                if on_status is not None:
+                if on_status is not None and who != "recorder":
                     on_status(who, row)
             if not run.process("learner").is_alive():
                 raise RuntimeError(f"the learner exited early (code {run.process('learner').exitcode})")

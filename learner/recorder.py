@@ -48,7 +48,7 @@ import rerun.blueprint as rrb
 from PIL import Image
 
 from shared.errors import InputError
-from shared.messages import Telemetry
+from shared.messages import MessageError, Rejections, Telemetry, decode_learner_stats, decode_telemetry
 from shared.track import Track
 
 log = logging.getLogger("viable.recorder")
@@ -406,6 +406,47 @@ class Recorder:
                      rr.TimeColumn("wall", timestamp=[float(r.get("wall", time.time())) for _, r in picked])]
             out.columns(f"learner/{key}", index, rr.Scalars.columns(scalars=[float(r[key]) for _, r in picked]))
         self.stats.learner_rows += len(rows)
+
+
+class FleetSubscription:
+    """Feed a Recorder from Zenoh: the cars' telemetry (every car of `fleet`, or the
+    `cars` named) and the learner's statistics.  The callbacks only decode and hand
+    over; bad messages are counted by reason (`rejected()`).  A car's policy lag is
+    taken against the learner's version as of its last report (about once a second)."""
+
+    def __init__(self, session, fleet, recorder: Recorder, cars: list[str] | None = None):
+        self.recorder = recorder
+        self.learner_version: int | None = None
+        self.keys = [fleet.car(car).telemetry for car in cars] if cars else [fleet.all_telemetry]
+        self._telemetry, self._stats = Rejections("telemetry"), Rejections("learner_stats")
+        self._subs = [session.declare_subscriber(key, self._on_telemetry) for key in self.keys]
+        self._subs.append(session.declare_subscriber(fleet.learner_stats, self._on_learner_stats))
+
+    def _on_telemetry(self, sample) -> None:
+        try:
+            t = decode_telemetry(sample.payload.to_bytes())
+        except MessageError as e:
+            self._telemetry.count(e, str(sample.key_expr))
+            return
+        latest = self.learner_version
+        self.recorder.log_telemetry(t, None if latest is None else max(latest, t.policy_version))
+
+    def _on_learner_stats(self, sample) -> None:
+        try:
+            report = decode_learner_stats(sample.payload.to_bytes())
+        except MessageError as e:
+            self._stats.count(e, str(sample.key_expr))
+            return
+        self.learner_version = report.policy_version
+        self.recorder.log_learner(report.stored, report.row())
+
+    def rejected(self) -> dict[str, int]:
+        return {**self._telemetry.as_dict(), **{f"learner_stats {k}": v for k, v in self._stats.as_dict().items()}}
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
 
 
 class _Batch:

@@ -120,33 +120,39 @@ def test_kernel_show_rrd_logs_every_heading(tmp_path):
 
 
 def test_a_training_run_records_one_marker_per_intervention(tmp_path):
-    """The car starts once the learner is up (before that its telemetry has no one to
-    reach), so every step it drives is in the recording."""
+    """The car starts once the learner and the recorder are up (before that its
+    telemetry has no one to reach), so every step it drives is in the recording."""
     run = LocalRun(DistributedConfig(steps=200, speedup=4.0, clean_laps=0, eval_laps=0), tmp_path)
     try:
         run.start_learner()
+        run.start_recorder()
         deadline = time.monotonic() + 120
-        while not any(who == "learner" for who, _ in run.poll(0.2)):
-            assert run.process("learner").is_alive() and time.monotonic() < deadline, "the learner did not start"
+        up: set = set()
+        while up != {"learner", "recorder"}:
+            up |= {who for who, _ in run.poll(0.2)}
+            assert run.process("learner").is_alive() and run.process("recorder").is_alive()
+            assert time.monotonic() < deadline, f"only {up} started"
+        time.sleep(0.5)                                   # the recorder's subscription reaches the learner's router
         run.start_actor(0)
         while run.cars_running() and time.monotonic() < deadline + 60:
             run.poll(0.2)
-        assert run.stop("learner") == 0
+        assert run.stop("learner") == 0 and run.stop("recorder") == 0
     finally:
         run.close()
     actor = json.loads((tmp_path / "actors" / "car0.json").read_text())
-    recording = json.loads((tmp_path / "learner.json").read_text())["recording"]
+    recording = json.loads((tmp_path / "recording.json").read_text())
     rrd = tmp_path / "recording.rrd"
     chunks = list(RrdReader(str(rrd)).stream())
     entities = {c.entity_path for c in chunks}
     for entity in ("/map/occupancy", "/map/centerline", "/map/cars/car0/pose", "/map/cars/car0/scan",
                    "/map/cars/car0/trail", "/map/history/car0/path", "/plots/steering/car0/agent",
                    "/plots/steering/car0/applied", "/plots/reward_per_20/car0", "/plots/policy_version/car0",
-                   "/plots/policy_lag/car0", "/learner/buffer_size", "/learner/updates_per_s"):
+                   "/plots/policy_lag/car0", "/learner/buffer_size", "/learner/updates_per_s", "/learner/q"):
         assert entity in entities, entity
     timelines = set().union(*(c.timeline_names for c in chunks if c.entity_path == "/map/cars/car0/pose"))
     assert {"step", "wall"} <= timelines
-    assert recording["missed"] == 0 and recording["errors"] == 0
+    assert recording["missed"] == 0 and recording["errors"] == 0 and not recording["rejected"]
     assert temporal_rows(rrd, "/map/cars/car0/pose") == actor["steps"]      # every step arrived
     assert actor["interventions"] > 0
     assert temporal_rows(rrd, "/map/history/car0/interventions") == actor["interventions"]
+    assert temporal_rows(rrd, "/plots/policy_lag/car0") > 0 and temporal_rows(rrd, "/learner/q") > 0

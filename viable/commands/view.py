@@ -41,10 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from learner.recorder import DEFAULT_PORT, Recorder
+    from learner.recorder import DEFAULT_PORT, FleetSubscription, Recorder
     from shared.errors import InputError
     from shared.keys import DEFAULT_FLEET, FleetKeys, check_name
-    from shared.messages import MessageError, Rejections, decode_learner_stats, decode_telemetry
     from shared.zenoh_session import load_config, make_config, session, shutdown_on_signals
 
     if sum(bool(v) for v in (args.config, args.connect, args.listen)) != 1:
@@ -66,34 +65,17 @@ def run(args) -> int:
         fleet = FleetKeys(args.fleet or DEFAULT_FLEET)
     for car in args.car or ():
         check_name(car, "--car")
-    keys = [fleet.car(car).telemetry for car in args.car] if args.car else [fleet.all_telemetry]
     track = load_map(args.map)
 
     stop = shutdown_on_signals()
-    rejected = Rejections("telemetry")
-    rejected_stats = Rejections("learner_stats")
     recorder = Recorder(track, rrd_path=args.rrd, connect_url=args.rerun_connect, serve=args.serve,
                         serve_port=args.port if args.port is not None else DEFAULT_PORT)
-
-    def on_telemetry(sample) -> None:
-        try:
-            recorder.log_telemetry(decode_telemetry(sample.payload.to_bytes()))
-        except MessageError as e:
-            rejected.count(e, str(sample.key_expr))
-
-    def on_learner_stats(sample) -> None:
-        try:
-            report = decode_learner_stats(sample.payload.to_bytes())
-        except MessageError as e:
-            rejected_stats.count(e, str(sample.key_expr))
-            return
-        recorder.log_learner(report.stored, report.row())
-
     start = time.monotonic()
+    rejected: dict = {}
     try:
         with session(config) as s:
-            subscribers = [s.declare_subscriber(key, on_telemetry) for key in keys]
-            subscribers.append(s.declare_subscriber(fleet.learner_stats, on_learner_stats))
+            feed = FleetSubscription(s, fleet, recorder, args.car)
+            keys = feed.keys
             if recorder.url:
                 print(f"serving the recording: open it with  rerun {recorder.url}", file=sys.stderr, flush=True)
             print(f"recording {', '.join(keys)} (Ctrl-C to stop)", file=sys.stderr, flush=True)
@@ -108,8 +90,8 @@ def run(args) -> int:
                     print(f"\r{elapsed:6.0f} s  {st.frames} frames from {len(st.by_car)} car(s), "
                           f"{st.interventions} interventions, viewer {st.viewer or '-'}   ",
                           end="", file=sys.stderr, flush=True)
-            for sub in subscribers:
-                sub.undeclare()
+            feed.close()
+            rejected = feed.rejected()
     finally:
         recorder.close()
     st = recorder.stats
@@ -118,7 +100,7 @@ def run(args) -> int:
               "frames": st.frames, "cars": st.by_car, "interventions": st.interventions,
               "emergencies": st.emergencies, "missed_steps": st.missed, "dropped": st.dropped,
               "learner_rows": st.learner_rows, "log_errors": st.errors, "viewer": st.viewer or None,
-              "rejected": {**rejected.as_dict(), **{f"learner_stats {k}": v for k, v in rejected_stats.as_dict().items()}}}
+              "rejected": rejected}
     if args.json:
         emit_json(result)
     else:
