@@ -3,17 +3,12 @@
     python benchmarks/recording.py [--seconds S] [--trials N] [--rate HZ]
                                    [--minutes M] [--cars C] [--speedup X] [--real-steps N]
 
-1. Learner slow-down.  The learner's training thread runs TD3 updates (the `fast`
-   recipe's networks, batch 100, replay of 20,000 transitions) for S seconds while a
-   second thread delivers decoded telemetry at HZ frames/s, as the learner's Zenoh
-   callback does, and stats rows every second.  With recording the frames and rows go
-   to a Recorder saving an .rrd; without it they are dropped.  Trials alternate
-   off/on, N of each; updates/s are reported best-of-N (other work on the machine only
-   slows a trial down) and median.  Because a loaded machine makes wall-clock rates
-   noisy, the CPU the recording costs is reported too: the whole process's CPU
-   (cores) with and without it, the recorder thread's own CPU (the time it can hold
-   the GIL, an upper bound on what it takes from the training thread), and updates
-   per CPU second of the training thread.
+1. Learner slow-down.  TD3 updates (the `fast` recipe's networks, batch 100, replay
+   of 20,000 transitions) for S seconds in this process, which also decodes the
+   telemetry a car process sends at HZ frames/s over Zenoh, as the learner node does.
+   With recording, `viable view` records that telemetry in its own process, as
+   `viable train --sim` does.  Trials alternate off/on, N of each; updates/s are
+   reported best-of-N (other work on the machine only slows a trial down) and median.
 2. Memory of a recording process (what `viable view` is): C cars' telemetry at 10 Hz
    per car, X times faster than real time, for M simulated minutes, logged to an .rrd
    in a fresh process without torch; its RSS and the file size are sampled every
@@ -35,7 +30,6 @@ import os
 import platform
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -64,68 +58,86 @@ def frames(track, car: str, n: int, start: int = 0, t0: float = 0.0, period: flo
                         scan_angle_increment=4.7 / 269)
 
 
-def thread_cpu_s(native_id: int) -> float:
-    """CPU seconds (user + system) of one thread of this process."""
-    with open(f"/proc/self/task/{native_id}/stat") as f:
+def feeder_process(endpoint: str, rate: float, seconds: float) -> None:
+    """A car's side: telemetry at `rate` frames/s over Zenoh for `seconds`."""
+    import zenoh
+
+    from shared.builtin_track import builtin_track
+    from shared.keys import CarKeys
+    from shared.messages import encode_telemetry
+    from shared.zenoh_session import make_config
+
+    with zenoh.open(make_config(connect=[endpoint])) as s:
+        pub = s.declare_publisher(CarKeys(FLEET, "car0").telemetry, congestion_control=zenoh.CongestionControl.DROP)
+        period, nxt, end = 1.0 / rate, time.monotonic(), time.monotonic() + seconds
+        for t in frames(builtin_track(), "car0", 10**9, t0=time.time()):
+            if time.monotonic() >= end:
+                return
+            pub.put(encode_telemetry(t))
+            nxt += period
+            time.sleep(max(0.0, nxt - time.monotonic()))
+
+
+FLEET = "bench"
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of a process, its threads included."""
+    with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-# ------------------------------------------------------------------ 1. slow-down
-def slowdown_trial(agent, replay, track, record: bool, seconds: float, rate: float, out_dir: str) -> dict:
-    from learner.recorder import Recorder
+def slowdown_trial(agent, replay, session, record: bool, seconds: float, rate: float, endpoint: str,
+                   out_dir: str) -> dict:
+    """TD3 updates for `seconds` while a car process sends telemetry that this process
+    decodes (as the learner node does); with `record`, `viable view` records it in its
+    own process, as `viable train --sim` does."""
+    import signal
+    import subprocess
+    import sys
 
-    recorder = Recorder(track, rrd_path=os.path.join(out_dir, f"trial-{time.monotonic_ns()}.rrd")) if record else None
-    stop = threading.Event()
-
-    def feed():
-        period, nxt = 1.0 / rate, time.monotonic()
-        for t in frames(track, "car0", 10**9, t0=time.time()):
-            if stop.is_set():
-                return
-            if recorder is not None:
-                recorder.log_telemetry(t, learner_version=t.policy_version + 1)
-            nxt += period
-            time.sleep(max(0.0, nxt - time.monotonic()))
-
-    feeder = threading.Thread(target=feed, daemon=True)
+    view = None
+    if record:
+        view = subprocess.Popen([sys.executable, "-m", "viable", "view", "--connect", endpoint, "--fleet", FLEET,
+                                 "--rrd", os.path.join(out_dir, f"trial-{time.monotonic_ns()}.rrd"), "--json"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        while "recording" not in view.stderr.readline():    # started and subscribed
+            if view.poll() is not None:
+                raise RuntimeError("viable view did not start")
+        time.sleep(1.0)
+    feeder = mp.get_context("spawn").Process(target=feeder_process, args=(endpoint, rate, seconds + 3.0))
     feeder.start()
-    worker = recorder._thread.native_id if recorder is not None else None
-    worker_cpu0 = thread_cpu_s(worker) if worker else 0.0
-    cpu0, train_cpu0 = time.process_time(), time.thread_time()
+    time.sleep(2.0)
+    cpu0, view_cpu0 = time.process_time(), process_cpu_s(view.pid) if view else 0.0
     updates, start = 0, time.perf_counter()
-    last_row = start
-    while (now := time.perf_counter()) - start < seconds:
+    while time.perf_counter() - start < seconds:
         agent.update_from(replay, 8)
         updates += 8
-        if now - last_row >= 1.0 and recorder is not None:
-            last_row = now
-            losses = agent.last_losses
-            recorder.log_learner(updates, {"updates": updates, "critic_loss": losses["critic"],
-                                           "actor_loss": losses["actor"], "q": losses["q"],
-                                           "updates_per_s": updates / (now - start), "buffer_size": len(replay),
-                                           "policy_version": updates // 16, "wall": time.time()})
     elapsed = time.perf_counter() - start
-    cpu, train_cpu = time.process_time() - cpu0, time.thread_time() - train_cpu0
-    worker_cpu = thread_cpu_s(worker) - worker_cpu0 if worker else 0.0
-    stop.set()
+    cpu = time.process_time() - cpu0
+    view_cpu = process_cpu_s(view.pid) - view_cpu0 if view else 0.0
     feeder.join()
-    result = {"updates_per_s": updates / elapsed, "updates_per_train_cpu_s": updates / train_cpu,
-              "process_cpu_per_s": cpu / elapsed, "worker_cpu_per_s": worker_cpu / elapsed,
-              "other_cpu_per_s": (cpu - train_cpu) / elapsed}
-    if recorder is not None:
-        recorder.close()
-        result.update(frames=recorder.stats.frames, dropped=recorder.stats.dropped, errors=recorder.stats.errors)
+    result = {"updates_per_s": updates / elapsed, "learner_cpu_cores": cpu / elapsed,
+              "recorder_cpu_cores": view_cpu / elapsed}
+    if view is not None:
+        view.send_signal(signal.SIGTERM)
+        out, _ = view.communicate(timeout=60)
+        summary = json.loads(out)
+        result.update(frames=summary["frames"], dropped=summary["dropped"], errors=summary["log_errors"])
     return result
 
 
 def slowdown(seconds: float, trials: int, rate: float) -> dict:
     import torch
+    import zenoh
 
     from learner.inline import recipe_config
     from learner.replay import ReplayBuffer
     from learner.td3 import TD3
-    from shared.builtin_track import builtin_track
+    from shared.keys import FleetKeys
+    from shared.messages import decode_telemetry
+    from shared.zenoh_session import make_config
 
     cfg = recipe_config("fast").td3
     agent = TD3(cfg)
@@ -135,35 +147,39 @@ def slowdown(seconds: float, trials: int, rate: float) -> dict:
     replay.add_batch(rng.random((n, cfg.obs_size), np.float32), rng.uniform(-1, 1, (n, 1)).astype(np.float32),
                      -(rng.random(n) < 0.05).astype(np.float32), rng.random((n, cfg.obs_size), np.float32),
                      (rng.random(n) < 0.05).astype(np.float32))
-    track = builtin_track()
     agent.update_from(replay, 500)                      # warm-up
     off, on, logged, baseline = [], [], [], []
+    received = [0]
     with tempfile.TemporaryDirectory() as d:
-        for _ in range(trials):
-            b = slowdown_trial(agent, replay, track, False, seconds, rate, d)
-            off.append(b["updates_per_s"])
-            baseline.append(b)
-            r = slowdown_trial(agent, replay, track, True, seconds, rate, d)
-            on.append(r["updates_per_s"])
-            logged.append(r)
+        endpoint = f"unixsock-stream/{d}/z.sock"
+        with zenoh.open(make_config(listen=[endpoint])) as s:
+            def on_telemetry(sample):
+                decode_telemetry(sample.payload.to_bytes())
+                received[0] += 1
+
+            sub = s.declare_subscriber(FleetKeys(FLEET).all_telemetry, on_telemetry)
+            for _ in range(trials):
+                b = slowdown_trial(agent, replay, s, False, seconds, rate, endpoint, d)
+                off.append(b["updates_per_s"])
+                baseline.append(b)
+                r = slowdown_trial(agent, replay, s, True, seconds, rate, endpoint, d)
+                on.append(r["updates_per_s"])
+                logged.append(r)
+            sub.undeclare()
     best_off, best_on = max(off), max(on)
     med = lambda rows, key: statistics.median(r[key] for r in rows)  # noqa: E731
     return {"telemetry_hz": rate, "seconds_per_trial": seconds, "trials_each": trials,
-            "torch_threads": torch.get_num_threads(),
+            "torch_threads": torch.get_num_threads(), "recorder": "viable view, its own process",
             "updates_per_s_without": {"best": round(best_off, 1), "median": round(statistics.median(off), 1),
                                       "all": [round(v, 1) for v in off]},
             "updates_per_s_with": {"best": round(best_on, 1), "median": round(statistics.median(on), 1),
                                    "all": [round(v, 1) for v in on]},
             "slowdown_best_pct": round(100 * (1 - best_on / best_off), 2),
             "slowdown_median_pct": round(100 * (1 - statistics.median(on) / statistics.median(off)), 2),
-            "updates_per_train_thread_cpu_s_median": {"without": round(med(baseline, "updates_per_train_cpu_s"), 1),
-                                                      "with": round(med(logged, "updates_per_train_cpu_s"), 1)},
-            "process_cpu_cores_median": {"without": round(med(baseline, "process_cpu_per_s"), 3),
-                                         "with": round(med(logged, "process_cpu_per_s"), 3)},
-            "recorder_thread_cpu_cores_median": round(med(logged, "worker_cpu_per_s"), 4),
-            "cpu_besides_training_cores_median": {"without": round(med(baseline, "other_cpu_per_s"), 4),
-                                                  "with": round(med(logged, "other_cpu_per_s"), 4)},
-            "frames_logged_per_trial": [r["frames"] for r in logged],
+            "learner_cpu_cores_median": {"without": round(med(baseline, "learner_cpu_cores"), 3),
+                                         "with": round(med(logged, "learner_cpu_cores"), 3)},
+            "recorder_process_cpu_cores_median": round(med(logged, "recorder_cpu_cores"), 4),
+            "frames_recorded_per_trial": [r["frames"] for r in logged], "frames_decoded_by_learner": received[0],
             "dropped": sum(r["dropped"] for r in logged), "errors": sum(r["errors"] for r in logged)}
 
 
