@@ -14,9 +14,10 @@
    in a fresh process without torch; its RSS and the file size are sampled every
    simulated minute.  The recorder's own clocks are sped up alike, so its chunks are
    as they would be in real time (--batch-s: its batch_s, in real-time seconds).
-3. With --real-steps N: a real `viable train --sim` learner/car pair (LocalRun, one
-   car, speed-up X) driving N steps; the learner process's RSS and the recording's
-   size are sampled every 5 s.  The learner's RSS also holds the replay buffer filling.
+3. With --real-steps N: a real `viable train --sim` (LocalRun: learner, recorder, one
+   car at speed-up X) driving N steps; the learner's and the recorder's RSS and the
+   recording's size are sampled every 5 s.  The learner's RSS also holds the replay
+   buffer filling.
 
 Prints one JSON object.
 """
@@ -250,10 +251,13 @@ def real_run(steps: int, speedup: float) -> dict:
         run = LocalRun(DistributedConfig(steps=steps, speedup=speedup, clean_laps=0, eval_laps=0), d)
         samples = []
         try:
-            learner = run.start_learner()
-            while not any(who == "learner" for who, _ in run.poll(0.2)):
-                if not learner.is_alive():
-                    raise RuntimeError("the learner did not start")
+            learner, recorder = run.start_learner(), run.start_recorder()
+            up: set = set()
+            while up != {"learner", "recorder"}:
+                up |= {who for who, _ in run.poll(0.2)}
+                if not (learner.is_alive() and recorder.is_alive()):
+                    raise RuntimeError("the learner or the recorder did not start")
+            time.sleep(0.5)
             run.start_actor(0)
             start = last = time.monotonic()
             rrd = Path(d) / "recording.rrd"
@@ -262,17 +266,20 @@ def real_run(steps: int, speedup: float) -> dict:
                 if time.monotonic() - last >= 5.0:
                     last = time.monotonic()
                     samples.append({"t_s": round(last - start, 1), "learner_rss_mb": round(rss_mb(learner.pid), 1),
+                                    "recorder_rss_mb": round(rss_mb(recorder.pid), 1),
                                     "rrd_bytes": rrd.stat().st_size if rrd.exists() else 0})
             run.stop("learner")
+            run.stop("recorder")
         finally:
             run.close()
         learner_json = json.loads((Path(d) / "learner.json").read_text())
+        recording = json.loads((Path(d) / "recording.json").read_text())
         final = (Path(d) / "recording.rrd").stat().st_size
     driven_s = steps * 0.1
     return {"steps": steps, "speedup": speedup, "simulated_minutes": round(driven_s / 60, 1),
             "samples": samples, "rrd_bytes": final,
             "rrd_kb_per_car_per_simulated_s": round(final / 1024 / driven_s, 2),
-            "recorder": learner_json.get("recording"),
+            "recorder": recording,
             "transitions_stored": learner_json.get("transitions_stored")}
 
 
