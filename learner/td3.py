@@ -103,7 +103,7 @@ class TD3:
         self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
         self.multi_step = cfg.n_step > 1
         self.updates = 0
-        self.last_losses = {"critic": float("nan"), "actor": float("nan")}
+        self.last_losses = {"critic": float("nan"), "actor": float("nan"), "q": float("nan")}
 
     # ----------------------------------------------------------------- learning
     def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
@@ -156,7 +156,8 @@ class TD3:
                 self.actor_average.params.lerp_(self.actor.params, cfg.policy_average)
             if self.updates % (10 * cfg.policy_delay) == 0:      # for the logs; .item() costs
                 self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
-                                    "actor": float(-q_pi.mean())}
+                                    "actor": float(-q_pi.mean()),
+                                    "q": float(q.mean())}       # mean Q of the batch, over critics
 
     def _smoothness_grad(self, actions: torch.Tensor, terminal: torch.Tensor) -> torch.Tensor:
         """dLoss/d(action) of the CAPS regulariser (Mysore et al. 2021): a term of the
