@@ -27,6 +27,7 @@ import numpy as np
 from shared.atomic import write_json
 
 SUMMARY = "summary.json"
+RECORDING = "recording.rrd"
 FLEET = "sim"
 
 
@@ -88,26 +89,41 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     from viable.commands.common import load_map
 
     train = _train_config(cfg)
-    recorder = None
-    if cfg.record or cfg.rerun_connect:
-        from learner.recorder import Recorder
-        recorder = Recorder(load_map(cfg.map), rrd_path=str(Path(run_dir) / "recording.rrd") if cfg.record else None,
-                            connect_url=cfg.rerun_connect)
-    try:
-        with session(make_config("peer", listen=[endpoint])) as s:
-            node = LearnerNode(s, FleetKeys(FLEET), run_dir,
-                               LearnerNodeConfig(td3=train.td3.replace(seed=cfg.seed),
-                                                 checkpoint_every_s=cfg.checkpoint_every_s, flat_out=cfg.flat_out),
-                               recorder=recorder, on_stats=lambda row: status.put(("learner", row)))
-            summary = node.run(stop)
-    finally:
-        if recorder is not None:
-            recorder.close()
+    with session(make_config("peer", listen=[endpoint])) as s:
+        node = LearnerNode(s, FleetKeys(FLEET), run_dir,
+                           LearnerNodeConfig(td3=train.td3.replace(seed=cfg.seed),
+                                             checkpoint_every_s=cfg.checkpoint_every_s, flat_out=cfg.flat_out),
+                           on_stats=lambda row: status.put(("learner", row)))
+        summary = node.run(stop)
     write_json(Path(run_dir) / "learner.json", summary)
 
 
+def recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
+    """The rerun recorder (a spawned process, as `viable view` is): the cars' telemetry
+    and the learner's statistics from Zenoh to RUN_DIR/recording.rrd and/or a viewer.
+    In its own process it takes no GIL from the training thread."""
+    stop = _stop_on_signals()
+    from learner.recorder import FleetSubscription, Recorder
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config, session
+    from viable.commands.common import load_map
+
+    recorder = Recorder(load_map(cfg.map), rrd_path=str(Path(run_dir) / RECORDING) if cfg.record else None,
+                        connect_url=cfg.rerun_connect)
+    try:
+        with session(make_config("peer", connect=[endpoint])) as s:
+            feed = FleetSubscription(s, FleetKeys(FLEET), recorder)
+            status.put(("recorder", {"ready": True}))
+            stop.wait()
+            feed.close()
+            rejected = feed.rejected()
+    finally:
+        recorder.close()
+    write_json(Path(run_dir) / "recording.json", {**recorder.stats.as_dict(), "rejected": rejected})
+
+
 def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str, car: str, index: int,
-                  status) -> None:
+                  only_endpoint: bool, status) -> None:
     """One simulated car's actor node (a spawned process; it imports no torch)."""
     stop = _stop_on_signals()
     from learner.supervision import load_supervisor
@@ -133,11 +149,12 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
                               "version": actor.policy_version, "queued": sender.queued,
                               "spool_batches": len(sender.spool.batches)}))
 
-    # The car dials the learner's endpoint and nothing else: no listener (a peer opens one
-    # on a random port by default) and no gossip (which would dial the learner's own
-    # address too), so `endpoint` -- e.g. a relay a test can cut -- is its one path.
-    config = make_config("peer", connect=[endpoint], gossip=False)
-    config.insert_json5("listen/endpoints", "[]")
+    config = make_config("peer", connect=[endpoint], gossip=not only_endpoint)
+    if only_endpoint:
+        # `endpoint` (e.g. a relay a test can cut) is the car's one path: no listener (a
+        # peer opens one on a random port by default) and no gossip (which would dial the
+        # learner's own address too).  The recorder then sees no telemetry.
+        config.insert_json5("listen/endpoints", "[]")
     with session(config) as s:
         result = run_actor(platform, actor, s, CarKeys(FLEET, car), node, stop, on_step=on_step,
                            reset=platform.reset)
@@ -170,14 +187,18 @@ class LocalRun:
     def start_learner(self):
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
 
+    def start_recorder(self):
+        return self._start("recorder", recorder_process, (self.cfg, str(self.run_dir), self.endpoint))
+
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),
-        connecting to the learner's endpoint or to `endpoint` (e.g. a relay in between)."""
+        connecting to the learner's endpoint, or only to `endpoint` (e.g. a relay between)."""
         from dataclasses import replace
 
         car = self.cars[i]
         cfg = replace(self._actor_config, seed=self._actor_config.seed + 1000 * i)
-        return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), endpoint or self.endpoint, car, i))
+        return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), endpoint or self.endpoint, car, i,
+                                               endpoint is not None))
 
     def _start(self, name: str, target, args):
         status = self.ctx.Queue()
@@ -221,8 +242,9 @@ class LocalRun:
         return proc.exitcode
 
     def close(self) -> None:
-        """Stop every node: the cars first, then the learner (so it stores their last batches)."""
-        for name in [*self.cars, "learner"]:
+        """Stop every node: the cars first, then the learner (so it stores their last
+        batches), then the recorder (so it logs the last of both)."""
+        for name in [*self.cars, "learner", "recorder"]:
             if name in self.procs:
                 self.stop(name, timeout=30)
         for _, q in self.procs.values():
@@ -240,13 +262,15 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM unwinds like Ctrl-C
     try:
         run.start_learner()
+        if cfg.record or cfg.rerun_connect:
+            run.start_recorder()
         for i in range(cfg.actors):
             run.start_actor(i)
         while run.cars_running():
             for who, row in run.poll():
-                if who != "learner":
+                if who in run.cars:
                     timeline.setdefault("drive", time.monotonic() - start)
-                if on_status is not None:
+                if on_status is not None and who != "recorder":
                     on_status(who, row)
             if not run.process("learner").is_alive():
                 raise RuntimeError(f"the learner exited early (code {run.process('learner').exitcode})")
