@@ -36,7 +36,7 @@ def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: V
     stage("transitions")
     table = transition_table(params, vehicle)
     lattice = Lattice.of(grid, table)
-    working = lattice.planes * lattice.plane_words * 10           # the bitmaps (8 bytes a word) and marks
+    working = lattice.size * 10           # the bitmaps (8 bytes a word) and marks
     if working > MAX_BYTES:
         raise InputError(track.name, f"would need {working / 2**30:.1f} GiB; lower --cells-per-m or --headings")
     stage("footprints")
@@ -56,5 +56,5 @@ def pack_states(bits: np.ndarray, lattice: Lattice, n_cells: int) -> np.ndarray:
     """Bitmaps -> the file's packed bits (uint8, little-endian, state plane * n_cells + cell)."""
     n_states = lattice.planes * n_cells
     out = np.zeros(n_states // 64 + 2, dtype=np.uint64)
-    gather_states(bits, lattice.track, lattice.active, lattice.plane_words, lattice.planes, n_cells, out)
-    return out.view(np.uint8)[:-(-n_states // 8)].copy()
+    gather_states(bits, lattice.track, lattice.active, lattice.planes, n_cells, out)
+    return out.view(np.uint8)[:-(-n_states // 8)]

@@ -30,23 +30,22 @@ from shared.track import Track
 
 @numba.njit(parallel=True, cache=True)
 def _tally(safe, k0, S, active, plane_words, offset, shift, valid):
-    """Per state class, over all words: (safe states with no safe mode, removed states of
-    K0 with a safe mode, safe states outside K0).  k0 is per heading."""
+    """Over all words: (safe states with no safe mode, removed states of K0 with a safe
+    mode, safe states outside K0).  k0 is per heading, plane-major."""
     planes = offset.shape[0]
-    out = np.zeros((planes, 3), dtype=np.int64)
-    for p in prange(planes):
-        base = p * plane_words
-        k0_base = (p // S) * plane_words
-        for a in range(active.shape[0]):
-            j = active[a]
-            live, free = safe[base + j], k0[k0_base + j]
+    unsafe, addable, outside = 0, 0, 0
+    for a in prange(active.shape[0]):
+        j = active[a]
+        base = j * planes
+        for p in range(planes):
+            live, free = safe[base + p], k0[(p // S) * plane_words + j]
             if live != 0:
-                out[p, 0] += popcount(live & ~open_bits(live, safe, p, j, offset, shift, valid))
-                out[p, 2] += popcount(live & ~free)
+                unsafe += popcount(live & ~open_bits(live, safe, p, base, offset, shift, valid))
+                outside += popcount(live & ~free)
             removed = free & ~live
             if removed != 0:
-                out[p, 1] += popcount(open_bits(removed, safe, p, j, offset, shift, valid))
-    return out.sum(axis=0)
+                addable += popcount(open_bits(removed, safe, p, base, offset, shift, valid))
+    return unsafe, addable, outside
 
 
 @numba.njit(parallel=True, cache=True)
@@ -76,10 +75,10 @@ def check_kernel(kernel: Kernel, track: Track) -> dict:
                 "seconds": round(time.perf_counter() - start, 3)}
     lattice = Lattice.of(grid, kernel.table)
     k0 = safe_footprints(grid, p, kernel.vehicle, lattice).ravel()
-    safe = np.zeros(lattice.planes * lattice.plane_words, dtype=np.uint64)
+    safe = np.zeros(lattice.size, dtype=np.uint64)
     packed = np.zeros(kernel.n_states // 64 + 2, dtype=np.uint64)
     packed.view(np.uint8)[:kernel.safe.size] = kernel.safe
-    scatter_states(packed, lattice.track, lattice.active, lattice.plane_words, lattice.planes, safe)
+    scatter_states(packed, lattice.track, lattice.active, lattice.planes, kernel.n_cells, safe)
     closure_violations, could_be_added, safe_outside_k0 = (int(v) for v in _tally(
         safe, k0, S, lattice.active, lattice.plane_words, *lattice.evaluation()))
     differ = int(_differ(greatest_fixed_point(k0, lattice), safe))

@@ -55,11 +55,14 @@ def _sections(kernel: Kernel) -> dict[str, np.ndarray]:
 def save_kernel(kernel: Kernel, path: str | Path) -> int:
     """Write `kernel` to `path` (atomically: a temporary file, then a rename); returns its size."""
     path = Path(path)
-    arrays = {name: np.ascontiguousarray(a, dtype=_SECTIONS[name]) for name, a in _sections(kernel).items()}
+    # each section as its raw bytes, a view (no copy) of the array: hashed and written as is
+    arrays = {name: np.ascontiguousarray(a, dtype=_SECTIONS[name]).reshape(-1).view(np.uint8)
+              for name, a in _sections(kernel).items()}
+    shapes = {name: list(np.shape(a)) for name, a in _sections(kernel).items()}
     layout, offset, end = {}, 0, 0
     for name, a in arrays.items():
-        layout[name] = {"offset": offset, "bytes": a.nbytes, "dtype": _SECTIONS[name], "shape": list(a.shape),
-                        "sha256": hashlib.sha256(a.tobytes()).hexdigest()}
+        layout[name] = {"offset": offset, "bytes": a.nbytes, "dtype": _SECTIONS[name], "shape": shapes[name],
+                        "sha256": hashlib.sha256(a).hexdigest()}
         end = offset + a.nbytes
         offset += -(-a.nbytes // _ALIGN) * _ALIGN
     header = {
@@ -79,7 +82,7 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
             f.write(b"\0" * (start - f.tell()))
             for name, a in arrays.items():
                 f.seek(start + layout[name]["offset"])
-                f.write(a.tobytes())
+                f.write(a)
             f.truncate(start + end)
         tmp.replace(path)
     except OSError as e:

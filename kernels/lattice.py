@@ -1,14 +1,18 @@
-"""State sets as bitmaps: one bit per (plane, cell) on a padded grid, 64 cells per word.
+"""State sets as bitmaps: one bit per (cell, plane) on a padded grid, 64 cells per word.
 
-plane = heading * S + steering.  Each plane is a grid of `rows` x `words` uint64 words
-over the track cells' bounding box, padded all round so that every checked point of a
-track cell stays inside it; padding bits are 0, i.e. off the map is unsafe (never
-clamped onto the edge).
+plane = heading * S + steering.  The grid is the track cells' bounding box, `rows` x
+`words` uint64 words, padded all round so that every checked point of a track cell
+stays inside it; padding bits are 0, i.e. off the map is unsafe (never clamped onto the
+edge).  Word x = j * planes + p holds the 64 cells of grid word j (row * words + w) in
+plane p: the planes of one grid word sit side by side, so a transition's checked points,
+which land within half a metre, in whichever plane, stay in the few hundred kilobytes of
+grid words around it (the cache), and only the grid words near the track are ever
+touched in memory (the rest of the box stays unallocated zero pages).
 
 The transition table becomes word offsets: mode u's k-th checked point from a cell of
 plane p lies in plane t at (row + dr, col + dc), so the 64 cells of a word read 64
-consecutive bits of plane t, `dr` rows down and `dc` bits along: one or two word loads
-and a shift.  `open_bits` tests all 64 states of a word at once.
+consecutive bits of plane t, `dr` rows and `dc` bits away: one or two word loads and a
+shift.  `open_bits` tests all 64 states of a word at once.
 """
 
 from __future__ import annotations
@@ -30,18 +34,24 @@ class Lattice:
     col0: int                  # grid col c is bit c - col0 of its padded row
     planes: int
     track: np.ndarray          # uint64 [rows * words]: the track cells
-    active: np.ndarray         # int64 [n]: in-plane index (row * words + word) of every word with a track cell
-    offset: np.ndarray         # int64 [plane, mode, check]: target plane * plane_words + dr * words + (dc >> 6)
+    active: np.ndarray         # int64 [n]: grid word (row * words + word) of every word with a track cell
+    offset: np.ndarray         # int64 [plane, mode, check]: (dr * words + (dc >> 6)) * planes + target plane
     shift: np.ndarray          # int64 [plane, mode, check]: dc & 63
     valid: np.ndarray          # bool [plane, mode]   (modes and checks in test order, see `of`)
     rev_start: np.ndarray      # int64 [plane + 1]: CSR over target planes of ...
-    rev_plane: np.ndarray      # int64: ... the source plane,
-    rev_offset: np.ndarray     # int64: ... dr * words + (dc >> 6), and
-    rev_shift: np.ndarray      # int64: ... dc & 63 of every distinct way a source word reads the target
+    rev_offset: np.ndarray     # int64: ... how far back the reading word is, (dr * words + (dc >> 6)) * planes
+                               #        + target - source, and
+    rev_shift: np.ndarray      # int64: ... dc & 63, for every distinct way a source word reads the target
 
     @property
     def plane_words(self) -> int:
+        """Words in one plane (the padded grid)."""
         return self.rows * self.words
+
+    @property
+    def size(self) -> int:
+        """Words of a state bitmap: every plane of every grid word."""
+        return self.plane_words * self.planes
 
     @classmethod
     def of(cls, grid: CellGrid, table) -> "Lattice":
@@ -59,12 +69,11 @@ class Lattice:
         track = np.packbits(dense, axis=1, bitorder="little").view(np.uint64).reshape(-1).copy()
         active = np.flatnonzero(track).astype(np.int64)
         P = H * S
-        plane_words = rows * words
         dr = table.d_row.astype(np.int64).reshape(P, M, C)
         dc = table.d_col.astype(np.int64).reshape(P, M, C)
         target = (table.heading.astype(np.int64) * S + table.steer).reshape(P, M, C)
         valid = table.valid.reshape(P, M).copy()
-        offset = target * plane_words + dr * words + (dc >> 6)
+        offset = (dr * words + (dc >> 6)) * P + target
         shift = dc & 63
         # test order (the result does not depend on it): straight modes first, the end of a
         # transition before its middle - the likeliest to cover a word, the likeliest to fail
@@ -79,7 +88,7 @@ class Lattice:
                    active=active, offset=np.ascontiguousarray(offset[first]),
                    shift=np.ascontiguousarray(shift[first]), valid=np.ascontiguousarray(valid[:, order]),
                    rev_start=rev_start,
-                   rev_plane=key[:, 1].astype(np.int64), rev_offset=key[:, 2] * words + (key[:, 3] >> 6),
+                   rev_offset=(key[:, 2] * words + (key[:, 3] >> 6)) * P + key[:, 0] - key[:, 1],
                    rev_shift=key[:, 3] & 63)
 
     def evaluation(self):
@@ -87,34 +96,47 @@ class Lattice:
         return self.offset, self.shift, self.valid
 
     def predecessors(self):
-        return self.rev_start, self.rev_plane, self.rev_offset, self.rev_shift
+        return self.rev_start, self.rev_offset, self.rev_shift
 
 
 @numba.njit(cache=True, inline="always")
-def read_bits(bits, at, shift):
-    """64 bits of `bits` starting `shift` bits into word `at`."""
+def read_bits(bits, at, shift, stride):
+    """64 bits of a plane starting `shift` bits into word `at` (the next grid word of the
+    same plane is `stride` words on)."""
     if shift == 0:
         return bits[at]
-    return (bits[at] >> np.uint64(shift)) | (bits[at + 1] << np.uint64(64 - shift))
+    return (bits[at] >> np.uint64(shift)) | (bits[at + stride] << np.uint64(64 - shift))
 
 
 @numba.njit(cache=True, inline="always")
-def open_bits(live, bits, plane, j, offset, shift, valid):
-    """Of the states set in `live` (word j of `plane`), those with a mode whose checked
-    points are all set in `bits`."""
+def open_bits(live, bits, plane, base, offset, shift, valid):
+    """Of the states set in `live` (word base + plane, base = grid word * planes), those
+    with a mode whose checked points are all set in `bits`."""
+    stride = offset.shape[0]
     covered = np.uint64(0)
     for u in range(offset.shape[1]):
         if not valid[plane, u]:
             continue
         m = live & ~covered
         for k in range(offset.shape[2]):
-            m &= read_bits(bits, offset[plane, u, k] + j, shift[plane, u, k])
+            m &= read_bits(bits, offset[plane, u, k] + base, shift[plane, u, k], stride)
             if m == 0:
                 break
         covered |= m
         if covered == live:
             break
     return covered
+
+
+@numba.njit(parallel=True, cache=True)
+def spread_k0(k0, active, plane_words, S, bits):
+    """Every steering state of a heading starts from the heading's K0 (k0: uint64
+    [heading * plane_words + grid word]); only the track's grid words are written."""
+    P = bits.shape[0] // plane_words
+    for a in prange(active.shape[0]):
+        j = active[a]
+        for p in range(P):
+            bits[j * P + p] = k0[(p // S) * plane_words + j]
 
 
 @numba.njit(cache=True, inline="always")
@@ -135,33 +157,86 @@ def _low_bits(x, n):
 
 
 @numba.njit(cache=True)
-def gather_states(bits, track, active, plane_words, planes, n_cells, out):
-    """Pack the bits of track cells, plane by plane in cell order, into `out` (uint64,
-    little-endian bit stream: state plane * n_cells + cell).  Returns the bits written."""
-    pos = 0
-    for p in range(planes):
-        base = p * plane_words
-        for a in range(active.shape[0]):
-            m, d = track[active[a]], bits[base + active[a]]
-            while m != 0:
-                start, run, m = _first_run(m)
+def _first_cells(track, active):
+    """Index of the first track cell of every active grid word (cells in row-major order)."""
+    out = np.empty(active.shape[0], dtype=np.int64)
+    c = 0
+    for a in range(active.shape[0]):
+        out[a] = c
+        c += popcount(track[active[a]])
+    return out
+
+
+GATHER_BLOCK = 8     # planes packed together: one cache line of each grid word's planes
+
+
+@numba.njit(cache=True)
+def _track_runs(track, active):
+    """The runs of track cells of every active grid word: (start bit, length) pairs,
+    `count[a]` of them from `first[a]` (the same for every plane, so found once)."""
+    count = np.empty(active.shape[0], dtype=np.int64)
+    for a in range(active.shape[0]):
+        count[a] = popcount(track[active[a]] & ~(track[active[a]] << np.uint64(1)))
+    first = np.zeros(active.shape[0] + 1, dtype=np.int64)
+    first[1:] = np.cumsum(count)
+    starts = np.empty(first[-1], dtype=np.int64)
+    lengths = np.empty(first[-1], dtype=np.int64)
+    for a in range(active.shape[0]):
+        m, k = track[active[a]], first[a]
+        while m != 0:
+            starts[k], lengths[k], m = _first_run(m)
+            k += 1
+    return first, starts, lengths
+
+
+@numba.njit(cache=True, inline="always")
+def _gather_block(bits, active, cells, runs, planes, n_cells, p0, p1, out):
+    """Pack planes p0..p1-1: one pass over the grid words, which reads their planes side
+    by side, writing as many sequential streams of `out`."""
+    first, starts, lengths = runs
+    for a in range(active.shape[0]):
+        j = active[a]
+        for p in range(p0, p1):
+            d = bits[j * planes + p]
+            pos = p * n_cells + cells[a]
+            for k in range(first[a], first[a + 1]):
+                start, run = starts[k], lengths[k]
                 chunk = _low_bits(d >> np.uint64(start), run)
                 w, b = pos >> 6, pos & 63
                 out[w] |= chunk << np.uint64(b)
                 if b + run > 64:
                     out[w + 1] |= chunk >> np.uint64(64 - b)
                 pos += run
-    return pos
 
 
-@numba.njit(cache=True)
-def scatter_states(packed, track, active, plane_words, planes, bits):
-    """The inverse of `gather_states`: spread a state bit stream over the planes' bitmaps."""
-    pos = 0
-    for p in range(planes):
-        base = p * plane_words
+@numba.njit(parallel=True, cache=True)
+def gather_states(bits, track, active, planes, n_cells, out):
+    """Pack the bits of track cells, plane by plane in cell order, into `out` (zeroed
+    uint64, little-endian bit stream: state plane * n_cells + cell).  Both cores, a block
+    of GATHER_BLOCK planes each: even blocks, then odd ones, so that no two threads write
+    the same word of `out` (a block spans more than a word)."""
+    cells = _first_cells(track, active)
+    runs = _track_runs(track, active)
+    B = GATHER_BLOCK
+    blocks = (planes + B - 1) // B
+    if n_cells < 64:
+        _gather_block(bits, active, cells, runs, planes, n_cells, 0, planes, out)
+        return
+    for parity in range(2):
+        for q in prange((blocks - parity + 1) // 2):
+            b = 2 * q + parity
+            _gather_block(bits, active, cells, runs, planes, n_cells, b * B, min(planes, (b + 1) * B), out)
+
+
+@numba.njit(parallel=True, cache=True)
+def scatter_states(packed, track, active, planes, n_cells, bits):
+    """The inverse of `gather_states`: spread a state bit stream over the bitmaps."""
+    first = _first_cells(track, active)
+    for p in prange(planes):
         for a in range(active.shape[0]):
-            m, word = track[active[a]], np.uint64(0)
+            j = active[a]
+            m, word = track[j], np.uint64(0)
+            pos = p * n_cells + first[a]
             while m != 0:
                 start, run, m = _first_run(m)
                 w, b = pos >> 6, pos & 63
@@ -170,8 +245,7 @@ def scatter_states(packed, track, active, plane_words, planes, bits):
                     chunk |= packed[w + 1] << np.uint64(64 - b)
                 word |= _low_bits(chunk, run) << np.uint64(start)
                 pos += run
-            bits[base + active[a]] = word
-    return pos
+            bits[j * planes + p] = word
 
 
 @numba.njit(cache=True, inline="always")
@@ -199,7 +273,8 @@ def _ctz(x):
 
 
 def dense_planes(bits: np.ndarray, lattice: Lattice, grid_rows: int, grid_cols: int) -> np.ndarray:
-    """Bitmaps -> bool [plane, row, col] on the whole grid (for tests)."""
+    """Plane-major bitmaps (K0: [heading * plane_words + grid word]) -> bool [plane, row,
+    col] on the whole grid (for tests)."""
     planes = bits.size // lattice.plane_words
     raw = bits.reshape(planes, lattice.rows, lattice.words).view(np.uint8)
     flags = np.unpackbits(raw, axis=2, bitorder="little").astype(bool)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from kernels.params import KernelParams, steering_state_index
@@ -56,29 +57,37 @@ def steering_state(steer: float, params: KernelParams) -> int:
 
 def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParams()) -> Transitions:
     H, M, S, C = params.headings, params.modes, params.steering_states, params.checks
-    angles = params.mode_angles()
-    p = vehicle.array()
-    cell, n_steps = params.cell, params.physics_steps
-    at = params.check_steps() - 1
-    integrator = INTEGRATORS[params.integrator]
-    reach = vehicle.sv_max * params.period + 1e-9
     shape = (H, S, M, C)
     d_row, d_col = np.zeros(shape, np.int16), np.zeros(shape, np.int16)
     heading, steer = np.zeros(shape, np.int16), np.zeros(shape, np.int16)
     valid = np.zeros((H, S, M), dtype=bool)
+    _rollouts(params.mode_angles(), params.steering, params.heading_bin, params.speed, params.cell,
+              vehicle.sv_max * params.period + 1e-9, vehicle.array(), params.physics_dt, params.physics_steps,
+              INTEGRATORS[params.integrator], params.check_steps() - 1, params.max_steer,
+              d_row, d_col, heading, steer, valid)
+    return Transitions(d_row, d_col, heading, steer, valid)
+
+
+@numba.njit(cache=True)
+def _rollouts(angles, steering, heading_bin, speed, cell, reach, p, dt, n_steps, integrator, at, max_steer,
+              d_row, d_col, heading, steer, valid):
+    """One rollout per (heading, steering, mode), in compiled code: the table in
+    milliseconds rather than a Python loop's tenth of a second."""
+    H, S, M, C = d_row.shape
     for h in range(H):
-        yaw0 = h * params.heading_bin
+        yaw0 = h * heading_bin
         for s in range(S):
             for u in range(M):
-                start_angle = angles[s] if params.steering else angles[u]
+                start_angle = angles[s] if steering else angles[u]
                 if abs(angles[u] - start_angle) > reach:
                     continue
                 valid[h, s, u] = True
-                state = steady_state(0.5 * cell, 0.5 * cell, yaw0, params.speed, start_angle, p)
-                points = rollout(state, angles[u], params.speed, p, params.physics_dt, n_steps, integrator)[at]
-                d_col[h, s, u] = np.floor(points[:, X] / cell)
-                d_row[h, s, u] = np.floor(points[:, Y] / cell)
-                heading[h, s, u] = [heading_bin(y, H) for y in points[:, YAW]]
-                if params.steering:
-                    steer[h, s, u] = [steering_state(a, params) for a in points[:, STEER]]
-    return Transitions(d_row, d_col, heading, steer, valid)
+                state = steady_state(0.5 * cell, 0.5 * cell, yaw0, speed, start_angle, p)
+                points = rollout(state, angles[u], speed, p, dt, n_steps, integrator)
+                for k in range(C):
+                    point = points[at[k]]
+                    d_col[h, s, u, k] = math.floor(point[X] / cell)
+                    d_row[h, s, u, k] = math.floor(point[Y] / cell)
+                    heading[h, s, u, k] = int(math.floor(point[YAW] * H / (2.0 * math.pi) + 0.5)) % H
+                    if steering:
+                        steer[h, s, u, k] = steering_state_index(point[STEER], max_steer, M)
