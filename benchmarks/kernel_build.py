@@ -6,9 +6,10 @@ for the default kernel (steering in the state, 0.2 s transitions) and for the pa
     python benchmarks/kernel_build.py [--maps DIR] [--repeats N] [--scaling-map NAME]
 
 Prints one JSON object.  Times are in-process wall seconds with numba's cache warm (best
-and median of N); `cold_s` is the first build in a fresh process with an empty numba
-cache (compilation included); `cli_s` is `viable kernel build` as a user runs it
-(interpreter start and imports included, warm cache).
+and median of N; the load average before and after is recorded, since other work on a
+shared machine slows the build); `cold_s` is the first build in a fresh process with an
+empty numba cache (compilation included); `cli_s` is `viable kernel build` as a user runs
+it (interpreter start and imports included, warm cache).
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def main() -> None:
     maps = {name: Path(args.maps) / name / f"{name}.yaml" for name in MAPS}
     maps = {name: p for name, p in maps.items() if p.is_file()}
     kinds = {"default": KernelParams(), "paper": KernelParams.paper()}
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "k.kernel"
         results = {kind: {name: repeat(p, params, out, args.repeats) for name, p in maps.items()}
@@ -116,6 +118,8 @@ def main() -> None:
         "benchmark": "kernel_build",
         "machine": platform.machine(), "cpus": os.cpu_count(), "numba_threads": numba.config.NUMBA_NUM_THREADS,
         "python": platform.python_version(), "numba": numba.__version__,
+        "load_average": {"before": [round(v, 2) for v in load_before],
+                         "after": [round(v, 2) for v in os.getloadavg()]},
         "params": {kind: p.to_dict() for kind, p in kinds.items()}, "repeats": args.repeats,
         "stages": ["load", *STAGES, "save"], "bar": {"seconds_max": 1.0},
         "maps": results,

@@ -32,7 +32,7 @@ from numba import prange
 
 from kernels.lattice import Lattice, count_bits, open_bits, popcount, spread_k0
 
-FULL_PAYS = 100     # full passes (no marking) while a pass kills over 1/100 of the live states
+FULL_PAYS = 5       # full passes (no marking) while a pass kills over 1/5 of the live states (measured)
 MIN_SWEEP = 20000   # below this many marked words a worklist beats another parallel pass (measured)
 
 
