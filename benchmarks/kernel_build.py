@@ -7,9 +7,11 @@ for the default kernel (steering in the state, 0.2 s transitions) and for the pa
 
 Prints one JSON object.  Times are in-process wall seconds with numba's cache warm (best
 and median of N; the load average before and after is recorded, since other work on a
-shared machine slows the build); `cold_s` is the first build in a fresh process with an
-empty numba cache (compilation included); `cli_s` is `viable kernel build` as a user runs
-it (interpreter start and imports included, warm cache).
+shared machine slows the build); `cpu_s_best` is the least CPU time of a build, all
+threads together (the work itself, less sensitive to other load than wall time);
+`cold_s` is the first build in a fresh process with an empty numba cache (compilation
+included); `cli_s` is `viable kernel build` as a user runs it (interpreter start and
+imports included, warm cache).
 """
 
 from __future__ import annotations
@@ -37,14 +39,16 @@ MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 
 
 def timed_build(yaml_path: Path, params: KernelParams, out: Path) -> dict:
+    cpu = time.process_time()                               # all threads: the work, whatever the load
     marks = [("load", time.perf_counter())]                 # (stage, when it began)
     track = load_track(yaml_path)
     kernel = build_kernel(track, params, on_stage=lambda name: marks.append((name, time.perf_counter())))
     marks.append(("save", time.perf_counter()))
     size = save_kernel(kernel, out)
     marks.append(("end", time.perf_counter()))
+    cpu = time.process_time() - cpu
     stages = {name: round(marks[i + 1][1] - t, 4) for i, (name, t) in enumerate(marks[:-1])}
-    return {"seconds": marks[-1][1] - marks[0][1], "stages": stages, "states": kernel.n_states,
+    return {"seconds": marks[-1][1] - marks[0][1], "cpu_s": round(cpu, 4), "stages": stages, "states": kernel.n_states,
             "safe_states": kernel.safe_states, "k0_states": kernel.build["k0_states"],
             "sweeps": kernel.build["sweeps"], "file_bytes": size, "memory_bytes": kernel.memory_bytes}
 
@@ -53,7 +57,7 @@ def repeat(yaml_path: Path, params: KernelParams, out: Path, n: int) -> dict:
     timed_build(yaml_path, params, out)                      # warm the cache and the page cache
     runs = [timed_build(yaml_path, params, out) for _ in range(n)]
     best = min(runs, key=lambda r: r["seconds"])
-    best = {k: v for k, v in best.items() if k != "seconds"}
+    best = {k: v for k, v in best.items() if k not in ("seconds", "cpu_s")}
     track = load_track(yaml_path)
     loads = []
     for _ in range(max(3, n)):                               # the car's side: load and verify the file
@@ -62,6 +66,7 @@ def repeat(yaml_path: Path, params: KernelParams, out: Path, n: int) -> dict:
         loads.append(time.perf_counter() - start)
     return {**best, "seconds_best": round(min(r["seconds"] for r in runs), 4),
             "seconds_median": round(statistics.median(r["seconds"] for r in runs), 4),
+            "cpu_s_best": min(r["cpu_s"] for r in runs),
             "load_ms_best": round(1000 * min(loads), 1)}
 
 
