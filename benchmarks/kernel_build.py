@@ -39,16 +39,20 @@ MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 
 
 def timed_build(yaml_path: Path, params: KernelParams, out: Path) -> dict:
-    cpu = time.process_time()                               # all threads: the work, whatever the load
-    marks = [("load", time.perf_counter())]                 # (stage, when it began)
+    def mark(name):                                         # (stage, when it began: wall, CPU of all threads)
+        marks.append((name, time.perf_counter(), time.process_time()))
+
+    marks: list = []
+    mark("load")
     track = load_track(yaml_path)
-    kernel = build_kernel(track, params, on_stage=lambda name: marks.append((name, time.perf_counter())))
-    marks.append(("save", time.perf_counter()))
+    kernel = build_kernel(track, params, on_stage=mark)
+    mark("save")
     size = save_kernel(kernel, out)
-    marks.append(("end", time.perf_counter()))
-    cpu = time.process_time() - cpu
-    stages = {name: round(marks[i + 1][1] - t, 4) for i, (name, t) in enumerate(marks[:-1])}
-    return {"seconds": marks[-1][1] - marks[0][1], "cpu_s": round(cpu, 4), "stages": stages, "states": kernel.n_states,
+    mark("end")
+    stages = {name: round(marks[i + 1][1] - t, 4) for i, (name, t, _) in enumerate(marks[:-1])}
+    stages_cpu = {name: round(marks[i + 1][2] - c, 4) for i, (name, _, c) in enumerate(marks[:-1])}
+    return {"seconds": marks[-1][1] - marks[0][1], "cpu_s": round(marks[-1][2] - marks[0][2], 4),
+            "stages": stages, "stages_cpu": stages_cpu, "states": kernel.n_states,
             "safe_states": kernel.safe_states, "k0_states": kernel.build["k0_states"],
             "sweeps": kernel.build["sweeps"], "file_bytes": size, "memory_bytes": kernel.memory_bytes}
 
