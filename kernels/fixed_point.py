@@ -2,20 +2,22 @@
 in time linear in states x modes, 64 states per machine word.
 
 The state set lives in bitmaps (`kernels/lattice.py`); a word holds 64 neighbouring
-cells of one (heading, steering) plane, the planes of a grid word side by side, and `open_bits` tests all of them at once: the
-states that still have a mode whose checked points are all alive.  Dropping the others
-is one step of the recursion for those 64 states.
+cells of one (heading, steering) plane, the planes of a grid word side by side, and
+`open_bits` tests all of them at once: the states that still have a mode whose checked
+points are all alive.  Dropping the others is one step of the recursion for those 64
+states.
 
 One rule: a word is tested again only if a word it reads has lost states.  When a word
 loses states, the words that read it are found through the translation-invariant reverse
 table (per target plane: the source planes and offsets that read it) and marked.
-- *Sweeps*, on both cores (numba `prange` over grid words), in place, alternately forwards and
-  backwards (a state sees the deaths of states tested before it in the same pass; turning
-  left and turning right depend on opposite neighbours): while whole layers die at once
-  (the first passes kill over 1/FULL_PAYS of the live states each) every word is tested
-  and nothing is marked; then one more full pass marks, and the next passes test only the
-  marked words.  Threads may read a word another is changing; a stale read only delays a death (the reader is marked again), and dead
-  states never come back, so the result is the same fixed point.
+- *Sweeps*, on both cores (numba `prange` over grid words), in place, alternately
+  forwards and backwards (a state sees the deaths of states tested before it in the same
+  pass; turning left and turning right depend on opposite neighbours): while whole layers
+  die at once (the first passes kill over 1/FULL_PAYS of the live states each) every word
+  is tested and nothing is marked; then one more full pass marks, and the next passes
+  test only the marked words.  Threads may read a word another is changing; a stale read
+  only delays a death (the reader is marked again), and dead states never come back, so
+  the result is the same fixed point.
 - A *worklist* of words once fewer than MIN_SWEEP words are marked: the same rule, one
   word at a time, until nothing is left.
 A word changes at most 64 times and each change marks a fixed number of readers, so the
