@@ -6,9 +6,12 @@ for the default kernel (steering in the state, 0.2 s transitions) and for the pa
     python benchmarks/kernel_build.py [--maps DIR] [--repeats N] [--scaling-map NAME]
 
 Prints one JSON object.  Times are in-process wall seconds with numba's cache warm (best
-and median of N); `cold_s` is the first build in a fresh process with an empty numba
-cache (compilation included); `cli_s` is `viable kernel build` as a user runs it
-(interpreter start and imports included, warm cache).
+and median of N; the load average before and after is recorded, since other work on a
+shared machine slows the build); `cpu_s_best` is the least CPU time of a build, all
+threads together (the work itself, less sensitive to other load than wall time);
+`cold_s` is the first build in a fresh process with an empty numba cache (compilation
+included); `cli_s` is `viable kernel build` as a user runs it (interpreter start and
+imports included, warm cache).
 """
 
 from __future__ import annotations
@@ -36,14 +39,20 @@ MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 
 
 def timed_build(yaml_path: Path, params: KernelParams, out: Path) -> dict:
-    marks = [("load", time.perf_counter())]                 # (stage, when it began)
+    def mark(name):                                         # (stage, when it began: wall, CPU of all threads)
+        marks.append((name, time.perf_counter(), time.process_time()))
+
+    marks: list = []
+    mark("load")
     track = load_track(yaml_path)
-    kernel = build_kernel(track, params, on_stage=lambda name: marks.append((name, time.perf_counter())))
-    marks.append(("save", time.perf_counter()))
+    kernel = build_kernel(track, params, on_stage=mark)
+    mark("save")
     size = save_kernel(kernel, out)
-    marks.append(("end", time.perf_counter()))
-    stages = {name: round(marks[i + 1][1] - t, 4) for i, (name, t) in enumerate(marks[:-1])}
-    return {"seconds": marks[-1][1] - marks[0][1], "stages": stages, "states": kernel.n_states,
+    mark("end")
+    stages = {name: round(marks[i + 1][1] - t, 4) for i, (name, t, _) in enumerate(marks[:-1])}
+    stages_cpu = {name: round(marks[i + 1][2] - c, 4) for i, (name, _, c) in enumerate(marks[:-1])}
+    return {"seconds": marks[-1][1] - marks[0][1], "cpu_s": round(marks[-1][2] - marks[0][2], 4),
+            "stages": stages, "stages_cpu": stages_cpu, "states": kernel.n_states,
             "safe_states": kernel.safe_states, "k0_states": kernel.build["k0_states"],
             "sweeps": kernel.build["sweeps"], "file_bytes": size, "memory_bytes": kernel.memory_bytes}
 
@@ -52,7 +61,7 @@ def repeat(yaml_path: Path, params: KernelParams, out: Path, n: int) -> dict:
     timed_build(yaml_path, params, out)                      # warm the cache and the page cache
     runs = [timed_build(yaml_path, params, out) for _ in range(n)]
     best = min(runs, key=lambda r: r["seconds"])
-    best = {k: v for k, v in best.items() if k != "seconds"}
+    best = {k: v for k, v in best.items() if k not in ("seconds", "cpu_s")}
     track = load_track(yaml_path)
     loads = []
     for _ in range(max(3, n)):                               # the car's side: load and verify the file
@@ -61,6 +70,7 @@ def repeat(yaml_path: Path, params: KernelParams, out: Path, n: int) -> dict:
         loads.append(time.perf_counter() - start)
     return {**best, "seconds_best": round(min(r["seconds"] for r in runs), 4),
             "seconds_median": round(statistics.median(r["seconds"] for r in runs), 4),
+            "cpu_s_best": min(r["cpu_s"] for r in runs),
             "load_ms_best": round(1000 * min(loads), 1)}
 
 
@@ -96,6 +106,7 @@ def main() -> None:
     maps = {name: Path(args.maps) / name / f"{name}.yaml" for name in MAPS}
     maps = {name: p for name, p in maps.items() if p.is_file()}
     kinds = {"default": KernelParams(), "paper": KernelParams.paper()}
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "k.kernel"
         results = {kind: {name: repeat(p, params, out, args.repeats) for name, p in maps.items()}
@@ -116,6 +127,8 @@ def main() -> None:
         "benchmark": "kernel_build",
         "machine": platform.machine(), "cpus": os.cpu_count(), "numba_threads": numba.config.NUMBA_NUM_THREADS,
         "python": platform.python_version(), "numba": numba.__version__,
+        "load_average": {"before": [round(v, 2) for v in load_before],
+                         "after": [round(v, 2) for v in os.getloadavg()]},
         "params": {kind: p.to_dict() for kind, p in kinds.items()}, "repeats": args.repeats,
         "stages": ["load", *STAGES, "save"], "bar": {"seconds_max": 1.0},
         "maps": results,
