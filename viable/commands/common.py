@@ -23,6 +23,14 @@ def add_map_argument(parser: argparse.ArgumentParser) -> None:
                         help="map_server YAML with a centerline CSV beside it (default: the built-in track)")
 
 
+def add_recording_arguments(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """`--no-recording` (sets `args.record`) and `--rerun-connect URL`, as every training command has them."""
+    parser.add_argument("--no-recording", dest="record", action="store_false",
+                        help=f"do not write RUN_DIR/recording.rrd{note}")
+    parser.add_argument("--rerun-connect", metavar="URL", default=None,
+                        help=f"also stream to a rerun viewer, e.g. rerun+http://laptop:9876/proxy{note}")
+
+
 def load_map(path: str | None) -> Track:
     return builtin_track() if path is None else load_track(path)
 

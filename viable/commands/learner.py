@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from viable.commands.common import Parser, Status, emit_json, load_map, map_name
+from viable.commands.common import Parser, Status, add_recording_arguments, emit_json, load_map, map_name
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,10 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train continuously instead of at the recipe's updates per driven step (a load test)")
     p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S",
                    help="seconds between checkpoints while experience flows (default: 30)")
-    p.add_argument("--no-recording", dest="record", action="store_false",
-                   help="do not write RUN_DIR/recording.rrd")
-    p.add_argument("--rerun-connect", metavar="URL", default=None,
-                   help="also stream to a rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    add_recording_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object when it stops")
     return p
 

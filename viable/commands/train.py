@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_int,
-                                    positive_int, progress)
+from viable.commands.common import (Parser, add_map_argument, add_recording_arguments, emit_json, load_map,
+                                    map_name, non_negative_int, positive_int, progress)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,11 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clean-laps", type=non_negative_int, default=2, metavar="N",
                    help="stop once a car drives N laps in a row without an intervention (0: run all steps; "
                         "distributed only; default: 2)")
-    p.add_argument("--rrd", action="store_true", default=True, help=argparse.SUPPRESS)
-    p.add_argument("--no-recording", dest="rrd", action="store_false",
-                   help="do not write RUN_DIR/recording.rrd (distributed only)")
-    p.add_argument("--rerun-connect", metavar="URL", default=None,
-                   help="also stream to a rerun viewer, e.g. rerun+http://laptop:9876/proxy (distributed only)")
+    add_recording_arguments(p, " (distributed only)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     return p
 
@@ -139,7 +135,7 @@ def _run_distributed(args, track) -> int:
                              ("n_critics", args.critics)) if v is not None}
     cfg = DistributedConfig(map=args.map, kernel=args.kernel, steps=args.steps, clean_laps=args.clean_laps,
                             actors=args.actors, speedup=args.speedup, seed=args.seed, recipe=args.recipe or "fast",
-                            eval_laps=args.eval_laps if args.eval_laps else 20, record=args.rrd,
+                            eval_laps=args.eval_laps if args.eval_laps else 20, record=args.record,
                             rerun_connect=args.rerun_connect, td3=td3)
     out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-distributed-s{args.seed}"
     cars: dict = {}
