@@ -162,10 +162,14 @@ class LearnerNode:
                 if self._due_since is not None and self._publish_now():
                     self._publish()
                 now = time.monotonic()
-                # When the data stops: checkpoint, and once more a moment later, so the
-                # previous checkpoint holds everything too and all of it is acknowledged.
-                quiet = (now - max(self._last_data, last_ckpt) >= cfg.checkpoint_when_quiet_s
-                         and self.stats.stored > self._acked_stored)
+                # When the data stops: checkpoint, and at once again when that one holds
+                # everything, so the previous checkpoint does too and all of it is
+                # acknowledged (the car's drain waits for that).  After a failed save the
+                # next try waits `checkpoint_when_quiet_s`.
+                latest_holds_all = self._unacked is not None and self._unacked[1] == self.stats.stored
+                quiet = (self.stats.stored > self._acked_stored
+                         and now - self._last_data >= cfg.checkpoint_when_quiet_s
+                         and (latest_holds_all or now - last_ckpt >= cfg.checkpoint_when_quiet_s))
                 if quiet or now - last_ckpt >= cfg.checkpoint_every_s:
                     self.checkpoint()
                     last_ckpt = now
