@@ -82,7 +82,8 @@ def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, con
         result["unacked_at_exit"] = _drain(sender, config.drain_timeout_s)
         latency = list(policies.in_use_latency_ms)
         return result | {"weight_latency_ms": _percentiles(latency), "weight_latency_ms_all": latency,
-                         "experience": sender.stats(), "policy": policies.stats()}
+                         "experience": sender.stats(), "policy": policies.stats(),
+                         "telemetry": telemetry.stats()}
     finally:
         telemetry.close()
         policies.close()

@@ -35,6 +35,7 @@ class TelemetryPublisher:
         self.keys, self.scan_decimation, self.poll_s = keys, scan_decimation, poll_s
         self._pending: collections.deque = collections.deque(maxlen=max(1, backlog))
         self.published = 0
+        self.dropped = 0                    # the oldest records a full backlog pushed out
         self.errors = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{keys.car}", daemon=True)
@@ -52,7 +53,9 @@ class TelemetryPublisher:
         return self._pub is not None and self._pub.matching_status.matching
 
     def publish(self, record: Telemetry) -> None:
-        """Queue a record (a deque append; the oldest goes when `backlog` wait).  Never blocks."""
+        """Queue a record (a deque append; the oldest goes, counted, when `backlog` wait).  Never blocks."""
+        if len(self._pending) == self._pending.maxlen:
+            self.dropped += 1
         self._pending.append(record)
 
     def _run(self) -> None:
@@ -71,6 +74,9 @@ class TelemetryPublisher:
             self.errors += 1
             if self.errors == 1:
                 log.warning("telemetry: put failed (later failures are only counted): %s", e)
+
+    def stats(self) -> dict:
+        return {"published": self.published, "dropped": self.dropped, "errors": self.errors}
 
     def _decimated(self, t: Telemetry) -> Telemetry:
         k = self.scan_decimation

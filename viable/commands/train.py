@@ -7,8 +7,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from viable.commands.common import (Parser, add_map_argument, add_recording_arguments, emit_json, load_map,
-                                    map_name, non_negative_int, positive_int, progress)
+from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json,
+                                    load_map, map_name, non_negative_int, positive_int, progress)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -141,7 +141,7 @@ def _run_distributed(args, track) -> int:
     cars: dict = {}
     learner: dict = {}
     window: dict = {}
-    with progress(args.steps * args.actors, "train") as bar:
+    with Status("train", total=args.steps * args.actors) as status:     # a bar, or a line every 10 s in a log
         def on_status(who, row):
             if who == "learner":
                 learner.update(row)
@@ -149,11 +149,9 @@ def _run_distributed(args, track) -> int:
                 prev = cars.get(who, {"step": 0, "interventions": 0})
                 window[who] = row["interventions"] - prev["interventions"]
                 cars[who] = row
-                bar.update(sum(c["step"] for c in cars.values()) - bar.n)
-            bar.set_postfix(laps=sum(c["laps"] for c in cars.values()),
-                            int_per_20=2 * sum(window.values()),
-                            version=learner.get("policy_version", 0), lag=learner.get("lag_p50", 0),
-                            updates_s=learner.get("updates_per_s", 0), refresh=False)
+            status.update(sum(c["step"] for c in cars.values()), laps=sum(c["laps"] for c in cars.values()),
+                          int_per_20=2 * sum(window.values()), version=learner.get("policy_version", 0),
+                          lag=learner.get("lag_p50", 0), updates_s=learner.get("updates_per_s", 0))
         summary = train_distributed(cfg, out, on_status)
     summary["run_dir"] = str(out)
     if summary["interrupted"]:
