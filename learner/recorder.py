@@ -43,7 +43,12 @@ import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
-import rerun as rr
+
+# The recording's file is written without rerun's footer (see `Recorder`); rerun warns
+# about that each time one opens.  Said once here, in the docs, instead (only where the
+# user has not chosen a log filter; rerun reads it when it loads).
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
+import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb
 from PIL import Image
 
@@ -126,7 +131,10 @@ class Recorder:
         if rrd_path is not None and not os.path.isdir(os.path.dirname(os.path.abspath(rrd_path))):
             raise InputError(str(rrd_path), "cannot record there: its folder does not exist")
         if rrd_path is not None:
-            sinks.append(rr.FileSink(str(rrd_path)))
+            # No footer: rerun's footer indexes every chunk, and the sink keeps that index in
+            # memory until the file closes -- about 0.4 kB per chunk, 45-50 MB per car-hour.
+            # Without it the file is read by a scan (`rerun rrd optimize` adds one).
+            sinks.append(rr.FileSink(str(rrd_path), write_footer=False))
         if serve:
             port = DEFAULT_PORT if serve_port is None else serve_port
             _check_port_free(port)
@@ -168,7 +176,7 @@ class Recorder:
                 rec.flush(timeout_sec=timeout)
             except Exception as e:          # noqa: BLE001 - a sink failing must not fail the run
                 self._error(e)
-            rec.disconnect()                # closes the file (writes its footer)
+            rec.disconnect()                # closes the file
         if self._viewer is not None:
             self._viewer.close(timeout)
 

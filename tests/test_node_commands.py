@@ -5,7 +5,6 @@ SIGTERM; and the car's whole code path, `viable fake-car` + `viable actor --plat
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,6 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from tests.processes import children, processes_mentioning, still_running
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,20 +54,6 @@ def finish(p: subprocess.Popen, timeout: float = 30.0) -> dict:
     return json.loads(out)
 
 
-def processes_mentioning(text: str) -> list[int]:
-    """Live processes whose command line contains `text`."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-            except OSError:
-                continue
-            if text in cmdline and int(pid) != os.getpid():
-                found.append(int(pid))
-    return found
-
-
 @pytest.fixture(scope="module")
 def kernel_file(tmp_path_factory) -> Path:
     from kernels.file import save_kernel
@@ -94,13 +81,14 @@ def test_sigterm_stops_learner_and_actor_in_seconds_with_exit_0_and_the_learner_
     car_cfg = write_config(tmp_path / "car.json5", "peer", listen=[endpoint])
     laptop_cfg = write_config(tmp_path / "laptop.json5", "peer", connect=[endpoint], car=None)
     run_dir = tmp_path / "run"
-    learner = start(["learner", "--config", str(laptop_cfg), "--run-dir", str(run_dir), "--no-recording",
+    learner = start(["learner", "--config", str(laptop_cfg), "--run-dir", str(run_dir),   # recording, as by default
                      "--checkpoint-every", "2", "--json"])
     actor = None
     try:
         actor = start(["actor", "--platform", "sim", "--config", str(car_cfg), "--spool", str(tmp_path / "spool"),
                        "--speedup", "3", "--json"])
         time.sleep(6.0)                                   # driving, until stopped
+        helpers = children(learner.pid)                   # the recorder's process
         driven, actor_s = stop_in_time(actor, within=5.0)
         first, learner_s = stop_in_time(learner, within=5.0)
     finally:
@@ -109,10 +97,16 @@ def test_sigterm_stops_learner_and_actor_in_seconds_with_exit_0_and_the_learner_
                 p.kill()
     assert actor_s < 5.0 and learner_s < 5.0, (actor_s, learner_s)
     assert not processes_mentioning(str(tmp_path)), "no process is left behind"
+    assert helpers and not still_running(helpers, within=5.0), "the recorder's process ended too"
     assert driven["steps"] > 50 and driven["crashes"] == 0 and driven["unacked_at_exit"] == 0
     assert first["transitions_stored"] == driven["transitions_produced"] == first["by_car"]["car1"]
     assert first["policy_version"] > 0 and driven["policy_swaps"] > 0
     assert (run_dir / "checkpoint.pt").is_file() and (run_dir / "policy.npz").is_file()
+    recording = json.loads((run_dir / "recording.json").read_text())     # recorded in a process of its own
+    assert recording["handover_dropped"] == 0 and recording["dropped"] == 0 and recording["errors"] == 0
+    assert recording["by_car"]["car1"]["frames"] > 0.5 * driven["steps"]   # telemetry is best-effort (DROP)
+    assert recording["interventions"] <= driven["interventions"] and recording["learner_rows"] > 0
+    assert (run_dir / "recording.rrd").stat().st_size > 0
 
     again = start(["learner", "--config", str(laptop_cfg), "--run-dir", str(run_dir), "--no-recording", "--json"],
                   ready="resumed from")

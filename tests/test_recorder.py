@@ -14,6 +14,8 @@ pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
 from learner.recorder import Recorder, RecorderStats  # noqa: E402
+from learner.recorder_process import RecorderProcess  # noqa: E402
+from shared.errors import InputError  # noqa: E402
 from shared.builtin_track import builtin_track  # noqa: E402
 from shared.messages import Telemetry  # noqa: E402
 
@@ -38,11 +40,12 @@ def temporal_rows(path, entity: str) -> int:
     return sum(c.num_rows for c in RrdReader(str(path)).stream() if c.entity_path == entity and not c.is_static)
 
 
-def test_recording_has_the_track_cars_plots_and_one_marker_per_intervention(tmp_path):
+@pytest.mark.parametrize("recorder", [Recorder, RecorderProcess], ids=["in-process", "own-process"])
+def test_recording_has_the_track_cars_plots_and_one_marker_per_intervention(tmp_path, recorder):
     path = tmp_path / "recording.rrd"
     rng = np.random.default_rng(0)
     interventions = {"car0": 0, "car1": 0}
-    with Recorder(builtin_track(), rrd_path=path, tick_s=0.02) as rec:
+    with recorder(builtin_track(), rrd_path=path, tick_s=0.02) as rec:
         for step in range(60):
             for car in interventions:
                 hit = bool(rng.random() < 0.2)
@@ -57,7 +60,9 @@ def test_recording_has_the_track_cars_plots_and_one_marker_per_intervention(tmp_
     rows, timelines = read(path)
     for entity in ("/map/occupancy", "/map/centerline"):
         assert rows[entity] == 1
-    assert rec.stats.interventions == sum(interventions.values()) and rec.stats.errors == 0
+    counts = rec.stats.as_dict()
+    assert counts["interventions"] == sum(interventions.values()) and counts["errors"] == 0
+    assert counts["frames"] == 120 and counts["dropped"] == 0
     for car, count in interventions.items():
         assert temporal_rows(path, f"/map/cars/{car}/pose") == 60
         assert temporal_rows(path, f"/map/history/{car}/interventions") == count
@@ -156,3 +161,35 @@ def test_a_viewer_that_connects_late_to_the_server_gets_the_whole_run(tmp_path):
         rec.close()
     assert temporal_rows(tmp_path / "late.rrd", "/map/history/car0/interventions") == 10
     assert temporal_rows(tmp_path / "late.rrd", "/map/cars/car0/pose") == 30
+
+
+def test_the_recorder_process_refuses_a_bad_sink_as_the_recorder_does(tmp_path):
+    with pytest.raises(InputError, match="folder does not exist"):
+        RecorderProcess(builtin_track(), rrd_path=tmp_path / "missing" / "recording.rrd")
+
+
+def _make_recorder_and_die(path: str, conn) -> None:
+    import os
+
+    rec = RecorderProcess(builtin_track(), rrd_path=path)
+    conn.send(rec._proc.pid)
+    conn.close()
+    os._exit(1)                         # as a kill -9 would: nothing closes the recorder
+
+
+def test_the_recorder_process_exits_when_its_parent_is_killed(tmp_path):
+    import multiprocessing as mp
+
+    from tests.processes import still_running
+
+    ctx = mp.get_context("spawn")
+    parent_end, child_end = ctx.Pipe()
+    p = ctx.Process(target=_make_recorder_and_die, args=(str(tmp_path / "r.rrd"), child_end))
+    p.start()
+    try:
+        pid = parent_end.recv()
+        p.join(30)
+        assert not still_running([pid], within=10.0), "the orphaned recorder process is still running"
+    finally:
+        if p.is_alive():
+            p.kill()

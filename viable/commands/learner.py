@@ -64,12 +64,12 @@ def run(args) -> int:
     td3 = recipe_config(args.recipe, seed=args.seed).td3.replace(seed=args.seed)
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
     recorder = None
-    if args.record or args.rerun_connect:
-        from learner.recorder import Recorder
+    if args.record or args.rerun_connect:      # in a process of its own: no GIL shared with training
+        from learner.recorder_process import RecorderProcess
 
         run_dir.mkdir(parents=True, exist_ok=True)
-        recorder = Recorder(track, rrd_path=str(run_dir / "recording.rrd") if args.record else None,
-                            connect_url=args.rerun_connect)
+        recorder = RecorderProcess(track, rrd_path=str(run_dir / "recording.rrd") if args.record else None,
+                                   connect_url=args.rerun_connect)
     start = time.monotonic()
     try:
         with session(node_config) as s, Status("learner", unit="update") as status:
@@ -87,6 +87,8 @@ def run(args) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+            if args.record:
+                write_json(run_dir / "recording.json", recorder.stats.as_dict())
     summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir), "resumed": resumed,
                                      "map": map_name(args.map), "wall_s": round(time.monotonic() - start, 2),
                                      **summary}, default=float))
