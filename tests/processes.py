@@ -43,3 +43,17 @@ def still_running(pids: list[int], within: float) -> list[int]:
         if not alive or time.monotonic() >= deadline:
             return alive
         time.sleep(0.1)
+
+
+def terminate(proc, timeout: float) -> tuple[str, str]:
+    """SIGTERM a command and wait for it (at most `timeout` s); kill it if it is still
+    running then.  Returns its (stdout, stderr)."""
+    import signal
+
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()

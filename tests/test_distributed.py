@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from learner.distributed import DistributedConfig, LocalRun
+from tests.processes import terminate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,11 +133,8 @@ def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path)
             time.sleep(0.5)
         assert len(children) >= 2, "the learner and the car should be running"
         time.sleep(3.0)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        _, err = terminate(proc, timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
     gone, alive = psutil.wait_procs(children, timeout=10)

@@ -5,7 +5,6 @@ against a telemetry publisher, `viable kernel show --rrd`, and a real `viable tr
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from shared.keys import CarKeys, FleetKeys  # noqa: E402
 from shared.messages import (LearnerReport, MessageError, decode_learner_stats, encode_learner_stats,  # noqa: E402
                              encode_telemetry)
 from tests.test_recorder import telemetry, temporal_rows  # noqa: E402
+from tests.processes import terminate  # noqa: E402
 from tests.wire_util import endpoint, listen_config, wait_until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,11 +57,8 @@ def test_view_records_every_car_of_a_fleet_from_a_telemetry_publisher(tmp_path):
                 time.sleep(0.002)
             pubs["car0"].put(b"\x93not telemetry")
             time.sleep(0.5)
-            proc.send_signal(signal.SIGTERM)
-            out, err = proc.communicate(timeout=30)
         finally:
-            if proc.poll() is None:
-                proc.kill()
+            out, err = terminate(proc, timeout=30)
     assert proc.returncode == 0, err[-2000:]
     result = json.loads(out)
     assert result["frames"] == 80 and result["log_errors"] == 0
