@@ -47,6 +47,8 @@ class DistributedConfig:
     checkpoint_every_s: float = 30.0
     spool_batches: int = 10_000         # each car's spool bound (batches)
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
+    flow_window: int = 0                # > 0: each car pauses while more transitions than this are not yet
+                                        # stored at the learner (ActorNodeConfig.flow_window; 0: never)
     td3: dict = field(default_factory=dict)     # TD3Config changes over the recipe
 
 
@@ -140,13 +142,15 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
     platform = SimPlatform(SimCar(track, SimConfig(speed=actor_cfg.speed)), seed=cfg.seed + 1000 * index)
     actor = Actor(untrained_policy(), supervisor, None, actor_cfg)
     node = ActorNodeConfig(period_s=0.1 / cfg.speedup, steps=cfg.steps, stop_after_clean_laps=cfg.clean_laps,
-                           spool_dir=str(Path(run_dir) / "spool" / car), spool_batches=cfg.spool_batches)
+                           spool_dir=str(Path(run_dir) / "spool" / car), spool_batches=cfg.spool_batches,
+                           flow_window=cfg.flow_window)
 
     def on_step(step, s, info):
         if step % 10 == 0 or step == 1:
             sender = actor.adder.__self__                  # the actor's adder is its ExperienceSender's put
             status.put((car, {"step": step, "laps": actor.stats.laps, "interventions": actor.stats.interventions,
                               "version": actor.policy_version, "queued": sender.queued,
+                              "in_flight": sender.in_flight,
                               "spool_batches": len(sender.spool.batches)}))
 
     config = make_config("peer", connect=[endpoint], gossip=not only_endpoint)

@@ -24,7 +24,10 @@ known gaps of a stream the car has left behind.
 Acks (`<car>/ack`: stream and highest contiguous seq) go out after storing
 (`ack="stored"`), or only when the caller says its checkpoint holds the data
 (`ack="manual"`, `acknowledge(state)`), so that a learner killed between checkpoints
-can still pull back what it lost from the actors' spools.
+can still pull back what it lost from the actors' spools.  In both modes each car also
+hears, at most every `ack_every_s` while its stream advances, how far it is stored
+(the ack's `stored`; the durable `seq` unchanged): what a flow-controlled simulated car
+paces itself by.
 
 The state is exported/imported with the learner's checkpoint: take the snapshot of the
 replay buffer and `export_state()` together while holding `receiver.lock`, which the
@@ -140,13 +143,16 @@ class _Stream:
     duplicates: int = 0             # transitions received again (re-sends, replays)
     pulls: int = 0
     closed: bool = False            # the car has moved on to another stream
+    reported: int = -1              # the highest `stored` sent to the car
+    reported_at: float = 0.0        # monotonic time it was sent
 
 
 class ExperienceReceiver:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, sink: Callable[[ExperienceBatch], None], *,
                  obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
                  cars: Iterable[str] | None = None, max_streams: int = 1024, queue_size: int = 4096,
-                 pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256):
+                 pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
+                 ack_every_s: float = 0.1):
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
         self.session, self.fleet, self.sink = session, fleet, sink
@@ -154,6 +160,7 @@ class ExperienceReceiver:
         self.only_cars = set(cars) if cars is not None else None
         self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
+        self.ack_every_s = ack_every_s
         self.lock = threading.RLock()               # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
@@ -258,8 +265,7 @@ class ExperienceReceiver:
                     self._handle(*item)
                 else:                                       # caught up: look for what never arrived
                     self._sync_idle_cars()
-                if self.ack_mode == "stored":
-                    self._ack_progress()
+                self._ack_progress()
             except Exception:
                 log.exception("experience receiver: unexpected error (continuing)")
 
@@ -400,20 +406,29 @@ class ExperienceReceiver:
                 self._pull(car, stream, st.seqs.next)
 
     def _ack_progress(self) -> None:
+        """Tell each car whose stream advanced how far it is stored, at most every
+        `ack_every_s`; durable too with ack="stored", else the durable seq stays the last
+        `acknowledge` sent."""
+        now = time.monotonic()
         for (car, stream), st in list(self.streams.items()):
-            if not st.closed and st.seqs.next - 1 > st.acked:
-                self._send_ack(car, stream, st.seqs.next - 1)
+            stored = st.seqs.next - 1
+            if st.closed or stored <= st.reported or now - st.reported_at < self.ack_every_s:
+                continue
+            self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked)
 
     def _send_ack(self, car: str, stream: str, seq: int) -> None:
+        """Ack `seq` durably, and as stored whatever of the stream is stored now."""
+        st = self.streams.get((car, stream))
+        stored = max(seq, st.seqs.next - 1) if st is not None else seq
         try:
-            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq)),
+            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq, stored)),
                              congestion_control=zenoh.CongestionControl.DROP)
         except zenoh.ZError as e:
             log.warning("experience receiver: ack to %s failed: %s", car, e)
             return
-        st = self.streams.get((car, stream))
         if st is not None:
             st.acked = max(st.acked, seq)
+            st.reported, st.reported_at = max(st.reported, stored), time.monotonic()
 
     @property
     def queued(self) -> int:

@@ -113,8 +113,9 @@ class VersionGate:
 # Validation helpers
 
 
-def _unpack(payload: Any, limit: int, kind: str, fields: Iterable[str]) -> dict:
-    """Size check, unpack, schema, kind and the exact field set."""
+def _unpack(payload: Any, limit: int, kind: str, fields: Iterable[str], optional: Iterable[str] = ()) -> dict:
+    """Size check, unpack, schema, kind and the exact field set (`fields`, and any of
+    `optional`: fields added later, which older senders leave out)."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise MessageError("type", f"payload is {type(payload).__name__}, expected bytes")
     if len(payload) > limit:
@@ -131,8 +132,9 @@ def _unpack(payload: Any, limit: int, kind: str, fields: Iterable[str]) -> dict:
     if msg.get("kind") != kind:
         raise MessageError("kind", f"kind {msg.get('kind')!r}, expected {kind!r}")
     expected = {"schema", "kind", *fields}
-    if set(msg) != expected:
-        missing, extra = sorted(expected - set(msg)), sorted(set(msg) - expected)
+    allowed = expected | set(optional)
+    if not expected <= set(msg) <= allowed:
+        missing, extra = sorted(expected - set(msg)), sorted(set(msg) - allowed)
         raise MessageError("field", f"{kind}: missing {missing}, unexpected {extra}")
     return msg
 
@@ -354,22 +356,35 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
 
 @dataclass(frozen=True)
 class Ack:
-    """The learner has stored every transition of `car`'s `stream` up to and including
-    `seq` (-1: none yet)."""
+    """The learner holds every transition of `car`'s `stream` up to and including `seq`
+    durably (-1: none yet): the actor may delete them from its spool.  `stored` (>= `seq`;
+    default `seq`) is how far it has stored them in replay, not yet durably: a
+    flow-controlled simulated car paces itself by it, and deletes nothing on it."""
 
     car: str
     stream: str
     seq: int
+    stored: int | None = None
+
+    def __post_init__(self):
+        if self.stored is None:
+            object.__setattr__(self, "stored", self.seq)
 
 
 def encode_ack(ack: Ack) -> bytes:
-    return _pack({"schema": SCHEMA_VERSION, "kind": "ack", "car": ack.car, "stream": ack.stream,
-                  "seq": int(ack.seq)})
+    msg = {"schema": SCHEMA_VERSION, "kind": "ack", "car": ack.car, "stream": ack.stream, "seq": int(ack.seq)}
+    if ack.stored != ack.seq:               # left out when equal: what an older actor decodes
+        msg["stored"] = int(ack.stored)
+    return _pack(msg)
 
 
 def decode_ack(payload: bytes) -> Ack:
-    m = _unpack(payload, MAX_ACK_BYTES, "ack", ("car", "stream", "seq"))
-    return Ack(_car(m), _stream(m), _int(m, "seq", -1))
+    m = _unpack(payload, MAX_ACK_BYTES, "ack", ("car", "stream", "seq"), optional=("stored",))
+    seq = _int(m, "seq", -1)
+    stored = _int(m, "stored", -1) if "stored" in m else seq
+    if stored < seq:
+        raise MessageError("range", f"ack stored = {stored} below the durable seq {seq}")
+    return Ack(_car(m), _stream(m), seq, stored)
 
 
 @dataclass(frozen=True)

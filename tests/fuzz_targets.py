@@ -146,7 +146,7 @@ def _message_targets() -> list[Target]:
         Target("experience", [m.encode_experience(make_batch(n=n)) for n in (1, 3)],
                lambda d: m.decode_experience(d, obs_dim=20), (MessageError,), reason),
         Target("policy_weights", [m.encode_policy(make_weights(v)) for v in (4, 5)], policy, (MessageError,), reason),
-        Target("ack", [m.encode_ack(Ack("car1", STREAM, 41))], m.decode_ack, (MessageError,), reason),
+        Target("ack", [m.encode_ack(Ack("car1", STREAM, 41)), m.encode_ack(Ack("car1", STREAM, 41, 97))], m.decode_ack, (MessageError,), reason),
         Target("replay_reply", [m.encode_replay_status(ReplayStatus("car1", STREAM, 20, 80, 60)),
                                 m.encode_experience(make_batch(n=1))],
                m.decode_replay_reply, (MessageError,), reason),

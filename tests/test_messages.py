@@ -115,6 +115,22 @@ def test_ack_and_replay_status_round_trip_and_validate():
     assert reason(m.decode_replay_reply, m.encode_ack(Ack("car1", STREAM, 1))) == "kind"
 
 
+def test_ack_stored_is_optional_at_least_seq_and_validated():
+    progress = Ack("car1", STREAM, 41, 97)                      # durable to 41, in replay to 97
+    assert m.decode_ack(m.encode_ack(progress)) == progress
+    assert Ack("car1", STREAM, 41).stored == 41
+    durable_only = m.encode_ack(Ack("car1", STREAM, 41))
+    assert "stored" not in msgpack.unpackb(durable_only, raw=False)     # what an older actor decodes
+    assert m.decode_ack(durable_only).stored == 41              # an older learner's ack: stored = seq
+    good = m.encode_ack(progress)
+    assert reason(m.decode_ack, repack(good, stored=40)) == "range"     # below the durable seq
+    assert reason(m.decode_ack, repack(good, stored="97")) == "type"
+    assert m.decode_ack(repack(good, stored=None)) == Ack("car1", STREAM, 41)      # (None: left out)
+    assert reason(m.decode_ack, repack(good, stored=True)) == "type"
+    assert reason(m.decode_ack, repack(good, extra=1)) == "field"
+    assert reason(m.decode_ack, repack(good, seq=None)) == "field"     # the durable seq is not optional
+
+
 # --- policy ----------------------------------------------------------------------------
 
 def test_policy_round_trip_keeps_weights_and_digest():
@@ -207,7 +223,7 @@ def test_rejections_count_by_reason_and_log_each_reason_once(caplog):
 # --- property: decoders never crash, only refuse ----------------------------------------
 
 DECODERS = (m.decode_experience, m.decode_policy, m.decode_ack, m.decode_telemetry, m.decode_replay_reply)
-GOOD = (m.encode_experience(make_batch(n=3)), m.encode_policy(make_weights()), m.encode_ack(Ack("car1", STREAM, 5)),
+GOOD = (m.encode_experience(make_batch(n=3)), m.encode_policy(make_weights()), m.encode_ack(Ack("car1", STREAM, 5, 9)),
         m.encode_telemetry(Telemetry("car1", 1, 1.0, (0.0, 0.0, 0.0), 1.0, 0.0, 0.0, False, 0)),
         m.encode_replay_status(ReplayStatus("car1", STREAM, 0, 10, 10)))
 

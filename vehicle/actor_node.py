@@ -11,6 +11,13 @@ While the platform holds the car (`sensors().info["stop"]`: the real car's watch
 saw a stale scan or pose, a jump, an overrun) the actor does not act: it commands
 speed 0, ends the episode, and records nothing, because what happens to a held car
 says nothing about the action that was chosen before.
+
+A simulated car running faster than real time may be flow-controlled
+(`ActorNodeConfig.flow_window` > 0): its clock can wait where a real car's cannot, so
+after a step its loop pauses while more than the window of its transitions are not yet
+stored at the learner (the learner's acks say how far).  A burst of simulated cars then
+runs as fast as the learner takes their experience, instead of overflowing the queues
+between them.  0 (the default, and what a real car or a paced simulator uses): never wait.
 """
 
 from __future__ import annotations
@@ -46,6 +53,8 @@ class ActorNodeConfig:
     fetch_timeout_s: float = 2.0        # how long to ask for the learner's current policy at start
     drain_timeout_s: float = 15.0       # after driving, wait this long for the learner to ack everything
     scan_decimation: int = 4            # telemetry carries every n-th beam
+    flow_window: int = 0                # simulated cars only: pause while more transitions than this are
+                                        # not yet stored at the learner (0: never pause; a real car's value)
 
 
 @dataclass
@@ -76,7 +85,8 @@ def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, con
     actor.adder = sender.put
     try:
         policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
-        result = _loop(platform, actor, policies, telemetry, keys.car, config, stop, on_step, reset)
+        in_flight = (lambda: sender.in_flight) if config.flow_window > 0 else None
+        result = _loop(platform, actor, policies, telemetry, keys.car, config, stop, on_step, reset, in_flight)
         if park is not None:
             park()
         result["unacked_at_exit"] = _drain(sender, config.drain_timeout_s)
@@ -112,9 +122,21 @@ def _warm_up(platform, actor: Actor) -> None:
         actor.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=0.0)
 
 
-def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, reset) -> dict:
+def _wait_for_learner(in_flight: Callable[[], int], window: int, stop: threading.Event) -> float:
+    """Flow control: sleep (briefly, stop-aware) while more than `window` transitions are
+    not yet stored at the learner; returns the seconds waited."""
+    if in_flight() <= window:
+        return 0.0
+    start = time.monotonic()
+    while in_flight() > window and not stop.wait(0.002):
+        pass
+    return time.monotonic() - start
+
+
+def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, reset, in_flight=None) -> dict:
     _warm_up(platform, actor)
     timing = ControlTiming([])
+    flow_waits, flow_wait_s = 0, 0.0                  # pauses for the learner (flow control) and their time
     speed = actor.config.speed
     clean_laps = 0
     lap_interventions = 0
@@ -163,6 +185,12 @@ def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, rese
             if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
                 break
 
+        if in_flight is not None:                     # a paused simulator's clock stops: its periods exclude it
+            waited = _wait_for_learner(in_flight, config.flow_window, stop)
+            if waited:
+                flow_waits, flow_wait_s = flow_waits + 1, flow_wait_s + waited
+                deadline += waited
+                last += waited
         deadline += config.period_s
         wait = deadline - time.monotonic()
         if wait > 0:
@@ -175,7 +203,8 @@ def _loop(platform, actor, policies, telemetry, car, config, stop, on_step, rese
             "clean_laps": clean_laps, "interventions": st.interventions, "emergencies": st.emergencies,
             "crashes": st.crashes, "transitions_produced": st.transitions + st.counterfactuals,
             "policy_version": actor.policy_version, "policy_swaps": st.policy_swaps,
-            "held_steps": held, "held_by_reason": holds, "control_period_ms": timing.summary()}
+            "held_steps": held, "held_by_reason": holds, "control_period_ms": timing.summary(),
+            "flow_waits": flow_waits, "flow_wait_s": round(flow_wait_s, 3)}
 
 
 def _percentiles(values: list) -> dict:

@@ -14,7 +14,9 @@ thread groups transitions into batches (`batch_size` of them, or whatever has wa
 `max_delay_s`), numbers them, writes them to the spool, and publishes them with a
 reliable, blocking publisher, so a congested link slows this thread only.  Dropped
 transitions get seqs too (`Spool.skip`), so the learner sees and counts the gap.  It also
-applies the learner's acks (deleting acknowledged batches from the spool), serves the
+applies the learner's acks (deleting the durably acknowledged batches from the spool;
+an ack's `stored`, how far the learner's replay holds the stream, only sets
+`in_flight`, what a flow-controlled simulated car paces itself by), serves the
 `experience/replay` queryable from the spool (the learner pulls what it lacks; the
 sender never guesses), and holds the actor's liveliness token `<car>/alive/actor`.
 Zenoh callbacks only append to deques; the spool is touched by this thread alone.
@@ -58,6 +60,7 @@ class ExperienceSender:
         self._base = spool.next_seq             # the seq of the first transition put
         self._produced = spool.produced_counter()
         self._oldest_at = 0.0       # when the oldest waiting transition arrived (sender thread)
+        self._stored = spool.acked  # the highest seq the learner said it stored (sender thread)
         self._acks: collections.deque = collections.deque()      # from the ack callback
         self._queries: collections.deque = collections.deque()   # from the replay queryable
         self.rejected = Rejections("ack")
@@ -88,6 +91,13 @@ class ExperienceSender:
     def queued(self) -> int:
         """Transitions waiting for the sender thread."""
         return len(self._queue)
+
+    @property
+    def in_flight(self) -> int:
+        """Transitions put but not yet stored at the learner (as its last ack said): in
+        the queue, the spool, on the wire or in the learner's queues.  Read by the
+        control loop without a lock (two int reads)."""
+        return max(0, self._base + self._puts - 1 - self._stored)
 
     @property
     def listening(self) -> bool:
@@ -197,7 +207,7 @@ class ExperienceSender:
             log.warning("experience sender: publish of seq %d failed: %s", seq, e)
 
     def _apply_acks(self) -> None:
-        highest = None
+        highest = stored = None
         while self._acks:
             try:
                 ack = decode_ack(self._acks.popleft())
@@ -211,8 +221,11 @@ class ExperienceSender:
                 self.rejected.count(MessageError("stream", f"ack for stream {ack.stream}"), self.keys.ack)
                 continue
             highest = ack.seq if highest is None else max(highest, ack.seq)
+            stored = ack.stored if stored is None else max(stored, ack.stored)
         if highest is not None and highest > self.spool.acked:
             self.spool.ack(highest)
+        if stored is not None and stored > self._stored:
+            self._stored = min(stored, self.spool.next_seq - 1)     # never beyond what was assigned
 
     def _serve_queries(self) -> None:
         while self._queries:
@@ -248,6 +261,7 @@ class ExperienceSender:
 
     def stats(self) -> dict:
         return {"transitions_put": self._puts, "queued": len(self._queue), "dropped_queue_full": self.dropped,
+                "in_flight": self.in_flight, "stored_seq": self._stored,
                 "batches_published": self.batches_published, "replays_served": self.replays_served,
                 "publish_errors": self.publish_errors,
                 "acks_rejected": self.rejected.as_dict(),

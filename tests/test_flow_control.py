@@ -1,0 +1,101 @@
+"""Flow control of simulated cars: a car stepping as fast as it can pauses while more
+than its window of transitions is not yet stored at the learner, resumes as the
+learner's acks say it stored them, and loses nothing however slow the learner is."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from fakes import LookaheadSupervisor, constant_policy
+from learner.experience_receiver import ExperienceReceiver, StoredCounter
+from shared.keys import CarKeys, FleetKeys
+from vehicle.actor import Actor, ActorConfig
+from vehicle.actor_node import ActorNodeConfig, run_actor
+from vehicle.sim import SimCar
+from vehicle.sim.platform import SimPlatform
+
+from wire_util import sessions, wait_until
+
+FLEET = "lab"
+BURST = 1e-6                    # a control period no step meets: as fast as it can
+
+
+class Car(threading.Thread):
+    """One simulated car's actor node on its own session, stepping flat out."""
+
+    def __init__(self, ring, session, tmp_path, name: str, steps: int, window: int, drain_s: float):
+        super().__init__(daemon=True)
+        actor = Actor(constant_policy(0.0), LookaheadSupervisor(ring), None,
+                      ActorConfig(exploration_noise=0.1, counterfactuals=2, seed=hash(name) % 1000))
+        self.platform = SimPlatform(SimCar(ring), seed=0)
+        self.args = (self.platform, actor, session, CarKeys(FLEET, name),
+                     ActorNodeConfig(period_s=BURST, steps=steps, spool_dir=str(tmp_path / "spool" / name),
+                                     fetch_timeout_s=0.1, drain_timeout_s=drain_s, flow_window=window))
+        self.stop, self.steps, self.result = threading.Event(), 0, None
+
+    def run(self):
+        self.result = run_actor(*self.args, self.stop, on_step=self._on_step, reset=self.platform.reset)
+
+    def _on_step(self, step, _s, _info):
+        self.steps = step
+
+
+def test_a_flow_controlled_car_pauses_without_a_learner_and_resumes_when_it_stores(ring, tmp_path):
+    window = 60
+    with sessions(tmp_path) as (car_session, learner_session):
+        car = Car(ring, car_session, tmp_path, "car1", steps=400, window=window, drain_s=0.1)
+        car.start()
+        try:
+            wait_until(lambda: car.steps > 0, what="the car to drive")
+            time.sleep(1.0)                                 # no learner: it stops at its window
+            paused_at = car.steps
+            time.sleep(0.5)
+            assert car.steps == paused_at, "a car with nothing stored does not drive on"
+            assert paused_at <= window, paused_at           # >= 1 transition a step, a few a step here
+            store = StoredCounter()
+            # The learner node's mode: nothing durably acknowledged, only progress acks.
+            with ExperienceReceiver(learner_session, FleetKeys(FLEET), store, ack="manual"):
+                car.join(30)
+                assert not car.is_alive(), "the car resumed once the learner stored its experience"
+        finally:
+            car.stop.set()
+            car.join(10)
+    r = car.result
+    assert r["steps"] == 400 and r["flow_waits"] > 0 and r["flow_wait_s"] >= 1.0
+    assert store.exactly_once("car1", r["transitions_produced"])
+    assert r["experience"]["spool_acked"] == -1, "progress acks delete nothing from the spool"
+    assert r["control_period_ms"]["max"] < 1000, "the pause is not counted as a control period"
+
+
+def test_bursting_cars_into_a_slow_learner_lose_nothing(ring, tmp_path):
+    cars, window, steps = 3, 40, 600
+    slow = StoredCounter()
+
+    def sink(batch):                    # a learner far slower than the cars
+        time.sleep(0.002)
+        slow(batch)
+
+    with sessions(tmp_path, n_connecting=cars) as (learner_session, *car_sessions):
+        # A queue no bigger than what the windows let be in flight, even one transition a batch.
+        receiver = ExperienceReceiver(learner_session, FleetKeys(FLEET), sink, queue_size=cars * (window + 3))
+        with receiver:
+            fleet = [Car(ring, s, tmp_path, f"car{i}", steps=steps, window=window, drain_s=10.0)
+                     for i, s in enumerate(car_sessions)]
+            for car in fleet:
+                car.start()
+            try:
+                for car in fleet:
+                    car.join(60)
+                    assert not car.is_alive()
+            finally:
+                for car in fleet:
+                    car.stop.set()
+                    car.join(10)
+            stats = receiver.stats()
+    assert stats["queue_drops"] == 0 and stats["skipped"] == 0
+    for i, car in enumerate(fleet):
+        r = car.result
+        assert r["steps"] == steps and r["flow_waits"] > 0, r
+        assert r["experience"]["dropped_queue_full"] == 0 and r["unacked_at_exit"] == 0
+        assert slow.exactly_once(f"car{i}", r["transitions_produced"])
