@@ -3,14 +3,17 @@ spool, sender) feed one learner over Zenoh on this machine, for a fixed time, in
 modes:
 
     paced   each car drives at 10 Hz, as on the track
-    burst   each car steps as fast as it can (no control period)
+    burst   each car steps as fast as the learner takes its experience: no control
+            period, flow-controlled: a car pauses while more than its window of
+            transitions is not yet stored at the learner (`shared.flow.flow_window`:
+            8 cars x (479 + one step's 33) <= the receiver's queue of 4096 batches)
 
 The learner trains flat out (the heaviest case for ingest).  Printed as one JSON
 object, per mode: transitions produced at the cars and stored at the learner (and any
 loss, counted), ingest rate (transitions/s), the learner's update rate, the learner's
 resident memory over time (flat once the replay buffer is full), and the queue lengths
 sampled once a second (the receiver's queue and the learner's inbox; each car's sender
-queue and spool backlog) -- flat, not growing.
+queue, transitions in flight and spool backlog) -- flat, not growing.
 
     python benchmarks/load.py                       # 8 cars, 10 minutes per mode
     python benchmarks/load.py --minutes 1 --modes paced
@@ -60,10 +63,11 @@ def trend(samples: list[tuple[float, float]], after_s: float) -> dict:
 
 def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
     cfg = DistributedConfig(steps=0, clean_laps=0, eval_laps=0, record=False, actors=cars, flat_out=True,
-                            speedup=1.0 if mode == "paced" else BURST_SPEEDUP, checkpoint_every_s=30.0)
+                            speedup=1.0 if mode == "paced" else BURST_SPEEDUP, checkpoint_every_s=30.0,
+                            flow_window=0 if mode == "paced" else None)      # None: sized for the cars
     run = LocalRun(cfg, run_dir)
     samples: dict[str, list] = {"rss_mb": [], "receiver_queued": [], "inbox": [], "sender_queued": [],
-                                "spool_batches": [], "stored": [], "updates": []}
+                                "in_flight": [], "spool_batches": [], "stored": [], "updates": []}
     last: dict[str, dict] = {}
     buffer_full_at = None
     try:
@@ -88,6 +92,7 @@ def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
                 car_rows = [last[c] for c in run.cars if c in last]
                 if car_rows:
                     samples["sender_queued"].append((t, max(r["queued"] for r in car_rows)))
+                    samples["in_flight"].append((t, max(r["in_flight"] for r in car_rows)))
                     samples["spool_batches"].append((t, max(r["spool_batches"] for r in car_rows)))
             if not run.process("learner").is_alive():
                 raise RuntimeError("the learner died")
@@ -107,11 +112,13 @@ def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
     steady = [(t, v) for t, v in stored_series if t >= settle]
     ups = [(t, v) for t, v in samples["updates"] if t >= settle]
     return {
-        "mode": mode, "cars": cars, "drove_s": round(drove_s, 1),
+        "mode": mode, "cars": cars, "drove_s": round(drove_s, 1), "flow_window": run.cfg.flow_window,
         "steps": sum(a["steps"] for a in actors.values()),
         "collisions": sum(a["crashes"] for a in actors.values()),
         "control_period_ms_p99_worst": max(a["control_period_ms"]["p99"] for a in actors.values()),
         "overruns": sum(a["control_period_ms"]["overruns"] for a in actors.values()),
+        "flow_waits": sum(a["flow_waits"] for a in actors.values()),
+        "flow_wait_s_per_car": round(sum(a["flow_wait_s"] for a in actors.values()) / cars, 1),
         "transitions_produced": produced,
         "transitions_stored": learner["transitions_stored"],
         "all_ingested": learner["transitions_stored"] == produced
@@ -131,6 +138,7 @@ def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
         "receiver_queued": trend(samples["receiver_queued"], settle),
         "learner_inbox": trend(samples["inbox"], settle),
         "sender_queued_max_over_cars": trend(samples["sender_queued"], settle),
+        "in_flight_max_over_cars": trend(samples["in_flight"], settle),
         "spool_batches_max_over_cars": trend(samples["spool_batches"], settle),
     }
 

@@ -5,7 +5,9 @@ on this machine exactly as a car and a laptop would over WiFi: the learner liste
 a loopback TCP port, each actor connects.  Each car drives in real time (10 Hz, or
 `speedup` times faster) until it has driven `clean_laps` laps in a row without an
 intervention, or `steps` steps; then the learner writes its final checkpoint and
-policy, and the policy is evaluated without the supervisor.  RUN_DIR gets the policy,
+policy, and the policy is evaluated without the supervisor.  Cars faster than real time
+may be flow-controlled (`flow_window`): each then runs only as fast as the learner
+stores its experience.  RUN_DIR gets the policy,
 the checkpoint, the recording, each node's figures and summary.json.
 """
 
@@ -18,13 +20,14 @@ import signal
 import socket
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from shared.atomic import write_json
+from shared.flow import flow_window
 
 SUMMARY = "summary.json"
 RECORDING = "recording.rrd"
@@ -47,8 +50,9 @@ class DistributedConfig:
     checkpoint_every_s: float = 30.0
     spool_batches: int = 10_000         # each car's spool bound (batches)
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
-    flow_window: int = 0                # > 0: each car pauses while more transitions than this are not yet
-                                        # stored at the learner (ActorNodeConfig.flow_window; 0: never)
+    flow_window: int | None = 0         # > 0: each car pauses while more transitions than this are not yet
+                                        # stored at the learner (ActorNodeConfig.flow_window); 0: never;
+                                        # None: shared.flow.flow_window for these cars and this recipe
     td3: dict = field(default_factory=dict)     # TD3Config changes over the recipe
 
 
@@ -176,13 +180,16 @@ class LocalRun:
         from learner.supervision import kernel_for
         from viable.commands.common import load_map
 
-        self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.track = load_map(cfg.map)
         train = _train_config(cfg)
         if cfg.kernel is None:
             kernel_for(self.track, speed=train.speed)      # build once, cached, before the cars start
         self._actor_config = actor_config(train, self.track)
+        if cfg.flow_window is None:
+            cfg = replace(cfg, flow_window=flow_window(cfg.actors, 1 + self._actor_config.counterfactuals))
+        self.cfg = cfg
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.ctx = mp.get_context("spawn")
         self.cars = [f"car{i}" for i in range(cfg.actors)]
@@ -197,8 +204,6 @@ class LocalRun:
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),
         connecting to the learner's endpoint, or only to `endpoint` (e.g. a relay between)."""
-        from dataclasses import replace
-
         car = self.cars[i]
         cfg = replace(self._actor_config, seed=self._actor_config.seed + 1000 * i)
         return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), endpoint or self.endpoint, car, i,
@@ -288,7 +293,7 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     failed = [p.name for p, _ in run.procs.values() if p.exitcode not in (0, None)]
     if failed and not interrupted:
         raise RuntimeError(f"{', '.join(failed)} failed; see the log above")
-    return _summarise(cfg, run.run_dir, run.track, run.cars, {k: round(v, 2) for k, v in timeline.items()},
+    return _summarise(run.cfg, run.run_dir, run.track, run.cars, {k: round(v, 2) for k, v in timeline.items()},
                       interrupted)
 
 

@@ -47,6 +47,7 @@ from typing import Callable, Iterable
 
 import zenoh
 
+from shared.flow import RECEIVER_QUEUE_BATCHES
 from shared.keys import FleetKeys
 from shared.messages import (Ack, ExperienceBatch, MessageError, Rejections, ReplayStatus, decode_experience,
                              decode_replay_reply, encode_ack, is_stream_id)
@@ -150,7 +151,8 @@ class _Stream:
 class ExperienceReceiver:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, sink: Callable[[ExperienceBatch], None], *,
                  obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
-                 cars: Iterable[str] | None = None, max_streams: int = 1024, queue_size: int = 4096,
+                 cars: Iterable[str] | None = None, max_streams: int = 1024,
+                 queue_size: int = RECEIVER_QUEUE_BATCHES,
                  pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
                  ack_every_s: float = 0.1):
         if ack not in ("stored", "manual"):

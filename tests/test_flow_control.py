@@ -9,6 +9,7 @@ import time
 
 from fakes import LookaheadSupervisor, constant_policy
 from learner.experience_receiver import ExperienceReceiver, StoredCounter
+from shared.flow import RECEIVER_QUEUE_BATCHES, flow_window
 from shared.keys import CarKeys, FleetKeys
 from vehicle.actor import Actor, ActorConfig
 from vehicle.actor_node import ActorNodeConfig, run_actor
@@ -99,3 +100,13 @@ def test_bursting_cars_into_a_slow_learner_lose_nothing(ring, tmp_path):
         assert r["steps"] == steps and r["flow_waits"] > 0, r
         assert r["experience"]["dropped_queue_full"] == 0 and r["unacked_at_exit"] == 0
         assert slow.exactly_once(f"car{i}", r["transitions_produced"])
+
+
+def test_the_window_keeps_the_receiver_queue_from_overflowing_at_one_transition_a_batch():
+    for cars in (1, 2, 8, 31):
+        for step in (1, 33):
+            w = flow_window(cars, step)
+            assert w >= 1 and cars * (w + step) <= RECEIVER_QUEUE_BATCHES
+            assert cars * (w + 1 + step) > RECEIVER_QUEUE_BATCHES - cars, "and not much smaller"
+    assert flow_window(8, 33) == 479
+    assert ExperienceReceiver.__init__.__kwdefaults__["queue_size"] == RECEIVER_QUEUE_BATCHES

@@ -7,7 +7,10 @@ loopback config from deploy/loopback/), takes the fleet and car from its
   config's `metadata.viable.ros2` topics), or `viable fake-car` standing in for it; the
   supervisor checks every action from the particle filter's pose, and while the
   platform's watchdog holds the car at speed 0 the actor records nothing;
-- `--platform sim`: the simulated car, in real time (10 Hz) or `--speedup` times faster.
+- `--platform sim`: the simulated car, in real time (10 Hz) or `--speedup` times faster;
+  faster than real time its clock may wait, so by default it is flow-controlled: it
+  pauses while more than `--flow-window` of its transitions are not yet stored at the
+  learner, running as fast as the learner takes them (a real car's loop never waits).
 Experience goes to the learner, weights come back; without a learner the car drives on
 under the supervisor.  It stops on SIGTERM or Ctrl-C (or after `--steps`): the car is
 parked at speed 0, the learner gets a few seconds to acknowledge what it was sent (the
@@ -46,6 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, metavar="X",
                    help="run the control loop X times faster: the simulator, or a `viable fake-car --speedup X`; "
                         "never a real car (default: 1 = 10 Hz)")
+    p.add_argument("--flow-window", type=non_negative_int, default=None, metavar="N",
+                   help="sim only: pause while more than N transitions are not yet stored at the learner (0: never; "
+                        "default with --speedup > 1: the learner's receiver queue less one step, 4063 with the fast "
+                        "recipe, for a car alone; with C such cars, 4096/C - 33 keeps that queue from ever "
+                        "overflowing; else 0)")
     p.add_argument("--recipe", choices=("fast", "paper"), default="fast",
                    help="what the actor labels per step; the learner's recipe (default: fast)")
     p.add_argument("--seed", type=int, default=0, help="seed of the exploration noise (and the simulator)")
@@ -62,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from shared.errors import InputError
+    from shared.flow import flow_window
     from shared.zenoh_session import load_config, session, shutdown_on_signals
     from vehicle.actor import Actor
     from vehicle.actor_node import ActorNodeConfig, run_actor, untrained_policy
@@ -71,6 +80,9 @@ def run(args) -> int:
         raise InputError("--speed", f"must be in (0, 10] m/s, got {args.speed}")
     if not args.speedup > 0 or args.drain < 0 or not args.wait_ready > 0:
         raise InputError("--speedup/--drain/--wait-ready", "must be positive")
+    if args.platform == "ros2" and args.flow_window:
+        raise InputError("--flow-window", "only a simulated car may wait for the learner; a car's (and the fake "
+                                          "car's) clock does not stop")
     node_config = load_config(args.config)
     track = load_map(args.map)
     supervisor = _supervisor(args, track)
@@ -79,8 +91,12 @@ def run(args) -> int:
     keys = node_config.car_keys
     spool = Path(args.spool) if args.spool else (Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" /
                                                                      "viable")) / "spool" / keys.fleet / keys.car)
+    window = args.flow_window
+    if window is None:
+        sim_faster = args.platform == "sim" and args.speedup > 1
+        window = flow_window(1, 1 + actor.config.counterfactuals) if sim_faster else 0
     loop = ActorNodeConfig(period_s=0.1 / args.speedup, steps=args.steps, stop_after_clean_laps=args.clean_laps,
-                           spool_dir=str(spool), drain_timeout_s=args.drain)
+                           spool_dir=str(spool), drain_timeout_s=args.drain, flow_window=window)
     stop = shutdown_on_signals()
 
     with session(node_config) as s:
@@ -117,7 +133,9 @@ def run(args) -> int:
         print(f"actor {keys.car}: {summary['steps']} steps, {summary['laps']} laps, {summary['interventions']} "
               f"interventions, {summary['transitions_produced']} transitions "
               f"({summary['unacked_at_exit']} unacknowledged, kept in the spool), policy version "
-              f"{summary['policy_version']}; control period p99 {summary['control_period_ms']['p99']} ms")
+              f"{summary['policy_version']}; control period p99 {summary['control_period_ms']['p99']} ms"
+              + (f"; paused {summary['flow_waits']} times ({summary['flow_wait_s']} s) for the learner"
+                 if summary["flow_waits"] else ""))
     return 0
 
 

@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated cars feeding one learner (distributed only; default: 1)")
     p.add_argument("--speedup", type=float, default=1.0, metavar="X",
                    help="run the simulated cars X times faster than real time (distributed only; default: 1)")
+    p.add_argument("--flow-window", type=non_negative_int, default=None, metavar="N",
+                   help="a car faster than real time pauses while more than N of its transitions are not yet "
+                        "stored at the learner, so it runs only as fast as the learner takes them (0: never pause; "
+                        "default: sized for --actors when --speedup > 1, else 0; distributed only)")
     p.add_argument("--clean-laps", type=non_negative_int, default=2, metavar="N",
                    help="stop once a car drives N laps in a row without an intervention (0: run all steps; "
                         "distributed only; default: 2)")
@@ -136,7 +140,9 @@ def _run_distributed(args, track) -> int:
     cfg = DistributedConfig(map=args.map, kernel=args.kernel, steps=args.steps, clean_laps=args.clean_laps,
                             actors=args.actors, speedup=args.speedup, seed=args.seed, recipe=args.recipe or "fast",
                             eval_laps=args.eval_laps if args.eval_laps else 20, record=args.record,
-                            rerun_connect=args.rerun_connect, td3=td3)
+                            rerun_connect=args.rerun_connect, td3=td3,
+                            flow_window=args.flow_window if args.flow_window is not None
+                            else (None if args.speedup > 1 else 0))
     out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-distributed-s{args.seed}"
     cars: dict = {}
     learner: dict = {}

@@ -1,0 +1,21 @@
+"""Flow control's one size, shared by the car and the learner side.
+
+A flow-controlled simulated car (`ActorNodeConfig.flow_window` > 0) pauses while more
+than its window of transitions is not yet stored at the learner, so everything between
+the two -- its sender queue, the wire, the learner's receiver queue and inbox -- holds
+at most a window per car.  The window below keeps the receiver's queue (a batch an
+entry) from overflowing however small the batches are.
+"""
+
+from __future__ import annotations
+
+RECEIVER_QUEUE_BATCHES = 4096           # experience batches the learner's receiver queues
+
+
+def flow_window(cars: int, step_transitions: int) -> int:
+    """Transitions each of `cars` cars may have in flight so that, even at one transition
+    a batch, the learner's receiver queue cannot overflow.  A car looks after each step,
+    so it can be one step's transitions (`step_transitions`: the driven one plus its
+    counterfactual labels) past its window: cars x (window + step_transitions) <= the
+    queue."""
+    return max(1, RECEIVER_QUEUE_BATCHES // max(1, cars) - step_transitions)
