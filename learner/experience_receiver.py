@@ -27,7 +27,10 @@ Acks (`<car>/ack`: stream and highest contiguous seq) go out after storing
 can still pull back what it lost from the actors' spools.  In both modes each car also
 hears, at most every `ack_every_s` while its stream advances, how far it is stored
 (the ack's `stored`; the durable `seq` unchanged): what a flow-controlled simulated car
-paces itself by.
+paces itself by.  A sink that only queues the batches for their owner (the learner
+node's inbox) makes that "handed to the sink", not "in replay"; with
+`confirm_stored=True` the owner says instead how far its replay holds each stream:
+`marks = stored_marks()` before it drains its queue, `confirm_stored(marks)` after.
 
 The state is exported/imported with the learner's checkpoint: take the snapshot of the
 replay buffer and `export_state()` together while holding `receiver.lock`, which the
@@ -154,7 +157,7 @@ class ExperienceReceiver:
                  cars: Iterable[str] | None = None, max_streams: int = 1024,
                  queue_size: int = RECEIVER_QUEUE_BATCHES,
                  pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
-                 ack_every_s: float = 0.1):
+                 ack_every_s: float = 0.1, confirm_stored: bool = False):
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
         self.session, self.fleet, self.sink = session, fleet, sink
@@ -163,6 +166,7 @@ class ExperienceReceiver:
         self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
         self.ack_every_s = ack_every_s
+        self._confirmed: dict[tuple[str, str], int] | None = {} if confirm_stored else None
         self.lock = threading.RLock()               # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
@@ -244,6 +248,24 @@ class ExperienceReceiver:
                 self.streams[car, stream] = _Stream(CarSeqs.load(d), closed=bool(d.get("closed", False)))
             if is_stream_id(entry.get("current")):
                 self.current[car] = entry["current"]
+
+    def stored_marks(self) -> dict[tuple[str, str], int]:
+        """{(car, stream): highest contiguous seq handed to the sink} now: every batch
+        behind these was handed over before this returns."""
+        with self.lock:
+            return {key: st.seqs.next - 1 for key, st in self.streams.items()}
+
+    def confirm_stored(self, marks: dict[tuple[str, str], int]) -> None:
+        """The sink's owner holds `marks` (from `stored_marks`) in replay now: progress
+        acks may say so (with `confirm_stored=True`)."""
+        if self._confirmed is not None:
+            self._confirmed = marks                 # one reference swap, read by the worker
+
+    def _stored_seq(self, key: tuple[str, str], st: "_Stream") -> int:
+        """How far the stream is stored, as the progress acks say."""
+        stored = st.seqs.next - 1
+        confirmed = self._confirmed
+        return stored if confirmed is None else min(stored, confirmed.get(key, -1))
 
     def acknowledge(self, state: dict | None = None) -> None:
         """Publish acks for `state` (default: what is stored now): the actors may then
@@ -413,7 +435,7 @@ class ExperienceReceiver:
         `acknowledge` sent."""
         now = time.monotonic()
         for (car, stream), st in list(self.streams.items()):
-            stored = st.seqs.next - 1
+            stored = self._stored_seq((car, stream), st)
             if st.closed or stored <= st.reported or now - st.reported_at < self.ack_every_s:
                 continue
             self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked)
@@ -421,7 +443,7 @@ class ExperienceReceiver:
     def _send_ack(self, car: str, stream: str, seq: int) -> None:
         """Ack `seq` durably, and as stored whatever of the stream is stored now."""
         st = self.streams.get((car, stream))
-        stored = max(seq, st.seqs.next - 1) if st is not None else seq
+        stored = max(seq, self._stored_seq((car, stream), st)) if st is not None else seq
         try:
             self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq, stored)),
                              congestion_control=zenoh.CongestionControl.DROP)

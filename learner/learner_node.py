@@ -13,6 +13,9 @@ checkpoint and cover only what *both* files hold (the previous checkpoint's stat
 a car deletes experience only once two checkpoints have it: a learner killed at any
 moment resumes without losing or repeating a transition, and one whose latest file
 turns out damaged falls back to the previous one and pulls the rest from the spools.
+Between those, every 0.1 s, each car hears how far its experience is in replay (an
+ack's `stored`, confirmed by this thread after it drained the inbox): what a
+flow-controlled simulated car paces itself by.
 A restarted learner numbers its policies above any version a car reports running, so
 the cars, which refuse older versions, take its weights at once.
 """
@@ -124,7 +127,7 @@ class LearnerNode:
         self._owed = 0.0
         self._inbox: collections.deque = collections.deque()
         self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
-                                           ack="manual", state=receiver_state)
+                                           ack="manual", state=receiver_state, confirm_stored=True)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
         self._unacked = (receiver_state, self.stats.stored) if receiver_state is not None else None
         self._acked_stored = 0
@@ -253,10 +256,16 @@ class LearnerNode:
         return a
 
     def _drain(self) -> None:
-        if self._inbox:
+        """Store what the inbox holds now (not what arrives meanwhile: a fast fleet would
+        keep this thread from training), then tell the receiver how far replay holds
+        each stream, which the cars' flow control goes by."""
+        marks = self.receiver.stored_marks()        # everything behind these is in the inbox already
+        n = len(self._inbox)
+        if n:
             self._last_data = time.monotonic()
-        while self._inbox:
+        for _ in range(n):
             self._store(self._inbox.popleft())
+        self.receiver.confirm_stored(marks)
 
     def _store(self, b: ExperienceBatch) -> None:
         adder = self._adder(b.car)

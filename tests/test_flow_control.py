@@ -69,6 +69,39 @@ def test_a_flow_controlled_car_pauses_without_a_learner_and_resumes_when_it_stor
     assert r["control_period_ms"]["max"] < 1000, "the pause is not counted as a control period"
 
 
+def test_batches_queued_for_replay_but_not_yet_in_it_hold_the_car(ring, tmp_path):
+    """The learner node's receiver hands batches to an inbox its training thread drains:
+    only what that thread confirms is in replay lets the car go on."""
+    window, inbox, store = 60, [], StoredCounter()
+    with sessions(tmp_path) as (car_session, learner_session):
+        receiver = ExperienceReceiver(learner_session, FleetKeys(FLEET), inbox.append, ack="manual",
+                                      confirm_stored=True)
+        car = Car(ring, car_session, tmp_path, "car1", steps=300, window=window, drain_s=0.1)
+        with receiver:
+            car.start()
+            try:
+                wait_until(lambda: len(inbox) > 0, what="batches in the inbox")
+                time.sleep(1.0)
+                paused_at = car.steps
+                time.sleep(0.5)
+                assert car.steps == paused_at <= window, "handed over is not stored: the car waits"
+                assert receiver.stats()["stored"] > 0
+                while car.is_alive():                       # the training thread: drain, then confirm
+                    marks = receiver.stored_marks()
+                    n = len(inbox)
+                    for batch in inbox[:n]:
+                        store(batch)
+                    del inbox[:n]
+                    receiver.confirm_stored(marks)
+                    car.join(0.005)
+            finally:
+                car.stop.set()
+                car.join(10)
+    r = car.result
+    assert r["steps"] == 300 and r["flow_waits"] > 0
+    assert store.exactly_once("car1", r["transitions_produced"])
+
+
 def test_bursting_cars_into_a_slow_learner_lose_nothing(ring, tmp_path):
     cars, window, steps = 3, 40, 600
     slow = StoredCounter()
