@@ -24,7 +24,13 @@ known gaps of a stream the car has left behind.
 Acks (`<car>/ack`: stream and highest contiguous seq) go out after storing
 (`ack="stored"`), or only when the caller says its checkpoint holds the data
 (`ack="manual"`, `acknowledge(state)`), so that a learner killed between checkpoints
-can still pull back what it lost from the actors' spools.
+can still pull back what it lost from the actors' spools.  In both modes each car also
+hears, at most every `ack_every_s` while its stream advances, how far it is stored
+(the ack's `stored`; the durable `seq` unchanged): what a flow-controlled simulated car
+paces itself by.  A sink that only queues the batches for their owner (the learner
+node's inbox) makes that "handed to the sink", not "in replay"; with
+`confirm_stored=True` the owner says instead how far its replay holds each stream:
+`marks = stored_marks()` before it drains its queue, `confirm_stored(marks)` after.
 
 The state is exported/imported with the learner's checkpoint: take the snapshot of the
 replay buffer and `export_state()` together while holding `receiver.lock`, which the
@@ -44,6 +50,7 @@ from typing import Callable, Iterable
 
 import zenoh
 
+from shared.flow import RECEIVER_QUEUE_BATCHES
 from shared.keys import FleetKeys
 from shared.messages import (Ack, ExperienceBatch, MessageError, Rejections, ReplayStatus, decode_experience,
                              decode_replay_reply, encode_ack, is_stream_id)
@@ -140,13 +147,17 @@ class _Stream:
     duplicates: int = 0             # transitions received again (re-sends, replays)
     pulls: int = 0
     closed: bool = False            # the car has moved on to another stream
+    reported: int = -1              # the highest `stored` sent to the car
+    reported_at: float = 0.0        # monotonic time it was sent
 
 
 class ExperienceReceiver:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, sink: Callable[[ExperienceBatch], None], *,
                  obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
-                 cars: Iterable[str] | None = None, max_streams: int = 1024, queue_size: int = 4096,
-                 pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256):
+                 cars: Iterable[str] | None = None, max_streams: int = 1024,
+                 queue_size: int = RECEIVER_QUEUE_BATCHES,
+                 pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
+                 ack_every_s: float = 0.1, confirm_stored: bool = False):
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
         self.session, self.fleet, self.sink = session, fleet, sink
@@ -154,6 +165,8 @@ class ExperienceReceiver:
         self.only_cars = set(cars) if cars is not None else None
         self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
+        self.ack_every_s = ack_every_s
+        self._confirmed: dict[tuple[str, str], int] | None = {} if confirm_stored else None
         self.lock = threading.RLock()               # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
@@ -236,6 +249,24 @@ class ExperienceReceiver:
             if is_stream_id(entry.get("current")):
                 self.current[car] = entry["current"]
 
+    def stored_marks(self) -> dict[tuple[str, str], int]:
+        """{(car, stream): highest contiguous seq handed to the sink} now: every batch
+        behind these was handed over before this returns."""
+        with self.lock:
+            return {key: st.seqs.next - 1 for key, st in self.streams.items()}
+
+    def confirm_stored(self, marks: dict[tuple[str, str], int]) -> None:
+        """The sink's owner holds `marks` (from `stored_marks`) in replay now: progress
+        acks may say so (with `confirm_stored=True`)."""
+        if self._confirmed is not None:
+            self._confirmed = marks                 # one reference swap, read by the worker
+
+    def _stored_seq(self, key: tuple[str, str], st: "_Stream") -> int:
+        """How far the stream is stored, as the progress acks say."""
+        stored = st.seqs.next - 1
+        confirmed = self._confirmed
+        return stored if confirmed is None else min(stored, confirmed.get(key, -1))
+
     def acknowledge(self, state: dict | None = None) -> None:
         """Publish acks for `state` (default: what is stored now): the actors may then
         delete those batches from their spools."""
@@ -258,8 +289,7 @@ class ExperienceReceiver:
                     self._handle(*item)
                 else:                                       # caught up: look for what never arrived
                     self._sync_idle_cars()
-                if self.ack_mode == "stored":
-                    self._ack_progress()
+                self._ack_progress()
             except Exception:
                 log.exception("experience receiver: unexpected error (continuing)")
 
@@ -400,20 +430,29 @@ class ExperienceReceiver:
                 self._pull(car, stream, st.seqs.next)
 
     def _ack_progress(self) -> None:
+        """Tell each car whose stream advanced how far it is stored, at most every
+        `ack_every_s`; durable too with ack="stored", else the durable seq stays the last
+        `acknowledge` sent."""
+        now = time.monotonic()
         for (car, stream), st in list(self.streams.items()):
-            if not st.closed and st.seqs.next - 1 > st.acked:
-                self._send_ack(car, stream, st.seqs.next - 1)
+            stored = self._stored_seq((car, stream), st)
+            if st.closed or stored <= st.reported or now - st.reported_at < self.ack_every_s:
+                continue
+            self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked)
 
     def _send_ack(self, car: str, stream: str, seq: int) -> None:
+        """Ack `seq` durably, and as stored whatever of the stream is stored now."""
+        st = self.streams.get((car, stream))
+        stored = max(seq, self._stored_seq((car, stream), st)) if st is not None else seq
         try:
-            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq)),
+            self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq, stored)),
                              congestion_control=zenoh.CongestionControl.DROP)
         except zenoh.ZError as e:
             log.warning("experience receiver: ack to %s failed: %s", car, e)
             return
-        st = self.streams.get((car, stream))
         if st is not None:
             st.acked = max(st.acked, seq)
+            st.reported, st.reported_at = max(st.reported, stored), time.monotonic()
 
     @property
     def queued(self) -> int:
