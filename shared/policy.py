@@ -112,6 +112,7 @@ def load_policy(path) -> PolicyWeights:
     """Read `save_policy`'s file (or a run directory holding policy.npz); a missing,
     malformed, tampered or wrongly shaped file raises InputError naming it."""
     import json
+    import tokenize
     import zipfile
     import zlib
     from pathlib import Path
@@ -136,7 +137,8 @@ def load_policy(path) -> PolicyWeights:
     except InputError:
         raise
     except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, NotImplementedError,
-            ArithmeticError, zipfile.BadZipFile, zlib.error) as e:   # what numpy and zipfile raise on a damaged file
+            ArithmeticError, SyntaxError, RecursionError, tokenize.TokenError, zipfile.BadZipFile,
+            zlib.error) as e:   # what numpy (it parses each array's header as Python) and zipfile raise
         raise InputError(path, f"cannot read policy: {e}") from None
     try:
         weights.validate()

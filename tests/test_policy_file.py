@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import struct
+import zipfile
 
 import numpy as np
 import pytest
@@ -49,6 +51,12 @@ def test_bad_files_are_input_errors(tmp_path):
     save_policy(p, w)
     _rewrite(p, **{"l0.bias": np.full(100, np.nan, np.float32)})
     with pytest.raises(InputError, match="non-finite"):
+        load_policy(p)
+    # an array header numpy cannot parse (its tokenizer's own error, found by the fuzzer)
+    head = b"{'descr': '<U256', 'fortran_order': False, 'shape': (), ".ljust(117) + b"\n"
+    with zipfile.ZipFile(p, "w") as z:
+        z.writestr("header.npy", b"\x93NUMPY\x01\x00" + struct.pack("<H", len(head)) + head + bytes(512))
+    with pytest.raises(InputError, match="cannot read policy"):
         load_policy(p)
     save_policy(p, w)
     _rewrite(p, header={"format": "something-else"})
