@@ -40,6 +40,14 @@ VARIANTS = {
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
+    "margin-0.05": {"label_margin": 0.05},
+    "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},
+    "margin-0.1+spatial": {"label_margin": 0.1, "td3": {"smooth_spatial": 1.0}},
+    "margin-0.1+spatial-0.3": {"label_margin": 0.1, "td3": {"smooth_spatial": 0.3}},
+    "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "margin-0.1+spatial-sigma-0.04": {"label_margin": 0.1, "td3": {"smooth_spatial": 1.0, "smooth_sigma": 0.04}},
+    "spatial-sigma-0.01": {"td3": {"smooth_spatial": 1.0, "smooth_sigma": 0.01}},
+    "spatial-0.3-sigma-0.005": {"td3": {"smooth_spatial": 0.3, "smooth_sigma": 0.005}},
 }
 
 

@@ -42,6 +42,8 @@ class TrainConfig:
     counterfactuals: int = 0            # candidate actions the supervisor labels per step (supervised)
     counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
     safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
+    label_margin: float = 0.0           # > 0 (rad): an accepted candidate within this of a rejected one
+    margin_reward: float = -1.0         # is labelled margin_reward, not 0 (vehicle.actor.ActorConfig)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -86,6 +88,7 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        progress_reward=cfg.baseline, track_length=track.length,
                        counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
                        counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
+                       label_margin=cfg.label_margin, margin_reward=cfg.margin_reward,
                        seed=cfg.seed + seed_offset)
 
 

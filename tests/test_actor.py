@@ -183,3 +183,24 @@ def test_safe_labels_give_accepted_candidates_value_zero():
     for t in labels:
         assert (t.reward, t.intervened) == ((-1.0, True) if t.action > 0.1 else (0.0, False))
     assert {t.intervened for t in labels} == {True, False}
+
+
+def test_margin_labels_mark_accepted_candidates_within_the_margin_of_a_rejected_action():
+    stored = []
+    sup = ThresholdSupervisor(0.1)
+    actor = Actor(constant_policy(0.0), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=40, counterfactual_spread=0.5, safe_labels=True,
+                              label_margin=0.05, margin_reward=-0.5, seed=3))
+    steps = [actor.step(_sensors()) for _ in range(3)]
+    assert all(s.steering == 0.0 and not s.intervened for s in steps)    # the driven action is checked as before
+    labels = [t for t in stored if t.counterfactual]
+    assert len(labels) == 120
+    for t in labels:
+        want = (-1.0, True) if t.action > 0.1 else (-0.5, False) if t.action + 0.05 > 0.1 else (0.0, False)
+        assert (t.reward, t.intervened) == want, t.action
+    assert {t.reward for t in labels} == {-1.0, -0.5, 0.0}
+    accepted = sum(not t.intervened for t in labels)
+    assert sup.calls == 3 * (1 + 40) + 2 * accepted                # two more checks per accepted candidate
+    # the range's end is no edge: a shift past it is clipped back, not rejected
+    low = [t for t in labels if t.action - 0.05 < -0.4]
+    assert low and all(t.reward == 0.0 for t in low)

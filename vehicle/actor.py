@@ -51,6 +51,9 @@ class ActorConfig:
     counterfactuals: int = 0            # extra candidate actions the supervisor checks per step
     counterfactual_spread: float = 0.0  # > 0: half the candidates ~ N(agent's action, spread x range)
     safe_labels: bool = False           # also label the candidates the supervisor accepts (value 0)
+    label_margin: float = 0.0           # > 0 (rad): an accepted candidate is labelled 0 only if the
+                                        # supervisor also accepts it shifted by +-label_margin
+    margin_reward: float = -1.0         # the label of an accepted candidate that fails that margin
     seed: int | None = None
 
 
@@ -134,8 +137,7 @@ class Actor:
         action = self._choose(obs)
         applied, intervened, emergency = action, False, False
         if self.supervisor is not None:
-            d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                      action=action)
+            d = self._check(sensors, action)
             applied, intervened, emergency = float(d.action), bool(d.intervened), bool(d.emergency)
             if intervened:
                 self.stats.interventions += 1
@@ -169,14 +171,28 @@ class Actor:
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
         for a in np.clip(candidates, -scale, scale):
-            d = self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                      action=float(a))
+            d = self._check(sensors, a)
             if d.intervened or cfg.safe_labels:
+                reward = cfg.intervention_reward if d.intervened else 0.0
+                if not d.intervened and cfg.label_margin > 0 and self._near_edge(sensors, a):
+                    reward = cfg.margin_reward
                 self.stats.counterfactuals += 1
                 if self.adder is not None:
-                    reward = cfg.intervention_reward if d.intervened else 0.0
                     self.adder(Transition(obs, float(a), reward, obs, True, bool(d.intervened), False,
                                           self.policy.version, counterfactual=True, applied=float(d.action)))
+
+    def _check(self, sensors: Sensors, action: float):
+        return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                     action=float(action))
+
+    def _near_edge(self, sensors: Sensors, action: float) -> bool:
+        """Margin labels: is an accepted action within `label_margin` of one the supervisor
+        rejects?  Such a candidate is safe but only just; labelling it `margin_reward`
+        asks the critic for a margin in action space, so the policy keeps that far
+        from the edge of the safe interval however smooth it is.  (The range's own
+        ends are no edge: a shift past them is clipped back.)"""
+        m, scale = self.config.label_margin, self.policy.scale
+        return any(self._check(sensors, min(scale, max(-scale, action + s))).intervened for s in (-m, m))
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale
