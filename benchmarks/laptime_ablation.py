@@ -1,12 +1,15 @@
 """Lap-time ablation: which supervised-training choice moves lap time, on the hard cases.
 
-    python benchmarks/laptime_ablation.py [--variants fast,no-near-labels,...]
+    python benchmarks/laptime_ablation.py [--variants base,fast,no-near-labels,...]
                                           [--cases f1_aut:1,f1_mco:2,...] [--laps 5] [--jobs 2]
 
-Each variant is the `fast` recipe with some changes; each is trained for 3,000 steps on
-every (map, seed) case under the real supervisor and its exported policy (and the current
-actor) evaluated without the supervisor.  The default cases are the six (map, seed) pairs
-where the `fast` recipe lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
+Each variant is the `base` -- the `fast` recipe without its two lap-time settings
+(margin labels and spatial smoothness): supervisor labels, 10-step returns, 4 updates per
+step, an averaged policy -- with some changes (`fast` itself is the variant `fast`,
+= `margin-0.1+spatial-3`); each is trained for 3,000 steps on every (map, seed) case
+under the real supervisor and its exported policy (and the current actor) evaluated
+without the supervisor.  The default cases are the six (map, seed) pairs where `base`
+lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
 per variant and case the laps completed, mean lap time, lap time / pure pursuit's, mean
 |steering|; and per variant the means.  Runs are deterministic for their seeds.
 """
@@ -26,9 +29,11 @@ from pathlib import Path
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
-# name -> changes to the fast recipe (TrainConfig fields; TD3Config fields under "td3")
+# name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
+BASE = {"label_margin": 0.0, "td3": {"smooth_spatial": 0.0}}      # fast without its lap-time settings
 VARIANTS = {
-    "fast": {},
+    "base": {},
+    "fast": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
     "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
     "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
@@ -78,6 +83,7 @@ def run_case(variant: str, map_file: str, seed: int, laps: int, out_dir: str) ->
     torch.set_num_threads(1)
     track = load_track(map_file)
     changes = json.loads(json.dumps(VARIANTS[variant]))
+    changes = {**BASE, **changes, "td3": {**BASE["td3"], **changes.get("td3", {})}}
     config = recipe_config("fast", steps=3000, seed=seed, **changes)
     run_dir = Path(out_dir) / variant / f"{track.name}-s{seed}"
     t0 = time.perf_counter()

@@ -59,8 +59,9 @@ class TrainConfig:
 # compute and the supervisor's free labels (docs/learning.md has the ablation).
 RECIPES = {
     "paper": {"td3": {}, "train": {}},
-    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001},
-             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True}},
+    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001, "smooth_spatial": 3.0},
+             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True,
+                       "label_margin": 0.1}},
 }
 
 

@@ -1,0 +1,76 @@
+"""The car's compute per control step: one `Actor.step` (observation, numpy policy,
+exploration, the supervisor's check, and the recipe's supervisor labels), per recipe.
+
+    python benchmarks/actor_step.py [--map M.yaml] [--steps N]
+
+The simulated car drives the built-in track (or --map) under the supervisor with an
+untrained policy (straight ahead plus exploration: the supervisor does much of the
+steering, as early in training); each `step` call is timed with perf_counter.  Prints
+one JSON object: per recipe, the median and 99th percentile in ms, and the supervisor
+checks per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from learner.supervision import load_supervisor
+from shared.builtin_track import builtin_track
+from shared.policy import NumpyPolicy
+from shared.track import load_track
+from vehicle.actor import Actor
+from vehicle.actor_node import untrained_policy
+from vehicle.recipes import actor_recipe
+from vehicle.sim.car import SimCar
+from vehicle.sim.platform import SimPlatform
+
+CASES = {"paper": ("paper", {}), "fast without margin labels": ("fast", {"label_margin": 0.0}), "fast": ("fast", {})}
+
+
+class CountingSupervisor:
+    def __init__(self, supervisor):
+        self.supervisor, self.calls = supervisor, 0
+
+    def check(self, **kw):
+        self.calls += 1
+        return self.supervisor.check(**kw)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--map", default=None)
+    ap.add_argument("--steps", type=int, default=2000)
+    args = ap.parse_args()
+    track = builtin_track() if args.map is None else load_track(args.map)
+    supervisor = CountingSupervisor(load_supervisor(track, None))
+    out = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "map": track.name, "steps": args.steps,
+           "recipes": {}}
+    for name, (recipe, changes) in CASES.items():
+        config = replace(actor_recipe(recipe, seed=0, track_length=track.length), **changes)
+        car = SimPlatform(SimCar(track), seed=0)
+        actor = Actor(NumpyPolicy(untrained_policy()), supervisor, adder=lambda t: None, config=config)
+        for _ in range(50):                                     # warm-up (numba, caches)
+            car.drive(actor.step(car.sensors()).steering)
+        supervisor.calls, times = 0, []
+        for _ in range(args.steps):
+            sensors = car.sensors()
+            t0 = time.perf_counter()
+            s = actor.step(sensors)
+            times.append(time.perf_counter() - t0)
+            car.drive(s.steering)
+        ms = np.asarray(times) * 1e3
+        out["recipes"][name] = {"step_ms_p50": round(float(np.percentile(ms, 50)), 3),
+                                "step_ms_p99": round(float(np.percentile(ms, 99)), 3),
+                                "supervisor_checks_per_step": round(supervisor.calls / args.steps, 1)}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
