@@ -40,7 +40,7 @@ from learner.replay import ReplayAdder, ReplayBuffer
 from learner.td3 import TD3, Checkpoint, TD3Config, load_checkpoint, previous_checkpoint, save_checkpoint
 from shared.errors import InputError
 from shared.keys import FleetKeys
-from shared.messages import (ExperienceBatch, LearnerReport, MessageError, Rejections, decode_telemetry,
+from shared.messages import (ExperienceBatch, LearnerReport, Rejections, decode_telemetry,
                              encode_learner_stats)
 from shared.policy import POLICY_FILE, save_policy
 
@@ -325,10 +325,8 @@ class LearnerNode:
             self.on_stats(row)
 
     def _on_telemetry(self, sample: zenoh.Sample) -> None:
-        try:
-            t = decode_telemetry(sample.payload.to_bytes())
-        except MessageError as e:
-            self._telemetry_rejections.count(e, str(sample.key_expr))
+        t = self._telemetry_rejections.decode(decode_telemetry, sample)
+        if t is None:
             return
         self.tick.observe(t.car, t.time)
         if self.fleet_version < t.policy_version < 1 << 62:     # e.g. a lost learner's last weights

@@ -53,7 +53,7 @@ import rerun.blueprint as rrb
 from PIL import Image
 
 from shared.errors import InputError
-from shared.messages import MessageError, Rejections, Telemetry, decode_learner_stats, decode_telemetry
+from shared.messages import Rejections, Telemetry, decode_learner_stats, decode_telemetry
 from shared.track import Track
 
 log = logging.getLogger("viable.recorder")
@@ -431,19 +431,15 @@ class FleetSubscription:
         self._subs.append(session.declare_subscriber(fleet.learner_stats, self._on_learner_stats))
 
     def _on_telemetry(self, sample) -> None:
-        try:
-            t = decode_telemetry(sample.payload.to_bytes())
-        except MessageError as e:
-            self._telemetry.count(e, str(sample.key_expr))
+        t = self._telemetry.decode(decode_telemetry, sample)
+        if t is None:
             return
         latest = self.learner_version
         self.recorder.log_telemetry(t, None if latest is None else max(latest, t.policy_version))
 
     def _on_learner_stats(self, sample) -> None:
-        try:
-            report = decode_learner_stats(sample.payload.to_bytes())
-        except MessageError as e:
-            self._stats.count(e, str(sample.key_expr))
+        report = self._stats.decode(decode_learner_stats, sample)
+        if report is None:
             return
         self.learner_version = report.policy_version
         self.recorder.log_learner(report.stored, report.row())

@@ -84,6 +84,15 @@ class Rejections:
             self.log.warning("dropped a bad %s message%s: %s (later ones with this reason are only counted)",
                              self.what, where, error)
 
+    def decode(self, decoder, sample):
+        """`decoder(payload)` of a Zenoh sample, or None once a refusal is counted (what a
+        subscriber's callback does with every message)."""
+        try:
+            return decoder(sample.payload.to_bytes())
+        except MessageError as e:
+            self.count(e, str(sample.key_expr))
+            return None
+
     def as_dict(self) -> dict[str, int]:
         with self._lock:
             return dict(self._counts)
