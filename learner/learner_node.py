@@ -126,6 +126,7 @@ class LearnerNode:
                                             for o, a, r, n, t in rows)
         self._owed = 0.0
         self._inbox: collections.deque = collections.deque()
+        self._drained_last = 0              # batches the last _drain stored (0: its marks covered all)
         self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
                                            ack="manual", state=receiver_state, confirm_stored=True)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
@@ -258,9 +259,13 @@ class LearnerNode:
     def _drain(self) -> None:
         """Store what the inbox holds now (not what arrives meanwhile: a fast fleet would
         keep this thread from training), then tell the receiver how far replay holds
-        each stream, which the cars' flow control goes by."""
+        each stream, which the cars' flow control goes by.  With nothing new since the
+        last confirmation (an empty inbox now and then) it returns at once: the training
+        loop calls it every pass and need not take the receiver's lock."""
+        if not self._inbox and not self._drained_last:
+            return
         marks = self.receiver.stored_marks()        # everything behind these is in the inbox already
-        n = len(self._inbox)
+        n = self._drained_last = len(self._inbox)
         if n:
             self._last_data = time.monotonic()
         for _ in range(n):

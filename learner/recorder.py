@@ -164,7 +164,7 @@ class Recorder:
     def log_learner(self, stored: int, stats: dict) -> None:
         """Learner statistics when `stored` transitions are in replay: any of updates,
         critic_loss, actor_loss, q, updates_per_s, buffer_size, policy_version, wall."""
-        self._put(("learner", stored, dict(stats)))
+        self._put(("learner", stored, {"wall": time.time(), **stats}))     # a row's own "wall" wins
 
     def close(self, timeout: float = 5.0) -> None:
         """Log what is queued, then flush and close every sink (bounded by `timeout`;
@@ -356,7 +356,8 @@ class Recorder:
         out.columns(f"plots/speed/{car}", index(), rr.Scalars.columns(scalars=[t.speed for t in msgs]))
         out.columns(f"plots/policy_version/{car}", index(),
                     rr.Scalars.columns(scalars=[float(t.policy_version) for t in msgs]))
-        lag = [(i, v - t.policy_version) for i, (t, v) in enumerate(frames) if v is not None]
+        # behind the learner's newest, or 0 when a car runs newer weights than it has reported
+        lag = [(i, max(0, v - t.policy_version)) for i, (t, v) in enumerate(frames) if v is not None]
         if lag:
             out.columns(f"plots/policy_lag/{car}", index(np.array([i for i, _ in lag])),
                         rr.Scalars.columns(scalars=[float(v) for _, v in lag]))
@@ -411,7 +412,7 @@ class Recorder:
                 continue
             steps = [self._newest_step if self._newest_step >= 0 else int(stored) for stored, _ in picked]
             index = [rr.TimeColumn("step", sequence=steps),
-                     rr.TimeColumn("wall", timestamp=[float(r.get("wall", time.time())) for _, r in picked])]
+                     rr.TimeColumn("wall", timestamp=[float(r["wall"]) for _, r in picked])]
             out.columns(f"learner/{key}", index, rr.Scalars.columns(scalars=[float(r[key]) for _, r in picked]))
         self.stats.learner_rows += len(rows)
 
@@ -434,8 +435,7 @@ class FleetSubscription:
         t = self._telemetry.decode(decode_telemetry, sample)
         if t is None:
             return
-        latest = self.learner_version
-        self.recorder.log_telemetry(t, None if latest is None else max(latest, t.policy_version))
+        self.recorder.log_telemetry(t, self.learner_version)
 
     def _on_learner_stats(self, sample) -> None:
         report = self._stats.decode(decode_learner_stats, sample)

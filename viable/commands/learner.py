@@ -61,7 +61,7 @@ def run(args) -> int:
     # hand the GIL over often, so the receiver's and publisher's threads are not held up
     # behind a training chunk (weights reach the car sooner, acks go out on time)
     sys.setswitchinterval(0.0005)
-    td3 = recipe_config(args.recipe, seed=args.seed).td3.replace(seed=args.seed)
+    td3 = recipe_config(args.recipe, td3={"seed": args.seed}).td3
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
     recorder = None
     if args.record or args.rerun_connect:      # in a process of its own: no GIL shared with training

@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
     p.add_argument("--recipe", choices=("fast", "paper"), default=None,
-                   help="fast: 4 updates/step, 10-step returns, 32 supervisor labels/step, averaged actor (default, "
+                   help="fast: 4 updates/step, 10-step returns, 32 supervisor labels/step with a 0.1 rad margin, averaged "
+                        "actor, spatial smoothness (default, "
                         "supervised); "
                         "paper: the paper's settings (default with --baseline)")
     p.add_argument("--updates-per-step", type=float, default=None, metavar="X",

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args) -> int:
-    from learner.recorder import DEFAULT_PORT, FleetSubscription, Recorder
+    from learner.recorder import FleetSubscription, Recorder
     from shared.errors import InputError
     from shared.keys import DEFAULT_FLEET, FleetKeys, check_name
     from shared.zenoh_session import load_config, make_config, session, shutdown_on_signals
@@ -69,7 +69,7 @@ def run(args) -> int:
 
     stop = shutdown_on_signals()
     recorder = Recorder(track, rrd_path=args.rrd, connect_url=args.rerun_connect, serve=args.serve,
-                        serve_port=args.port if args.port is not None else DEFAULT_PORT)
+                        serve_port=args.port)
     start = time.monotonic()
     rejected: dict = {}
     try:
