@@ -27,7 +27,7 @@ from typing import Callable
 import numpy as np
 
 from shared.atomic import write_json
-from shared.flow import flow_window
+from shared.flow import default_flow_window
 
 SUMMARY = "summary.json"
 RECORDING = "recording.rrd"
@@ -52,7 +52,8 @@ class DistributedConfig:
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
     flow_window: int | None = 0         # > 0: each car pauses while more transitions than this are not yet
                                         # stored at the learner (ActorNodeConfig.flow_window); 0: never;
-                                        # None: shared.flow.flow_window for these cars and this recipe
+                                        # None: shared.flow.default_flow_window (sized for these cars
+                                        # and this recipe when speedup > 1, else 0)
     td3: dict = field(default_factory=dict)     # TD3Config changes over the recipe
 
 
@@ -188,7 +189,8 @@ class LocalRun:
             kernel_for(self.track, speed=train.speed)      # build once, cached, before the cars start
         self._actor_config = actor_config(train, self.track)
         if cfg.flow_window is None:
-            cfg = replace(cfg, flow_window=flow_window(cfg.actors, 1 + self._actor_config.counterfactuals))
+            cfg = replace(cfg, flow_window=default_flow_window("sim", cfg.speedup, cfg.actors,
+                                                               1 + self._actor_config.counterfactuals))
         self.cfg = cfg
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.ctx = mp.get_context("spawn")

@@ -4,7 +4,8 @@ A flow-controlled simulated car (`ActorNodeConfig.flow_window` > 0) pauses while
 than its window of transitions is not yet stored at the learner, so everything between
 the two -- its sender queue, the wire, the learner's receiver queue and inbox -- holds
 at most a window per car.  The window below keeps the receiver's queue (a batch an
-entry) from overflowing however small the batches are.
+entry) from overflowing however small the batches are.  `default_flow_window` is the
+one place that decides which cars get it when none is asked for.
 """
 
 from __future__ import annotations
@@ -19,3 +20,10 @@ def flow_window(cars: int, step_transitions: int) -> int:
     counterfactual labels) past its window: cars x (window + step_transitions) <= the
     queue."""
     return max(1, RECEIVER_QUEUE_BATCHES // max(1, cars) - step_transitions)
+
+
+def default_flow_window(platform: str, speedup: float, cars: int, step_transitions: int) -> int:
+    """The window a car gets when none is asked for: `flow_window` for a simulated car
+    (`platform` "sim") faster than real time, whose clock may wait; 0 (never pause) in
+    real time, and always for a real car ("ros2"), whose clock does not stop."""
+    return flow_window(cars, step_transitions) if platform == "sim" and speedup > 1 else 0

@@ -9,7 +9,7 @@ import time
 
 from fakes import LookaheadSupervisor, constant_policy
 from learner.experience_receiver import ExperienceReceiver, StoredCounter
-from shared.flow import RECEIVER_QUEUE_BATCHES, flow_window
+from shared.flow import RECEIVER_QUEUE_BATCHES, default_flow_window, flow_window
 from shared.keys import CarKeys, FleetKeys
 from vehicle.actor import Actor, ActorConfig
 from vehicle.actor_node import ActorNodeConfig, run_actor
@@ -143,3 +143,9 @@ def test_the_window_keeps_the_receiver_queue_from_overflowing_at_one_transition_
             assert cars * (w + 1 + step) > RECEIVER_QUEUE_BATCHES - cars, "and not much smaller"
     assert flow_window(8, 33) == 479
     assert ExperienceReceiver.__init__.__kwdefaults__["queue_size"] == RECEIVER_QUEUE_BATCHES
+
+
+def test_by_default_only_a_simulated_car_faster_than_real_time_waits_for_the_learner():
+    assert default_flow_window("sim", 10.0, 2, 33) == flow_window(2, 33)
+    assert default_flow_window("sim", 1.0, 2, 33) == 0
+    assert default_flow_window("ros2", 10.0, 1, 33) == 0

@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from shared.errors import InputError
-    from shared.flow import flow_window
+    from shared.flow import default_flow_window
     from shared.zenoh_session import load_config, session, shutdown_on_signals
     from vehicle.actor import Actor
     from vehicle.actor_node import ActorNodeConfig, run_actor, untrained_policy
@@ -93,8 +93,7 @@ def run(args) -> int:
                                                                      "viable")) / "spool" / keys.fleet / keys.car)
     window = args.flow_window
     if window is None:
-        sim_faster = args.platform == "sim" and args.speedup > 1
-        window = flow_window(1, 1 + actor.config.counterfactuals) if sim_faster else 0
+        window = default_flow_window(args.platform, args.speedup, 1, 1 + actor.config.counterfactuals)
     loop = ActorNodeConfig(period_s=0.1 / args.speedup, steps=args.steps, stop_after_clean_laps=args.clean_laps,
                            spool_dir=str(spool), drain_timeout_s=args.drain, flow_window=window)
     stop = shutdown_on_signals()

@@ -142,8 +142,7 @@ def _run_distributed(args, track) -> int:
                             actors=args.actors, speedup=args.speedup, seed=args.seed, recipe=args.recipe or "fast",
                             eval_laps=args.eval_laps if args.eval_laps else 20, record=args.record,
                             rerun_connect=args.rerun_connect, td3=td3,
-                            flow_window=args.flow_window if args.flow_window is not None
-                            else (None if args.speedup > 1 else 0))
+                            flow_window=args.flow_window)      # None: LocalRun's default for the cars
     out = Path(args.out) if args.out else Path("runs") / f"{Path(map_name(args.map)).stem}-distributed-s{args.seed}"
     cars: dict = {}
     learner: dict = {}
