@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 import queue
 import threading
 import time
@@ -167,6 +168,8 @@ class ExperienceReceiver:
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
         self.ack_every_s = ack_every_s
         self._confirmed: dict[tuple[str, str], int] | None = {} if confirm_stored else None
+        self._progress_due = 0.0                    # no progress ack is due before this (monotonic) ...
+        self._progress_confirmed = None             # ... unless `_confirmed` is no longer this one
         self.lock = threading.RLock()               # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
@@ -366,6 +369,7 @@ class ExperienceReceiver:
                 st.seqs.stored += b - a
         if fresh:
             st.last_new = time.monotonic()
+            self._stored_more(st)
 
     def _pull(self, car: str, stream: str | None, first: int, last: int | None = None) -> None:
         """Fetch [first, last] of `stream` (None: whatever stream the car has; last None:
@@ -419,6 +423,7 @@ class ExperienceReceiver:
                 if a < b:
                     st.seqs.mark(a, b)
                     st.seqs.skipped += b - a
+                    self._stored_more(st)
                     log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
                                 "(skipped, %d so far)", car, a, b - 1, st.seqs.skipped)
 
@@ -429,21 +434,42 @@ class ExperienceReceiver:
             if st is not None and now - max(st.last_new, st.last_sync) >= self.sync_every_s:
                 self._pull(car, stream, st.seqs.next)
 
+    def _stored_more(self, st: _Stream) -> None:
+        """`st` has more stored than before: its progress ack is due once its last one is
+        `ack_every_s` old."""
+        self._progress_due = min(self._progress_due, st.reported_at + self.ack_every_s)
+
     def _ack_progress(self) -> None:
         """Tell each car whose stream advanced how far it is stored, at most every
         `ack_every_s`; durable too with ack="stored", else the durable seq stays the last
-        `acknowledge` sent."""
+        `acknowledge` sent.  The worker calls this after every message, so it scans the
+        streams only when one may be due: a stream with news not yet told waits out its
+        `ack_every_s`; one without waits for a store (`_stored_more`) or a new
+        confirmation (`confirm_stored`)."""
         now = time.monotonic()
+        confirmed = self._confirmed
+        if now < self._progress_due and confirmed is self._progress_confirmed:
+            return
+        self._progress_confirmed = confirmed
+        due = math.inf
         for (car, stream), st in list(self.streams.items()):
-            stored = self._stored_seq((car, stream), st)
-            if st.closed or stored <= st.reported or now - st.reported_at < self.ack_every_s:
+            if st.closed:
                 continue
-            self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked)
+            stored = self._stored_seq((car, stream), st)
+            if stored > st.reported and now >= st.reported_at + self.ack_every_s:
+                self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked, stored)
+            if stored > st.reported:                # too soon, or the ack failed: due later
+                due = min(due, st.reported_at + self.ack_every_s)
+        self._progress_due = due
 
-    def _send_ack(self, car: str, stream: str, seq: int) -> None:
-        """Ack `seq` durably, and as stored whatever of the stream is stored now."""
+    def _send_ack(self, car: str, stream: str, seq: int, stored: int | None = None) -> None:
+        """Ack `seq` durably, and as stored whatever of the stream is stored now (`stored`,
+        when the caller has just worked it out)."""
         st = self.streams.get((car, stream))
-        stored = max(seq, self._stored_seq((car, stream), st)) if st is not None else seq
+        if st is None:
+            stored = seq
+        else:
+            stored = max(seq, self._stored_seq((car, stream), st) if stored is None else stored)
         try:
             self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq, stored)),
                              congestion_control=zenoh.CongestionControl.DROP)

@@ -13,12 +13,12 @@ import zenoh
 
 from learner.experience_receiver import CarSeqs, ExperienceReceiver, StoredCounter
 from shared.keys import CarKeys, FleetKeys
-from shared.messages import Ack, encode_ack
+from shared.messages import Ack, decode_ack, encode_ack, encode_experience
 from vehicle.experience_sender import ExperienceSender
 from vehicle.spool import Spool
 
-from wire_util import (connect_config, endpoint, learner_process, listen_config, make_transitions, sessions,
-                       wait_until)
+from wire_util import (connect_config, endpoint, learner_process, listen_config, make_batch, make_transitions,
+                       sessions, wait_until)
 
 FLEET = FleetKeys("lab")
 
@@ -355,3 +355,46 @@ def test_acks_for_another_stream_delete_nothing(tmp_path):
             pub.put(encode_ack(Ack("car1", tx.spool.stream, 19)))
             wait_until(lambda: len(tx.spool) == 0, what="the right ack to apply")
             pub.undeclare()
+
+
+def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_confirmation_alone(tmp_path):
+    """What a flow-controlled car paces itself by: while batches stream in, a progress
+    ack every `ack_every_s`; after a quiet spell, one for the next batch; and with
+    `confirm_stored`, one for a confirmation that comes with no new message."""
+    with sessions(tmp_path) as (learner_s, actor_s):
+        acks = []                                           # (arrival time, ack)
+        sub = actor_s.declare_subscriber(FLEET.car("car1").ack,
+                                         lambda s: acks.append((time.monotonic(), decode_ack(s.payload.to_bytes()))))
+        pub = actor_s.declare_publisher(FLEET.car("car1").experience)
+        try:
+            for confirm in (False, True):
+                acks.clear()
+                stream = "0123456789abcde" + str(int(confirm))
+                with ExperienceReceiver(learner_s, FLEET, lambda b: None, ack="manual" if confirm else "stored",
+                                        confirm_stored=confirm, sync_every_s=60.0, ack_every_s=0.1) as rx:
+                    wait_until(lambda: pub.matching_status.matching, what="the learner's subscriber")
+                    for seq in range(60):                   # a batch every 10 ms for 0.6 s
+                        pub.put(encode_experience(make_batch(1, seq, stream=stream)))
+                        if confirm and seq % 5 == 4:
+                            wait_until(lambda: rx.stored_marks().get(("car1", stream), -1) >= seq - 2,
+                                       what="stored")
+                            rx.confirm_stored(rx.stored_marks())
+                        time.sleep(0.01)
+                    wait_until(lambda: acks and acks[-1][1].stored >= (54 if confirm else 59), what="the last ack")
+                    times = [t for t, _ in acks]
+                    assert len(acks) >= 3 and min(b - a for a, b in zip(times, times[1:])) > 0.07, times
+                    assert all(a.seq == (-1 if confirm else a.stored) for _, a in acks)
+                    time.sleep(0.15)
+                    n = len(acks)
+                    time.sleep(0.3)                         # quiet: nothing new, nothing said
+                    assert len(acks) == n
+                    pub.put(encode_experience(make_batch(1, 60, stream=stream)))
+                    if confirm:
+                        wait_until(lambda: rx.stored_marks().get(("car1", stream), -1) == 60, what="stored")
+                        time.sleep(0.2)
+                        assert acks[-1][1].stored < 60, "not confirmed yet: not said"
+                        rx.confirm_stored(rx.stored_marks())    # no message follows
+                    wait_until(lambda: acks[-1][1].stored == 60, what="the ack of seq 60")
+        finally:
+            pub.undeclare()
+            sub.undeclare()
