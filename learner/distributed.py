@@ -137,7 +137,7 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
     from shared.keys import CarKeys
     from shared.zenoh_session import make_config, session
     from vehicle.actor import Actor
-    from vehicle.actor_node import ActorNodeConfig, run_actor, untrained_policy
+    from vehicle.actor_node import ActorNodeConfig, experience_sender, run_actor, untrained_policy
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.platform import SimPlatform
     from viable.commands.common import load_map
@@ -150,14 +150,6 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
                            spool_dir=str(Path(run_dir) / "spool" / car), spool_batches=cfg.spool_batches,
                            flow_window=cfg.flow_window)
 
-    def on_step(step, s, info):
-        if step % 10 == 0 or step == 1:
-            sender = actor.adder.__self__                  # the actor's adder is its ExperienceSender's put
-            status.put((car, {"step": step, "laps": actor.stats.laps, "interventions": actor.stats.interventions,
-                              "version": actor.policy_version, "queued": sender.queued,
-                              "in_flight": sender.in_flight,
-                              "spool_batches": len(sender.spool.batches)}))
-
     config = make_config("peer", connect=[endpoint], gossip=not only_endpoint)
     if only_endpoint:
         # `endpoint` (e.g. a relay a test can cut) is the car's one path: no listener (a
@@ -165,8 +157,17 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
         # learner's own address too).  The recorder then sees no telemetry.
         config.insert_json5("listen/endpoints", "[]")
     with session(config) as s:
-        result = run_actor(platform, actor, s, CarKeys(FLEET, car), node, stop, on_step=on_step,
-                           reset=platform.reset)
+        keys = CarKeys(FLEET, car)
+        sender = experience_sender(s, keys, node)      # kept here: its queues go into the status rows
+
+        def on_step(step, _s, _info):
+            if step % 10 == 0 or step == 1:
+                status.put((car, {"step": step, "laps": actor.stats.laps, "interventions": actor.stats.interventions,
+                                  "version": actor.policy_version, "queued": sender.queued,
+                                  "in_flight": sender.in_flight, "spool_batches": len(sender.spool.batches)}))
+
+        result = run_actor(platform, actor, s, keys, node, stop, on_step=on_step, reset=platform.reset,
+                           sender=sender)
     (Path(run_dir) / "actors").mkdir(exist_ok=True)
     write_json(Path(run_dir) / "actors" / f"{car}.json", result)
 

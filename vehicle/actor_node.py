@@ -70,14 +70,22 @@ class ControlTiming:
                 "max": round(float(p.max()), 2), "overruns": self.overruns}
 
 
+def experience_sender(session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig) -> ExperienceSender:
+    """The car's experience sender over its spool, as `config` sizes them (not started)."""
+    spool = Spool(Path(config.spool_dir), max_batches=config.spool_batches)
+    return ExperienceSender(session, keys, spool, batch_size=config.batch_size, max_delay_s=config.batch_delay_s)
+
+
 def run_actor(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig,
               stop: threading.Event, *, on_step: Callable[[int, ActorStep, dict], None] | None = None,
-              reset: Callable[[], None] | None = None, park: Callable[[], None] | None = None) -> dict:
+              reset: Callable[[], None] | None = None, park: Callable[[], None] | None = None,
+              sender: ExperienceSender | None = None) -> dict:
     """Drive until `stop` is set, `config.steps` are done or the clean-lap goal is met;
     returns the run's figures.  `reset` puts a crashed car back (the simulator); `park`
-    stops a real car once driving ends, before waiting for the learner's acks."""
-    spool = Spool(Path(config.spool_dir), max_batches=config.spool_batches)
-    sender = ExperienceSender(session, keys, spool, batch_size=config.batch_size, max_delay_s=config.batch_delay_s)
+    stops a real car once driving ends, before waiting for the learner's acks.  `sender`
+    (default: `experience_sender` for `config`) is the one a caller keeps to watch its
+    queues; run_actor starts and closes it."""
+    sender = sender if sender is not None else experience_sender(session, keys, config)
     policies = PolicySubscriber(session, keys, current=None)
     telemetry = TelemetryPublisher(session, keys, scan_decimation=config.scan_decimation)
     sender.start()
