@@ -14,7 +14,7 @@ import argparse
 import sys
 import time
 
-from viable.commands.common import Parser, add_map_argument, emit_json, load_map, map_name
+from viable.commands.common import Parser, Status, add_map_argument, emit_json, load_map, map_name
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -79,17 +79,13 @@ def run(args) -> int:
             if recorder.url:
                 print(f"serving the recording: open it with  rerun {recorder.url}", file=sys.stderr, flush=True)
             print(f"recording {', '.join(keys)} (Ctrl-C to stop)", file=sys.stderr, flush=True)
-            last = 0.0
-            while not stop.wait(0.5):
-                elapsed = time.monotonic() - start
-                if args.seconds is not None and elapsed >= args.seconds:
-                    break
-                if sys.stderr.isatty() and elapsed - last >= 2.0:
-                    last = elapsed
+            with Status("view", unit="frame") as status:       # the bar shows the time recording
+                while not stop.wait(0.5):
+                    if args.seconds is not None and time.monotonic() - start >= args.seconds:
+                        break
                     st = recorder.stats
-                    print(f"\r{elapsed:6.0f} s  {st.frames} frames from {len(st.by_car)} car(s), "
-                          f"{st.interventions} interventions, viewer {st.viewer or '-'}   ",
-                          end="", file=sys.stderr, flush=True)
+                    status.update(st.frames, cars=len(st.by_car), interventions=st.interventions,
+                                  viewer=st.viewer or "-")
             feed.close()
             rejected = feed.rejected()
     finally:
@@ -104,6 +100,6 @@ def run(args) -> int:
     if args.json:
         emit_json(result)
     else:
-        print(f"\n{st.frames} frames from {len(st.by_car)} car(s), {st.interventions} interventions"
+        print(f"{st.frames} frames from {len(st.by_car)} car(s), {st.interventions} interventions"
               + (f", saved to {args.rrd}" if args.rrd else ""), file=sys.stderr)
     return 0
