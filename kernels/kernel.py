@@ -14,7 +14,7 @@ import numba
 import numpy as np
 
 from kernels.grid import count_bits, packed_index
-from kernels.params import KernelParams, steering_state_index
+from kernels.params import KernelParams, heading_index, steering_state_index
 from kernels.transitions import Transitions
 from shared.vehicle_model import VehicleParams
 
@@ -148,8 +148,7 @@ def state_index(lut, x, y, yaw, steer):
     cell = packed_index(words, rank, int(g[_COLS]), row, col)
     if cell < 0:
         return -1
-    headings = int(g[_H])
-    h = int(math.floor((yaw - g[_YAW0]) * headings / (2.0 * math.pi) + 0.5)) % headings
+    h = heading_index(yaw - g[_YAW0], int(g[_H]))
     S = int(g[_S])
     s = steering_state_index(steer, g[_MAXSTEER], S) if S > 1 else 0
     return (h * S + s) * int(g[_NCELLS]) + cell

@@ -118,6 +118,13 @@ class KernelParams:
 
 
 @numba.njit(cache=True)
+def heading_index(yaw, headings):
+    """The heading bin nearest `yaw` (rad, in the map frame): bin h is centred on
+    h x the bin width, and a full turn wraps around."""
+    return int(math.floor(yaw * headings / (2.0 * math.pi) + 0.5)) % headings
+
+
+@numba.njit(cache=True)
 def steering_state_index(steer, max_steer, modes):
     """The mode whose angle is nearest to `steer` (angles beyond the modes go to the end ones)."""
     if modes == 1:

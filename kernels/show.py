@@ -10,7 +10,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from kernels.kernel import Kernel
-from kernels.transitions import heading_bin, steering_state
+from kernels.params import heading_index
+from kernels.transitions import steering_state
 
 WALL = (40, 40, 40)
 UNSAFE = (235, 225, 215)
@@ -21,7 +22,7 @@ def heading_slice(kernel: Kernel, heading: float, steering: float = 0.0) -> tupl
     """bool (rows, cols) of the cells safe at world `heading`, and the heading bin and
     steering state used."""
     p = kernel.params
-    h = heading_bin(heading - kernel.map.origin[2], p.headings)
+    h = heading_index(heading - kernel.map.origin[2], p.headings)
     s = steering_state(steering, p) if p.steering else 0
     plane = h * p.steering_states + s
     n = kernel.n_cells

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from kernels.params import KernelParams, steering_state_index
+from kernels.params import KernelParams, heading_index, steering_state_index
 from shared.vehicle_model import (INTEGRATORS, STEER, X, Y, YAW, VehicleParams, rollout,
                                   steady_state)
 
@@ -44,10 +44,6 @@ class Transitions:
 
     def equal(self, other: "Transitions") -> bool:
         return all(np.array_equal(getattr(self, n), getattr(other, n)) for n in self.ARRAYS)
-
-
-def heading_bin(yaw: float, headings: int) -> int:
-    return int(math.floor(yaw * headings / (2.0 * math.pi) + 0.5)) % headings
 
 
 def steering_state(steer: float, params: KernelParams) -> int:
@@ -88,6 +84,6 @@ def _rollouts(angles, steering, heading_bin, speed, cell, reach, p, dt, n_steps,
                     point = points[at[k]]
                     d_col[h, s, u, k] = math.floor(point[X] / cell)
                     d_row[h, s, u, k] = math.floor(point[Y] / cell)
-                    heading[h, s, u, k] = int(math.floor(point[YAW] * H / (2.0 * math.pi) + 0.5)) % H
+                    heading[h, s, u, k] = heading_index(point[YAW], H)
                     if steering:
                         steer[h, s, u, k] = steering_state_index(point[STEER], max_steer, M)
