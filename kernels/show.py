@@ -24,19 +24,29 @@ def heading_slice(kernel: Kernel, heading: float, steering: float = 0.0) -> tupl
     p = kernel.params
     h = heading_index(heading - kernel.map.origin[2], p.headings)
     s = steering_state(steering, p) if p.steering else 0
-    plane = h * p.steering_states + s
-    n = kernel.n_cells
-    bits = np.unpackbits(kernel.safe, count=kernel.n_states, bitorder="little")[plane * n:(plane + 1) * n]
-    track = kernel.track_mask()
+    return _plane(kernel, h * p.steering_states + s, kernel.track_mask()), h, s
+
+
+def _plane(kernel: Kernel, plane: int, track: np.ndarray) -> np.ndarray:
+    """bool (rows, cols) of the cells safe in one (heading, steering) plane; only the
+    plane's bytes of the packed kernel are unpacked."""
+    first, n = plane * kernel.n_cells, kernel.n_cells
+    packed = kernel.safe[first // 8:(first + n + 7) // 8]
+    bits = np.unpackbits(packed, bitorder="little")[first % 8:first % 8 + n]
     out = np.zeros_like(track)
     out[track] = bits.astype(bool)
-    return out, h, s
+    return out
 
 
 def render(kernel: Kernel, heading: float, steering: float = 0.0, scale: int = 1) -> tuple[Image.Image, dict]:
     """The picture, and what it shows (heading bin, safe cells)."""
     safe, h, s = heading_slice(kernel, heading, steering)
-    track = kernel.track_mask()
+    return _picture(kernel, kernel.track_mask(), safe, h, s, scale)
+
+
+def _picture(kernel: Kernel, track: np.ndarray, safe: np.ndarray, h: int, s: int,
+             scale: int = 1) -> tuple[Image.Image, dict]:
+    """`safe` (heading bin h, steering state s) drawn over the track, and what it shows."""
     rgb = np.empty(track.shape + (3,), dtype=np.uint8)
     rgb[:] = WALL
     rgb[track] = UNSAFE
@@ -72,8 +82,9 @@ def log_rrd(kernel: Kernel, path: str, steering: float = 0.0, max_points: int = 
 
     p = kernel.params
     track = kernel.track_mask()
-    slices = [heading_slice(kernel, h * p.heading_bin + kernel.map.origin[2], steering)[0] for h in range(p.headings)]
-    total = int(sum(int(s.sum()) for s in slices))
+    s = steering_state(steering, p) if p.steering else 0
+    slices = [_plane(kernel, h * p.steering_states + s, track) for h in range(p.headings)]
+    total = int(sum(int(safe.sum()) for safe in slices))
     stride = max(1, math.ceil(math.sqrt(total / max_points)))
     grid = np.zeros_like(track)
     grid[::stride, ::stride] = True
@@ -89,7 +100,7 @@ def log_rrd(kernel: Kernel, path: str, steering: float = 0.0, max_points: int = 
             clouds.append(np.stack([x[keep], y[keep], np.full(int(keep.sum()), height * h / p.headings)], axis=1))
             rgb = (np.array(_hue(h / p.headings)) * 255).astype(np.uint8)
             colours.append(np.broadcast_to(rgb, (int(keep.sum()), 3)))
-            image, _ = render(kernel, h * p.heading_bin + kernel.map.origin[2], steering)
+            image, _ = _picture(kernel, track, safe, h, s)
             png = io.BytesIO()
             image.save(png, format="PNG")
             rec.set_time("heading_bin", sequence=h)
