@@ -42,6 +42,10 @@ class CountingSupervisor:
         self.calls += 1
         return self.supervisor.check(**kw)
 
+    def accepts(self, **kw):
+        self.calls += 1
+        return self.supervisor.accepts(**kw)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -69,3 +69,7 @@ class LookaheadSupervisor:
         if self._safe(pose, speed, steering, action):
             return Decision(float(action), False, False, "safe")
         return Decision(float(fallback), True, False, "pure-pursuit")
+
+    def accepts(self, pose, speed, steering, action) -> bool:
+        self.checks += 1
+        return self._safe(pose, speed, steering, action)

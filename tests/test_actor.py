@@ -29,6 +29,9 @@ class ScriptedSupervisor:
             return Decision(self.fallback, True, False, "pure-pursuit")
         return Decision(action, False, False, "safe")
 
+    def accepts(self, pose, speed, steering, action):
+        return not self.check(pose, speed, steering, action).intervened
+
 
 def drive(actor, platform, steps):
     out = []
@@ -153,6 +156,9 @@ class ThresholdSupervisor:
         if action > self.limit:
             return Decision(self.limit, True, False, "pure-pursuit")
         return Decision(action, False, False, "safe")
+
+    def accepts(self, pose, speed, steering, action):
+        return not self.check(pose, speed, steering, action).intervened
 
 
 def test_counterfactual_labels_are_rejected_candidates_only_and_never_driven():

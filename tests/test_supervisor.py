@@ -3,6 +3,7 @@ adversarial safety run, and `viable sim --supervisor`."""
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import subprocess
@@ -136,6 +137,29 @@ def test_random_starts_anywhere_in_the_kernel_are_safe(builtin):
     result = drive(SimCar(track), make_driver("random", track, seed=5), 1500, seed=5,
                    supervisor=Supervisor(kernel, track), start=lambda: {"pose": kernel.random_pose(rng)})
     assert result["collisions"] == 0
+
+
+def test_asking_about_an_action_agrees_with_check_and_leaves_the_supervisor_as_it_was(builtin):
+    """`accepts` (the learner's labels) answers as `check` would from the same state, and
+    the decisions that drive the car are the same whether or not it was asked."""
+    track, kernel = builtin
+    asked, plain = Supervisor(kernel, track), Supervisor(kernel, track)
+    car, driver = SimCar(track), make_driver("random", track, seed=1)
+    obs, info = car.reset(seed=1)
+    rng = np.random.default_rng(1)
+    answers = set()
+    for _ in range(300):
+        a = driver.act(obs, info)
+        twin = copy.copy(asked)                    # the state the next check starts from
+        d = asked.check(info["pose"], info["speed"], info["steering"], a)
+        assert d == plain.check(info["pose"], info["speed"], info["steering"], a)
+        for probe in rng.uniform(-0.4, 0.4, 4):
+            yes = asked.accepts(info["pose"], info["speed"], info["steering"], probe)
+            assert yes == (not copy.copy(twin).check(info["pose"], info["speed"], info["steering"], probe).intervened)
+            answers.add(yes)
+        obs, _, _, _, info = car.step(d.action)
+    assert answers == {True, False}
+    assert not asked.accepts(info["pose"], info["speed"], info["steering"], float("nan"))
 
 
 def test_check_is_fast(builtin):

@@ -35,7 +35,8 @@ class Transition(WireTransition):
     policy_version, counterfactual: a candidate the supervisor rejected, never driven, see
     Actor._counterfactuals) and what only the car knows."""
 
-    applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention)
+    applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention;
+                                    # NaN for a supervisor label, never driven)
 
 
 @dataclass(frozen=True)
@@ -171,19 +172,24 @@ class Actor:
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
         for a in np.clip(candidates, -scale, scale):
-            d = self._check(sensors, a)
-            if d.intervened or cfg.safe_labels:
-                reward = cfg.intervention_reward if d.intervened else 0.0
-                if not d.intervened and cfg.label_margin > 0 and self._near_edge(sensors, a):
+            rejected = not self._accepts(sensors, a)
+            if rejected or cfg.safe_labels:
+                reward = cfg.intervention_reward if rejected else 0.0
+                if not rejected and cfg.label_margin > 0 and self._near_edge(sensors, a):
                     reward = cfg.margin_reward
                 self.stats.counterfactuals += 1
                 if self.adder is not None:
-                    self.adder(Transition(obs, float(a), reward, obs, True, bool(d.intervened), False,
-                                          self.policy.version, counterfactual=True, applied=float(d.action)))
+                    self.adder(Transition(obs, float(a), reward, obs, True, rejected, False,
+                                          self.policy.version, counterfactual=True, applied=float("nan")))
 
     def _check(self, sensors: Sensors, action: float):
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                      action=float(action))
+
+    def _accepts(self, sensors: Sensors, action: float) -> bool:
+        """Asked, never driven: the supervisor's state stays the driven action's."""
+        return self.supervisor.accepts(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                       action=float(action))
 
     def _near_edge(self, sensors: Sensors, action: float) -> bool:
         """Margin labels: is an accepted action within `label_margin` of one the supervisor
@@ -192,7 +198,7 @@ class Actor:
         from the edge of the safe interval however smooth it is.  (The range's own
         ends are no edge: a shift past them is clipped back.)"""
         m, scale = self.config.label_margin, self.policy.scale
-        return any(self._check(sensors, min(scale, max(-scale, action + s))).intervened for s in (-m, m))
+        return not all(self._accepts(sensors, min(scale, max(-scale, action + s))) for s in (-m, m))
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale

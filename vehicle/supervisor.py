@@ -145,11 +145,24 @@ def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, 
     return applied, code, hint, first[YAW_RATE], first[SLIP]
 
 
+@numba.njit(cache=True)
+def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, speed_target, dt, n, periods,
+             integrator):
+    """Would `_decide` let `action` through from this state?  Its first branch alone."""
+    state = steady_state(x, y, yaw, speed, steer, p)
+    if carried:
+        state[YAW_RATE], state[SLIP] = yaw_rate, slip
+    if not contains(lut, x, y, yaw, steer):
+        return False
+    return _safe_under(lut, state, action, speed_target, p, dt, n, periods, integrator, np.empty_like(state))
+
+
 class Supervisor:
     """Checks the agent's steering against a kernel; see the module docstring.
 
-    `check` is the only call on the control loop; `reset` forgets pure pursuit's place on
-    the centerline (call it when the car is put somewhere else).
+    `check` is the only call on the control loop that drives the car; `accepts` asks
+    about an action without driving it (the learner's supervisor labels); `reset` forgets
+    pure pursuit's place on the centerline (call it when the car is put somewhere else).
     """
 
     def __init__(self, kernel: Kernel, track: Track, vehicle: VehicleParams = VehicleParams(),
@@ -185,6 +198,7 @@ class Supervisor:
         rate and slip carried from the last decision."""
         self.hint = -1
         self._carried = (0.0, 0.0, False)
+        self._last_start = self._carried
 
     def check(self, pose: tuple[float, float, float], speed: float, steering: float, action: float) -> Decision:
         x, y, yaw = (float(v) for v in pose)
@@ -195,6 +209,7 @@ class Supervisor:
         # from the last decision's prediction (exact when the car is the model), or, after a
         # reset, the values of steady cornering.
         cfg = self.config
+        self._last_start = self._carried
         applied, code, self.hint, r, b = _decide(
             self.kernel.lut, self._dist, self.track.resolution, self._frame, self.track.centerline, self.track.arc,
             self.hint, self._p, self._modes, x, y, yaw, float(speed), float(steering), *self._carried, action,
@@ -202,3 +217,16 @@ class Supervisor:
         self._carried = (r, b, True)
         return Decision(action=float(applied), intervened=code != _SAFE, emergency=code >= _EMERGENCY,
                         reason=REASONS[code])
+
+    def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, action: float) -> bool:
+        """Would the last `check` have let `action` through?  The same state (the yaw rate
+        and slip that check started from), and nothing about the supervisor changes: the
+        next `check` starts from the prediction of the action that was driven, not from
+        this one.  Cheaper than `check` for a rejected action (no fallback is sought)."""
+        x, y, yaw = (float(v) for v in pose)
+        action = float(action)
+        if not np.isfinite(action):
+            return False
+        cfg = self.config
+        return bool(_accepts(self.kernel.lut, self._p, x, y, yaw, float(speed), float(steering), *self._last_start,
+                             action, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator))
