@@ -45,6 +45,13 @@ VARIANTS = {
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
+    # lap-time labels (progress_labels): accepted candidates ranked by the model's progress
+    "fast+progress-1": {"label_margin": 0.1, "progress_labels": 1.0, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-3": {"label_margin": 0.1, "progress_labels": 3.0, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-10": {"label_margin": 0.1, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-3+margin-0.15": {"label_margin": 0.15, "progress_labels": 3.0, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-10+margin-0.15": {"label_margin": 0.15, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-10+margin-0.2": {"label_margin": 0.2, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
     # margin labels (label_margin, rad), alone and with spatial smoothness (docs/learning.md)
     "margin-0.1": {"label_margin": 0.1},
     "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},

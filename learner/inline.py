@@ -44,6 +44,8 @@ class TrainConfig:
     safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
     label_margin: float = 0.0           # > 0 (rad): an accepted candidate within this of a rejected one
     margin_reward: float = -1.0         # is labelled margin_reward, not 0 (vehicle.actor.ActorConfig)
+    progress_labels: float = 0.0        # > 0: the other accepted ones by the model's progress over pure
+    progress_horizon: float = 2.0       # pursuit's in progress_horizon s (vehicle.actor.ActorConfig)
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -90,6 +92,7 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
                        counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
                        label_margin=cfg.label_margin, margin_reward=cfg.margin_reward,
+                       progress_labels=cfg.progress_labels, progress_horizon=cfg.progress_horizon,
                        seed=cfg.seed + seed_offset)
 
 

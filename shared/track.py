@@ -135,7 +135,7 @@ class Track:
         With `hint` (the previous segment) only nearby segments are searched, which is
         what a car moving 0.2 m per step needs; -1 searches the whole loop.
         """
-        s, i, _ = project(x, y, self.centerline, self.arc, hint, _WINDOW)
+        s, i, _ = project(x, y, self.centerline, self.arc, hint, PROJECT_WINDOW)
         return s, i
 
     def start_pose(self) -> tuple[float, float, float]:
@@ -150,7 +150,7 @@ class Track:
         return math.atan2(b[1] - a[1], b[0] - a[0])
 
 
-_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)
+PROJECT_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)
 
 
 @numba.njit(cache=True)

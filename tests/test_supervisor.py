@@ -162,6 +162,27 @@ def test_asking_about_an_action_agrees_with_check_and_leaves_the_supervisor_as_i
     assert not asked.accepts(info["pose"], info["speed"], info["steering"], float("nan"))
 
 
+def test_progress_gain_favours_the_inside_line_and_stops_where_the_kernel_ends(ring):
+    """On a left-hand ring, from the centerline: turning in (left) gains centerline
+    progress over pure pursuit's action, turning out loses it, and pure pursuit's own
+    action gains nothing; near the outer wall, an action that leaves the kernel has its
+    rollout cut short there."""
+    track, kernel = ring
+    sup = Supervisor(kernel, track)
+    pose = _on_ring(0.0, 2.3)
+    steer = math.atan(sup.vehicle.wheelbase / 2.3)
+    sup.check(pose, 2.0, steer, steer)
+    inward, outward, hard_out = sup.progress_gain(pose, 2.0, steer, np.array([steer + 0.1, steer - 0.1, -0.4]), 2.0)
+    assert inward > 0 > outward > hard_out
+    pp = sup.progress_gain(pose, 2.0, steer, np.array([steer]), 2.0)[0]
+    assert abs(pp) < 0.05                                  # close to pure pursuit's own steering
+    near_wall = _on_ring(0.0, 2.55, towards=-0.25)         # turned towards the outer wall
+    sup.check(near_wall, 2.0, 0.0, 0.0)
+    assert not sup.accepts(near_wall, 2.0, 0.0, -0.4)
+    cut = sup.progress_gain(near_wall, 2.0, 0.0, np.array([-0.4]), 2.0)[0]
+    assert cut < -2.0                                      # stopped at the kernel's edge, not driven on
+
+
 def test_check_is_fast(builtin):
     """The bar (benchmarks/supervisor_speed.py) is a 20 us median; here, loosely, on a
     shared machine."""

@@ -55,6 +55,9 @@ class ActorConfig:
     label_margin: float = 0.0           # > 0 (rad): an accepted candidate is labelled 0 only if the
                                         # supervisor also accepts it shifted by +-label_margin
     margin_reward: float = -1.0         # the label of an accepted candidate that fails that margin
+    progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
+                                        # progress over pure pursuit's action / (speed x progress_horizon)
+    progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
     seed: int | None = None
 
 
@@ -171,16 +174,24 @@ class Actor:
         near = k // 2 if cfg.counterfactual_spread > 0 else 0
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
-        for a in np.clip(candidates, -scale, scale):
-            rejected = not self._accepts(sensors, a)
-            if rejected or cfg.safe_labels:
-                reward = cfg.intervention_reward if rejected else 0.0
-                if not rejected and cfg.label_margin > 0 and self._near_edge(sensors, a):
-                    reward = cfg.margin_reward
-                self.stats.counterfactuals += 1
-                if self.adder is not None:
-                    self.adder(Transition(obs, float(a), reward, obs, True, rejected, False,
-                                          self.policy.version, counterfactual=True, applied=float("nan")))
+        candidates = np.clip(candidates, -scale, scale)
+        rejected = np.array([not self._accepts(sensors, a) for a in candidates], dtype=bool)
+        reward = np.where(rejected, cfg.intervention_reward, 0.0)
+        free = ~rejected
+        if cfg.label_margin > 0:
+            edge = np.array([not r and self._near_edge(sensors, a) for a, r in zip(candidates, rejected)], dtype=bool)
+            reward[edge] = cfg.margin_reward
+            free &= ~edge
+        if cfg.progress_labels > 0 and free.any():
+            gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
+                                                 cfg.progress_horizon)
+            reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)
+        keep = rejected if not cfg.safe_labels else np.ones_like(rejected)
+        self.stats.counterfactuals += int(keep.sum())
+        if self.adder is not None:
+            for a, r, bad in zip(candidates[keep], reward[keep], rejected[keep]):
+                self.adder(Transition(obs, float(a), float(r), obs, True, bool(bad), False,
+                                      self.policy.version, counterfactual=True, applied=float("nan")))
 
     def _check(self, sensors: Sensors, action: float):
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,

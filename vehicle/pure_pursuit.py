@@ -7,10 +7,9 @@ import math
 import numba
 import numpy as np
 
-from shared.track import Track, project
+from shared.track import PROJECT_WINDOW, Track, project
 
 LOOKAHEAD = 1.5   # m
-_WINDOW = 25      # segments searched either side of the last match
 
 
 @numba.njit(cache=True)
@@ -20,7 +19,7 @@ def pure_pursuit(x, y, yaw, path, arc, hint, lookahead, wheelbase, max_steer):
     Returns (steering angle, nearest segment) so the caller can pass the segment back
     as the next hint.
     """
-    s, i, _ = project(x, y, path, arc, hint, _WINDOW)
+    s, i, _ = project(x, y, path, arc, hint, PROJECT_WINDOW)
     n = path.shape[0]
     length = arc[n]
     target = s + lookahead

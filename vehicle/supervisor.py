@@ -29,7 +29,7 @@ import numpy as np
 
 from kernels.kernel import Kernel, MapInfo, contains
 from shared.errors import InputError
-from shared.track import Track
+from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import INTEGRATORS, SLIP, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold, steady_state
 from vehicle.pure_pursuit import LOOKAHEAD, pure_pursuit
 from vehicle.sim.collision import footprint_collides
@@ -64,6 +64,16 @@ class Decision:
 
 REASONS = ("safe", "pure-pursuit", "mode", "emergency", "no-safe-mode")
 _SAFE, _PURE_PURSUIT, _MODE, _EMERGENCY, _NO_SAFE_MODE = range(5)
+
+
+@numba.njit(cache=True)
+def _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried):
+    """The model state a decision starts from: steady cornering, or the yaw rate and slip
+    the last decision predicted."""
+    state = steady_state(x, y, yaw, speed, steer, p)
+    if carried:
+        state[YAW_RATE], state[SLIP] = yaw_rate, slip
+    return state
 
 
 @numba.njit(cache=True)
@@ -136,9 +146,7 @@ def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, 
     """One whole decision: the model state now, the choice, and the yaw rate and slip the
     model expects one period later (for the next decision).  Returns (applied steering,
     reason code, hint, yaw rate, slip)."""
-    state = steady_state(x, y, yaw, speed, steer, p)
-    if carried:
-        state[YAW_RATE], state[SLIP] = yaw_rate, slip
+    state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     first = np.empty_like(state)
     applied, code, hint = _choose(lut, dist, res, frame, path, arc, hint, p, modes, state, action, speed_target,
                                   dt, n, periods, integrator, lookahead, recovery_periods, first)
@@ -149,12 +157,33 @@ def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, 
 def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, speed_target, dt, n, periods,
              integrator):
     """Would `_decide` let `action` through from this state?  Its first branch alone."""
-    state = steady_state(x, y, yaw, speed, steer, p)
-    if carried:
-        state[YAW_RATE], state[SLIP] = yaw_rate, slip
+    state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     if not contains(lut, x, y, yaw, steer):
         return False
     return _safe_under(lut, state, action, speed_target, p, dt, n, periods, integrator, np.empty_like(state))
+
+
+@numba.njit(cache=True)
+def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods):
+    """Per action: centerline progress (m) after holding it one period, then following
+    pure pursuit for `periods` more, the rollout cut short where it leaves the kernel;
+    less the same for pure pursuit's own action."""
+    length = arc[path.shape[0]]
+    s0, hint, _ = project(state[X], state[Y], path, arc, hint, PROJECT_WINDOW)
+    pp, _ = pure_pursuit(state[X], state[Y], state[YAW], path, arc, hint, lookahead, p[3] + p[4], p[9])
+    out = np.empty(actions.shape[0] + 1)
+    for i in range(actions.shape[0] + 1):
+        s = state.copy()
+        hold(s, actions[i] if i < actions.shape[0] else pp, speed_target, p, dt, n, integrator)
+        h = hint
+        for _ in range(periods):
+            if not contains(lut, s[X], s[Y], s[YAW], s[STEER]):
+                break
+            u, h = pure_pursuit(s[X], s[Y], s[YAW], path, arc, h, lookahead, p[3] + p[4], p[9])
+            hold(s, u, speed_target, p, dt, n, integrator)
+        ds = project(s[X], s[Y], path, arc, h, PROJECT_WINDOW)[0] - s0
+        out[i] = ds + length if ds < -length / 2 else ds
+    return out[:-1] - out[-1]
 
 
 class Supervisor:
@@ -230,3 +259,18 @@ class Supervisor:
         cfg = self.config
         return bool(_accepts(self.kernel.lut, self._p, x, y, yaw, float(speed), float(steering), *self._last_start,
                              action, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator))
+
+    def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
+                      seconds: float) -> np.ndarray:
+        """How much farther along the centerline (m) each action takes the car than pure
+        pursuit's action does, in `seconds`, by the model: the action held one period,
+        then pure pursuit (the fallback) for the rest, each rollout cut short where the
+        car would leave the kernel.  From the state the last `check` started from;
+        nothing about the supervisor changes.  The lap-time labels (vehicle/actor.py)."""
+        x, y, yaw = (float(v) for v in pose)
+        cfg = self.config
+        state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)
+        periods = max(0, int(round(seconds / cfg.horizon)) - 1)
+        return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
+                         np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
+                         cfg.lookahead, periods)
