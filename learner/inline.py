@@ -26,6 +26,7 @@ from shared.atomic import write_json
 from shared.policy import NumpyPolicy, POLICY_FILE, save_policy
 from shared.track import Track
 from vehicle.actor import Actor, ActorConfig, ActorStep
+from vehicle.recipes import ACTOR_RECIPES
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.platform import SimPlatform
 
@@ -46,6 +47,8 @@ class TrainConfig:
     margin_reward: float = -1.0         # is labelled margin_reward, not 0 (vehicle.actor.ActorConfig)
     progress_labels: float = 0.0        # > 0: the other accepted ones by the model's progress over pure
     progress_horizon: float = 2.0       # pursuit's in progress_horizon s (vehicle.actor.ActorConfig)
+    progress_heading_margin: float = 0.0
+    progress_above_pursuit: bool = True
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
     snapshot_every: int = 0             # save the policy every N steps to RUN_DIR/policies/ (0: never)
@@ -58,12 +61,12 @@ class TrainConfig:
 
 
 # Training recipes: the paper's settings, and the one that spends the learner's spare
-# compute and the supervisor's free labels (docs/learning.md has the ablation).
+# compute and the supervisor's free labels (docs/learning.md has the ablation).  The
+# actor's part (exploration, labels) is the car's table, vehicle/recipes.py.
 RECIPES = {
-    "paper": {"td3": {}, "train": {}},
+    "paper": {"td3": {}, "train": ACTOR_RECIPES["paper"]},
     "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001, "smooth_spatial": 3.0},
-             "train": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True,
-                       "label_margin": 0.1}},
+             "train": ACTOR_RECIPES["fast"]},
 }
 
 
@@ -93,6 +96,8 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
                        label_margin=cfg.label_margin, margin_reward=cfg.margin_reward,
                        progress_labels=cfg.progress_labels, progress_horizon=cfg.progress_horizon,
+                       progress_heading_margin=cfg.progress_heading_margin,
+                       progress_above_pursuit=cfg.progress_above_pursuit,
                        seed=cfg.seed + seed_offset)
 
 

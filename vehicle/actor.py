@@ -58,6 +58,9 @@ class ActorConfig:
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
+    progress_heading_margin: float = 0.0  # rad: the progress counts while the car would stay in the kernel
+                                          # with its heading this far off
+    progress_above_pursuit: bool = True   # False: a gain over pure pursuit counts as 0 (shortfalls only)
     seed: int | None = None
 
 
@@ -184,7 +187,9 @@ class Actor:
             free &= ~edge
         if cfg.progress_labels > 0 and free.any():
             gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
-                                                 cfg.progress_horizon)
+                                                 cfg.progress_horizon, cfg.progress_heading_margin)
+            if not cfg.progress_above_pursuit:
+                gain = np.minimum(gain, 0.0)
             reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)
         keep = rejected if not cfg.safe_labels else np.ones_like(rejected)
         self.stats.counterfactuals += int(keep.sum())

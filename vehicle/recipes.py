@@ -2,7 +2,8 @@
 
 A recipe (learner/inline.py `RECIPES`) sets the learner's TD3 and the actor's per-step
 work.  The car runs without torch, so it cannot import the learner's table; this is
-the actor's part of it, and a test holds the two equal for every recipe.
+the actor's part of it, which the learner's table takes as its own (and a test checks
+that both sides build the same ActorConfig).
 """
 
 from __future__ import annotations

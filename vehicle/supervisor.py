@@ -164,10 +164,12 @@ def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, s
 
 
 @numba.njit(cache=True)
-def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods):
+def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods,
+              heading_margin):
     """Per action: centerline progress (m) after holding it one period, then following
-    pure pursuit for `periods` more, the rollout cut short where it leaves the kernel;
-    less the same for pure pursuit's own action."""
+    pure pursuit for `periods` more, the rollout cut short where the car leaves the
+    kernel or would leave it were its heading `heading_margin` off; less the same for pure
+    pursuit's own action."""
     length = arc[path.shape[0]]
     s0, hint, _ = project(state[X], state[Y], path, arc, hint, PROJECT_WINDOW)
     pp, _ = pure_pursuit(state[X], state[Y], state[YAW], path, arc, hint, lookahead, p[3] + p[4], p[9])
@@ -177,7 +179,9 @@ def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, inte
         hold(s, actions[i] if i < actions.shape[0] else pp, speed_target, p, dt, n, integrator)
         h = hint
         for _ in range(periods):
-            if not contains(lut, s[X], s[Y], s[YAW], s[STEER]):
+            if not (contains(lut, s[X], s[Y], s[YAW], s[STEER])
+                    and contains(lut, s[X], s[Y], s[YAW] - heading_margin, s[STEER])
+                    and contains(lut, s[X], s[Y], s[YAW] + heading_margin, s[STEER])):
                 break
             u, h = pure_pursuit(s[X], s[Y], s[YAW], path, arc, h, lookahead, p[3] + p[4], p[9])
             hold(s, u, speed_target, p, dt, n, integrator)
@@ -261,11 +265,12 @@ class Supervisor:
                              action, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator))
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
-                      seconds: float) -> np.ndarray:
+                      seconds: float, heading_margin: float = 0.0) -> np.ndarray:
         """How much farther along the centerline (m) each action takes the car than pure
         pursuit's action does, in `seconds`, by the model: the action held one period,
         then pure pursuit (the fallback) for the rest, each rollout cut short where the
-        car would leave the kernel.  From the state the last `check` started from;
+        car would leave the kernel, or would leave it were its heading `heading_margin`
+        rad off (a line that skims the kernel's edge gains nothing from there on).  From the state the last `check` started from;
         nothing about the supervisor changes.  The lap-time labels (vehicle/actor.py)."""
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
@@ -273,4 +278,4 @@ class Supervisor:
         periods = max(0, int(round(seconds / cfg.horizon)) - 1)
         return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
                          np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
-                         cfg.lookahead, periods)
+                         cfg.lookahead, periods, float(heading_margin))
