@@ -31,7 +31,10 @@ from vehicle.recipes import actor_recipe
 from vehicle.sim.car import SimCar
 from vehicle.sim.platform import SimPlatform
 
-CASES = {"paper": ("paper", {}), "fast without margin labels": ("fast", {"label_margin": 0.0}), "fast": ("fast", {})}
+CASES = {"paper": ("paper", {}),
+         "fast without margin or progress labels": ("fast", {"label_margin": 0.0, "progress_labels": 0.0}),
+         "fast without progress labels": ("fast", {"progress_labels": 0.0}),
+         "fast": ("fast", {})}
 
 
 class CountingSupervisor:

@@ -5,8 +5,8 @@
 
 Each variant is the `base` -- the `fast` recipe without its two lap-time settings
 (margin labels and spatial smoothness): supervisor labels, 10-step returns, 4 updates per
-step, an averaged policy -- with some changes (`fast` itself is the variant `fast`,
-= `margin-0.1+spatial-3`); each is trained for 3,000 steps on every (map, seed) case
+step, an averaged policy -- with some changes (`fast` itself is the variant `fast`;
+the `fast+...` variants add the optional lap-time labels to it); each is trained for 3,000 steps on every (map, seed) case
 under the real supervisor and its exported policy (and the current actor) evaluated
 without the supervisor.  The default cases are the six (map, seed) pairs where `base`
 lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
@@ -51,7 +51,6 @@ VARIANTS = {
     "fast+progress-10": {"label_margin": 0.1, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
     "fast+progress-3+margin-0.15": {"label_margin": 0.15, "progress_labels": 3.0, "td3": {"smooth_spatial": 3.0}},
     "fast+progress-10+margin-0.15": {"label_margin": 0.15, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-10+margin-0.2": {"label_margin": 0.2, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
     "fast+progress-1+heading-0.15": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.15,
                                      "td3": {"smooth_spatial": 3.0}},
     "fast+progress-1+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.3,
@@ -60,12 +59,13 @@ VARIANTS = {
                                       "td3": {"smooth_spatial": 3.0}},
     "fast+shortfall-1+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.3,
                                      "progress_above_pursuit": False, "td3": {"smooth_spatial": 3.0}},
+    "fast+progress-0.2+heading-0.3": {"label_margin": 0.1, "progress_labels": 0.2, "progress_heading_margin": 0.3,
+                                      "td3": {"smooth_spatial": 3.0}},
     # margin labels (label_margin, rad), alone and with spatial smoothness (docs/learning.md)
     "margin-0.1": {"label_margin": 0.1},
     "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},
     "margin-0.1+spatial": {"label_margin": 0.1, "td3": {"smooth_spatial": 1.0}},
     "margin-0.1+spatial-0.3": {"label_margin": 0.1, "td3": {"smooth_spatial": 0.3}},
-    "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
     "margin-0.1+spatial-3-sigma-0.01": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0, "smooth_sigma": 0.01}},
     "margin-0.1+spatial-3-sigma-0.04": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0, "smooth_sigma": 0.04}},
     "margin-0.1+spatial-10": {"label_margin": 0.1, "td3": {"smooth_spatial": 10.0}},

@@ -210,3 +210,30 @@ def test_margin_labels_mark_accepted_candidates_within_the_margin_of_a_rejected_
     # the range's end is no edge: a shift past it is clipped back, not rejected
     low = [t for t in labels if t.action - 0.05 < -0.4]
     assert low and all(t.reward == 0.0 for t in low)
+
+
+class ProgressSupervisor(ThresholdSupervisor):
+    """The threshold supervisor, with a progress gain equal to the action (m per rad)."""
+
+    def progress_gain(self, pose, speed, steering, actions, seconds, heading_margin=0.0):
+        self.asked = (seconds, heading_margin)
+        return np.asarray(actions, float).copy()
+
+
+@pytest.mark.parametrize("above", [True, False])
+def test_lap_time_labels_value_the_accepted_candidates_by_their_progress_gain(above):
+    stored = []
+    sup = ProgressSupervisor(0.1)
+    actor = Actor(constant_policy(0.0), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=40, counterfactual_spread=0.5, safe_labels=True,
+                              label_margin=0.05, progress_labels=4.0, progress_horizon=1.0,
+                              progress_heading_margin=0.2, progress_above_pursuit=above, seed=4))
+    actor.step(_sensors())
+    assert sup.asked == (1.0, 0.2)
+    labels = [t for t in stored if t.counterfactual]
+    assert len(labels) == 40
+    for t in labels:
+        gain = t.action if above else min(t.action, 0.0)
+        want = -1.0 if t.action + 0.05 > 0.1 else 4.0 * gain / (2.0 * 1.0)   # speed 2 m/s
+        assert t.reward == pytest.approx(want), t.action
+    assert any(t.reward > 0 for t in labels) == above
