@@ -44,10 +44,12 @@ class TrainConfig:
     counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
     safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
     label_margin: float = 0.0           # > 0 (rad): an accepted candidate within this of a rejected one
+    label_heading_noise: float = 0.0    # (rad) each label asked with the heading off by N(0, this)
     margin_reward: float = -1.0         # is labelled margin_reward, not 0 (vehicle.actor.ActorConfig)
     progress_labels: float = 0.0        # > 0: the other accepted ones by the model's progress over pure
     progress_horizon: float = 2.0       # pursuit's in progress_horizon s (vehicle.actor.ActorConfig)
     progress_heading_margin: float = 0.0
+    progress_clearance: float = 0.0
     progress_above_pursuit: bool = True
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
@@ -94,9 +96,11 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        progress_reward=cfg.baseline, track_length=track.length,
                        counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
                        counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
-                       label_margin=cfg.label_margin, margin_reward=cfg.margin_reward,
+                       label_margin=cfg.label_margin, label_heading_noise=cfg.label_heading_noise,
+                       margin_reward=cfg.margin_reward,
                        progress_labels=cfg.progress_labels, progress_horizon=cfg.progress_horizon,
                        progress_heading_margin=cfg.progress_heading_margin,
+                       progress_clearance=cfg.progress_clearance,
                        progress_above_pursuit=cfg.progress_above_pursuit,
                        seed=cfg.seed + seed_offset)
 

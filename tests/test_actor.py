@@ -215,8 +215,8 @@ def test_margin_labels_mark_accepted_candidates_within_the_margin_of_a_rejected_
 class ProgressSupervisor(ThresholdSupervisor):
     """The threshold supervisor, with a progress gain equal to the action (m per rad)."""
 
-    def progress_gain(self, pose, speed, steering, actions, seconds, heading_margin=0.0):
-        self.asked = (seconds, heading_margin)
+    def progress_gain(self, pose, speed, steering, actions, seconds, heading_margin=0.0, clearance=0.0):
+        self.asked = (seconds, heading_margin, clearance)
         return np.asarray(actions, float).copy()
 
 
@@ -227,9 +227,10 @@ def test_lap_time_labels_value_the_accepted_candidates_by_their_progress_gain(ab
     actor = Actor(constant_policy(0.0), sup, stored.append,
                   ActorConfig(exploration_noise=0.0, counterfactuals=40, counterfactual_spread=0.5, safe_labels=True,
                               label_margin=0.05, progress_labels=4.0, progress_horizon=1.0,
-                              progress_heading_margin=0.2, progress_above_pursuit=above, seed=4))
+                              progress_heading_margin=0.2, progress_clearance=0.3, progress_above_pursuit=above,
+                              seed=4))
     actor.step(_sensors())
-    assert sup.asked == (1.0, 0.2)
+    assert sup.asked == (1.0, 0.2, 0.3)
     labels = [t for t in stored if t.counterfactual]
     assert len(labels) == 40
     for t in labels:
@@ -237,3 +238,43 @@ def test_lap_time_labels_value_the_accepted_candidates_by_their_progress_gain(ab
         want = -1.0 if t.action + 0.05 > 0.1 else 4.0 * gain / (2.0 * 1.0)   # speed 2 m/s
         assert t.reward == pytest.approx(want), t.action
     assert any(t.reward > 0 for t in labels) == above
+
+
+class HeadingSupervisor(ThresholdSupervisor):
+    """Accepts an action while action + heading <= limit: turned left already, less left
+    steering is safe.  Records the headings it was asked from."""
+
+    def __init__(self, limit: float):
+        super().__init__(limit)
+        self.asked_yaws, self.checked_yaws = [], []
+
+    def check(self, pose, speed, steering, action):
+        self.checked_yaws.append(pose[2])
+        return super().check(pose, speed, steering, action + pose[2])
+
+    def accepts(self, pose, speed, steering, action):
+        self.asked_yaws.append(pose[2])
+        return action + pose[2] <= self.limit
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.1])
+def test_heading_noise_asks_each_label_with_the_heading_a_little_off_and_drives_the_true_one(noise):
+    stored = []
+    sup = HeadingSupervisor(0.1)
+    actor = Actor(constant_policy(0.0), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=40, counterfactual_spread=0.5, safe_labels=True,
+                              label_heading_noise=noise, seed=5))
+    for _ in range(5):
+        actor.step(_sensors())
+    assert sup.checked_yaws == [0.0] * 5                      # the driven check: the car's own heading
+    offsets = np.asarray(sup.asked_yaws)
+    assert len(offsets) == 5 * 40
+    if noise == 0.0:
+        assert (offsets == 0.0).all()
+    else:
+        assert 0.07 < offsets.std() < 0.13 and abs(offsets.mean()) < 0.03
+    labels = [t for t in stored if t.counterfactual]
+    near = [t for t in labels if -0.1 < t.action < 0.1]       # safe from the true heading
+    assert near and all(t.reward in (0.0, -1.0) for t in labels)
+    assert any(t.reward == -1.0 for t in near) == (noise > 0)  # ... but not always from a heading a bit off
+    assert all(t.reward == 0.0 for t in labels if t.action < -0.35)    # far from the edge: always safe

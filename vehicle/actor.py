@@ -54,12 +54,15 @@ class ActorConfig:
     safe_labels: bool = False           # also label the candidates the supervisor accepts (value 0)
     label_margin: float = 0.0           # > 0 (rad): an accepted candidate is labelled 0 only if the
                                         # supervisor also accepts it shifted by +-label_margin
-    margin_reward: float = -1.0         # the label of an accepted candidate that fails that margin
+    label_heading_noise: float = 0.0    # > 0 (rad): each label is asked with the car's heading off by
+                                        # N(0, this), so a label near the edge is sometimes -1
+    margin_reward: float = -1.0         # the label of an accepted candidate that fails a margin
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
     progress_heading_margin: float = 0.0  # rad: the progress counts while the car would stay in the kernel
                                           # with its heading this far off
+    progress_clearance: float = 0.0       # m: ... and while its centre stays this far from the walls
     progress_above_pursuit: bool = True   # False: a gain over pure pursuit counts as 0 (shortfalls only)
     seed: int | None = None
 
@@ -178,16 +181,23 @@ class Actor:
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
         candidates = np.clip(candidates, -scale, scale)
-        rejected = np.array([not self._accepts(sensors, a) for a in candidates], dtype=bool)
+        x, y, yaw = sensors.pose
+        if cfg.label_heading_noise > 0:       # each label asks as if the heading were a little off
+            poses = [(x, y, yaw + e) for e in self.rng.normal(0.0, cfg.label_heading_noise, k)]
+        else:
+            poses = [sensors.pose] * k
+        rejected = np.array([not self._accepts(sensors, a, q) for a, q in zip(candidates, poses)], dtype=bool)
         reward = np.where(rejected, cfg.intervention_reward, 0.0)
         free = ~rejected
         if cfg.label_margin > 0:
-            edge = np.array([not r and self._near_edge(sensors, a) for a, r in zip(candidates, rejected)], dtype=bool)
+            edge = np.array([not r and self._near_edge(sensors, a, q) for a, r, q in zip(candidates, rejected, poses)],
+                            dtype=bool)
             reward[edge] = cfg.margin_reward
             free &= ~edge
         if cfg.progress_labels > 0 and free.any():
             gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
-                                                 cfg.progress_horizon, cfg.progress_heading_margin)
+                                                 cfg.progress_horizon, cfg.progress_heading_margin,
+                                                 cfg.progress_clearance)
             if not cfg.progress_above_pursuit:
                 gain = np.minimum(gain, 0.0)
             reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)
@@ -202,19 +212,19 @@ class Actor:
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                      action=float(action))
 
-    def _accepts(self, sensors: Sensors, action: float) -> bool:
+    def _accepts(self, sensors: Sensors, action: float, pose) -> bool:
         """Asked, never driven: the supervisor's state stays the driven action's."""
-        return self.supervisor.accepts(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+        return self.supervisor.accepts(pose=pose, speed=sensors.speed, steering=sensors.steering,
                                        action=float(action))
 
-    def _near_edge(self, sensors: Sensors, action: float) -> bool:
+    def _near_edge(self, sensors: Sensors, action: float, pose) -> bool:
         """Margin labels: is an accepted action within `label_margin` of one the supervisor
         rejects?  Such a candidate is safe but only just; labelling it `margin_reward`
         asks the critic for a margin in action space, so the policy keeps that far
         from the edge of the safe interval however smooth it is.  (The range's own
         ends are no edge: a shift past them is clipped back.)"""
         m, scale = self.config.label_margin, self.policy.scale
-        return not all(self._accepts(sensors, min(scale, max(-scale, action + s))) for s in (-m, m))
+        return not all(self._accepts(sensors, min(scale, max(-scale, action + s)), pose) for s in (-m, m))
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale
