@@ -30,10 +30,11 @@ MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
 # name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
-BASE = {"label_margin": 0.0, "td3": {"smooth_spatial": 0.0}}      # fast without its lap-time settings
+BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "td3": {"smooth_spatial": 0.0}}   # fast without its
+                                                                                     # lap-time settings
 VARIANTS = {
     "base": {},
-    "fast": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "fast": {"label_margin": 0.1, "label_heading_noise": 0.1, "td3": {"smooth_spatial": 3.0}},
     "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
     "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
@@ -45,37 +46,21 @@ VARIANTS = {
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
-    # lap-time labels (progress_labels): accepted candidates ranked by the model's progress
-    "fast+progress-1": {"label_margin": 0.1, "progress_labels": 1.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-3": {"label_margin": 0.1, "progress_labels": 3.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-10": {"label_margin": 0.1, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-3+margin-0.15": {"label_margin": 0.15, "progress_labels": 3.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-10+margin-0.15": {"label_margin": 0.15, "progress_labels": 10.0, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-1+heading-0.15": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.15,
-                                     "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-1+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.3,
-                                    "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-0.3+heading-0.3": {"label_margin": 0.1, "progress_labels": 0.3, "progress_heading_margin": 0.3,
-                                      "td3": {"smooth_spatial": 3.0}},
-    "fast+shortfall-1+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.3,
-                                     "progress_above_pursuit": False, "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-0.2+heading-0.3": {"label_margin": 0.1, "progress_labels": 0.2, "progress_heading_margin": 0.3,
-                                      "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-1+clearance-0.4": {"label_margin": 0.1, "progress_labels": 1.0, "progress_clearance": 0.4,
-                                      "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-1+clearance-0.5": {"label_margin": 0.1, "progress_labels": 1.0, "progress_clearance": 0.5,
-                                      "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-0.3+clearance-0.4": {"label_margin": 0.1, "progress_labels": 0.3, "progress_clearance": 0.4,
-                                        "td3": {"smooth_spatial": 3.0}},
-    "fast+progress-1+heading-0.6": {"label_margin": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.6,
-                                    "td3": {"smooth_spatial": 3.0}},
-    # labels asked with the heading a little off (label_heading_noise, rad) on top of fast
-    "fast+heading-noise-0.05": {"label_margin": 0.1, "label_heading_noise": 0.05, "td3": {"smooth_spatial": 3.0}},
-    "fast+heading-noise-0.1": {"label_margin": 0.1, "label_heading_noise": 0.1, "td3": {"smooth_spatial": 3.0}},
-    "fast+heading-noise-0.1+progress-0.3": {"label_margin": 0.1, "label_heading_noise": 0.1, "progress_labels": 0.3,
-                                            "progress_heading_margin": 0.3, "td3": {"smooth_spatial": 3.0}},
-    "fast+heading-noise-0.1+progress-1": {"label_margin": 0.1, "label_heading_noise": 0.1, "progress_labels": 1.0,
-                                          "progress_heading_margin": 0.3, "td3": {"smooth_spatial": 3.0}},
+    # labels asked with the heading a little off (label_heading_noise, rad): fast is margin 0.1 + spatial 3 +
+    # heading noise 0.1
+    "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "margin-0.1+spatial-3+heading-noise-0.05": {"label_margin": 0.1, "label_heading_noise": 0.05,
+                                                "td3": {"smooth_spatial": 3.0}},
+    # lap-time labels (progress_labels): accepted candidates valued by the model's progress over pure pursuit
+    **{f"margin-{m}+spatial-3+progress-{w}" + (f"+heading-{h}" if h else ""):
+       {"label_margin": m, "progress_labels": w, "progress_heading_margin": h, "td3": {"smooth_spatial": 3.0}}
+       for m, w, h in [(0.1, 1.0, 0), (0.1, 3.0, 0), (0.1, 10.0, 0), (0.15, 3.0, 0), (0.15, 10.0, 0),
+                       (0.1, 1.0, 0.15), (0.1, 1.0, 0.3), (0.1, 0.3, 0.3), (0.1, 0.2, 0.3)]},
+    "margin-0.1+spatial-3+shortfall-1.0+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0,
+                                                       "progress_heading_margin": 0.3, "progress_above_pursuit": False,
+                                                       "td3": {"smooth_spatial": 3.0}},
+    **{f"fast+progress-{w}": {"label_margin": 0.1, "label_heading_noise": 0.1, "progress_labels": w,
+                               "progress_heading_margin": 0.3, "td3": {"smooth_spatial": 3.0}} for w in (0.3, 1.0)},
     # margin labels (label_margin, rad), alone and with spatial smoothness (docs/learning.md)
     "margin-0.1": {"label_margin": 0.1},
     "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},

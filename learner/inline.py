@@ -49,7 +49,6 @@ class TrainConfig:
     progress_labels: float = 0.0        # > 0: the other accepted ones by the model's progress over pure
     progress_horizon: float = 2.0       # pursuit's in progress_horizon s (vehicle.actor.ActorConfig)
     progress_heading_margin: float = 0.0
-    progress_clearance: float = 0.0
     progress_above_pursuit: bool = True
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
     policy_every: int = 1               # steps between weight exports to the actor
@@ -100,7 +99,6 @@ def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorC
                        margin_reward=cfg.margin_reward,
                        progress_labels=cfg.progress_labels, progress_horizon=cfg.progress_horizon,
                        progress_heading_margin=cfg.progress_heading_margin,
-                       progress_clearance=cfg.progress_clearance,
                        progress_above_pursuit=cfg.progress_above_pursuit,
                        seed=cfg.seed + seed_offset)
 

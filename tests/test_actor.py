@@ -215,8 +215,8 @@ def test_margin_labels_mark_accepted_candidates_within_the_margin_of_a_rejected_
 class ProgressSupervisor(ThresholdSupervisor):
     """The threshold supervisor, with a progress gain equal to the action (m per rad)."""
 
-    def progress_gain(self, pose, speed, steering, actions, seconds, heading_margin=0.0, clearance=0.0):
-        self.asked = (seconds, heading_margin, clearance)
+    def progress_gain(self, pose, speed, steering, actions, seconds, heading_margin=0.0):
+        self.asked = (seconds, heading_margin)
         return np.asarray(actions, float).copy()
 
 
@@ -227,10 +227,9 @@ def test_lap_time_labels_value_the_accepted_candidates_by_their_progress_gain(ab
     actor = Actor(constant_policy(0.0), sup, stored.append,
                   ActorConfig(exploration_noise=0.0, counterfactuals=40, counterfactual_spread=0.5, safe_labels=True,
                               label_margin=0.05, progress_labels=4.0, progress_horizon=1.0,
-                              progress_heading_margin=0.2, progress_clearance=0.3, progress_above_pursuit=above,
-                              seed=4))
+                              progress_heading_margin=0.2, progress_above_pursuit=above, seed=4))
     actor.step(_sensors())
-    assert sup.asked == (1.0, 0.2, 0.3)
+    assert sup.asked == (1.0, 0.2)
     labels = [t for t in stored if t.counterfactual]
     assert len(labels) == 40
     for t in labels:

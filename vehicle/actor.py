@@ -62,7 +62,6 @@ class ActorConfig:
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
     progress_heading_margin: float = 0.0  # rad: the progress counts while the car would stay in the kernel
                                           # with its heading this far off
-    progress_clearance: float = 0.0       # m: ... and while its centre stays this far from the walls
     progress_above_pursuit: bool = True   # False: a gain over pure pursuit counts as 0 (shortfalls only)
     seed: int | None = None
 
@@ -196,8 +195,7 @@ class Actor:
             free &= ~edge
         if cfg.progress_labels > 0 and free.any():
             gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
-                                                 cfg.progress_horizon, cfg.progress_heading_margin,
-                                                 cfg.progress_clearance)
+                                                 cfg.progress_horizon, cfg.progress_heading_margin)
             if not cfg.progress_above_pursuit:
                 gain = np.minimum(gain, 0.0)
             reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)

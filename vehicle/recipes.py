@@ -13,7 +13,8 @@ from vehicle.actor import ActorConfig
 # ActorConfig fields per recipe (supervised training; the rest are ActorConfig's defaults)
 ACTOR_RECIPES = {
     "paper": {},
-    "fast": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True, "label_margin": 0.1},
+    "fast": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True, "label_margin": 0.1,
+             "label_heading_noise": 0.1},
 }
 
 

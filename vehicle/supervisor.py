@@ -164,14 +164,12 @@ def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, s
 
 
 @numba.njit(cache=True)
-def _progress(lut, dist, res, frame, path, arc, hint, p, state, actions, speed_target, dt, n, integrator,
-              lookahead, periods, heading_margin, clearance):
+def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods,
+              heading_margin):
     """Per action: centerline progress (m) after holding it one period, then following
     pure pursuit for `periods` more, the rollout cut short where the car leaves the
-    kernel, would leave it were its heading `heading_margin` off, or comes within
-    `clearance` (m, its centre) of a wall; less the same for pure pursuit's own action."""
-    ox, oy, c, sn = frame[0], frame[1], frame[2], frame[3]
-    rows, cols = dist.shape
+    kernel or would leave it were its heading `heading_margin` off; less the same for pure
+    pursuit's own action."""
     length = arc[path.shape[0]]
     s0, hint, _ = project(state[X], state[Y], path, arc, hint, PROJECT_WINDOW)
     pp, _ = pure_pursuit(state[X], state[Y], state[YAW], path, arc, hint, lookahead, p[3] + p[4], p[9])
@@ -185,11 +183,6 @@ def _progress(lut, dist, res, frame, path, arc, hint, p, state, actions, speed_t
                     and contains(lut, s[X], s[Y], s[YAW] - heading_margin, s[STEER])
                     and contains(lut, s[X], s[Y], s[YAW] + heading_margin, s[STEER])):
                 break
-            if clearance > 0:
-                dx, dy = s[X] - ox, s[Y] - oy
-                col, row = int(np.floor((c * dx + sn * dy) / res)), int(np.floor((-sn * dx + c * dy) / res))
-                if not (0 <= row < rows and 0 <= col < cols) or dist[row, col] < clearance:
-                    break
             u, h = pure_pursuit(s[X], s[Y], s[YAW], path, arc, h, lookahead, p[3] + p[4], p[9])
             hold(s, u, speed_target, p, dt, n, integrator)
         ds = project(s[X], s[Y], path, arc, h, PROJECT_WINDOW)[0] - s0
@@ -272,19 +265,17 @@ class Supervisor:
                              action, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator))
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
-                      seconds: float, heading_margin: float = 0.0, clearance: float = 0.0) -> np.ndarray:
+                      seconds: float, heading_margin: float = 0.0) -> np.ndarray:
         """How much farther along the centerline (m) each action takes the car than pure
         pursuit's action does, in `seconds`, by the model: the action held one period,
         then pure pursuit (the fallback) for the rest, each rollout cut short where the
         car would leave the kernel, or would leave it were its heading `heading_margin`
-        rad off, or comes within `clearance` m of a wall (a line that skims an edge gains
-        nothing from there on).  From the state the last `check` started from;
+        rad off (a line that skims the kernel's edge gains nothing from there on).  From the state the last `check` started from;
         nothing about the supervisor changes.  The lap-time labels (vehicle/actor.py)."""
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
         state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)
         periods = max(0, int(round(seconds / cfg.horizon)) - 1)
-        return _progress(self.kernel.lut, self._dist, self.track.resolution, self._frame, self.track.centerline,
-                         self.track.arc, self.hint, self._p, state, np.asarray(actions, np.float64), self.speed,
-                         cfg.physics_dt, self._n, self._integrator, cfg.lookahead, periods, float(heading_margin),
-                         float(clearance))
+        return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
+                         np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
+                         cfg.lookahead, periods, float(heading_margin))
