@@ -32,9 +32,9 @@ from vehicle.sim.car import SimCar
 from vehicle.sim.platform import SimPlatform
 
 CASES = {"paper": ("paper", {}),
-         "fast without margin or progress labels": ("fast", {"label_margin": 0.0, "progress_labels": 0.0}),
-         "fast without progress labels": ("fast", {"progress_labels": 0.0}),
-         "fast": ("fast", {})}
+         "fast without margin labels": ("fast", {"label_margin": 0.0}),
+         "fast": ("fast", {}),
+         "fast with lap-time labels": ("fast", {"progress_labels": 0.3, "progress_heading_margin": 0.3})}
 
 
 class CountingSupervisor:
@@ -48,6 +48,9 @@ class CountingSupervisor:
     def accepts(self, **kw):
         self.calls += 1
         return self.supervisor.accepts(**kw)
+
+    def progress_gain(self, *args):
+        return self.supervisor.progress_gain(*args)
 
 
 def main() -> None:
