@@ -31,7 +31,10 @@ from vehicle.recipes import actor_recipe
 from vehicle.sim.car import SimCar
 from vehicle.sim.platform import SimPlatform
 
-CASES = {"paper": ("paper", {}), "fast without margin labels": ("fast", {"label_margin": 0.0}), "fast": ("fast", {})}
+CASES = {"paper": ("paper", {}),
+         "fast without margin labels": ("fast", {"label_margin": 0.0}),
+         "fast": ("fast", {}),
+         "fast with lap-time labels": ("fast", {"progress_labels": 0.3, "progress_heading_margin": 0.3})}
 
 
 class CountingSupervisor:
@@ -41,6 +44,13 @@ class CountingSupervisor:
     def check(self, **kw):
         self.calls += 1
         return self.supervisor.check(**kw)
+
+    def accepts(self, **kw):
+        self.calls += 1
+        return self.supervisor.accepts(**kw)
+
+    def progress_gain(self, *args):
+        return self.supervisor.progress_gain(*args)
 
 
 def main() -> None:

@@ -5,8 +5,8 @@
 
 Each variant is the `base` -- the `fast` recipe without its two lap-time settings
 (margin labels and spatial smoothness): supervisor labels, 10-step returns, 4 updates per
-step, an averaged policy -- with some changes (`fast` itself is the variant `fast`,
-= `margin-0.1+spatial-3`); each is trained for 3,000 steps on every (map, seed) case
+step, an averaged policy -- with some changes (`fast` itself is the variant `fast`;
+the `fast+...` variants add the optional lap-time labels to it); each is trained for 3,000 steps on every (map, seed) case
 under the real supervisor and its exported policy (and the current actor) evaluated
 without the supervisor.  The default cases are the six (map, seed) pairs where `base`
 lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
@@ -30,10 +30,11 @@ MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
 # name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
-BASE = {"label_margin": 0.0, "td3": {"smooth_spatial": 0.0}}      # fast without its lap-time settings
+BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "td3": {"smooth_spatial": 0.0}}   # fast without its
+                                                                                     # lap-time settings
 VARIANTS = {
     "base": {},
-    "fast": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "fast": {"label_margin": 0.1, "label_heading_noise": 0.1, "td3": {"smooth_spatial": 3.0}},
     "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
     "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
@@ -45,12 +46,26 @@ VARIANTS = {
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
+    # labels asked with the heading a little off (label_heading_noise, rad): fast is margin 0.1 + spatial 3 +
+    # heading noise 0.1
+    "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "margin-0.1+spatial-3+heading-noise-0.05": {"label_margin": 0.1, "label_heading_noise": 0.05,
+                                                "td3": {"smooth_spatial": 3.0}},
+    # lap-time labels (progress_labels): accepted candidates valued by the model's progress over pure pursuit
+    **{f"margin-{m}+spatial-3+progress-{w}" + (f"+heading-{h}" if h else ""):
+       {"label_margin": m, "progress_labels": w, "progress_heading_margin": h, "td3": {"smooth_spatial": 3.0}}
+       for m, w, h in [(0.1, 1.0, 0), (0.1, 3.0, 0), (0.1, 10.0, 0), (0.15, 3.0, 0), (0.15, 10.0, 0),
+                       (0.1, 1.0, 0.15), (0.1, 1.0, 0.3), (0.1, 0.3, 0.3), (0.1, 0.2, 0.3)]},
+    "margin-0.1+spatial-3+shortfall-1.0+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0,
+                                                       "progress_heading_margin": 0.3, "progress_above_pursuit": False,
+                                                       "td3": {"smooth_spatial": 3.0}},
+    **{f"fast+progress-{w}": {"label_margin": 0.1, "label_heading_noise": 0.1, "progress_labels": w,
+                               "progress_heading_margin": 0.3, "td3": {"smooth_spatial": 3.0}} for w in (0.3, 1.0)},
     # margin labels (label_margin, rad), alone and with spatial smoothness (docs/learning.md)
     "margin-0.1": {"label_margin": 0.1},
     "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},
     "margin-0.1+spatial": {"label_margin": 0.1, "td3": {"smooth_spatial": 1.0}},
     "margin-0.1+spatial-0.3": {"label_margin": 0.1, "td3": {"smooth_spatial": 0.3}},
-    "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
     "margin-0.1+spatial-3-sigma-0.01": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0, "smooth_sigma": 0.01}},
     "margin-0.1+spatial-3-sigma-0.04": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0, "smooth_sigma": 0.04}},
     "margin-0.1+spatial-10": {"label_margin": 0.1, "td3": {"smooth_spatial": 10.0}},

@@ -35,7 +35,8 @@ class Transition(WireTransition):
     policy_version, counterfactual: a candidate the supervisor rejected, never driven, see
     Actor._counterfactuals) and what only the car knows."""
 
-    applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention)
+    applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention;
+                                    # NaN for a supervisor label, never driven)
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,15 @@ class ActorConfig:
     safe_labels: bool = False           # also label the candidates the supervisor accepts (value 0)
     label_margin: float = 0.0           # > 0 (rad): an accepted candidate is labelled 0 only if the
                                         # supervisor also accepts it shifted by +-label_margin
-    margin_reward: float = -1.0         # the label of an accepted candidate that fails that margin
+    label_heading_noise: float = 0.0    # > 0 (rad): each label is asked with the car's heading off by
+                                        # N(0, this), so a label near the edge is sometimes -1
+    margin_reward: float = -1.0         # the label of an accepted candidate that fails a margin
+    progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
+                                        # progress over pure pursuit's action / (speed x progress_horizon)
+    progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
+    progress_heading_margin: float = 0.0  # rad: the progress counts while the car would stay in the kernel
+                                          # with its heading this far off
+    progress_above_pursuit: bool = True   # False: a gain over pure pursuit counts as 0 (shortfalls only)
     seed: int | None = None
 
 
@@ -170,29 +179,50 @@ class Actor:
         near = k // 2 if cfg.counterfactual_spread > 0 else 0
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
-        for a in np.clip(candidates, -scale, scale):
-            d = self._check(sensors, a)
-            if d.intervened or cfg.safe_labels:
-                reward = cfg.intervention_reward if d.intervened else 0.0
-                if not d.intervened and cfg.label_margin > 0 and self._near_edge(sensors, a):
-                    reward = cfg.margin_reward
-                self.stats.counterfactuals += 1
-                if self.adder is not None:
-                    self.adder(Transition(obs, float(a), reward, obs, True, bool(d.intervened), False,
-                                          self.policy.version, counterfactual=True, applied=float(d.action)))
+        candidates = np.clip(candidates, -scale, scale)
+        x, y, yaw = sensors.pose
+        if cfg.label_heading_noise > 0:       # each label asks as if the heading were a little off
+            poses = [(x, y, yaw + e) for e in self.rng.normal(0.0, cfg.label_heading_noise, k)]
+        else:
+            poses = [sensors.pose] * k
+        rejected = np.array([not self._accepts(sensors, a, q) for a, q in zip(candidates, poses)], dtype=bool)
+        reward = np.where(rejected, cfg.intervention_reward, 0.0)
+        free = ~rejected
+        if cfg.label_margin > 0:
+            edge = np.array([not r and self._near_edge(sensors, a, q) for a, r, q in zip(candidates, rejected, poses)],
+                            dtype=bool)
+            reward[edge] = cfg.margin_reward
+            free &= ~edge
+        if cfg.progress_labels > 0 and free.any():
+            gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
+                                                 cfg.progress_horizon, cfg.progress_heading_margin)
+            if not cfg.progress_above_pursuit:
+                gain = np.minimum(gain, 0.0)
+            reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)
+        keep = rejected if not cfg.safe_labels else np.ones_like(rejected)
+        self.stats.counterfactuals += int(keep.sum())
+        if self.adder is not None:
+            for a, r, bad in zip(candidates[keep], reward[keep], rejected[keep]):
+                self.adder(Transition(obs, float(a), float(r), obs, True, bool(bad), False,
+                                      self.policy.version, counterfactual=True, applied=float("nan")))
 
     def _check(self, sensors: Sensors, action: float):
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                      action=float(action))
 
-    def _near_edge(self, sensors: Sensors, action: float) -> bool:
+    def _accepts(self, sensors: Sensors, action: float, pose) -> bool:
+        """Asked, never driven: the supervisor's state stays the driven action's."""
+        return self.supervisor.accepts(pose=pose, speed=sensors.speed, steering=sensors.steering,
+                                       action=float(action))
+
+    def _near_edge(self, sensors: Sensors, action: float, pose) -> bool:
         """Margin labels: is an accepted action within `label_margin` of one the supervisor
         rejects?  Such a candidate is safe but only just; labelling it `margin_reward`
         asks the critic for a margin in action space, so the policy keeps that far
         from the edge of the safe interval however smooth it is.  (The range's own
         ends are no edge: a shift past them is clipped back.)"""
         m, scale = self.config.label_margin, self.policy.scale
-        return any(self._check(sensors, min(scale, max(-scale, action + s))).intervened for s in (-m, m))
+        return not all(self._accepts(sensors, min(scale, max(-scale, action + s)), pose) for s in (-m, m))
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale
