@@ -3,12 +3,12 @@
     python benchmarks/laptime_ablation.py [--variants base,fast,no-near-labels,...]
                                           [--cases f1_aut:1,f1_mco:2,...] [--laps 5] [--jobs 2]
 
-Each variant is the `base` -- the `fast` recipe without its two lap-time settings
-(margin labels and spatial smoothness): supervisor labels, 10-step returns, 4 updates per
-step, an averaged policy -- with some changes (`fast` itself is the variant `fast`;
-the `fast+...` variants add the optional lap-time labels to it); each is trained for 3,000 steps on every (map, seed) case
-under the real supervisor and its exported policy (and the current actor) evaluated
-without the supervisor.  The default cases are the six (map, seed) pairs where `base`
+Each variant is the `base` -- the `fast` recipe without its three lap-time settings
+(margin labels, heading noise and spatial smoothness): supervisor labels, 10-step
+returns, 4 updates per step, an averaged policy -- with some changes (`fast` itself is
+the variant `fast`; the `fast+...` variants add the optional lap-time labels to it);
+each is trained for 3,000 steps on every (map, seed) case under the real supervisor and
+its exported policy (and the current actor) evaluated without the supervisor.  The default cases are the six (map, seed) pairs where `base`
 lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
 per variant and case the laps completed, mean lap time, lap time / pure pursuit's, mean
 |steering|; and per variant the means.  Runs are deterministic for their seeds.

@@ -270,8 +270,9 @@ class Supervisor:
         pursuit's action does, in `seconds`, by the model: the action held one period,
         then pure pursuit (the fallback) for the rest, each rollout cut short where the
         car would leave the kernel, or would leave it were its heading `heading_margin`
-        rad off (a line that skims the kernel's edge gains nothing from there on).  From the state the last `check` started from;
-        nothing about the supervisor changes.  The lap-time labels (vehicle/actor.py)."""
+        rad off (a line that skims the kernel's edge gains nothing from there on).  From
+        the state the last `check` started from; nothing about the supervisor changes.
+        The lap-time labels (vehicle/actor.py)."""
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
         state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)
