@@ -21,6 +21,7 @@ from tests.conftest import ring_track
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
+from vehicle.pure_pursuit import PurePursuit
 from vehicle.supervisor import Supervisor, SupervisorConfig
 
 
@@ -137,6 +138,35 @@ def test_random_starts_anywhere_in_the_kernel_are_safe(builtin):
     result = drive(SimCar(track), make_driver("random", track, seed=5), 1500, seed=5,
                    supervisor=Supervisor(kernel, track), start=lambda: {"pose": kernel.random_pose(rng)})
     assert result["collisions"] == 0
+
+
+def test_the_fallback_knows_where_the_car_is_after_a_long_safe_stretch(builtin):
+    """Pure pursuit's place on the centerline is kept current by every check, not only by
+    the ones that fall back: after 20 s of accepted actions an intervention steers for
+    the centerline ahead of the car, not for where the last intervention happened."""
+    track, kernel = builtin
+    sup, follow = Supervisor(kernel, track), make_driver("pure-pursuit", track)
+    car = SimCar(track)
+    obs, info = car.reset(seed=0)
+
+    def step(steps: int, intervene: bool):
+        nonlocal obs, info
+        for _ in range(steps):
+            state = (info["pose"], info["speed"], info["steering"])
+            unsafe = [a for a in (-0.4, 0.4) if copy.copy(sup).check(*state, a).intervened]
+            if intervene and unsafe:
+                return sup.check(*state, unsafe[0])
+            d = sup.check(*state, follow.act(obs, info))
+            assert not d.intervened
+            obs, _, _, _, info = car.step(d.action)
+        return None
+
+    assert step(300, intervene=True) is not None              # an intervention sets the place
+    step(200, intervene=False)                                # 20 s of accepted actions
+    assert abs(sup.hint - track.progress(*info["pose"][:2])[1]) <= 1     # as of the last check, a step ago
+    d = step(300, intervene=True)
+    assert d is not None and d.reason == "pure-pursuit"
+    assert d.action == pytest.approx(PurePursuit(track).steer(*info["pose"]))
 
 
 def test_asking_about_an_action_agrees_with_check_and_leaves_the_supervisor_as_it_was(builtin):

@@ -147,6 +147,7 @@ def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, 
     model expects one period later (for the next decision).  Returns (applied steering,
     reason code, hint, yaw rate, slip)."""
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
+    hint = project(x, y, path, arc, hint, PROJECT_WINDOW)[1]     # pure pursuit's place, kept current
     first = np.empty_like(state)
     applied, code, hint = _choose(lut, dist, res, frame, path, arc, hint, p, modes, state, action, speed_target,
                                   dt, n, periods, integrator, lookahead, recovery_periods, first)
