@@ -26,15 +26,22 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
+from learner.inline import RECIPES
+from vehicle.recipes import ACTOR_RECIPES
+
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
+# fast's three lap-time settings, as the recipe tables have them; the base is fast without them
+LAP_TIME = {"label_margin": ACTOR_RECIPES["fast"]["label_margin"],
+            "label_heading_noise": ACTOR_RECIPES["fast"]["label_heading_noise"],
+            "td3": {"smooth_spatial": RECIPES["fast"]["td3"]["smooth_spatial"]}}
+BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "td3": {"smooth_spatial": 0.0}}
+
 # name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
-BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "td3": {"smooth_spatial": 0.0}}   # fast without its
-                                                                                     # lap-time settings
 VARIANTS = {
     "base": {},
-    "fast": {"label_margin": 0.1, "label_heading_noise": 0.1, "td3": {"smooth_spatial": 3.0}},
+    "fast": LAP_TIME,
     "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
     "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},

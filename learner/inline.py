@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import csv
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -40,14 +40,15 @@ class TrainConfig:
     baseline: bool = False              # conventional TD3: no supervisor, crash -> reset
     speed: float = 2.0
     random_steps: int = 0               # uniform random actions before the policy drives
+    # the supervisor labels, as in vehicle.actor.ActorConfig (which says what each does)
     counterfactuals: int = 0            # candidate actions the supervisor labels per step (supervised)
     counterfactual_spread: float = 0.0  # > 0: half of them near the agent's action (std, range units)
     safe_labels: bool = False           # label the accepted candidates too (value 0: the kernel is viable)
-    label_margin: float = 0.0           # > 0 (rad): an accepted candidate within this of a rejected one
-    label_heading_noise: float = 0.0    # (rad) each label asked with the heading off by N(0, this)
-    margin_reward: float = -1.0         # is labelled margin_reward, not 0 (vehicle.actor.ActorConfig)
-    progress_labels: float = 0.0        # > 0: the other accepted ones by the model's progress over pure
-    progress_horizon: float = 2.0       # pursuit's in progress_horizon s (vehicle.actor.ActorConfig)
+    label_margin: float = 0.0           # rad: margin labels
+    label_heading_noise: float = 0.0    # rad: each label asked with the heading off by N(0, this)
+    margin_reward: float = -1.0
+    progress_labels: float = 0.0        # lap-time labels (off in every recipe)
+    progress_horizon: float = 2.0
     progress_heading_margin: float = 0.0
     progress_above_pursuit: bool = True
     lap_reward: float | None = None     # None: 0 supervised, +1 baseline
@@ -87,20 +88,17 @@ LOG_COLUMNS = ("step", "reward", "interventions", "crashes", "laps", "episodes",
                "critic_loss", "actor_loss", "wall_s")
 
 
+_TRAIN_FIELDS = {f.name for f in fields(TrainConfig)}
+
+
 def actor_config(cfg: TrainConfig, track: Track, seed_offset: int = 2) -> ActorConfig:
     """The actor's side of a training config (rewards, exploration, supervisor labels)."""
     lap_reward = cfg.lap_reward if cfg.lap_reward is not None else (1.0 if cfg.baseline else 0.0)
-    return ActorConfig(speed=cfg.speed, exploration_noise=cfg.td3.exploration_noise,
-                       random_steps=cfg.random_steps, lap_reward=lap_reward,
-                       progress_reward=cfg.baseline, track_length=track.length,
-                       counterfactuals=0 if cfg.baseline else cfg.counterfactuals,
-                       counterfactual_spread=cfg.counterfactual_spread, safe_labels=cfg.safe_labels,
-                       label_margin=cfg.label_margin, label_heading_noise=cfg.label_heading_noise,
-                       margin_reward=cfg.margin_reward,
-                       progress_labels=cfg.progress_labels, progress_horizon=cfg.progress_horizon,
-                       progress_heading_margin=cfg.progress_heading_margin,
-                       progress_above_pursuit=cfg.progress_above_pursuit,
-                       seed=cfg.seed + seed_offset)
+    shared = {f.name: getattr(cfg, f.name) for f in fields(ActorConfig) if f.name in _TRAIN_FIELDS}
+    return ActorConfig(**{**shared, "exploration_noise": cfg.td3.exploration_noise, "lap_reward": lap_reward,
+                          "progress_reward": cfg.baseline, "track_length": track.length,
+                          "counterfactuals": 0 if cfg.baseline else cfg.counterfactuals,
+                          "seed": cfg.seed + seed_offset})
 
 
 def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=None,

@@ -238,7 +238,7 @@ class Transition:
     intervened: bool = False
     lap: bool = False
     policy_version: int = 0
-    counterfactual: bool = False    # a rejected candidate the supervisor labelled, not driven
+    counterfactual: bool = False    # a candidate action the supervisor labelled, never driven
 
 
 def new_stream_id() -> str:

@@ -17,7 +17,14 @@ from vehicle.sim import SimCar
 from vehicle.sim.platform import SimPlatform
 
 
-class ScriptedSupervisor:
+class _AsksByChecking:
+    """A fake's `accepts`: its own `check`, counted like one."""
+
+    def accepts(self, pose, speed, steering, action):
+        return not self.check(pose, speed, steering, action).intervened
+
+
+class ScriptedSupervisor(_AsksByChecking):
     """Intervenes (with `fallback`) on the calls whose index is in `at`."""
 
     def __init__(self, at: set[int], fallback: float = -0.3):
@@ -28,9 +35,6 @@ class ScriptedSupervisor:
         if i in self.at:
             return Decision(self.fallback, True, False, "pure-pursuit")
         return Decision(action, False, False, "safe")
-
-    def accepts(self, pose, speed, steering, action):
-        return not self.check(pose, speed, steering, action).intervened
 
 
 def drive(actor, platform, steps):
@@ -145,7 +149,7 @@ def test_the_actor_side_never_imports_torch():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-class ThresholdSupervisor:
+class ThresholdSupervisor(_AsksByChecking):
     """Rejects every action above `limit` (rad), replacing it with `limit`."""
 
     def __init__(self, limit: float):
@@ -156,9 +160,6 @@ class ThresholdSupervisor:
         if action > self.limit:
             return Decision(self.limit, True, False, "pure-pursuit")
         return Decision(action, False, False, "safe")
-
-    def accepts(self, pose, speed, steering, action):
-        return not self.check(pose, speed, steering, action).intervened
 
 
 def test_counterfactual_labels_are_rejected_candidates_only_and_never_driven():

@@ -32,8 +32,8 @@ from vehicle.platform import Sensors
 class Transition(WireTransition):
     """One step of experience: the wire's fields (obs, the agent's action in rad also when
     the supervisor replaced it, reward, next_obs, terminal, intervened, lap,
-    policy_version, counterfactual: a candidate the supervisor rejected, never driven, see
-    Actor._counterfactuals) and what only the car knows."""
+    policy_version, counterfactual: a supervisor label, a candidate action asked about and
+    never driven, see Actor._counterfactuals) and what only the car knows."""
 
     applied: float = 0.0            # the steering that was driven (the supervisor's, after an intervention;
                                     # NaN for a supervisor label, never driven)
@@ -188,12 +188,12 @@ class Actor:
         rejected = np.array([not self._accepts(sensors, a, q) for a, q in zip(candidates, poses)], dtype=bool)
         reward = np.where(rejected, cfg.intervention_reward, 0.0)
         free = ~rejected
-        if cfg.label_margin > 0:
+        if cfg.safe_labels and cfg.label_margin > 0:     # (only accepted labels are refined)
             edge = np.array([not r and self._near_edge(sensors, a, q) for a, r, q in zip(candidates, rejected, poses)],
                             dtype=bool)
             reward[edge] = cfg.margin_reward
             free &= ~edge
-        if cfg.progress_labels > 0 and free.any():
+        if cfg.safe_labels and cfg.progress_labels > 0 and free.any():
             gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
                                                  cfg.progress_horizon, cfg.progress_heading_margin)
             if not cfg.progress_above_pursuit:

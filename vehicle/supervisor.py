@@ -187,7 +187,7 @@ def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, inte
             u, h = pure_pursuit(s[X], s[Y], s[YAW], path, arc, h, lookahead, p[3] + p[4], p[9])
             hold(s, u, speed_target, p, dt, n, integrator)
         ds = project(s[X], s[Y], path, arc, h, PROJECT_WINDOW)[0] - s0
-        out[i] = ds + length if ds < -length / 2 else ds
+        out[i] = (ds + length / 2) % length - length / 2       # across the start line either way
     return out[:-1] - out[-1]
 
 
@@ -253,10 +253,11 @@ class Supervisor:
                         reason=REASONS[code])
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, action: float) -> bool:
-        """Would the last `check` have let `action` through?  The same state (the yaw rate
-        and slip that check started from), and nothing about the supervisor changes: the
-        next `check` starts from the prediction of the action that was driven, not from
-        this one.  Cheaper than `check` for a rejected action (no fallback is sought)."""
+        """Would the last `check` have let `action` through (a non-finite action: never)?
+        The same state (the yaw rate and slip that check started from), and nothing about
+        the supervisor changes: the next `check` starts from the prediction of the action
+        that was driven, not from this one.  Cheaper than `check` for a rejected action
+        (no fallback is sought)."""
         x, y, yaw = (float(v) for v in pose)
         action = float(action)
         if not np.isfinite(action):
