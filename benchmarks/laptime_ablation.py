@@ -58,6 +58,8 @@ VARIANTS = {
     "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
     "margin-0.1+spatial-3+heading-noise-0.05": {"label_margin": 0.1, "label_heading_noise": 0.05,
                                                 "td3": {"smooth_spatial": 3.0}},
+    **{f"fast+heading-noise-{h}": {**LAP_TIME, "label_heading_noise": h} for h in (0.15, 0.2)},
+    **{f"fast+average-{a}": {**LAP_TIME, "td3": {**LAP_TIME["td3"], "policy_average": a}} for a in (0.0005, 0.0003)},
     # lap-time labels (progress_labels): accepted candidates valued by the model's progress over pure pursuit
     **{f"margin-{m}+spatial-3+progress-{w}" + (f"+heading-{h}" if h else ""):
        {"label_margin": m, "progress_labels": w, "progress_heading_margin": h, "td3": {"smooth_spatial": 3.0}}
