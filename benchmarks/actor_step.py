@@ -45,9 +45,9 @@ class CountingSupervisor:
         self.calls += 1
         return self.supervisor.check(**kw)
 
-    def accepts(self, **kw):
-        self.calls += 1
-        return self.supervisor.accepts(**kw)
+    def accepts(self, pose, speed, steering, actions, yaw_offsets=None):
+        self.calls += len(actions)
+        return self.supervisor.accepts(pose, speed, steering, actions, yaw_offsets)
 
     def progress_gain(self, *args):
         return self.supervisor.progress_gain(*args)

@@ -70,6 +70,8 @@ class LookaheadSupervisor:
             return Decision(float(action), False, False, "safe")
         return Decision(float(fallback), True, False, "pure-pursuit")
 
-    def accepts(self, pose, speed, steering, action) -> bool:
-        self.checks += 1
-        return self._safe(pose, speed, steering, action)
+    def accepts(self, pose, speed, steering, actions, yaw_offsets=None) -> np.ndarray:
+        offsets = np.zeros(len(actions)) if yaw_offsets is None else yaw_offsets
+        self.checks += len(actions)
+        return np.array([self._safe((pose[0], pose[1], pose[2] + e), speed, steering, a)
+                         for a, e in zip(actions, offsets)], dtype=bool)

@@ -17,11 +17,19 @@ from vehicle.sim import SimCar
 from vehicle.sim.platform import SimPlatform
 
 
+def ask_each(pose, actions, yaw_offsets, accepts_one):
+    """`Supervisor.accepts` for fakes: one question per action, the heading off by its offset."""
+    offsets = np.zeros(len(actions)) if yaw_offsets is None else yaw_offsets
+    x, y, yaw = pose
+    return np.array([accepts_one((x, y, yaw + e), a) for a, e in zip(actions, offsets)], dtype=bool)
+
+
 class _AsksByChecking:
     """A fake's `accepts`: its own `check`, counted like one."""
 
-    def accepts(self, pose, speed, steering, action):
-        return not self.check(pose, speed, steering, action).intervened
+    def accepts(self, pose, speed, steering, actions, yaw_offsets=None):
+        return ask_each(pose, actions, yaw_offsets,
+                        lambda q, a: not self.check(q, speed, steering, a).intervened)
 
 
 class ScriptedSupervisor(_AsksByChecking):
@@ -252,9 +260,11 @@ class HeadingSupervisor(ThresholdSupervisor):
         self.checked_yaws.append(pose[2])
         return super().check(pose, speed, steering, action + pose[2])
 
-    def accepts(self, pose, speed, steering, action):
-        self.asked_yaws.append(pose[2])
-        return action + pose[2] <= self.limit
+    def accepts(self, pose, speed, steering, actions, yaw_offsets=None):
+        def one(q, a):
+            self.asked_yaws.append(q[2])
+            return a + q[2] <= self.limit
+        return ask_each(pose, actions, yaw_offsets, one)
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.1])

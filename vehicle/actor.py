@@ -180,19 +180,14 @@ class Actor:
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
         candidates = np.clip(candidates, -scale, scale)
-        x, y, yaw = sensors.pose
-        if cfg.label_heading_noise > 0:       # each label asks as if the heading were a little off
-            poses = [(x, y, yaw + e) for e in self.rng.normal(0.0, cfg.label_heading_noise, k)]
-        else:
-            poses = [sensors.pose] * k
-        rejected = np.array([not self._accepts(sensors, a, q) for a, q in zip(candidates, poses)], dtype=bool)
+        # each label asks as if the heading were a little off (heading noise), or as it is
+        offsets = self.rng.normal(0.0, cfg.label_heading_noise, k) if cfg.label_heading_noise > 0 else np.zeros(k)
+        rejected = ~self._accepts(sensors, candidates, offsets)
         reward = np.where(rejected, cfg.intervention_reward, 0.0)
         free = ~rejected
         if cfg.safe_labels and cfg.label_margin > 0:     # (only accepted labels are refined)
-            edge = np.array([not r and self._near_edge(sensors, a, q) for a, r, q in zip(candidates, rejected, poses)],
-                            dtype=bool)
-            reward[edge] = cfg.margin_reward
-            free &= ~edge
+            edge = np.flatnonzero(free)[self._near_edge(sensors, candidates[free], offsets[free])]
+            reward[edge], free[edge] = cfg.margin_reward, False
         if cfg.safe_labels and cfg.progress_labels > 0 and free.any():
             gain = self.supervisor.progress_gain(sensors.pose, sensors.speed, sensors.steering, candidates[free],
                                                  cfg.progress_horizon, cfg.progress_heading_margin)
@@ -210,19 +205,21 @@ class Actor:
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                      action=float(action))
 
-    def _accepts(self, sensors: Sensors, action: float, pose) -> bool:
+    def _accepts(self, sensors: Sensors, actions: np.ndarray, yaw_offsets: np.ndarray) -> np.ndarray:
         """Asked, never driven: the supervisor's state stays the driven action's."""
-        return self.supervisor.accepts(pose=pose, speed=sensors.speed, steering=sensors.steering,
-                                       action=float(action))
+        return self.supervisor.accepts(sensors.pose, sensors.speed, sensors.steering, actions, yaw_offsets)
 
-    def _near_edge(self, sensors: Sensors, action: float, pose) -> bool:
-        """Margin labels: is an accepted action within `label_margin` of one the supervisor
-        rejects?  Such a candidate is safe but only just; labelling it `margin_reward`
-        asks the critic for a margin in action space, so the policy keeps that far
-        from the edge of the safe interval however smooth it is.  (The range's own
-        ends are no edge: a shift past them is clipped back.)"""
+    def _near_edge(self, sensors: Sensors, actions: np.ndarray, yaw_offsets: np.ndarray) -> np.ndarray:
+        """Margin labels: is each accepted action within `label_margin` of one the
+        supervisor rejects (asked with the same heading)?  Such a candidate is safe but
+        only just; labelling it `margin_reward` asks the critic for a margin in action
+        space, so the policy keeps that far from the edge of the safe interval however
+        smooth it is.  (The range's own ends are no edge: a shift past them is clipped
+        back.)"""
         m, scale = self.config.label_margin, self.policy.scale
-        return not all(self._accepts(sensors, min(scale, max(-scale, action + s)), pose) for s in (-m, m))
+        shifted = np.clip(np.concatenate([actions - m, actions + m]), -scale, scale)
+        ok = self._accepts(sensors, shifted, np.concatenate([yaw_offsets, yaw_offsets]))
+        return ~(ok[:len(actions)] & ok[len(actions):])
 
     def _choose(self, obs: np.ndarray) -> float:
         cfg, scale = self.config, self.policy.scale

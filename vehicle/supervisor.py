@@ -30,7 +30,8 @@ import numpy as np
 from kernels.kernel import Kernel, MapInfo, contains
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
-from shared.vehicle_model import INTEGRATORS, SLIP, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold, steady_state
+from shared.vehicle_model import (INTEGRATORS, SLIP, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold,
+                                  steady_state)
 from vehicle.pure_pursuit import LOOKAHEAD, pure_pursuit
 from vehicle.sim.collision import footprint_collides
 
@@ -155,13 +156,18 @@ def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, 
 
 
 @numba.njit(cache=True)
-def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, speed_target, dt, n, periods,
-             integrator):
-    """Would `_decide` let `action` through from this state?  Its first branch alone."""
-    state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
-    if not contains(lut, x, y, yaw, steer):
-        return False
-    return _safe_under(lut, state, action, speed_target, p, dt, n, periods, integrator, np.empty_like(state))
+def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, yaw_offsets, speed_target, dt, n,
+             periods, integrator):
+    """Per action: would `_decide` let it through from this state, the heading off by its
+    `yaw_offsets` entry?  The decision's first branch alone."""
+    out = np.zeros(actions.shape[0], dtype=np.bool_)
+    first = np.empty(STATE_SIZE)
+    for i in range(actions.shape[0]):
+        h = yaw + yaw_offsets[i]
+        if np.isfinite(actions[i]) and contains(lut, x, y, h, steer):
+            state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
+            out[i] = _safe_under(lut, state, actions[i], speed_target, p, dt, n, periods, integrator, first)
+    return out
 
 
 @numba.njit(cache=True)
@@ -252,19 +258,22 @@ class Supervisor:
         return Decision(action=float(applied), intervened=code != _SAFE, emergency=code >= _EMERGENCY,
                         reason=REASONS[code])
 
-    def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, action: float) -> bool:
-        """Would the last `check` have let `action` through (a non-finite action: never)?
-        The same state (the yaw rate and slip that check started from), and nothing about
-        the supervisor changes: the next `check` starts from the prediction of the action
-        that was driven, not from this one.  Cheaper than `check` for a rejected action
-        (no fallback is sought)."""
+    def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
+                yaw_offsets=None):
+        """Would the last `check` have let each action through (a non-finite action:
+        never)?  A bool for one action, a bool array for an array of them.  The same state (the yaw rate and slip that check started from; the
+        heading off by `yaw_offsets`, rad, per action, if given), and nothing about the
+        supervisor changes: the next `check` starts from the prediction of the action
+        that was driven, not from these.  One compiled call for all of them, and cheaper
+        than `check` for a rejected action (no fallback is sought)."""
         x, y, yaw = (float(v) for v in pose)
-        action = float(action)
-        if not np.isfinite(action):
-            return False
+        one = np.ndim(actions) == 0
+        actions = np.atleast_1d(np.asarray(actions, np.float64))
+        offsets = np.zeros(len(actions)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
         cfg = self.config
-        return bool(_accepts(self.kernel.lut, self._p, x, y, yaw, float(speed), float(steering), *self._last_start,
-                             action, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator))
+        out = _accepts(self.kernel.lut, self._p, x, y, yaw, float(speed), float(steering), *self._last_start,
+                       actions, offsets, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator)
+        return bool(out[0]) if one else out
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
                       seconds: float, heading_margin: float = 0.0) -> np.ndarray:
