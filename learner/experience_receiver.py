@@ -170,6 +170,7 @@ class ExperienceReceiver:
         self._confirmed: dict[tuple[str, str], int] | None = {} if confirm_stored else None
         self._progress_due = 0.0                    # no progress ack is due before this (monotonic) ...
         self._progress_confirmed = None             # ... unless `_confirmed` is no longer this one
+        self.stored_changes = 0                     # counts stores and skips: marks to confirm moved
         self.lock = threading.RLock()               # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
@@ -436,7 +437,8 @@ class ExperienceReceiver:
 
     def _stored_more(self, st: _Stream) -> None:
         """`st` has more stored than before: its progress ack is due once its last one is
-        `ack_every_s` old."""
+        `ack_every_s` old; and the sink's owner has marks to confirm (`stored_changes`)."""
+        self.stored_changes += 1
         self._progress_due = min(self._progress_due, st.reported_at + self.ack_every_s)
 
     def _ack_progress(self) -> None:
@@ -457,19 +459,15 @@ class ExperienceReceiver:
                 continue
             stored = self._stored_seq((car, stream), st)
             if stored > st.reported and now >= st.reported_at + self.ack_every_s:
-                self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked, stored)
+                self._send_ack(car, stream, stored if self.ack_mode == "stored" else st.acked)
             if stored > st.reported:                # too soon, or the ack failed: due later
                 due = min(due, st.reported_at + self.ack_every_s)
         self._progress_due = due
 
-    def _send_ack(self, car: str, stream: str, seq: int, stored: int | None = None) -> None:
-        """Ack `seq` durably, and as stored whatever of the stream is stored now (`stored`,
-        when the caller has just worked it out)."""
+    def _send_ack(self, car: str, stream: str, seq: int) -> None:
+        """Ack `seq` durably, and as stored whatever of the stream is stored now."""
         st = self.streams.get((car, stream))
-        if st is None:
-            stored = seq
-        else:
-            stored = max(seq, self._stored_seq((car, stream), st) if stored is None else stored)
+        stored = seq if st is None else max(seq, self._stored_seq((car, stream), st))
         try:
             self.session.put(self.fleet.car(car).ack, encode_ack(Ack(car, stream, seq, stored)),
                              congestion_control=zenoh.CongestionControl.DROP)

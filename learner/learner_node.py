@@ -126,7 +126,7 @@ class LearnerNode:
                                             for o, a, r, n, t in rows)
         self._owed = 0.0
         self._inbox: collections.deque = collections.deque()
-        self._drained_last = 0              # batches the last _drain stored (0: its marks covered all)
+        self._confirmed_changes = -1        # the receiver's stored_changes when _drain last confirmed
         self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
                                            ack="manual", state=receiver_state, confirm_stored=True)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
@@ -262,15 +262,17 @@ class LearnerNode:
         each stream, which the cars' flow control goes by.  With nothing new since the
         last confirmation (an empty inbox now and then) it returns at once: the training
         loop calls it every pass and need not take the receiver's lock."""
-        if not self._inbox and not self._drained_last:
+        changes = self.receiver.stored_changes      # read first: a change after it makes the next pass confirm
+        if not self._inbox and changes == self._confirmed_changes:
             return
         marks = self.receiver.stored_marks()        # everything behind these is in the inbox already
-        n = self._drained_last = len(self._inbox)
+        n = len(self._inbox)
         if n:
             self._last_data = time.monotonic()
         for _ in range(n):
             self._store(self._inbox.popleft())
         self.receiver.confirm_stored(marks)
+        self._confirmed_changes = changes
 
     def _store(self, b: ExperienceBatch) -> None:
         adder = self._adder(b.car)
@@ -313,7 +315,7 @@ class LearnerNode:
 
     def _report(self, updates_per_s: float) -> None:
         losses = self.agent.last_losses
-        row = {"updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
+        row = {"wall": time.time(), "updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
                "stored": self.stats.stored, "buffer_size": len(self.replay), "policy_version": self.version,
                "receiver_queued": self.receiver.queued, "inbox": len(self._inbox),
                "critic_loss": losses["critic"], "actor_loss": losses["actor"], "q": losses.get("q"),
@@ -322,7 +324,7 @@ class LearnerNode:
             self.recorder.log_learner(self.stats.stored, row)
         try:                                # for `viable view`; dropped when congested
             self._stats_pub.put(encode_learner_stats(LearnerReport(
-                time.time(), row["updates"], row["updates_per_s"], row["stored"], row["buffer_size"],
+                row["wall"], row["updates"], row["updates_per_s"], row["stored"], row["buffer_size"],
                 row["policy_version"], row["critic_loss"], row["actor_loss"], row["q"])))
         except zenoh.ZError as e:
             log.debug("learner stats not sent: %s", e)
