@@ -105,7 +105,7 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     write_json(Path(run_dir) / "learner.json", summary)
 
 
-def recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
+def zenoh_recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
     """The rerun recorder (a spawned process, as `viable view` is): the cars' telemetry
     and the learner's statistics from Zenoh to RUN_DIR/recording.rrd and/or a viewer.
     In its own process it takes no GIL from the training thread."""
@@ -202,7 +202,7 @@ class LocalRun:
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
 
     def start_recorder(self):
-        return self._start("recorder", recorder_process, (self.cfg, str(self.run_dir), self.endpoint))
+        return self._start("recorder", zenoh_recorder_process, (self.cfg, str(self.run_dir), self.endpoint))
 
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),
