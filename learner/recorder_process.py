@@ -22,6 +22,7 @@ import logging
 import multiprocessing as mp
 import queue as queue_module
 import threading
+import time
 from dataclasses import dataclass, field
 
 from shared.errors import InputError
@@ -90,23 +91,28 @@ class RecorderProcess:
                 self.stats.dropped += 1
 
     def close(self, timeout: float = 15.0) -> None:
-        """Let the child log what it was sent and close its sinks (at most `timeout`;
-        after that it is killed, and the file keeps what was written)."""
+        """Let the child log what it was sent and close its sinks (at most `timeout` in
+        all; after that it is killed, and the file keeps what was written)."""
         if not self._proc.is_alive() and self._proc.exitcode is not None:
             self._finish()
             return
+        deadline = time.monotonic() + timeout
+
+        def left() -> float:
+            return max(0.0, deadline - time.monotonic())
+
         try:
             self._queue.put(_STOP, timeout=timeout)
         except queue_module.Full:
             log.warning("recorder process: not taking records; stopping it")
-        if self._results.poll(timeout):
+        if self._results.poll(left()):
             try:
                 status, detail = self._results.recv()
                 if status == "closed":
                     self.stats.child = detail
             except (EOFError, OSError):
                 pass
-        self._proc.join(5)
+        self._proc.join(max(left(), 1.0))       # it has said it closed: a moment to exit
         if self._proc.is_alive():
             log.warning("recorder process: did not exit; killing it")
             self._proc.kill()

@@ -5,7 +5,6 @@ SIGTERM; and the car's whole code path, `viable fake-car` + `viable actor --plat
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
@@ -13,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.processes import children, processes_mentioning, still_running
+from tests.processes import children, processes_mentioning, still_running, terminate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -66,14 +65,11 @@ def kernel_file(tmp_path_factory) -> Path:
 
 
 def stop_in_time(p: subprocess.Popen, within: float) -> tuple[dict, float]:
+    """SIGTERM it; its JSON result (exit 0 asserted) and how long it took to exit."""
     t0 = time.monotonic()
-    p.send_signal(signal.SIGTERM)
-    try:
-        result = finish(p, timeout=within + 10)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    return result, time.monotonic() - t0
+    out, err = terminate(p, timeout=within + 10)
+    assert p.returncode == 0, err[-3000:]
+    return json.loads(out), time.monotonic() - t0
 
 
 def test_sigterm_stops_learner_and_actor_in_seconds_with_exit_0_and_the_learner_resumes(tmp_path):

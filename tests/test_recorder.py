@@ -193,3 +193,17 @@ def test_the_recorder_process_exits_when_its_parent_is_killed(tmp_path):
     finally:
         if p.is_alive():
             p.kill()
+
+
+def test_closing_a_stuck_recorder_process_takes_its_timeout_not_more(tmp_path):
+    """A child that takes nothing more (stopped here) is killed once `timeout` is spent in all."""
+    import os
+    import signal
+
+    rec = RecorderProcess(builtin_track(), rrd_path=tmp_path / "r.rrd")
+    os.kill(rec._proc.pid, signal.SIGSTOP)
+    start = time.perf_counter()
+    rec.close(timeout=2.0)
+    took = time.perf_counter() - start
+    assert not rec._proc.is_alive()
+    assert took < 4.0, f"close took {took:.1f} s"

@@ -1,7 +1,6 @@
 """Session set-up: explicit configs, config files with one-line errors, clean close."""
 
 import json
-import signal
 import subprocess
 import sys
 import textwrap
@@ -14,6 +13,7 @@ import zenoh
 from shared.errors import InputError
 from shared.zenoh_session import load_config, make_config, open_session, session
 
+from tests.processes import terminate
 from wire_util import endpoint, wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,9 +110,8 @@ def test_node_closes_its_session_and_exits_on_sigterm(tmp_path):
         assert proc.stdout.readline().strip() == "ready"
         with zenoh.open(make_config(connect=[endpoint(tmp_path)])) as peer:
             wait_until(lambda: peer.info.peers_zid(), what="the node")
-            proc.send_signal(signal.SIGTERM)
             start = time.monotonic()
-            out, err = proc.communicate(timeout=10)
+            out, err = terminate(proc, timeout=10)
             assert proc.returncode == 0, err
             assert out.strip() == "closed" and time.monotonic() - start < 5
     finally:
