@@ -32,9 +32,9 @@ from vehicle.sim.car import SimCar
 from vehicle.sim.platform import SimPlatform
 
 CASES = {"paper": ("paper", {}),
-         "fast without margin labels": ("fast", {"label_margin": 0.0}),
-         "fast": ("fast", {}),
-         "fast with lap-time labels": ("fast", {"progress_labels": 0.3, "progress_heading_margin": 0.3})}
+         "fast without lap-time or margin labels": ("fast", {"progress_labels": 0.0, "label_margin": 0.0}),
+         "fast without lap-time labels": ("fast", {"progress_labels": 0.0}),
+         "fast": ("fast", {})}
 
 
 class CountingSupervisor:

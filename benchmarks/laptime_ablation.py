@@ -3,15 +3,18 @@
     python benchmarks/laptime_ablation.py [--variants base,fast,no-near-labels,...]
                                           [--cases f1_aut:1,f1_mco:2,...] [--laps 5] [--jobs 2]
 
-Each variant is the `base` -- the `fast` recipe without its three lap-time settings
-(margin labels, heading noise and spatial smoothness): supervisor labels, 10-step
-returns, 4 updates per step, an averaged policy -- with some changes (`fast` itself is
-the variant `fast`; the `fast+...` variants add the optional lap-time labels to it);
-each is trained for 3,000 steps on every (map, seed) case under the real supervisor and
-its exported policy (and the current actor) evaluated without the supervisor.  The default cases are the six (map, seed) pairs where `base`
-lapped slowest against pure pursuit in `benchmarks/reproduce.py`.  Prints one JSON object:
-per variant and case the laps completed, mean lap time, lap time / pure pursuit's, mean
-|steering|; and per variant the means.  Runs are deterministic for their seeds.
+Each variant is the `base` -- the `fast` recipe without its lap-time and robustness
+settings (margin labels, heading noise, spatial smoothness, lap-time labels, the greedy
+pull): supervisor labels, 10-step returns, 4 updates per step, an averaged policy --
+with some changes.  `fast` itself is the variant `fast`; `fast-before-pull` is `fast`
+as it was before the greedy pull and the lap-time labels joined it (margin labels,
+heading noise, spatial smoothness), and the `fast-before-pull+...` variants change that.
+Each is trained for 3,000 steps on every (map, seed) case under the real supervisor and
+its exported policy (and the current actor) evaluated without the supervisor.  The
+default cases are the six (map, seed) pairs where `base` lapped slowest against pure
+pursuit in `benchmarks/reproduce.py`.  Prints one JSON object: per variant and case the
+laps completed, mean lap time, lap time / pure pursuit's, mean |steering|; and per
+variant the means.  Runs are deterministic for their seeds.
 """
 
 from __future__ import annotations
@@ -32,16 +35,27 @@ from vehicle.recipes import ACTOR_RECIPES
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
-# fast's three lap-time settings, as the recipe tables have them; the base is fast without them
-LAP_TIME = {"label_margin": ACTOR_RECIPES["fast"]["label_margin"],
-            "label_heading_noise": ACTOR_RECIPES["fast"]["label_heading_noise"],
-            "td3": {"smooth_spatial": RECIPES["fast"]["td3"]["smooth_spatial"]}}
-BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "td3": {"smooth_spatial": 0.0}}
+# what fast adds to the base, as the recipe tables have it; BEFORE_PULL: fast before the greedy pull and the
+# lap-time labels (margin labels, heading noise, spatial smoothness)
+_ACTOR, _TD3 = ACTOR_RECIPES["fast"], RECIPES["fast"]["td3"]
+FAST = {**{k: _ACTOR[k] for k in ("label_margin", "label_heading_noise", "progress_labels", "progress_heading_margin")},
+        "td3": {k: _TD3[k] for k in ("smooth_spatial", "greedy_weight")}}
+BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "progress_labels": 0.0, "progress_heading_margin": 0.0,
+        "td3": {"smooth_spatial": 0.0, "greedy_weight": 0.0}}
+BEFORE_PULL = {"label_margin": 0.1, "label_heading_noise": 0.1, "td3": {"smooth_spatial": 3.0}}
+
+
+def _pull(weight: float, gap: float = 0.05, td3: dict | None = None, **changes) -> dict:
+    """BEFORE_PULL with the greedy pull (and other changes)."""
+    return {**BEFORE_PULL, **changes,
+            "td3": {**BEFORE_PULL["td3"], "greedy_weight": weight, "greedy_gap": gap, **(td3 or {})}}
+
 
 # name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
 VARIANTS = {
     "base": {},
-    "fast": LAP_TIME,
+    "fast": FAST,
+    "fast-before-pull": BEFORE_PULL,
     "temporal-smoothness": {"td3": {"smooth_temporal": 1.0}},
     "spatial-smoothness": {"td3": {"smooth_spatial": 1.0}},
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
@@ -53,13 +67,22 @@ VARIANTS = {
     "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
     "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
-    # labels asked with the heading a little off (label_heading_noise, rad): fast is margin 0.1 + spatial 3 +
-    # heading noise 0.1
+    # labels asked with the heading a little off (label_heading_noise, rad): fast-before-pull is margin 0.1 +
+    # spatial 3 + heading noise 0.1
     "margin-0.1+spatial-3": {"label_margin": 0.1, "td3": {"smooth_spatial": 3.0}},
     "margin-0.1+spatial-3+heading-noise-0.05": {"label_margin": 0.1, "label_heading_noise": 0.05,
                                                 "td3": {"smooth_spatial": 3.0}},
-    **{f"fast+heading-noise-{h}": {**LAP_TIME, "label_heading_noise": h} for h in (0.15, 0.2)},
-    **{f"fast+average-{a}": {**LAP_TIME, "td3": {**LAP_TIME["td3"], "policy_average": a}} for a in (0.0005, 0.0003)},
+    **{f"fast-before-pull+heading-noise-{h}": {**BEFORE_PULL, "label_heading_noise": h} for h in (0.15, 0.2)},
+    **{f"fast-before-pull+average-{a}": {**BEFORE_PULL, "td3": {**BEFORE_PULL["td3"], "policy_average": a}}
+       for a in (0.0005, 0.0003)},
+    # the greedy pull (greedy_weight, greedy_gap): the actor pulled to where its critic says it should be
+    **{f"fast-before-pull+greedy-{w}" + (f"-gap-{g}" if g != 0.05 else ""): _pull(w, g)
+       for w, g in ((1.0, 0.05), (3.0, 0.05), (3.0, 0.1))},
+    "fast-before-pull+greedy-1.0-no-heading-noise": _pull(1.0, label_heading_noise=0.0),
+    "fast-before-pull+greedy-1.0+margin-0.07": _pull(1.0, label_margin=0.07),
+    "fast-before-pull+greedy-1.0+spatial-5.0": _pull(1.0, td3={"smooth_spatial": 5.0}),
+    **{f"fast-before-pull+greedy-{w}+progress-{p}": _pull(w, progress_labels=p, progress_heading_margin=0.3)
+       for w, p in ((3.0, 0.3), (3.0, 1.0), (1.0, 1.0))},
     # lap-time labels (progress_labels): accepted candidates valued by the model's progress over pure pursuit
     **{f"margin-{m}+spatial-3+progress-{w}" + (f"+heading-{h}" if h else ""):
        {"label_margin": m, "progress_labels": w, "progress_heading_margin": h, "td3": {"smooth_spatial": 3.0}}
@@ -68,8 +91,8 @@ VARIANTS = {
     "margin-0.1+spatial-3+shortfall-1.0+heading-0.3": {"label_margin": 0.1, "progress_labels": 1.0,
                                                        "progress_heading_margin": 0.3, "progress_above_pursuit": False,
                                                        "td3": {"smooth_spatial": 3.0}},
-    **{f"fast+progress-{w}": {"label_margin": 0.1, "label_heading_noise": 0.1, "progress_labels": w,
-                               "progress_heading_margin": 0.3, "td3": {"smooth_spatial": 3.0}} for w in (0.3, 1.0)},
+    **{f"fast-before-pull+progress-{w}": {**BEFORE_PULL, "progress_labels": w, "progress_heading_margin": 0.3}
+       for w in (0.3, 1.0)},
     # margin labels (label_margin, rad), alone and with spatial smoothness (docs/learning.md)
     "margin-0.1": {"label_margin": 0.1},
     "margin-0.05+spatial": {"label_margin": 0.05, "td3": {"smooth_spatial": 1.0}},

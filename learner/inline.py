@@ -67,7 +67,8 @@ class TrainConfig:
 # actor's part (exploration, labels) is the car's table, vehicle/recipes.py.
 RECIPES = {
     "paper": {"td3": {}, "train": ACTOR_RECIPES["paper"]},
-    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001, "smooth_spatial": 3.0},
+    "fast": {"td3": {"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001, "smooth_spatial": 3.0,
+                     "greedy_weight": 1.0},
              "train": ACTOR_RECIPES["fast"]},
 }
 

@@ -59,6 +59,11 @@ class TD3Config:
     smooth_sigma: float = 0.02          # the spatial term's observation noise (observation units: 10 m)
     smooth_power: int = 1               # 1: |difference| (CAPS), 2: difference squared
     critic_subset: int = 2              # members whose minimum forms the target
+    greedy_weight: float = 0.0          # > 0: where the best of `greedy_grid` actions (by the critics' minimum)
+                                        # beats the actor's by > greedy_gap, pull the actor to the nearest
+                                        # action within greedy_gap of that best
+    greedy_gap: float = 0.05
+    greedy_grid: int = 21
     seed: int = 0
     threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
 
@@ -160,6 +165,8 @@ class TD3:
             d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
                                            inputs=True)
             d_action = d_input[:, :, -1:].sum(dim=0, keepdim=True)
+            if cfg.greedy_weight > 0:
+                d_action[0] += self._greedy_grad(obs, new_action)
             if smooth:
                 d_smooth = self._smoothness_grad(actions, terminal)
                 d_smooth[:batch] += d_action[0]
@@ -174,6 +181,26 @@ class TD3:
                 self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
                                     "actor": float(-q_pi.mean()),
                                     "q": float(q.mean())}       # mean Q of the batch, over critics
+
+    def _greedy_grad(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """dLoss/d(action) of greedy_weight x (pi(s) - a*(s))^2, mean over the batch, where
+        a*(s) is the grid action nearest to pi(s) whose value (the critics' minimum) is
+        within greedy_gap of the grid's best; 0 on the rows where pi(s) itself is.
+        Gradient ascent on Q only looks near the actor's action; with one action
+        dimension a grid sees all of them, and where the critic is sure the actor is
+        wrong (a wall ahead that needs a sharp turn) this pulls it as far as it must go,
+        however smooth the rest of its loss wants it, and no farther."""
+        cfg, batch = self.config, obs.shape[0]
+        grid = torch.linspace(-1.0, 1.0, cfg.greedy_grid)
+        g = cfg.greedy_grid + 1                       # the grid, then the actor's own action
+        own = action.detach()
+        acts = torch.cat([grid.expand(batch, -1), own], dim=1).reshape(-1, 1)
+        q = self.critic(torch.cat([obs.repeat_interleave(g, dim=0), acts], dim=1)).amin(dim=0).view(batch, g)
+        good_enough = q[:, :-1].max(dim=1, keepdim=True).values - cfg.greedy_gap
+        far = (grid - own).abs().masked_fill_(q[:, :-1] < good_enough, float("inf"))
+        target = grid[far.argmin(dim=1, keepdim=True)]
+        wrong = q[:, -1:] < good_enough
+        return (own - target).mul_(wrong).mul_(2.0 * cfg.greedy_weight / batch)
 
     def _smoothness_grad(self, actions: torch.Tensor, terminal: torch.Tensor) -> torch.Tensor:
         """dLoss/d(action) of the CAPS regulariser (Mysore et al. 2021): a term of the

@@ -195,3 +195,35 @@ def test_smoothness_regulariser_gradient_matches_autograd(temporal, spatial, pow
     expected = torch.cat([t.grad.reshape(-1) for pair in zip(ws, bs) for t in pair])
     got = torch.cat([t.reshape(-1) for pair in zip(agent.actor.grad_weights, agent.actor.grad_biases) for t in pair])
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("weight,gap", [(3.0, 0.025), (1.0, 0.035)])
+def test_greedy_pull_gradient_matches_autograd(weight, gap):
+    """The actor's step with the greedy term is autograd's gradient of
+    -mean Q1(s, pi(s)) + weight mean((pi(s) - a*(s))^2 [Q(s, pi(s)) < best - gap]), with Q the
+    critics' minimum, best the grid's best, and a* the grid action nearest pi(s) with
+    Q >= best - gap (a target: no gradient through it)."""
+    gen = torch.Generator().manual_seed(4)
+    b = 64
+    obs, nxt = torch.rand(b, 20, generator=gen), torch.rand(b, 20, generator=gen)
+    act, rew = torch.rand(b, 1, generator=gen) * 2 - 1, -(torch.rand(b, 1, generator=gen) < 0.5).float()
+    cfg = TD3Config(seed=0, policy_delay=1, greedy_weight=weight, greedy_gap=gap, greedy_grid=11)
+    agent = TD3(cfg)
+    ws, bs, actor = _autograd_mlp(agent.actor)
+    agent.update(obs, act, rew, nxt, torch.ones(b, 1))
+    _, _, critic = _autograd_mlp(agent.critic)
+    a = actor(obs, 1)[0]
+    with torch.no_grad():
+        grid = torch.linspace(-1, 1, 11)
+        q_grid = torch.stack([critic(torch.cat([obs, g.expand(b, 1)], dim=1), 2).amin(0)[:, 0] for g in grid], 1)
+        floor = q_grid.max(dim=1, keepdim=True).values - gap
+        own = critic(torch.cat([obs, a], dim=1), 2).amin(0)
+        wrong = (own < floor).float()[:, 0]
+        target = torch.tensor([min((g for g, v in zip(grid, row) if v >= f), key=lambda g: abs(g - x))
+                               for row, f, x in zip(q_grid, floor[:, 0], a[:, 0])])
+    assert 0 < wrong.sum() < b
+    loss = -critic(torch.cat([obs, a], dim=1), 1).mean() + weight * (wrong * (a[:, 0] - target) ** 2).mean()
+    loss.backward()
+    expected = torch.cat([t.grad.reshape(-1) for pair in zip(ws, bs) for t in pair])
+    got = torch.cat([t.reshape(-1) for pair in zip(agent.actor.grad_weights, agent.actor.grad_biases) for t in pair])
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-6)

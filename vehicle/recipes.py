@@ -14,7 +14,7 @@ from vehicle.actor import ActorConfig
 ACTOR_RECIPES = {
     "paper": {},
     "fast": {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True, "label_margin": 0.1,
-             "label_heading_noise": 0.1},
+             "label_heading_noise": 0.1, "progress_labels": 1.0, "progress_heading_margin": 0.3},
 }
 
 
