@@ -73,7 +73,14 @@ def test_viable_eval_json_and_plot(tmp_path):
         assert key in out
     assert out["laps"] == 2 and 0.0 <= out["success_rate"] <= 1.0 and (tmp_path / "p.png").is_file()
     pp = json.loads(_viable("eval", "--policy", "pure-pursuit", "--laps", "1", "--json").stdout)
-    assert pp["success_rate"] == 1.0
+    assert pp["success_rate"] == 1.0 and "interventions_per_lap" not in pp
+
+
+def test_viable_eval_supervisor_without_a_kernel_uses_the_maps_default_one():
+    r = _viable("eval", "--policy", "pure-pursuit", "--laps", "1", "--supervisor", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["success_rate"] == 1.0 and out["interventions_per_lap"] >= 0
 
 
 @pytest.mark.parametrize("args,where", [

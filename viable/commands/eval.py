@@ -15,8 +15,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a training run directory, a policy.npz file, or 'pure-pursuit'")
     add_map_argument(p)
     p.add_argument("--laps", type=positive_int, default=20, help="laps to drive (default: 20)")
-    p.add_argument("--supervisor", metavar="M.kernel", default=None,
-                   help="drive under the supervisor with this kernel and count interventions")
+    p.add_argument("--supervisor", metavar="M.kernel", nargs="?", const="", default=None,
+                   help="drive under the supervisor and count interventions; with this kernel, or without "
+                        "one the map's default kernel (built once and cached, as viable train does)")
     p.add_argument("--plot", metavar="out.png", default=None, help="draw the driven paths over the track")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise (default: 0)")
     p.add_argument("--speed", type=float, default=2.0, help="constant speed, m/s (default: 2.0)")
@@ -39,7 +40,7 @@ def run(args) -> int:
     supervisor = None
     if args.supervisor is not None:
         from learner.supervision import load_supervisor
-        supervisor = load_supervisor(track, args.supervisor, speed=args.speed)
+        supervisor = load_supervisor(track, args.supervisor or None, speed=args.speed)
     with progress(args.laps, "eval") as bar:
         bar.unit = "lap"
         ev = evaluate(track, driver, laps=args.laps, supervisor=supervisor, speed=args.speed, seed=args.seed,
