@@ -47,7 +47,7 @@ class TrainConfig:
     label_margin: float = 0.0           # rad: margin labels
     label_heading_noise: float = 0.0    # rad: each label asked with the heading off by N(0, this)
     margin_reward: float = -1.0
-    progress_labels: float = 0.0        # lap-time labels (off in every recipe)
+    progress_labels: float = 0.0        # lap-time labels (fast: 1.0)
     progress_horizon: float = 2.0
     progress_heading_margin: float = 0.0
     progress_above_pursuit: bool = True
