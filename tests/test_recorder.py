@@ -149,12 +149,12 @@ def test_a_viewer_that_connects_late_to_the_server_gets_the_whole_run(tmp_path):
         time.sleep(0.3)                                   # logged before any viewer exists
         viewer = subprocess.Popen([cli, rec.url, "--save", str(tmp_path / "late.rrd")],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        wait_for_rows(tmp_path / "late.rrd", "/map/cars/car0/pose", 30)
+        wait_for_rows(tmp_path / "late.rrd", "/map/cars/car0/pose", 30, timeout=60.0)   # ~1 s; a cold start is slower
     finally:
         if viewer is not None:
             viewer.send_signal(signal.SIGINT)             # the receiver saves what it got and exits
             try:
-                viewer.wait(timeout=20)
+                viewer.wait(timeout=60)
             finally:
                 if viewer.poll() is None:
                     viewer.kill()
