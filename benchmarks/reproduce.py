@@ -7,8 +7,9 @@ On each map and seed (DESIGN.md §1, §4):
 - `paper`:        supervised TD3 with the paper's settings (2 updates per step), 6,000 steps,
                   evaluated at 3,000 and 6,000 steps;
 - `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns,
-                  32 supervisor labels per step (with margin labels and heading noise), an
-                  averaged actor and spatial smoothness, 3,000 steps;
+                  32 supervisor labels per step (with margin labels, heading noise and
+                  lap-time values), an averaged actor, spatial smoothness and the greedy
+                  pull, 3,000 steps;
 - `utd`, `nstep`, `labels`: each of those three changes alone, 3,000 steps (the ablation);
 - `baseline`:     conventional crash-and-reset TD3, 40,000 steps;
 - `pure-pursuit`: the scripted driver on the centerline.
@@ -31,12 +32,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
+from vehicle.recipes import ACTOR_RECIPES
+
 MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
 # name -> (mode, steps, steps to evaluate at, recipe, changes to it)
-# the labels as the ablation measured them: without the margin labels and heading noise fast adds for lap time
-FAST = {"counterfactuals": 32, "counterfactual_spread": 0.25, "safe_labels": True}
+# the labels as the ablation measured them: fast's, without what it adds for lap time and margin
+FAST = {k: ACTOR_RECIPES["fast"][k] for k in ("counterfactuals", "counterfactual_spread", "safe_labels")}
 METHODS = {
     # the paper's training; the averaged actor is kept too (it does not change training) so
     # that `paper+average` shows what averaging alone buys

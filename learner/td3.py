@@ -118,6 +118,7 @@ class TD3:
         self.critic = BatchedMLP([cfg.obs_size + 1, *cfg.hidden, 1], cfg.n_critics, "linear", init)
         self.actor_target, self.critic_target = self.actor.clone(), self.critic.clone()
         self.actor_average = self.actor.clone() if cfg.policy_average > 0 else None
+        self._greedy_grid = torch.linspace(-1.0, 1.0, cfg.greedy_grid)     # the greedy pull's actions
         self.actor_opt = Adam(self.actor.params, cfg.learning_rate)
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
@@ -190,8 +191,7 @@ class TD3:
         dimension a grid sees all of them, and where the critic is sure the actor is
         wrong (a wall ahead that needs a sharp turn) this pulls it as far as it must go,
         however smooth the rest of its loss wants it, and no farther."""
-        cfg, batch = self.config, obs.shape[0]
-        grid = torch.linspace(-1.0, 1.0, cfg.greedy_grid)
+        cfg, batch, grid = self.config, obs.shape[0], self._greedy_grid
         g = cfg.greedy_grid + 1                       # the grid, then the actor's own action
         own = action.detach()
         acts = torch.cat([grid.expand(batch, -1), own], dim=1).reshape(-1, 1)

@@ -261,9 +261,9 @@ class Supervisor:
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):
         """Would the last `check` have let each action through (a non-finite action:
-        never)?  A bool for one action, a bool array for an array of them.  The same state (the yaw rate and slip that check started from; the
-        heading off by `yaw_offsets`, rad, per action, if given), and nothing about the
-        supervisor changes: the next `check` starts from the prediction of the action
+        never)?  A bool for one action, a bool array for an array of them.  The same
+        state (the yaw rate and slip that check started from; the heading off by
+        `yaw_offsets`, rad, per action, if given), and nothing about the supervisor changes: the next `check` starts from the prediction of the action
         that was driven, not from these.  One compiled call for all of them, and cheaper
         than `check` for a rejected action (no fallback is sought)."""
         x, y, yaw = (float(v) for v in pose)

@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
     p.add_argument("--recipe", choices=("fast", "paper"), default=None,
                    help="fast: 4 updates/step, 10-step returns, 32 supervisor labels/step with a 0.1 rad margin, "
-                        "asked with the heading a little off, averaged actor, spatial smoothness (default, supervised); "
+                        "asked with the heading a little off and valued by lap progress, averaged actor, spatial "
+                        "smoothness, the greedy pull (default, supervised); "
                         "paper: the paper's settings (default with --baseline)")
     p.add_argument("--updates-per-step", type=float, default=None, metavar="X",
                    help="TD3 updates per agent step (fast: 4, paper: 2)")
