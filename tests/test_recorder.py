@@ -150,17 +150,23 @@ def test_a_viewer_that_connects_late_to_the_server_gets_the_whole_run(tmp_path):
         viewer = subprocess.Popen([cli, rec.url, "--save", str(tmp_path / "late.rrd")],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wait_for_rows(tmp_path / "late.rrd", "/map/cars/car0/pose", 30, timeout=60.0)   # ~1 s; a cold start is slower
+        wait_for_rows(tmp_path / "late.rrd", "/map/history/car0/interventions", 10, timeout=10.0)
     finally:
         if viewer is not None:
-            viewer.send_signal(signal.SIGINT)             # the receiver saves what it got and exits
+            # The receiver has written what it got (read above); SIGINT asks it to finish the
+            # file and exit.  It sometimes does not exit: then it is killed, and the file still
+            # holds every chunk it wrote (read below without its footer).
+            viewer.send_signal(signal.SIGINT)
             try:
-                viewer.wait(timeout=60)
-            finally:
-                if viewer.poll() is None:
-                    viewer.kill()
+                viewer.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
+                viewer.wait()
         rec.close()
-    assert temporal_rows(tmp_path / "late.rrd", "/map/history/car0/interventions") == 10
-    assert temporal_rows(tmp_path / "late.rrd", "/map/cars/car0/pose") == 30
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")               # a killed receiver wrote no footer
+        assert temporal_rows(tmp_path / "late.rrd", "/map/history/car0/interventions") == 10
+        assert temporal_rows(tmp_path / "late.rrd", "/map/cars/car0/pose") == 30
 
 
 def test_the_recorder_process_refuses_a_bad_sink_as_the_recorder_does(tmp_path):
