@@ -11,7 +11,7 @@ from kernels.fixed_point import greatest_fixed_point
 from kernels.footprint import safe_footprints
 from kernels.grid import cell_grid, pack_mask
 from kernels.lattice import Lattice, count_bits, gather_states
-from kernels.kernel import Kernel, MapInfo
+from kernels.kernel import Kernel, MapInfo, track_sections
 from kernels.params import KernelParams
 from kernels.transitions import transition_table
 from shared.errors import InputError
@@ -49,7 +49,7 @@ def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: V
              "sweeps": len(sweeps), "seconds": round(time.perf_counter() - start, 4)}
     return Kernel(params=params, vehicle=vehicle, map=MapInfo.of(track), rows=grid.rows, cols=grid.cols,
                   n_cells=n_cells, mask_words=words, rank=rank, safe=pack_states(bits, lattice, n_cells),
-                  table=table, build=build)
+                  table=table, build=build, track_data=track_sections(track))
 
 
 def pack_states(bits: np.ndarray, lattice: Lattice, n_cells: int) -> np.ndarray:

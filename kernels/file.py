@@ -11,8 +11,11 @@ Layout (little-endian):
     sections  raw arrays, each at a 64-byte aligned offset
 
 Sections: the packed track-cell mask and its rank directory, the packed safe bits
-(plane-major), and the transition table.  Every field and section is checked on load;
-anything off gives one `InputError` naming the file and what is wrong.
+(plane-major), and the transition table; since version 2 also the track it was built on
+(the packed free cells, the reference path and the raceline: well under 1 % of the file),
+so `viable kernel check` needs no map files.  Version 1 files still load.  Every field
+and section is checked on load; anything off gives one `InputError` naming the file and
+what is wrong.
 """
 
 from __future__ import annotations
@@ -34,7 +37,8 @@ from shared.errors import InputError
 from shared.vehicle_model import VehicleParams
 
 MAGIC = b"VKERNEL\n"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READS_VERSIONS = (1, 2)         # version 1: no track sections, no grid digest
 _PREAMBLE = struct.Struct("<8sII32s")
 _ALIGN = 64
 _MAX_HEADER = 1 << 20
@@ -44,13 +48,14 @@ _SECTIONS = {
     "mask_words": "<u8", "rank": "<i8", "safe": "u1",
     "d_row": "<i2", "d_col": "<i2", "heading": "<i2", "steer": "<i2", "valid": "u1",
 }
+_TRACK_SECTIONS = {"track_free": "u1", "track_centerline": "<f8", "track_widths": "<f8", "track_raceline": "<f8"}
 
 
 def _sections(kernel: Kernel) -> dict[str, np.ndarray]:
     t = kernel.table
     return {"mask_words": kernel.mask_words, "rank": kernel.rank, "safe": kernel.safe,
             "d_row": t.d_row, "d_col": t.d_col, "heading": t.heading, "steer": t.steer,
-            "valid": t.valid.astype(np.uint8)}
+            "valid": t.valid.astype(np.uint8), **(kernel.track_data or {})}
 
 
 def save_kernel(kernel: Kernel, path: str | Path) -> int:
@@ -58,12 +63,13 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
     returns its size."""
     path = Path(path)
     # each section as its raw bytes, a view (no copy) of the array: hashed and written as is
-    arrays = {name: np.ascontiguousarray(a, dtype=_SECTIONS[name]).reshape(-1).view(np.uint8)
+    dtypes = {**_SECTIONS, **_TRACK_SECTIONS}
+    arrays = {name: np.ascontiguousarray(a, dtype=dtypes[name]).reshape(-1).view(np.uint8)
               for name, a in _sections(kernel).items()}
     shapes = {name: list(np.shape(a)) for name, a in _sections(kernel).items()}
     layout, offset, end = {}, 0, 0
     for name, a in arrays.items():
-        layout[name] = {"offset": offset, "bytes": a.nbytes, "dtype": _SECTIONS[name], "shape": shapes[name],
+        layout[name] = {"offset": offset, "bytes": a.nbytes, "dtype": dtypes[name], "shape": shapes[name],
                         "sha256": hashlib.sha256(a).hexdigest()}
         end = offset + a.nbytes
         offset += -(-a.nbytes // _ALIGN) * _ALIGN
@@ -111,9 +117,9 @@ def read_header(path: str | Path) -> tuple[dict, memoryview, int]:
     magic, version, n, digest = _PREAMBLE.unpack_from(data)
     if magic != MAGIC:
         raise InputError(path, "not a kernel file (bad magic bytes)")
-    if version != FORMAT_VERSION:
-        raise InputError(path, f"kernel format version {version}, but this viable reads version {FORMAT_VERSION}; "
-                               "rebuild it with `viable kernel build`")
+    if version not in READS_VERSIONS:
+        raise InputError(path, f"kernel format version {version}, but this viable reads versions "
+                               f"{', '.join(map(str, READS_VERSIONS))}; rebuild it with `viable kernel build`")
     if n > _MAX_HEADER or _PREAMBLE.size + n > len(data):
         raise InputError(path, f"truncated kernel file ({len(data)} bytes, header says {n} bytes of header)")
     head = bytes(data[_PREAMBLE.size:_PREAMBLE.size + n])
@@ -161,6 +167,10 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     mdata = _field(header, path, "map", kind=dict)
     try:
         info = MapInfo(**{**mdata, "origin": tuple(mdata["origin"]), "shape": tuple(mdata["shape"])})
+        if not (len(info.shape) == 2 and all(type(n) is int and 0 < n < 1 << 20 for n in info.shape)
+                and len(info.origin) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v)
+                                                  for v in (*info.origin, info.resolution))):
+            raise TypeError("map record")
     except (TypeError, KeyError):
         raise InputError(path, "kernel header has a malformed map record") from None
     rows = _field(header, path, "grid", "rows", kind=int)
@@ -169,7 +179,8 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     layout = _field(header, path, "sections", kind=dict)
 
     arrays, end = {}, start
-    for name, dtype in _SECTIONS.items():
+    expected = {**_SECTIONS, **(_TRACK_SECTIONS if any(name in layout for name in _TRACK_SECTIONS) else {})}
+    for name, dtype in expected.items():
         sec = _field(layout, path, name, kind=dict)
         try:
             offset, nbytes, shape, digest = int(sec["offset"]), int(sec["bytes"]), tuple(sec["shape"]), sec["sha256"]
@@ -195,6 +206,12 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     expect = {"mask_words": (-(-rows * cols // 64),), "rank": (-(-rows * cols // 64),), "safe": (-(-n_states // 8),),
               "d_row": (H, S, M, C), "d_col": (H, S, M, C), "heading": (H, S, M, C), "steer": (H, S, M, C),
               "valid": (H, S, M)}
+    if "track_free" in arrays:
+        n = len(arrays["track_centerline"])
+        expect.update(track_free=(-(-math.prod(info.shape) // 8),), track_centerline=(n, 2), track_widths=(n, 2),
+                      track_raceline=(len(arrays["track_raceline"]), 2))
+        if n < 3:
+            raise InputError(path, "kernel section 'track_centerline' has fewer than 3 points")
     for name, shape in expect.items():
         if arrays[name].shape != shape:
             raise InputError(path, f"kernel section '{name}' has shape {arrays[name].shape}, expected {shape}")
@@ -208,8 +225,7 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     if track is not None:
         other = MapInfo.of(track)
         if not info.same_map(other):
-            raise InputError(path, f"built for map '{info.name}' (image sha256 {info.image_sha256[:12]}), "
-                                   f"not for '{other.name}' (image sha256 {other.image_sha256[:12]})")
+            raise InputError(path, f"built for map '{info.name}', not for '{other.name}': {info.difference(other)}")
     for given, stored, what in ((params, kparams, "kernel parameters"), (vehicle, kvehicle, "vehicle parameters")):
         if given is not None and given != stored:
             diff = [f"{f.name} {getattr(stored, f.name)!r} (wanted {getattr(given, f.name)!r})"
@@ -219,5 +235,6 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     table = Transitions(arrays["d_row"], arrays["d_col"], arrays["heading"], arrays["steer"],
                         arrays["valid"].astype(bool))
     build = header.get("build") if isinstance(header.get("build"), dict) else {}
+    track_data = {name: arrays[name] for name in _TRACK_SECTIONS} if "track_free" in arrays else None
     return Kernel(params=kparams, vehicle=kvehicle, map=info, rows=rows, cols=cols, n_cells=n_cells,
-                  mask_words=words, rank=rank, safe=arrays["safe"], table=table, build=build)
+                  mask_words=words, rank=rank, safe=arrays["safe"], table=table, build=build, track_data=track_data)

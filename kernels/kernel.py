@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+import os
+import struct
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -16,12 +18,29 @@ import numpy as np
 from kernels.grid import count_bits, packed_index
 from kernels.params import KernelParams, heading_index, steering_state_index
 from kernels.transitions import Transitions
+from shared.track import MapFiles, Track
 from shared.vehicle_model import VehicleParams
+
+
+def grid_sha256(track) -> str:
+    """The digest of what a kernel depends on in a map: the free cells, the resolution and
+    the origin.  By content, not file bytes, so the same grid from other files (a
+    re-encoded PNG, the built-in track's export) is the same map."""
+    h = hashlib.sha256(b"viable grid 1\0")
+    h.update(struct.pack("<2q4d", *track.free.shape, float(track.resolution), *map(float, track.origin)))
+    h.update(np.packbits(track.free).tobytes())
+    return h.hexdigest()
+
+
+def _given(path) -> str | None:
+    """A path as the user gave it, made absolute (symlinks kept, so a link's name survives)."""
+    return None if path is None else os.path.abspath(path)
 
 
 @dataclass(frozen=True)
 class MapInfo:
-    """The map a kernel was built for; the digests pin it."""
+    """The map a kernel was built for: the grid digest pins it (the file digests pin it
+    for kernel files from before there was one); the paths say where it was loaded from."""
 
     name: str
     path: str | None
@@ -30,6 +49,9 @@ class MapInfo:
     resolution: float
     origin: tuple[float, float, float]
     shape: tuple[int, int]          # pixels (rows, cols)
+    grid_sha256: str | None = None
+    centerline: str | None = None
+    raceline: str | None = None
 
     @classmethod
     def of(cls, track) -> "MapInfo":
@@ -39,14 +61,38 @@ class MapInfo:
         else:                       # a track made in code: digest what it is made of
             image_sha = hashlib.sha256(np.packbits(track.free).tobytes() + repr(track.free.shape).encode()).hexdigest()
             yaml_sha = hashlib.sha256(repr((float(track.resolution), tuple(track.origin))).encode()).hexdigest()
-        return cls(name=track.name,
-                   path=str(files.yaml_path.resolve()) if files is not None and files.yaml_path else None,
+        return cls(name=track.name, path=_given(files.yaml_path) if files is not None else None,
                    yaml_sha256=yaml_sha, image_sha256=image_sha,
                    resolution=float(track.resolution), origin=tuple(float(v) for v in track.origin),
-                   shape=tuple(int(v) for v in track.free.shape))
+                   shape=tuple(int(v) for v in track.free.shape), grid_sha256=grid_sha256(track),
+                   centerline=_given(files.path_csv) if files is not None else None,
+                   raceline=_given(files.raceline_csv) if files is not None else None)
 
     def same_map(self, other: "MapInfo") -> bool:
+        if self.grid_sha256 and other.grid_sha256:
+            return self.grid_sha256 == other.grid_sha256
         return (self.yaml_sha256, self.image_sha256) == (other.yaml_sha256, other.image_sha256)
+
+    def difference(self, other: "MapInfo") -> str:
+        """What differs between this map and `other`, in words."""
+        if self.shape != other.shape:
+            return f"its grid is {self.shape[0]}x{self.shape[1]} px, this one's {other.shape[0]}x{other.shape[1]}"
+        if self.resolution != other.resolution:
+            return f"its resolution is {self.resolution!r} m, this one's {other.resolution!r}"
+        if self.origin != other.origin:
+            return f"its origin is {list(self.origin)}, this one's {list(other.origin)}"
+        if self.grid_sha256 and other.grid_sha256:
+            return f"the free cells differ (grid sha256 {self.grid_sha256[:12]}, not {other.grid_sha256[:12]})"
+        return (f"the map files differ (an older kernel file: yaml/image sha256 {self.yaml_sha256[:8]}/"
+                f"{self.image_sha256[:8]}, not {other.yaml_sha256[:8]}/{other.image_sha256[:8]}; rebuild it)")
+
+
+def track_sections(track) -> dict[str, np.ndarray]:
+    """The track a kernel is built on, as its file stores it (the packed free cells, the
+    reference path and the raceline: what `kernel check` rebuilds the cells from)."""
+    race = track.raceline if track.raceline is not None else np.zeros((0, 2))
+    return {"track_free": np.packbits(track.free, axis=None), "track_centerline": track.centerline,
+            "track_widths": track.widths, "track_raceline": np.asarray(race, dtype=np.float64)}
 
 
 # geometry vector layout for the compiled lookup
@@ -66,6 +112,19 @@ class Kernel:
     safe: np.ndarray                # uint8: packed (little-endian) safe bit per state
     table: Transitions
     build: dict                     # how it was built (seconds, sweeps, ...)
+    track_data: dict[str, np.ndarray] | None = field(default=None, repr=False)   # track_sections(), or None
+
+    def built_track(self):
+        """The track the kernel was built on, from its own record (None for older files)."""
+        if self.track_data is None:
+            return None
+        rows, cols = self.map.shape
+        d = self.track_data
+        free = np.unpackbits(d["track_free"], count=rows * cols).reshape(rows, cols).astype(bool)
+        race = d["track_raceline"] if len(d["track_raceline"]) else None
+        return Track(name=self.map.name, free=free, resolution=self.map.resolution, origin=self.map.origin,
+                     centerline=d["track_centerline"], widths=d["track_widths"], raceline=race,
+                     files=MapFiles(None, None, None, self.map.yaml_sha256, self.map.image_sha256))
 
     def __post_init__(self):
         p = self.params

@@ -83,7 +83,10 @@ def builtin_track() -> Track:
 
 
 def export_builtin(directory: str | Path) -> Path:
-    """Write the built-in track as map_server files (YAML, PNG, centerline CSV); returns the YAML."""
+    """Write the built-in track as map_server files (YAML, PNG, centerline CSV); returns the YAML.
+
+    Every number is written exactly (origin and centerline as round-tripping decimals), so
+    the files load as the same track: a kernel built for one is accepted for the other."""
     from PIL import Image
 
     from shared.atomic import write_atomic
@@ -99,5 +102,5 @@ def export_builtin(directory: str | Path) -> Path:
         "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n").encode())
     write_atomic(directory / f"{NAME}_centerline.csv", lambda f: np.savetxt(
         f, np.column_stack([center, np.full((len(center), 2), WIDTH / 2)]),
-        delimiter=",", fmt="%.6f", header="x_m, y_m, w_tr_right_m, w_tr_left_m"))
+        delimiter=",", fmt="%.17g", header="x_m, y_m, w_tr_right_m, w_tr_left_m"))
     return yaml_path

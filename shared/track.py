@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import struct
 import zlib
 from dataclasses import dataclass
@@ -30,13 +31,15 @@ FREE_ABOVE = 128  # the F1Tenth gym's rule: pixel > 128 is free
 
 @dataclass(frozen=True)
 class MapFiles:
-    """Where a track came from, and the digests a kernel file pins it to."""
+    """Where a track came from (paths as given, symlinks kept), and the file digests that
+    older kernel files pin it to."""
 
     yaml_path: Path | None
     image_path: Path | None
-    path_csv: Path | None
+    path_csv: Path | None           # the reference path: the centerline, or the raceline standing in
     yaml_sha256: str
     image_sha256: str
+    raceline_csv: Path | None = None
 
 
 @dataclass
@@ -45,7 +48,8 @@ class Track:
 
     `free[row, col]` has row 0 at the bottom (smallest y).  `centerline` is (N, 2) in
     metres, the loop closed implicitly; `widths` is (N, 2): distance to the right and
-    left edge.
+    left edge.  `raceline` (M, 2) and its speed profile `raceline_speed` (M,) in m/s are
+    there when the map has a raceline file.
     """
 
     name: str
@@ -56,6 +60,7 @@ class Track:
     widths: np.ndarray
     raceline: np.ndarray | None = None
     files: MapFiles | None = None
+    raceline_speed: np.ndarray | None = None
 
     def __post_init__(self):
         self.free = np.ascontiguousarray(self.free, dtype=bool)
@@ -252,26 +257,35 @@ def read_occupancy(image_path: Path, negate: int) -> np.ndarray:
     """Free cells (bool, row 0 at the bottom) from a PNG/PGM, by the gym's > 128 rule."""
     if not image_path.is_file():
         raise InputError(image_path, "map image not found")
+    kind = image_path.suffix[1:].upper() or "image"
     try:
         with Image.open(image_path) as im:
             pixels = np.asarray(im.convert("L"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError, struct.error, zlib.error,
+    except UnidentifiedImageError:
+        raise InputError(image_path, f"not a {kind} file (or any image format Pillow reads)") from None
+    except (OSError, ValueError, SyntaxError, EOFError, struct.error, zlib.error,
             Image.DecompressionBombError, MemoryError) as e:       # what Pillow raises on a damaged file
-        raise InputError(image_path, f"unreadable image ({e.__class__.__name__})") from None
+        why = (str(e).splitlines() or [""])[0] or e.__class__.__name__
+        raise InputError(image_path, f"truncated or corrupt {kind}: {why}") from None
     if negate:
         pixels = 255 - pixels
     return np.flipud(pixels > FREE_ABOVE).copy()
 
 
-def read_csv(path: Path, columns: tuple[int, ...]) -> np.ndarray:
+def read_csv(path: Path, columns: tuple[int, ...], layout: str = "") -> np.ndarray:
     """Numeric CSV with ',' or ';' separators; '#' lines and a text header are skipped.
 
-    Every row must have one of the allowed column counts.
+    Every row must have one of the allowed column counts (`layout` names them in the error).
     """
+    if not path.is_file():
+        raise InputError(path, "CSV file not found")
     try:
         lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"unreadable CSV ({e.__class__.__name__})") from None
+    except UnicodeDecodeError as e:
+        raise InputError(path, f"not a text CSV file (byte {e.start} is not UTF-8)") from None
+    except OSError as e:
+        raise InputError(path, f"unreadable CSV ({e.strerror or e.__class__.__name__})") from None
+    want = " or ".join(map(str, columns)) + (f" ({layout})" if layout else "")
     rows = []
     for lineno, line in enumerate(lines, 1):
         line = line.strip()
@@ -285,13 +299,12 @@ def read_csv(path: Path, columns: tuple[int, ...]) -> np.ndarray:
                 continue
             raise InputError(path, f"line {lineno}: not numeric") from None
         if len(values) not in columns:
-            want = " or ".join(map(str, columns))
             raise InputError(path, f"line {lineno}: {len(values)} columns, expected {want}")
         if not all(map(math.isfinite, values)):
             raise InputError(path, f"line {lineno}: non-finite value")
         rows.append(values)
     if len(rows) < 3:
-        raise InputError(path, "fewer than 3 data rows")
+        raise InputError(path, f"fewer than 3 data rows of {want} numbers")
     if len({len(r) for r in rows}) != 1:
         raise InputError(path, "rows have different column counts")
     return np.array(rows, dtype=np.float64)
@@ -299,58 +312,122 @@ def read_csv(path: Path, columns: tuple[int, ...]) -> np.ndarray:
 
 def read_centerline(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """`x, y, w_right, w_left` (4 columns), or the 6-column `x, y, nx, ny, w_right, w_left`."""
-    data = read_csv(path, (4, 6))
+    data = read_csv(path, (4, 6), "x, y, w_right, w_left")
     if data.shape[1] == 6:
         return data[:, :2], data[:, 4:6]
     return data[:, :2], data[:, 2:4]
 
 
-def read_raceline(path: Path) -> np.ndarray:
-    """TUMFTM raceline `s, x, y, psi, kappa, vx, ax` (7 columns) -> (M, 2) points."""
-    return read_csv(path, (7,))[:, 1:3]
+def read_raceline(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUMFTM raceline `s, x, y, psi, kappa, vx[, ax]` -> (M, 2) points and (M,) speeds.
+
+    Both dialects in use parse: comma-separated without a header, and ';'-separated
+    under '#' header lines.
+    """
+    data = read_csv(path, (6, 7), "s, x, y, psi, kappa, vx[, ax]")
+    return data[:, 1:3], data[:, 5]
 
 
-def _find_path_files(yaml_path: Path) -> tuple[Path | None, Path | None]:
-    """(centerline, raceline) next to the map, by the names public F1Tenth maps use."""
-    d, stem = yaml_path.parent, yaml_path.stem
-    centerline = next((p for p in (d / f"{stem}_centerline.csv", d / f"{stem}_std.csv") if p.is_file()), None)
-    raceline = next((p for p in (d / f"{stem}_raceline.csv", *sorted(d.glob("*_waypoints.csv")))
-                     if p.is_file()), None)
+def _beside(yaml_path: Path) -> list[tuple[Path, str]]:
+    """(folder, stem) pairs a map's files are named by: the YAML as given, `<T>` for a
+    `<T>_map.yaml` (the F1Tenth racetracks layout), and the same for a symlink's target."""
+    pairs: list[tuple[Path, str]] = []
+    for p in (yaml_path, yaml_path.resolve()):
+        for stem in (p.stem, p.stem[:-4] if p.stem.endswith("_map") and len(p.stem) > 4 else None):
+            if stem and (p.parent, stem) not in pairs:
+                pairs.append((p.parent, stem))
+    return pairs
+
+
+def _find_path_files(yaml_path: Path) -> tuple[list[Path], list[Path]]:
+    """Where the centerline and the raceline may be, in order, by the names public F1Tenth
+    maps use (`<stem>_std.csv` and `<stem>_opti.csv` are the centerline and raceline of
+    some older maps, `*_waypoints.csv` the gym's raceline)."""
+    pairs = _beside(yaml_path)
+    centerline = [d / f"{s}_centerline.csv" for d, s in pairs] + [d / f"{s}_std.csv" for d, s in pairs]
+    raceline = [d / f"{s}_raceline.csv" for d, s in pairs] + [d / f"{s}_opti.csv" for d, s in pairs]
+    raceline += sorted({p for d, _ in pairs for p in d.glob("*_waypoints.csv")})
     return centerline, raceline
 
 
-def load_track(yaml_path: str | Path, centerline: str | Path | None = None) -> Track:
+def _first_file(paths: list[Path]) -> Path | None:
+    return next((p for p in paths if p.is_file()), None)
+
+
+def load_track(yaml_path: str | Path, centerline: str | Path | None = None,
+               raceline: str | Path | None = None) -> Track:
     """Load a map_server YAML and its reference path.
 
-    The centerline is `<name>_centerline.csv` (or `<name>_std.csv`) beside the YAML unless
-    given; a map with only a raceline (`<name>_raceline.csv`, `*_waypoints.csv`) uses the
-    raceline as its reference path, with widths from the distance transform.
+    The centerline and raceline are the files beside the YAML (see `_find_path_files`)
+    unless given.  A map with only a raceline uses it as its reference path, with widths
+    from the distance transform.
     """
     yaml_path = Path(yaml_path)
     meta = read_map_yaml(yaml_path)
-    image_path = yaml_path.parent / meta["image"]
+    folders = dict.fromkeys(d for d, _ in _beside(yaml_path))     # the YAML's, then a symlink target's
+    image_path = _first_file([d / meta["image"] for d in folders]) or yaml_path.parent / meta["image"]
     free = read_occupancy(image_path, meta["negate"])
 
-    found_center, found_race = _find_path_files(yaml_path)
-    center_path = Path(centerline) if centerline is not None else found_center
-    raceline = read_raceline(found_race) if found_race is not None and found_race.suffix == ".csv" else None
+    center_candidates, race_candidates = _find_path_files(yaml_path)
+    center_path = Path(centerline) if centerline is not None else _first_file(center_candidates)
+    race_path = Path(raceline) if raceline is not None else _first_file(race_candidates)
+    for path, what in ((center_path, "centerline"), (race_path, "raceline")):
+        if path is not None and not path.is_file():
+            raise InputError(path, f"{what} file not found")
+    race_points, race_speed = read_raceline(race_path) if race_path is not None else (None, None)
     if center_path is not None:
-        if not center_path.is_file():
-            raise InputError(center_path, "centerline file not found")
         points, widths = read_centerline(center_path)
         path_csv = center_path
-    elif raceline is not None:
-        points, widths, path_csv = raceline, None, found_race
+    elif race_points is not None:
+        points, widths, path_csv = race_points, None, race_path
     else:
-        raise InputError(yaml_path, f"no centerline: expected {yaml_path.stem}_centerline.csv beside it")
+        names = dict.fromkeys(f"{stem}_{kind}.csv" for kind in ("centerline", "raceline")
+                              for _, stem in _beside(yaml_path))
+        raise InputError(yaml_path, f"no centerline beside it (looked for {', '.join(names)}); "
+                                    "give one with --centerline FILE")
 
     track = Track(name=yaml_path.stem, free=free, resolution=meta["resolution"],
                   origin=meta["origin"], centerline=points,
                   widths=widths if widths is not None else np.zeros_like(points),
-                  raceline=raceline,
-                  files=MapFiles(yaml_path, image_path, path_csv,
-                                 _sha256(yaml_path), _sha256(image_path)))
+                  raceline=race_points, raceline_speed=race_speed,
+                  files=MapFiles(yaml_path, image_path, path_csv, _sha256(yaml_path), _sha256(image_path),
+                                 raceline_csv=race_path))
     if widths is None:
         track.widths = np.repeat(track.free_distance_at(track.centerline)[:, None], 2, axis=1)
     return track
 
+
+@dataclass(frozen=True)
+class TrackSource:
+    """Which track to load, as the user named it: a map YAML (None: the built-in track),
+    and a centerline / raceline file in place of the ones beside it.  Small, frozen and
+    picklable, so a run hands it to its other processes and each loads the same track."""
+
+    map: str | None = None
+    centerline: str | None = None
+    raceline: str | None = None
+
+    def __post_init__(self):
+        for name in ("map", "centerline", "raceline"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, os.fspath(value))
+        if self.map is None:
+            for name in ("centerline", "raceline"):
+                if getattr(self, name) is not None:
+                    raise InputError(f"--{name}", "needs --map: it replaces the file beside a map, and the "
+                                                  "built-in track has its own")
+
+    def load(self) -> Track:
+        if self.map is None:
+            from shared.builtin_track import builtin_track    # it imports this module
+
+            return builtin_track()
+        return load_track(self.map, centerline=self.centerline, raceline=self.raceline)
+
+    def __str__(self) -> str:
+        """The map's path (or 'builtin'), and any file given in place of one beside it."""
+        if self.map is None:
+            return "builtin"
+        given = [f"{name} {getattr(self, name)}" for name in ("centerline", "raceline") if getattr(self, name)]
+        return self.map + (f" ({', '.join(given)})" if given else "")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.distance import cdist
 
+from kernels import KernelParams, MapInfo, build_kernel, load_kernel, save_kernel
 from shared.builtin_track import WIDTH, builtin_track, export_builtin
 from shared.track import load_track
 
@@ -43,5 +44,16 @@ def test_generation_is_deterministic_and_exports(tmp_path):
     assert np.array_equal(a.free, b.free) and a.files.image_sha256 == b.files.image_sha256
     loaded = load_track(export_builtin(tmp_path))
     assert np.array_equal(loaded.free, a.free)
-    assert np.allclose(loaded.centerline, a.centerline, atol=1e-5)
-    assert loaded.origin == a.origin
+    assert np.array_equal(loaded.centerline, a.centerline) and np.array_equal(loaded.widths, a.widths)
+    assert loaded.origin == a.origin and loaded.resolution == a.resolution
+
+
+def test_the_exported_track_is_the_same_map_for_a_kernel(tmp_path):
+    """A kernel built for the built-in track is accepted for `viable track export`'s copy
+    of it, and one built for the copy for the built-in track."""
+    params = KernelParams.paper(cells_per_m=10, headings=16, modes=5)
+    exported = load_track(export_builtin(tmp_path))
+    for built_for, used_on in ((builtin_track(), exported), (exported, builtin_track())):
+        path = tmp_path / "k.kernel"
+        save_kernel(build_kernel(built_for, params), path)
+        assert load_kernel(path, track=used_on).map.same_map(MapInfo.of(used_on))

@@ -90,7 +90,7 @@ def test_missing_and_unreadable_files(tmp_path):
         load_track(tmp_path / "absent.yaml")
     path = _write_map(tmp_path, np.full((4, 4), 255, np.uint8))
     (tmp_path / "m.png").write_bytes(b"not a png at all")
-    with pytest.raises(InputError, match=r"m\.png: unreadable image"):
+    with pytest.raises(InputError, match=r"m\.png: not a PNG file"):
         load_track(path)
     (tmp_path / "m.png").unlink()
     with pytest.raises(InputError, match=r"m\.png: map image not found"):
@@ -122,6 +122,14 @@ def test_raceline_only_map_uses_the_raceline():
 def test_seven_column_racelines_load_beside_centerlines():
     track = load_track(map_yaml("f1_aut"))
     assert track.raceline is not None and track.raceline.shape[1] == 2
+    assert track.raceline_speed.shape == (len(track.raceline),) and track.raceline_speed.max() == 8.0
+
+
+def test_porto_keeps_its_std_centerline_and_reads_its_opti_raceline():
+    track = load_track(map_yaml("porto"))
+    assert track.files.path_csv.name == "porto_std.csv" and len(track.centerline) == 40
+    assert track.files.raceline_csv.name == "porto_opti.csv" and len(track.raceline) == 39
+    assert 0.9 < track.raceline_speed.min() < track.raceline_speed.max() == 5.0
 
 
 def test_start_pose_faces_the_second_point(ring):
