@@ -8,7 +8,8 @@
   kernel cannot grow by one state);
 - greatest: closed and maximal do not rule out removed states that would keep each other
   alive, so the fixed point is rebuilt from K0 and compared with the file, state for state.
-All of them test every state (64 at a time).
+All of them test every state (64 at a time).  `check_start` is the cheap check every
+supervisor makes: that a car can start under the kernel at all.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from kernels.grid import cell_grid, popcount
 from kernels.kernel import Kernel
 from kernels.lattice import Lattice, count_bits, open_bits, scatter_states
 from kernels.transitions import transition_table
+from shared.errors import InputError
 from shared.track import Track
 
 
@@ -87,3 +89,17 @@ def check_kernel(kernel: Kernel, track: Track) -> dict:
             "closure_violations": closure_violations, "removed_with_a_safe_mode": could_be_added,
             "states_differing_from_the_fixed_point": differ, "safe_outside_k0": safe_outside_k0,
             "seconds": round(time.perf_counter() - start, 3)}
+
+
+def check_start(kernel: Kernel, track: Track, where: str, fix: str = "lower --speed or --margin") -> None:
+    """Refuse (InputError at `where`, suggesting `fix`) a kernel a car cannot start
+    under: the track's start pose, steering 0, must be a safe state, or the supervisor
+    could only declare emergencies from the first step (an empty kernel: always)."""
+    x, y, yaw = track.start_pose()
+    if kernel.contains(x, y, yaw, 0.0):
+        return
+    safe = kernel.safe_states
+    share = f"{100 * safe / kernel.n_states:.1f} % of track states are viable, not the start" if safe \
+        else "0 % of track states are viable"
+    raise InputError(where, f"the kernel built for {kernel.params.speed:g} m/s has no safe start state on "
+                            f"{track.name} ({share}): {fix}")

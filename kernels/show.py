@@ -1,13 +1,14 @@
 """`viable kernel show`: one heading's slice of the kernel drawn over the track (like
 Fig. 4 of the paper): walls dark, track cells where a car at that heading is doomed (or
-does not fit) light, safe cells coloured, an arrow for the heading."""
+does not fit) light, safe cells coloured, an arrow for the heading; the PNG has a title
+and a legend above it."""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 from kernels.kernel import Kernel
 from kernels.params import heading_index
@@ -39,9 +40,47 @@ def _plane(kernel: Kernel, plane: int, track: np.ndarray) -> np.ndarray:
 
 
 def render(kernel: Kernel, heading: float, steering: float = 0.0, scale: int = 1) -> tuple[Image.Image, dict]:
-    """The picture, and what it shows (heading bin, safe cells)."""
+    """The picture, titled (map, heading, the kernel's parameters, how much is safe) and
+    with a legend of its colours, and what it shows (heading bin, safe cells)."""
     safe, h, s = heading_slice(kernel, heading, steering)
-    return _picture(kernel, kernel.track_mask(), safe, h, s, scale)
+    image, info = _picture(kernel, kernel.track_mask(), safe, h, s, scale)
+    p = kernel.params
+    steer = f", steering {p.mode_angles()[s]:+.2f} rad held" if p.steering else ""
+    title = [f"{kernel.map.name}: heading {info['heading']:.2f} rad (the arrow; bin {h} of {p.headings}){steer}",
+             f"{p.speed:g} m/s, {p.cells_per_m} cells/m, {p.modes} modes over +-{p.max_steer:g} rad, "
+             f"margin {p.margin:g} m, period {p.period:g} s" + (", steering tracked" if p.steering else ""),
+             f"safe here: {info['safe_cells']} of {info['track_cells']} track cells; "
+             f"whole kernel: {100 * kernel.safe_states / max(kernel.n_states, 1):.1f} % of states"]
+    legend = [(SAFE, "safe at this heading"), (UNSAFE, "track, unsafe (or the car does not fit)"), (WALL, "wall")]
+    return _titled(image, title, legend), info
+
+
+def _titled(image: Image.Image, lines: list[str], legend: list[tuple[tuple, str]]) -> Image.Image:
+    """`image` below a white band with the title lines and a legend of colour swatches;
+    the band is as wide as its text needs (the picture may be narrower)."""
+    try:
+        font = ImageFont.load_default(size=13)
+    except TypeError:                       # Pillow < 10.1: the fixed bitmap font
+        font = ImageFont.load_default()
+    probe = ImageDraw.Draw(image)
+    line_h = max(probe.textbbox((0, 0), "Hg", font=font)[3], 10) + 4
+    swatch = line_h - 4
+    widths = [probe.textlength(t, font=font) for t in lines]
+    legend_w = sum(swatch + 6 + probe.textlength(t, font=font) + 16 for _, t in legend)
+    width = int(max(image.width, *widths, legend_w) + 12)
+    band = line_h * (len(lines) + 1) + 10
+    out = Image.new("RGB", (width, band + image.height), (255, 255, 255))
+    out.paste(image, ((width - image.width) // 2, band))
+    draw = ImageDraw.Draw(out)
+    for i, text in enumerate(lines):
+        draw.text((6, 4 + i * line_h), text, fill=(0, 0, 0), font=font)
+    x, y = 6, 4 + len(lines) * line_h
+    for colour, text in legend:
+        draw.rectangle((x, y + 1, x + swatch, y + 1 + swatch), fill=colour, outline=(0, 0, 0))
+        x += swatch + 6
+        draw.text((x, y), text, fill=(0, 0, 0), font=font)
+        x += int(probe.textlength(text, font=font)) + 16
+    return out
 
 
 def _picture(kernel: Kernel, track: np.ndarray, safe: np.ndarray, h: int, s: int,

@@ -2,7 +2,7 @@
 
 The car starts at the start pose and drives `laps` consecutive laps; a collision (or a
 lap that takes longer than `timeout_factor` x the nominal lap time) fails that lap and
-puts the car back at the start.  Metrics (DESIGN.md §4):
+puts the car back at the start.  Metrics (docs/design.md §4):
 
 - success_rate: laps completed without collision / laps attempted (0..1)
 - mean_lap_time_s over completed laps, and normalised_lap_time = it / (centerline length / speed)
@@ -154,22 +154,36 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
     return Evaluation(summary, records)
 
 
+def evaluate_run(track: Track, run_dir, config, on_lap: Callable[[LapRecord], None] | None = None) -> dict:
+    """A training run's policy (`run_dir`'s policy.npz) driven `config.eval_laps` laps
+    (a TrainConfig's) without the supervisor, at the run's speed and seed: the summary."""
+    from shared.policy import load_policy
+
+    return evaluate(track, policy_driver(NumpyPolicy(load_policy(run_dir))), laps=config.eval_laps,
+                    speed=config.actor.speed, seed=config.seed, on_lap=on_lap).summary
+
+
 def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | None = None) -> None:
     """The driven paths over the track (the paper's Fig. 10): walls dark, centerline
-    dashed, each lap a line, failed laps ending in a red cross."""
+    dashed, each lap a line coloured from the first lap to the last, failed laps ending
+    in a red cross; a legend says which is which."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from shared.atomic import write_atomic
 
     rows, cols = track.free.shape
     ox, oy, _ = track.origin
     extent = (ox, ox + cols * track.resolution, oy, oy + rows * track.resolution)
     fig, ax = plt.subplots(figsize=(8, 8 * rows / max(cols, 1) + 0.6))
-    ax.imshow(~track.free, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6,
-              interpolation="nearest")
+    walls = plt.get_cmap("Greys")
+    ax.imshow(~track.free, origin="lower", extent=extent, cmap=walls, vmin=0, vmax=1.6, interpolation="nearest")
     c = np.vstack([track.centerline, track.centerline[:1]])
-    ax.plot(c[:, 0], c[:, 1], "--", color="0.6", lw=0.8, label="centerline")
+    ax.plot(c[:, 0], c[:, 1], "--", color="0.6", lw=0.8)
     cmap = plt.get_cmap("viridis")
     n = len(evaluation.laps)
     for i, rec in enumerate(evaluation.laps):
@@ -177,13 +191,23 @@ def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | Non
         if not rec.completed:
             ax.plot(rec.path[-1, 0], rec.path[-1, 1], "x", color="red", ms=9, mew=2)
     s = evaluation.summary
-    ax.set_title(title or f"{track.name}: {s['laps_completed']}/{s['laps']} laps, "
-                          f"mean lap {s['mean_lap_time_s']} s")
+    laps = f"mean lap {s['mean_lap_time_s']} s" if s["laps_completed"] else "no lap completed"
+    ax.set_title(title or f"{track.name}: {s['laps_completed']}/{s['laps']} laps, {laps}")
+    handles = [Patch(facecolor=walls(1 / 1.6), label="wall"), Line2D([], [], ls="--", color="0.6", label="centerline"),
+               Line2D([], [], color=cmap(0.0), label="lap 1")]
+    if n > 1:
+        handles.append(Line2D([], [], color=cmap(1.0), label=f"lap {n} (colour: lap order)"))
+    if s["laps_completed"] < n:
+        handles.append(Line2D([], [], ls="", marker="x", color="red", ms=9, mew=2,
+                              label="collision or timeout (the lap restarts)"))
+    ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.85)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_xlim(c[:, 0].min() - 2, c[:, 0].max() + 2)
     ax.set_ylim(c[:, 1].min() - 2, c[:, 1].max() + 2)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    finally:
+        plt.close(fig)

@@ -56,6 +56,12 @@ def write_atomic(path: str | Path, data: bytes | bytearray | memoryview | Callab
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.errno is None:
+            raise
+        # the same error (a full disk is still ENOSPC), naming the file meant, not the temporary one
+        raise OSError(e.errno, e.strerror, str(path)) from e
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

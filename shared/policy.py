@@ -1,7 +1,7 @@
 """The agent's policy as the car runs it: a small MLP in numpy, from exported weights.
 
 The learner trains in torch and exports `PolicyWeights` (named float32 arrays plus the
-architecture); the car evaluates them with numpy alone.  Architecture (DESIGN.md §4):
+architecture); the car evaluates them with numpy alone.  Architecture (docs/design.md §4):
 20 -> 100 -> 100 -> 1, ReLU hidden layers, tanh output scaled to ±0.4 rad.
 """
 
@@ -54,11 +54,16 @@ class PolicyWeights:
         arch = self.architecture
         if arch.get("kind") != "mlp" or arch.get("activation") != "relu" or arch.get("output") != "tanh":
             raise ValueError(f"unsupported architecture {arch!r}")
+        scale = arch.get("scale")
+        if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
+            raise ValueError(f"architecture scale {scale!r}, expected a positive number")
         expected = dict(layer_names(arch))
         if set(self.arrays) != set(expected):
             raise ValueError(f"arrays {sorted(self.arrays)} do not match the architecture {sorted(expected)}")
         for name, shape in expected.items():
             a = self.arrays[name]
+            if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+                raise ValueError(f"{name}: {a.dtype} values, expected numbers")
             if tuple(a.shape) != shape:
                 raise ValueError(f"{name}: shape {tuple(a.shape)}, expected {shape}")
             if not np.isfinite(a).all():
@@ -108,9 +113,14 @@ def save_policy(path, weights: PolicyWeights) -> None:
     write_atomic(Path(path), lambda f: np.savez(f, header=np.array(header), **arrays))
 
 
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")      # an .npz is a zip archive (or an empty one)
+_NOT_A_POLICY = "not a policy file (an .npz archive written by viable train)"
+
+
 def load_policy(path) -> PolicyWeights:
     """Read `save_policy`'s file (or a run directory holding policy.npz); a missing,
-    malformed, tampered or wrongly shaped file raises InputError naming it."""
+    malformed, tampered or wrongly shaped file raises InputError naming it and saying
+    what it is not.  Nothing is ever unpickled."""
     import json
     import tokenize
     import zipfile
@@ -121,17 +131,38 @@ def load_policy(path) -> PolicyWeights:
 
     path = Path(path)
     if path.is_dir():
+        if not (path / POLICY_FILE).is_file():
+            raise InputError(path, f"no {POLICY_FILE} in this folder (is it a run directory with a saved policy?)")
         path = path / POLICY_FILE
     if not path.is_file():
         raise InputError(path, "no such policy file")
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as e:
+        raise InputError(path, f"cannot read policy: {e.strerror or e}") from None
+    if magic not in _ZIP_MAGIC:
+        raise InputError(path, _NOT_A_POLICY + ("" if magic else ": the file is empty"))
+    try:
         with np.load(path, allow_pickle=False) as f:
-            header = json.loads(str(f["header"]))
-            if header.get("format") != _FILE_FORMAT:
-                raise InputError(path, "not a viable policy file")
+            if "header" not in f.files:
+                raise InputError(path, "an .npz archive, but not a policy file: no policy header (viable train writes "
+                                       "RUN_DIR/policy.npz)")
+            try:
+                header = json.loads(str(f["header"]))
+            except json.JSONDecodeError:
+                raise InputError(path, "damaged policy file: its header is not JSON") from None
+            if not isinstance(header, dict) or header.get("format") != _FILE_FORMAT:
+                raise InputError(path, "not a viable policy file (its header names another format)")
             if header.get("format_version") != _FILE_VERSION:
                 raise InputError(path, f"policy file format {header.get('format_version')!r}, expected {_FILE_VERSION}")
-            arch = header["architecture"]
+            arch = header.get("architecture")
+            if not isinstance(arch, dict) or not isinstance(arch.get("layers"), list) or not all(
+                    type(n) is int and n > 0 for n in arch["layers"]):
+                raise InputError(path, "damaged policy header: no valid architecture")
+            missing = [name for name, _ in layer_names(arch) if name not in f.files]
+            if missing:
+                raise InputError(path, f"damaged policy file: no array {', '.join(missing)}")
             arrays = {name: f[name] for name, _ in layer_names(arch)}
             weights = PolicyWeights(int(header["version"]), arch, arrays)
     except InputError:
@@ -139,7 +170,10 @@ def load_policy(path) -> PolicyWeights:
     except (OSError, ValueError, KeyError, TypeError, AttributeError, EOFError, NotImplementedError,
             ArithmeticError, SyntaxError, RecursionError, tokenize.TokenError, zipfile.BadZipFile,
             zlib.error) as e:   # what numpy (it parses each array's header as Python) and zipfile raise
-        raise InputError(path, f"cannot read policy: {e}") from None
+        text = " ".join(str(e).split()).strip("'\"") or type(e).__name__
+        if "pickle" in text:        # numpy's advice to unpickle: never for a policy
+            raise InputError(path, "not a policy file: an array holds Python objects (not loaded)") from None
+        raise InputError(path, f"cannot read policy: a truncated or damaged archive ({text})") from None
     try:
         weights.validate()
     except ValueError as e:
@@ -147,3 +181,4 @@ def load_policy(path) -> PolicyWeights:
     if weights.digest() != header.get("sha256"):
         raise InputError(path, "sha256 does not match the weights (corrupted or edited file)")
     return weights
+

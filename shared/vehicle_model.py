@@ -23,10 +23,17 @@ STATE_SIZE = 7
 RK4, EULER = 0, 1
 INTEGRATORS = {"rk4": RK4, "euler": EULER}
 
+# The fastest constant speed (m/s) any command accepts.  The car drives one fixed speed,
+# the kernel's, and the agent sees 10 m of LiDAR (one second at this speed) while a
+# kernel transition holds its mode for 0.2 s: 2 m, over three car lengths, at this speed.
+# Whether a track allows a speed is the kernel's answer: one with no safe start state is
+# refused (on the built-in track that happens from about 8 m/s).
+MAX_SPEED = 10.0
+
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """F1Tenth defaults (DESIGN.md §4).  Angles in rad, lengths in m, SI elsewhere."""
+    """F1Tenth defaults (docs/design.md §4).  Angles in rad, lengths in m, SI elsewhere."""
 
     mu: float = 1.0489
     C_Sf: float = 4.718

@@ -104,10 +104,14 @@ def load_config(path: str | Path) -> NodeConfig:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read: {getattr(e, 'strerror', None) or e}") from None
+    if not text.strip():
+        raise InputError(path, "the file is empty (a Zenoh JSON5 config, { ... }, was expected)")
     try:
         cfg = zenoh.Config.from_json5(text)
     except zenoh.ZError as e:
-        raise InputError(path, _one_line(e)) from None
+        open_brackets = _unclosed(text)
+        hint = f" (the file ends with {open_brackets} bracket(s) still open: truncated?)" if open_brackets else ""
+        raise InputError(path, _one_line(e) + hint) from None
     settings = _viable_settings(cfg, path)
     if json.loads(cfg.get_json("scouting/multicast/enabled")) is None:
         _insert(cfg, "scouting/multicast/enabled", False, str(path))
@@ -146,11 +150,35 @@ def _one_line(error: Exception) -> str:
     m = re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text)
     if m:
         return f"line {m.group(2)}, column {m.group(3)}: {m.group(1)}".replace('\\"', '"')
-    m = re.search(r"-->\s*(\d+):(\d+).*?=\s*(.*)", text, re.S)             # pest parse errors
+    m = re.search(r"-->\s*(\d+):(\d+).*\n\s*=\s*(.*)", text, re.S)         # pest parse errors: "  = expected ..."
     if m:
         return f"line {m.group(1)}, column {m.group(2)}: {' '.join(m.group(3).split())}"
     text = re.sub(r'^Str\("(.*)"\)$', r"\1", text.strip())
     return " ".join(text.split()) or type(error).__name__
+
+
+def _unclosed(text: str) -> int:
+    """How many { and [ a JSON5 text leaves open (strings and comments skipped): more
+    than 0 means it was cut short, whatever the parser expected at the cut."""
+    depth, i, n = 0, 0, len(text)
+    while i < n:
+        c = text[i]
+        if c in "\"'":
+            i += 1
+            while i < n and text[i] != c:
+                i += 2 if text[i] == "\\" else 1
+        elif text.startswith("//", i):
+            i = text.find("\n", i)
+            i = n if i < 0 else i
+        elif text.startswith("/*", i):
+            i = text.find("*/", i + 2)
+            i = n if i < 0 else i + 1
+        elif c in "{[":
+            depth += 1
+        elif c in "}]":
+            depth -= 1
+        i += 1
+    return max(depth, 0)
 
 
 def open_session(config: zenoh.Config | NodeConfig) -> zenoh.Session:

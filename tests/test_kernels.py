@@ -24,7 +24,7 @@ from shared.track import Track, load_track
 from shared.vehicle_model import VehicleParams
 from tests.conftest import ALL_MAPS, map_yaml, ring_track
 from tests.reference_kernel import reference_kernel
-from vehicle.sim.collision import footprint_collides
+from shared.collision import footprint_collides
 
 FAST = KernelParams.paper(cells_per_m=20, headings=32, modes=5)      # small and quick
 
@@ -259,7 +259,9 @@ def test_kernel_commands_build_check_show(tmp_path):
     from PIL import Image
     with Image.open(png) as im:
         kernel = load_kernel(out)
-        assert im.size == (kernel.cols, kernel.rows)
+        width, height = im.size          # the cells, one pixel each, below a title and a legend
+        assert width >= kernel.cols and kernel.rows < height < kernel.rows + 200
+        assert im.convert("RGB").getpixel((0, 0)) == (255, 255, 255)
     assert json.loads(show.stdout)["heading_bin"] == round(kernel.params.headings / 4)
 
 

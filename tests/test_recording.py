@@ -88,11 +88,12 @@ def test_learner_stats_round_trip_and_refuse_bad_fields():
 
 
 def test_view_refuses_bad_input_in_one_line(tmp_path):
+    (tmp_path / "a-file").write_text("")
     for args in (("--rrd", str(tmp_path / "x.rrd")),                                      # no Zenoh
                  ("--connect", endpoint(tmp_path)),                                      # no sink
                  ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--fleet", "a/b"),  # bad fleet
                  ("--connect", endpoint(tmp_path), "--rrd", "x.rrd", "--map", str(tmp_path / "no.yaml")),
-                 ("--connect", endpoint(tmp_path), "--rrd", str(tmp_path / "no" / "x.rrd"))):
+                 ("--connect", endpoint(tmp_path), "--rrd", str(tmp_path / "a-file" / "x.rrd"))):    # not a folder
         proc = viable("view", *args)
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 2, (args, err)
@@ -119,7 +120,7 @@ def test_kernel_show_rrd_logs_every_heading(tmp_path):
 def test_a_training_run_records_one_marker_per_intervention(tmp_path):
     """The car starts once the learner and the recorder are up (before that its
     telemetry has no one to reach), so every step it drives is in the recording."""
-    run = LocalRun(DistributedConfig(steps=200, speedup=4.0, clean_laps=0, eval_laps=0), tmp_path)
+    run = LocalRun(DistributedConfig.from_recipe(steps=200, speedup=4.0, clean_laps=0, eval_laps=0), tmp_path)
     try:
         run.start_learner()
         run.start_recorder()

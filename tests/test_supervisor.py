@@ -71,7 +71,7 @@ def test_when_pure_pursuit_is_unsafe_the_closest_safe_mode_is_used(ring):
     track, kernel = ring
     wall_hugging = track.centerline * (2.95 / 2.3)
     bad = Track(track.name, track.free, track.resolution, track.origin, wall_hugging, track.widths)
-    sup = Supervisor(kernel, bad)
+    sup = Supervisor(kernel, bad, start_state=False)        # the path starts against the wall
     pose = _on_ring(0.0, 2.55, towards=-0.25)
     d = sup.check(pose, 2.0, 0.0, -0.4)
     assert d.intervened and not d.emergency and d.reason == "mode"
@@ -247,10 +247,11 @@ def test_viable_sim_with_the_supervisor(tmp_path, builtin):
     for key in ("interventions", "interventions_per_lap", "emergencies", "agent_action_fraction"):
         assert key in result
     assert result["collisions"] == 0 and result["steps"] == 400
+    same = _viable("sim", "--steps", "10", "--supervisor", str(path), "--map", str(yaml_path))   # the exported copy
+    assert same.returncode == 0, same.stderr
     other = tmp_path / "other.kernel"
     save_kernel(build_kernel(ring_track(3.0, 1.6)), other)
     for args in (("--supervisor", str(other)),                                        # another map
-                 ("--supervisor", str(path), "--map", str(yaml_path)),                   # files, not the code's
                  ("--supervisor", str(path), "--speed", "3"),
                  ("--start-in-kernel",),
                  ("--supervisor", str(tmp_path / "missing.kernel"))):

@@ -67,7 +67,10 @@ def test_config_file_carries_viable_settings_in_metadata(tmp_path):
     ('{metadata: {viable: {car: "a/*"}}}', "metadata.viable.car"),
     ('{metadata: {viable: {cars: "x"}}}', "unknown setting"),
     ('{metadata: {viable: 3}}', "metadata.viable"),
-    ("", "line 1"),
+    ("", "the file is empty"),
+    ('{mode: "peer", scouting: {multicast: {enabled: ', "3 bracket(s) still open: truncated?"),
+    ('{mode: "peer", metadata: {viable: {fleet: "lab"', "truncated?"),
+    ('{mode: "peer", connect: {endpoints: ["tcp/127.0.0.1:7447?prio=1-5"', "column 38: expected"),  # not cut at "="
 ])
 def test_malformed_config_is_one_line_naming_the_file(tmp_path, text, says):
     path = tmp_path / "bad.json5"

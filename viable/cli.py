@@ -1,11 +1,14 @@
 """`viable <command> ...`: dispatch to one command module, imported only when used.
 
 The car installs without torch or rerun, so a command's module (and what it imports)
-is loaded only when that command runs; `viable --help` imports none of them.
+is loaded only when that command runs; `viable --help` imports none of them.  Bad input
+is one line and exit 2 (`InputError`); a disk that fills up, or a folder that turns
+read-only, while a command writes is one line naming the file and exit 1.
 """
 
 from __future__ import annotations
 
+import errno
 import importlib
 import sys
 
@@ -26,6 +29,10 @@ COMMANDS = {
 }
 
 USAGE = "usage: viable <command> [options]   (viable <command> --help for its options)"
+
+# what the machine, not the input, refuses mid-run (a full disk, a folder made read-only):
+# one line naming the file and exit 1, not a traceback
+_ENVIRONMENT = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EFBIG}
 
 
 def _help() -> str:
@@ -48,10 +55,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = module.build_parser()
     parser.prog = f"viable {name}"
     args = parser.parse_args(rest)
+    label = " ".join(["viable", name, *([args.action] if isinstance(getattr(args, "action", None), str) else [])])
     try:
         return int(module.run(args) or 0)
     except InputError as e:
-        print(f"viable {name}: error: {e}", file=sys.stderr)
+        print(f"{label}: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
+    except OSError as e:
+        if e.errno not in _ENVIRONMENT:
+            raise
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"{label}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:                   # before a command's own handling began (it says what it saved)
+        print(f"{label}: interrupted", file=sys.stderr)
         return 130

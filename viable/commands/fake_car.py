@@ -15,7 +15,8 @@ import sys
 import threading
 import time
 
-from viable.commands.common import Parser, add_map_argument, emit_json, load_map, map_name, progress
+from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_float,
+                                    positive_float, progress, track_source)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,12 +30,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="open the bridge's Zenoh config instead (TLS, passwords, access control)")
     p.add_argument("--namespace", default=None,
                    help="the bridge's ROS namespace: keys become NS/scan ... (default: none, or --config's)")
-    p.add_argument("--seconds", type=float, default=0.0, help="stop after this long (default: 0 = until Ctrl-C)")
-    p.add_argument("--rate", type=float, default=40.0, help="scan and pose rate, Hz (default: 40)")
-    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+    p.add_argument("--seconds", type=non_negative_float, default=0.0, metavar="S",
+                   help="stop after this long (default: 0 = until Ctrl-C)")
+    p.add_argument("--rate", type=positive_float, default=40.0, metavar="HZ",
+                   help="scan and pose rate, Hz (default: 40)")
+    p.add_argument("--speedup", type=positive_float, default=1.0, metavar="X",
                    help="run the simulated car X times faster than real time (sensor rates scale with it; "
                         "drive it with `viable actor --speedup X`; default: 1)")
-    p.add_argument("--pose-noise", type=float, default=0.0, help="σ of the reported position, m (default: 0)")
+    p.add_argument("--pose-noise", type=non_negative_float, default=0.0, metavar="M",
+                   help="σ of the reported position, m (default: 0)")
     p.add_argument("--seed", type=int, default=0, help="seed for the sensor noise (default: 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     return p
@@ -48,9 +52,8 @@ def run(args) -> int:
     from shared.zenoh_session import load_config
     from vehicle.ros2.config import Ros2Config
 
-    if args.rate <= 0 or args.seconds < 0 or args.pose_noise < 0 or args.speedup <= 0:
-        raise InputError("--rate/--seconds/--pose-noise/--speedup", "must be positive")
-    track = load_map(args.map)
+    source = track_source(args)
+    track = load_map(source)
     if args.config:
         config = load_config(args.config).zenoh
         if args.listen:
@@ -74,7 +77,7 @@ def run(args) -> int:
         raise InputError(args.config or "--listen", f"cannot open the session: {e}") from None
     try:
         with FakeCar(session, track, ros, fake, seed=args.seed) as car:
-            print(f"viable fake-car: {map_name(args.map)} on keys {ros.scan_key}, {ros.odom_key}, "
+            print(f"viable fake-car: {map_name(source)} on keys {ros.scan_key}, {ros.odom_key}, "
                   f"{ros.drive_key}; Ctrl-C to stop", file=sys.stderr)
             start = time.monotonic()
             total = int(args.seconds) if args.seconds else None
@@ -90,7 +93,7 @@ def run(args) -> int:
         pass
     finally:
         session.close()
-    result = {"map": map_name(args.map), "namespace": ros.namespace, **car.stats()}
+    result = {"map": map_name(source), "namespace": ros.namespace, **car.stats()}
     if args.json:
         emit_json(result)
     else:

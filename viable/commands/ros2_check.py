@@ -14,7 +14,11 @@ import signal
 import threading
 import time
 
-from viable.commands.common import Parser, add_map_argument, emit_json, load_map, map_name, progress
+from viable.commands.common import (Parser, add_map_argument, emit_json, float_arg, load_map, map_name, positive_float,
+                                    progress, track_source)
+
+# the check drives the car on a stand ("wheels up"): pure pursuit at a gentle speed at most
+WHEELS_UP_SPEED = 5.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,9 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(no config; e.g. tcp/127.0.0.1:7447 for `viable fake-car`)")
     p.add_argument("--namespace", default=None, help="the bridge's ROS namespace (default: the config's, or none)")
     add_map_argument(p)
-    p.add_argument("--speed", type=float, default=0.0,
-                   help="drive pure pursuit at this speed, m/s (default: 0 = only watch; wheels up first!)")
-    p.add_argument("--seconds", type=float, default=10.0, help="how long (default: 10)")
+    p.add_argument("--speed", type=float_arg(0, WHEELS_UP_SPEED, unit=" m/s"), default=0.0, metavar="M/S",
+                   help=f"drive pure pursuit at this speed, at most {WHEELS_UP_SPEED:g} m/s (default: 0 = only watch; "
+                        "wheels up first!)")
+    p.add_argument("--seconds", type=positive_float, default=10.0, metavar="S", help="how long (default: 10)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -42,8 +47,6 @@ def run(args) -> int:
 
     if bool(args.config) == bool(args.connect):
         raise InputError("--config/--connect", "give exactly one")
-    if not 0 <= args.speed <= 5 or args.seconds <= 0:
-        raise InputError("--speed/--seconds", "speed must be in [0, 5] m/s and seconds > 0")
     if args.config:
         node = load_config(args.config)
         config, ros = node.zenoh, Ros2Config.from_node_config(node)
@@ -52,7 +55,8 @@ def run(args) -> int:
         ros = Ros2Config()
     if args.namespace is not None:
         ros = dataclasses.replace(ros, namespace=args.namespace)
-    track = load_map(args.map) if args.speed > 0 else None
+    source = track_source(args)
+    track = load_map(source) if args.speed > 0 else None
 
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
@@ -85,7 +89,7 @@ def run(args) -> int:
     result = {
         "keys": {"scan": ros.scan_key, "odom": ros.odom_key, "drive": ros.drive_key},
         "seconds": round(elapsed, 2), "speed": args.speed,
-        "map": map_name(args.map) if args.speed > 0 else None,
+        "map": map_name(source) if args.speed > 0 else None,
         "scan_hz": round(received.get("scan", 0) / elapsed, 1),
         "pose_hz": round(received.get("pose", 0) / elapsed, 1),
         "drive_hz": round(stats["published"] / elapsed, 1),

@@ -4,24 +4,10 @@ optionally under the supervisor, with the faults a real car has (noise, less gri
 from __future__ import annotations
 
 import argparse
-import math
 
-from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, positive_int,
-                                    progress)
-
-
-def _non_negative(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
+from shared.vehicle_model import MAX_SPEED
+from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_float,
+                                    positive_float, positive_int, progress, speed_arg, track_source)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,19 +16,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_map_argument(p)
     from vehicle.drivers import DRIVERS
     p.add_argument("--policy", choices=DRIVERS, default="pure-pursuit", help="the driver (default: pure-pursuit)")
-    p.add_argument("--steps", type=positive_int, default=3000, help="agent steps at 10 Hz (default: 3000)")
-    p.add_argument("--seed", type=int, default=0, help="seed for noise and random drivers (default: 0)")
-    p.add_argument("--speed", type=_positive, default=2.0, help="constant speed target, m/s (default: 2.0)")
+    p.add_argument("--steps", type=positive_int, default=3000, metavar="N", help="agent steps at 10 Hz (default: 3000)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed for noise and random drivers (default: 0)")
+    p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
+                   help=f"constant speed target, m/s, at most {MAX_SPEED:g} (default: 2.0)")
     p.add_argument("--supervisor", metavar="M.kernel", default=None,
                    help="check every action against this kernel (built for the same map) and replace unsafe ones")
     p.add_argument("--start-in-kernel", action="store_true",
                    help="start each episode at a random pose of the kernel (needs --supervisor)")
     faults = p.add_argument_group("faults of a real car")
-    faults.add_argument("--pose-noise", type=_non_negative, default=0.0, help="m, Gaussian on the reported position")
-    faults.add_argument("--heading-noise", type=_non_negative, default=0.0,
-                        help="rad, Gaussian on the reported heading")
-    faults.add_argument("--lidar-noise", type=_non_negative, default=0.01, help="m, Gaussian (default: 0.01)")
-    faults.add_argument("--friction-scale", type=_positive, default=1.0,
+    faults.add_argument("--pose-noise", type=non_negative_float, default=0.0, metavar="M",
+                        help="σ of the Gaussian noise on the reported position, m (default: 0)")
+    faults.add_argument("--heading-noise", type=non_negative_float, default=0.0, metavar="RAD",
+                        help="σ of the Gaussian noise on the reported heading, rad (default: 0)")
+    faults.add_argument("--lidar-noise", type=non_negative_float, default=0.01, metavar="M",
+                        help="σ of the Gaussian noise on each LiDAR range, m (default: 0.01)")
+    faults.add_argument("--friction-scale", type=positive_float, default=1.0, metavar="X",
                         help="the car's tyre friction relative to the model's (default: 1.0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
@@ -54,7 +43,8 @@ def run(args) -> int:
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.drive import drive
 
-    track = load_map(args.map)
+    source = track_source(args)
+    track = load_map(source)
     config = SimConfig(speed=args.speed, pose_noise=args.pose_noise, heading_noise=args.heading_noise,
                        lidar_noise=args.lidar_noise, friction_scale=args.friction_scale)
     supervisor, start = None, None
@@ -67,7 +57,7 @@ def run(args) -> int:
         kernel = load_kernel(args.supervisor, track=track)
         if abs(kernel.params.speed - args.speed) > 1e-9:
             raise InputError(args.supervisor, f"built for {kernel.params.speed} m/s, but --speed is {args.speed}")
-        supervisor = Supervisor(kernel, track)
+        supervisor = Supervisor(kernel, track, kernel_file=args.supervisor)
         if args.start_in_kernel:
             rng = np.random.default_rng(args.seed)
             start = lambda: {"pose": kernel.random_pose(rng)}          # noqa: E731
@@ -78,7 +68,7 @@ def run(args) -> int:
     with progress(args.steps, "sim", enabled=True) as bar:
         result = drive(car, driver, args.steps, seed=args.seed, on_step=lambda _: bar.update(),
                        supervisor=supervisor, start=start)
-    result = {"map": map_name(args.map), "policy": args.policy, "seed": args.seed,
+    result = {"map": map_name(source), "policy": args.policy, "seed": args.seed,
               "track_length_m": round(track.length, 3), "supervisor": args.supervisor,
               "faults": {"pose_noise": args.pose_noise, "heading_noise": args.heading_noise,
                          "lidar_noise": args.lidar_noise, "friction_scale": args.friction_scale}, **result}

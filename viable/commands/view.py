@@ -14,7 +14,8 @@ import argparse
 import sys
 import time
 
-from viable.commands.common import Parser, Status, add_map_argument, emit_json, load_map, map_name
+from viable.commands.common import (Parser, Status, add_map_argument, emit_json, load_map, map_name, positive_float,
+                                    tcp_port, track_source, writable_file)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,8 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stream to a rerun viewer on another machine, e.g. rerun+http://laptop:9876/proxy")
     sinks.add_argument("--serve", action="store_true", help="serve the recording for viewers that connect later "
                        "(prints the URL to open with `rerun URL`)")
-    p.add_argument("--port", type=int, default=None, help="the --serve port (default: 9876)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--port", type=tcp_port, default=None, help="the --serve port (default: 9876)")
+    p.add_argument("--seconds", type=positive_float, default=None, metavar="S",
+                   help="stop after this long (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     return p
 
@@ -50,10 +52,6 @@ def run(args) -> int:
         raise InputError("--config/--connect/--listen", "give exactly one")
     if not (args.rrd or args.rerun_connect or args.serve):
         raise InputError("--rrd/--rerun-connect/--serve", "give at least one sink")
-    if args.seconds is not None and args.seconds <= 0:
-        raise InputError("--seconds", f"must be > 0, got {args.seconds}")
-    if args.port is not None and not 0 < args.port < 65536:
-        raise InputError("--port", f"must be a TCP port, got {args.port}")
     if args.config:
         node = load_config(args.config)
         config, fleet = node, node.fleet_keys
@@ -65,7 +63,10 @@ def run(args) -> int:
         fleet = FleetKeys(args.fleet or DEFAULT_FLEET)
     for car in args.car or ():
         check_name(car, "--car")
-    track = load_map(args.map)
+    source = track_source(args)
+    track = load_map(source)
+    if args.rrd:
+        writable_file(args.rrd, "--rrd")
 
     stop = shutdown_on_signals()
     recorder = Recorder(track, rrd_path=args.rrd, connect_url=args.rerun_connect, serve=args.serve,
@@ -91,7 +92,7 @@ def run(args) -> int:
     finally:
         recorder.close()
     st = recorder.stats
-    result = {"seconds": round(time.monotonic() - start, 2), "map": map_name(args.map), "keys": keys,
+    result = {"seconds": round(time.monotonic() - start, 2), "map": map_name(source), "keys": keys,
               "rrd": args.rrd, "served_at": recorder.url, "rerun_connect": args.rerun_connect,
               "frames": st.frames, "cars": st.by_car, "interventions": st.interventions,
               "emergencies": st.emergencies, "missed_steps": st.missed, "dropped": st.dropped,
