@@ -17,19 +17,17 @@ import json
 import os
 import platform
 import time
-from dataclasses import replace
 
 import numpy as np
 
-from learner.supervision import load_supervisor
 from shared.builtin_track import builtin_track
 from shared.policy import NumpyPolicy
 from shared.track import load_track
-from vehicle.actor import Actor
+from vehicle.actor import Actor, ActorConfig
 from vehicle.actor_node import untrained_policy
-from vehicle.recipes import actor_recipe
 from vehicle.sim.car import SimCar
 from vehicle.sim.platform import SimPlatform
+from vehicle.supervisor import supervisor_for
 
 CASES = {"paper": ("paper", {}),
          "fast without lap-time or margin labels": ("fast", {"progress_labels": 0.0, "label_margin": 0.0}),
@@ -59,11 +57,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     args = ap.parse_args()
     track = builtin_track() if args.map is None else load_track(args.map)
-    supervisor = CountingSupervisor(load_supervisor(track, None))
+    supervisor = CountingSupervisor(supervisor_for(track, None))
     out = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "map": track.name, "steps": args.steps,
            "recipes": {}}
     for name, (recipe, changes) in CASES.items():
-        config = replace(actor_recipe(recipe, seed=0, track_length=track.length), **changes)
+        config = ActorConfig.from_recipe(recipe, seed=0, track_length=track.length, **changes)
         car = SimPlatform(SimCar(track), seed=0)
         actor = Actor(NumpyPolicy(untrained_policy()), supervisor, adder=lambda t: None, config=config)
         for _ in range(50):                                     # warm-up (numba, caches)

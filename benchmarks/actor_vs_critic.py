@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learner.supervision import load_supervisor
+from vehicle.supervisor import supervisor_for
 from learner.td3 import load_checkpoint
 from shared.policy import NumpyPolicy, load_policy
 from shared.track import load_track
@@ -42,7 +42,7 @@ def main() -> None:
 
     run = Path(args.run)
     track = load_track(args.map)
-    supervisor = load_supervisor(track)
+    supervisor = supervisor_for(track)
     agent = load_checkpoint(run / "checkpoint.pt").agent
     policy = NumpyPolicy(load_policy(run / "policy.npz"))
     scale = agent.config.action_scale

@@ -34,7 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def realtime(out: Path, steps: int = 800) -> dict:
     from learner.distributed import DistributedConfig, train_distributed
 
-    s = train_distributed(DistributedConfig(steps=steps, clean_laps=0, flat_out=True, eval_laps=0), out / "realtime")
+    s = train_distributed(DistributedConfig.from_recipe(steps=steps, clean_laps=0, flat_out=True, eval_laps=0),
+                          out / "realtime")
     t = s["timeline_s"]
     return {"steps": s["steps"], "collisions": s["collisions"], "control_period_ms": s["control_period_ms"],
             "weight_latency_ms": s["weight_latency_ms"], "policy_lag": s["policy_lag"],
@@ -48,8 +49,9 @@ def realtime(out: Path, steps: int = 800) -> dict:
 def learning(out: Path, seeds: list[int], steps: int, laps: int = 20) -> dict:
     from learner.distributed import DistributedConfig, train_distributed
     from learner.evaluate import evaluate, policy_driver
-    from learner.inline import recipe_config, train_inline
-    from learner.supervision import load_supervisor
+    from learner.config import TrainConfig
+    from learner.inline import train_inline
+    from vehicle.supervisor import supervisor_for
     from shared.builtin_track import builtin_track
     from shared.policy import NumpyPolicy, load_policy
 
@@ -57,12 +59,13 @@ def learning(out: Path, seeds: list[int], steps: int, laps: int = 20) -> dict:
     rows = []
     for seed in seeds:
         t0 = time.monotonic()
-        d = train_distributed(DistributedConfig(steps=steps, clean_laps=0, seed=seed, eval_laps=laps, record=False),
-                              out / f"distributed-{seed}")
+        cfg = DistributedConfig.from_recipe(steps=steps, clean_laps=0, seed=seed, eval_laps=laps, record=False)
+        d = train_distributed(cfg, out / f"distributed-{seed}")
         d_wall = time.monotonic() - t0
         run_dir = out / f"inline-{seed}"
         t0 = time.monotonic()
-        i = train_inline(track, recipe_config("fast", steps=steps, seed=seed), load_supervisor(track), run_dir)
+        i = train_inline(track, TrainConfig.from_recipe("fast", steps=steps, seed=seed), supervisor_for(track),
+                         run_dir)
         i_wall = time.monotonic() - t0
         ev = evaluate(track, policy_driver(NumpyPolicy(load_policy(run_dir))), laps=laps, seed=seed).summary
         rows.append({"seed": seed,
@@ -82,8 +85,9 @@ def fleet(out: Path, steps: int = 600) -> dict:
     result = {}
     for speedup in (1.0, 10.0):
         name = f"x{speedup:g}"
-        s = train_distributed(DistributedConfig(steps=steps, clean_laps=0, actors=4, speedup=speedup, eval_laps=0,
-                                                record=False), out / f"fleet-{name}")
+        cfg = DistributedConfig.from_recipe(steps=steps, clean_laps=0, actors=4, speedup=speedup, eval_laps=0,
+                                            record=False)
+        s = train_distributed(cfg, out / f"fleet-{name}")
         learner = json.loads((out / f"fleet-{name}" / "learner.json").read_text())
         t = s["timeline_s"]
         driving = t["cars_done"] - t["drive"]

@@ -29,15 +29,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-from learner.inline import RECIPES
-from vehicle.recipes import ACTOR_RECIPES
+from shared.recipes import RECIPES
 
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 HARD_CASES = "f1_aut:1,f1_mco:2,f1_gbr:2,f1_aut:2,f1_gbr:1,f1_esp:1"
 
 # what fast adds to the base, as the recipe tables have it; BEFORE_PULL: fast before the greedy pull and the
 # lap-time labels (margin labels, heading noise, spatial smoothness)
-_ACTOR, _TD3 = ACTOR_RECIPES["fast"], RECIPES["fast"]["td3"]
+_ACTOR, _TD3 = RECIPES["fast"].actor, RECIPES["fast"].td3
 FAST = {**{k: _ACTOR[k] for k in ("label_margin", "label_heading_noise", "progress_labels", "progress_heading_margin")},
         "td3": {k: _TD3[k] for k in ("smooth_spatial", "greedy_weight")}}
 BASE = {"label_margin": 0.0, "label_heading_noise": 0.0, "progress_labels": 0.0, "progress_heading_margin": 0.0,
@@ -51,7 +50,7 @@ def _pull(weight: float, gap: float = 0.05, td3: dict | None = None, **changes) 
             "td3": {**BEFORE_PULL["td3"], "greedy_weight": weight, "greedy_gap": gap, **(td3 or {})}}
 
 
-# name -> changes to the base (TrainConfig fields; TD3Config fields under "td3")
+# name -> changes to the base (ActorConfig fields; TD3Config fields under "td3")
 VARIANTS = {
     "base": {},
     "fast": FAST,
@@ -61,11 +60,11 @@ VARIANTS = {
     "spatial-smoothness-0.3": {"td3": {"smooth_spatial": 0.3}},
     "spatial-smoothness-0.1": {"td3": {"smooth_spatial": 0.1}},
     "target-noise-0.05": {"td3": {"policy_noise": 0.05}},
-    "exploration-0.05": {"td3": {"exploration_noise": 0.05}},
+    "exploration-0.05": {"exploration_noise": 0.05},
     "near-spread-0.1": {"counterfactual_spread": 0.1},
     "no-near-labels": {"counterfactual_spread": 0.0},
-    "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.05}},
-    "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "td3": {"exploration_noise": 0.02}},
+    "no-near-labels+exploration-0.05": {"counterfactual_spread": 0.0, "exploration_noise": 0.05},
+    "no-near-labels+exploration-0.02": {"counterfactual_spread": 0.0, "exploration_noise": 0.02},
     "rejected-labels-only": {"counterfactual_spread": 0.0, "safe_labels": False},
     # labels asked with the heading a little off (label_heading_noise, rad): fast-before-pull is margin 0.1 +
     # spatial 3 + heading noise 0.1
@@ -122,19 +121,21 @@ def run_case(variant: str, map_file: str, seed: int, laps: int, out_dir: str) ->
     import torch
 
     from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
-    from learner.inline import recipe_config, train_inline
-    from learner.supervision import load_supervisor
+    from learner.config import TrainConfig
+    from learner.inline import train_inline
+    from vehicle.supervisor import supervisor_for
     from shared.policy import NumpyPolicy, load_policy
     from shared.track import load_track
 
     torch.set_num_threads(1)
     track = load_track(map_file)
     changes = json.loads(json.dumps(VARIANTS[variant]))
-    changes = {**BASE, **changes, "td3": {**BASE["td3"], **changes.get("td3", {})}}
-    config = recipe_config("fast", steps=3000, seed=seed, **changes)
+    td3 = {**BASE["td3"], **changes.pop("td3", {})}
+    actor = {**{k: v for k, v in BASE.items() if k != "td3"}, **changes}
+    config = TrainConfig.from_recipe("fast", steps=3000, seed=seed, actor=actor, td3=td3)
     run_dir = Path(out_dir) / variant / f"{track.name}-s{seed}"
     t0 = time.perf_counter()
-    summary = train_inline(track, config, load_supervisor(track), run_dir)
+    summary = train_inline(track, config, supervisor_for(track), run_dir)
     pp = evaluate(track, pure_pursuit_driver(track), laps=laps, seed=seed).summary["mean_lap_time_s"]
     record = {"variant": variant, "map": track.name, "seed": seed, "interventions": summary["interventions"],
               "emergencies": summary["emergencies"], "train_wall_s": round(time.perf_counter() - t0, 1)}
@@ -170,7 +171,7 @@ def main() -> None:
             sys.exit(f"laptime_ablation: error: --cases: {c!r} is not map:seed with a map in {args.maps_dir}")
         cases.append((str(path), int(seed)))
 
-    from learner.supervision import kernel_for
+    from kernels.cache import kernel_for
     from shared.track import load_track
     for path in sorted({p for p, _ in cases}):          # build (or find) each kernel once, here
         kernel_for(load_track(path))

@@ -62,9 +62,9 @@ def trend(samples: list[tuple[float, float]], after_s: float) -> dict:
 
 
 def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
-    cfg = DistributedConfig(steps=0, clean_laps=0, eval_laps=0, record=False, actors=cars, flat_out=True,
-                            speedup=1.0 if mode == "paced" else BURST_SPEEDUP, checkpoint_every_s=30.0,
-                            flow_window=0 if mode == "paced" else None)      # None: sized for the cars
+    cfg = DistributedConfig.from_recipe(steps=0, clean_laps=0, eval_laps=0, record=False, actors=cars, flat_out=True,
+                                        speedup=1.0 if mode == "paced" else BURST_SPEEDUP, checkpoint_every_s=30.0,
+                                        flow_window=0 if mode == "paced" else None)     # None: sized for the cars
     run = LocalRun(cfg, run_dir)
     samples: dict[str, list] = {"rss_mb": [], "receiver_queued": [], "inbox": [], "sender_queued": [],
                                 "in_flight": [], "spool_batches": [], "stored": [], "updates": []}
@@ -144,9 +144,7 @@ def run_mode(mode: str, cars: int, minutes: float, run_dir: Path) -> dict:
 
 
 def cfg_buffer(cfg: DistributedConfig) -> int:
-    from learner.distributed import _train_config
-
-    return _train_config(cfg).td3.buffer_size
+    return cfg.train.td3.buffer_size
 
 
 def _rate(pts: list[tuple[float, float]]) -> float | None:

@@ -154,14 +154,14 @@ def slowdown(seconds: float, trials: int, rate: float, recorders: list[str]) -> 
     import torch
     import zenoh
 
-    from learner.inline import recipe_config
+    from learner.td3 import TD3Config
     from learner.replay import ReplayBuffer
     from learner.td3 import TD3
     from shared.keys import FleetKeys
     from shared.messages import decode_telemetry
     from shared.zenoh_session import make_config
 
-    cfg = recipe_config("fast").td3
+    cfg = TD3Config.from_recipe("fast")
     agent = TD3(cfg)
     replay = ReplayBuffer(20_000, cfg.obs_size)
     rng = np.random.default_rng(0)
@@ -307,7 +307,7 @@ def real_run(steps: int, speedup: float) -> dict:
     from learner.distributed import DistributedConfig, LocalRun
 
     with tempfile.TemporaryDirectory() as d:
-        run = LocalRun(DistributedConfig(steps=steps, speedup=speedup, clean_laps=0, eval_laps=0), d)
+        run = LocalRun(DistributedConfig.from_recipe(steps=steps, speedup=speedup, clean_laps=0, eval_laps=0), d)
         samples = []
         try:
             learner, recorder = run.start_learner(), run.start_recorder()

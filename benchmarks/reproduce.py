@@ -3,7 +3,7 @@
     python benchmarks/reproduce.py [--quick] [--maps f1_aut,f1_esp,f1_gbr,f1_mco] [--seeds 0,1,2]
                                    [--methods ...] [--jobs 2] [--out runs/reproduce]
 
-On each map and seed (DESIGN.md §1, §4):
+On each map and seed (docs/design.md §1, §4):
 - `paper`:        supervised TD3 with the paper's settings (2 updates per step), 6,000 steps,
                   evaluated at 3,000 and 6,000 steps;
 - `ours`:         supervised TD3, the `fast` recipe: 4 updates per step, 10-step returns,
@@ -32,14 +32,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 
-from vehicle.recipes import ACTOR_RECIPES
+from shared.recipes import RECIPES
 
 MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
 
 # name -> (mode, steps, steps to evaluate at, recipe, changes to it)
 # the labels as the ablation measured them: fast's, without what it adds for lap time and margin
-FAST = {k: ACTOR_RECIPES["fast"][k] for k in ("counterfactuals", "counterfactual_spread", "safe_labels")}
+FAST = {"actor": {k: RECIPES["fast"].actor[k] for k in ("counterfactuals", "counterfactual_spread", "safe_labels")}}
 METHODS = {
     # the paper's training; the averaged actor is kept too (it does not change training) so
     # that `paper+average` shows what averaging alone buys
@@ -62,13 +62,13 @@ def map_path(name: str, maps_dir: Path) -> Path:
 
 def job_config(method: str, steps: int, seed: int, eval_at: tuple[int, ...]):
     """The TrainConfig a (method, steps, seed) run trains with (None: the scripted driver)."""
-    from learner.inline import recipe_config
+    from learner.config import TrainConfig
 
     mode, _, _, recipe, changes = METHODS[method]
     if mode == "scripted":
         return None
-    return recipe_config(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
-                         snapshot_every=min(eval_at), **{**changes, "td3": dict(changes.get("td3", {}))})
+    return TrainConfig.from_recipe(recipe, steps=steps, seed=seed, baseline=mode == "baseline",
+                                   snapshot_every=min(eval_at), actor=changes.get("actor"), td3=changes.get("td3"))
 
 
 def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
@@ -78,7 +78,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
 
     from learner.evaluate import evaluate, policy_driver, pure_pursuit_driver
     from learner.inline import train_inline
-    from learner.supervision import load_supervisor
+    from vehicle.supervisor import supervisor_for
     from shared.policy import NumpyPolicy, load_policy
     from shared.track import load_track
 
@@ -92,7 +92,7 @@ def run_job(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[in
         record["evals"] = {"0": evaluate(track, pure_pursuit_driver(track), laps=laps, seed=seed).summary}
         record["wall_s"] = round(time.perf_counter() - t0, 1)
         return _keep(record, steps, laps)
-    supervisor = None if mode == "baseline" else load_supervisor(track)
+    supervisor = None if mode == "baseline" else supervisor_for(track)
     config = job_config(method, steps, seed, eval_at)
     summary = train_inline(track, config, supervisor, run_dir)
     record["train"] = {k: v for k, v in summary.items() if k != "config"}
@@ -123,13 +123,13 @@ def _keep(record: dict, steps: int, laps: int) -> dict:
 def _with_defaults(config: dict) -> dict:
     """A stored config in today's fields: options added since it was written at their
     defaults, options dropped since (unset then) left out."""
-    from learner.inline import TrainConfig
-    from learner.td3 import TD3Config
+    from learner.config import TrainConfig
 
     def fill(default: dict, stored: dict) -> dict:
-        return {k: stored.get(k, v) for k, v in default.items()}
+        return {k: fill(v, stored.get(k) or {}) if isinstance(v, dict) else stored.get(k, v)
+                for k, v in default.items()}
 
-    return {**fill(TrainConfig().to_dict(), config), "td3": fill(TD3Config().to_dict(), config["td3"])}
+    return fill(TrainConfig().to_dict(), config)
 
 
 def _reusable(method: str, map_file: str, seed: int, steps: int, eval_at: tuple[int, ...], laps: int,
@@ -377,7 +377,7 @@ def main() -> None:
         records = [r for _, r in kept if r is not None]
         jobs = [j for j, r in kept if r is None]
     if any(METHODS[j[0]][0] == "supervised" for j in jobs):      # build (or find) each kernel once, here
-        from learner.supervision import kernel_for
+        from kernels.cache import kernel_for
         from shared.track import load_track
         for m in sorted({j[1] for j in jobs if METHODS[j[0]][0] == "supervised"}):
             kernel_for(load_track(m))

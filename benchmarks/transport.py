@@ -108,7 +108,8 @@ def codec_figures() -> dict:
 
 def learner_main(endpoint: str, conn) -> None:
     """Receive experience (counting every seq), publish a new version every ~100 ms."""
-    from learner.experience_receiver import ExperienceReceiver, StoredCounter
+    from learner.experience_receiver import ExperienceReceiver
+    from tests.stored_counter import StoredCounter
     from learner.policy_publisher import PolicyPublisher
     from shared.zenoh_session import make_config, session
 

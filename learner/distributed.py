@@ -2,13 +2,15 @@
 
 The processes are spawned (never forked: a forked Zenoh is unsafe) and talk over Zenoh
 on this machine exactly as a car and a laptop would over WiFi: the learner listens on
-a loopback TCP port, each actor connects.  Each car drives in real time (10 Hz, or
-`speedup` times faster) until it has driven `clean_laps` laps in a row without an
-intervention, or `steps` steps; then the learner writes its final checkpoint and
-policy, and the policy is evaluated without the supervisor.  Cars faster than real time
-may be flow-controlled (`flow_window`): each then runs only as fast as the learner
-stores its experience.  RUN_DIR gets the policy,
-the checkpoint, the recording, each node's figures and summary.json.
+a loopback TCP port, each actor connects.  Each car runs the one actor loop in real
+time (10 Hz, or `speedup` times faster) until it has driven `clean_laps` laps in a row
+without an intervention, or `train.steps` steps; then the learner writes its final
+checkpoint and policy, and the policy is evaluated without the supervisor.  Cars faster
+than real time may be flow-controlled (`flow_window`): each then runs only as fast as
+the learner stores its experience.  RUN_DIR gets the policy, the checkpoint, the
+recording, each node's figures and summary.json.  A RUN_DIR that holds a checkpoint is
+resumed: the learner carries on from it, the cars start again from the start line, and
+this session's recording goes to a file of its own beside the earlier ones.
 """
 
 from __future__ import annotations
@@ -22,39 +24,63 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from shared.atomic import write_json
 from shared.flow import default_flow_window
+from shared.track import TrackSource
+
+if TYPE_CHECKING:                       # the cars' processes import this module: no torch there
+    from learner.config import TrainConfig
 
 SUMMARY = "summary.json"
-RECORDING = "recording.rrd"
+CHECKPOINT = "checkpoint.pt"
 FLEET = "sim"
 
 
 @dataclass(frozen=True)
 class DistributedConfig:
-    map: str | None = None              # map_server YAML (None: the built-in track)
+    train: TrainConfig = field(default_factory=lambda: _train_config(steps=6000, eval_laps=20))
+    track: TrackSource = field(default_factory=TrackSource)
     kernel: str | None = None           # kernel file (None: built for the map, cached)
-    steps: int = 6000                   # per car
     clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row
     actors: int = 1
     speedup: float = 1.0                # 1: real time, 10 Hz
-    seed: int = 0
-    recipe: str = "fast"
-    eval_laps: int = 20
-    record: bool = True                 # RUN_DIR/recording.rrd
+    record: bool = True                 # RUN_DIR/recording.rrd (then recording-2.rrd, ... for resumed sessions)
     rerun_connect: str | None = None
     checkpoint_every_s: float = 30.0
     spool_batches: int = 10_000         # each car's spool bound (batches)
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
     flow_window: int | None = 0         # > 0: each car pauses while more transitions than this are not yet
-                                        # stored at the learner (ActorNodeConfig.flow_window); 0: never;
+                                        # stored at the learner (LoopConfig.flow_window); 0: never;
                                         # None: shared.flow.default_flow_window (sized for these cars
                                         # and this recipe when speedup > 1, else 0)
-    td3: dict = field(default_factory=dict)     # TD3Config changes over the recipe
+
+    @classmethod
+    def from_recipe(cls, recipe: str = "fast", *, steps: int = 6000, seed: int = 0, eval_laps: int = 20,
+                    actor: dict | None = None, td3: dict | None = None, **run) -> "DistributedConfig":
+        """A run of `recipe` (TrainConfig.from_recipe; `steps` per car) and these fields."""
+        return cls(train=_train_config(recipe, steps=steps, seed=seed, eval_laps=eval_laps, actor=actor, td3=td3),
+                   **run)
+
+
+def _train_config(*args, **kwargs) -> TrainConfig:
+    from learner.config import TrainConfig
+
+    return TrainConfig.from_recipe(*args, **kwargs)
+
+
+def recording_path(run_dir: str | Path) -> Path:
+    """Where this session records: recording.rrd, or for a resumed run the first of
+    recording-2.rrd, recording-3.rrd, ... not yet there (an earlier session's is kept)."""
+    run_dir = Path(run_dir)
+    path, n = run_dir / "recording.rrd", 1
+    while path.exists():
+        n += 1
+        path = run_dir / f"recording-{n}.rrd"
+    return path
 
 
 def _free_port() -> int:
@@ -73,12 +99,6 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def _train_config(cfg: DistributedConfig):
-    from learner.inline import recipe_config
-
-    return recipe_config(cfg.recipe, steps=cfg.steps, seed=cfg.seed, td3=dict(cfg.td3))
-
-
 # ---------------------------------------------------------------------- processes
 def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
     """The learner node (a spawned process).  On a shared machine it yields the CPU to
@@ -93,30 +113,29 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     from learner.learner_node import LearnerNode, LearnerNodeConfig
     from shared.keys import FleetKeys
     from shared.zenoh_session import make_config, session
-    from viable.commands.common import load_map
 
-    train = _train_config(cfg)
     with session(make_config("peer", listen=[endpoint])) as s:
         node = LearnerNode(s, FleetKeys(FLEET), run_dir,
-                           LearnerNodeConfig(td3=train.td3.replace(seed=cfg.seed),
-                                             checkpoint_every_s=cfg.checkpoint_every_s, flat_out=cfg.flat_out),
+                           LearnerNodeConfig(td3=cfg.train.td3, checkpoint_every_s=cfg.checkpoint_every_s,
+                                             flat_out=cfg.flat_out),
                            on_stats=lambda row: status.put(("learner", row)))
+        status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
+                                "stored": node.trainer.stats.stored}))
         summary = node.run(stop)
     write_json(Path(run_dir) / "learner.json", summary)
 
 
-def zenoh_recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
+def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url: str | None, run_dir: str,
+                           endpoint: str, status) -> None:
     """The rerun recorder (a spawned process, as `viable view` is): the cars' telemetry
-    and the learner's statistics from Zenoh to RUN_DIR/recording.rrd and/or a viewer.
-    In its own process it takes no GIL from the training thread."""
+    and the learner's statistics from Zenoh to `rrd_path` and/or a viewer.  In its own
+    process it takes no GIL from the training thread."""
     stop = _stop_on_signals()
     from learner.recorder import FleetSubscription, Recorder
     from shared.keys import FleetKeys
     from shared.zenoh_session import make_config, session
-    from viable.commands.common import load_map
 
-    recorder = Recorder(load_map(cfg.map), rrd_path=str(Path(run_dir) / RECORDING) if cfg.record else None,
-                        connect_url=cfg.rerun_connect)
+    recorder = Recorder(track.load(), rrd_path=rrd_path, connect_url=connect_url)
     try:
         with session(make_config("peer", connect=[endpoint])) as s:
             feed = FleetSubscription(s, FleetKeys(FLEET), recorder)
@@ -126,29 +145,26 @@ def zenoh_recorder_process(cfg: DistributedConfig, run_dir: str, endpoint: str, 
             rejected = feed.rejected()
     finally:
         recorder.close()
-    write_json(Path(run_dir) / "recording.json", {**recorder.stats.as_dict(), "rejected": rejected})
+    stats = Path(rrd_path).with_suffix(".json") if rrd_path else Path(run_dir) / "recording.json"
+    write_json(stats, {**recorder.stats.as_dict(), "rejected": rejected})
 
 
-def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str, car: str, index: int,
-                  only_endpoint: bool, status) -> None:
+def actor_process(track: TrackSource, kernel: str | None, actor_cfg, node_cfg, sim_seed: int, run_dir: str,
+                  endpoint: str, car: str, only_endpoint: bool, status) -> None:
     """One simulated car's actor node (a spawned process; it imports no torch)."""
     stop = _stop_on_signals()
-    from learner.supervision import load_supervisor
     from shared.keys import CarKeys
     from shared.zenoh_session import make_config, session
     from vehicle.actor import Actor
-    from vehicle.actor_node import ActorNodeConfig, experience_sender, run_actor, untrained_policy
+    from vehicle.actor_node import experience_sender, run_node, untrained_policy
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.platform import SimPlatform
-    from viable.commands.common import load_map
+    from vehicle.supervisor import supervisor_for
 
-    track = load_map(cfg.map)
-    supervisor = load_supervisor(track, cfg.kernel, speed=actor_cfg.speed)
-    platform = SimPlatform(SimCar(track, SimConfig(speed=actor_cfg.speed)), seed=cfg.seed + 1000 * index)
+    t = track.load()
+    supervisor = supervisor_for(t, kernel, speed=actor_cfg.speed)
+    platform = SimPlatform(SimCar(t, SimConfig(speed=actor_cfg.speed)), seed=sim_seed)
     actor = Actor(untrained_policy(), supervisor, None, actor_cfg)
-    node = ActorNodeConfig(period_s=0.1 / cfg.speedup, steps=cfg.steps, stop_after_clean_laps=cfg.clean_laps,
-                           spool_dir=str(Path(run_dir) / "spool" / car), spool_batches=cfg.spool_batches,
-                           flow_window=cfg.flow_window)
 
     config = make_config("peer", connect=[endpoint], gossip=not only_endpoint)
     if only_endpoint:
@@ -158,16 +174,16 @@ def actor_process(cfg: DistributedConfig, actor_cfg, run_dir: str, endpoint: str
         config.insert_json5("listen/endpoints", "[]")
     with session(config) as s:
         keys = CarKeys(FLEET, car)
-        sender = experience_sender(s, keys, node)      # kept here: its queues go into the status rows
+        sender = experience_sender(s, keys, node_cfg)      # kept here: its queues go into the status rows
 
-        def on_step(step, _s, _info):
+        def on_step(step, _s, _sensors):
             if step % 10 == 0 or step == 1:
                 status.put((car, {"step": step, "laps": actor.stats.laps, "interventions": actor.stats.interventions,
                                   "version": actor.policy_version, "queued": sender.queued,
                                   "in_flight": sender.in_flight, "spool_batches": len(sender.spool.batches)}))
 
-        result = run_actor(platform, actor, s, keys, node, stop, on_step=on_step, reset=platform.reset,
-                           sender=sender)
+        result = run_node(platform, actor, s, keys, node_cfg, stop, on_step=on_step, reset=platform.reset,
+                          sender=sender)
     (Path(run_dir) / "actors").mkdir(exist_ok=True)
     write_json(Path(run_dir) / "actors" / f"{car}.json", result)
 
@@ -177,40 +193,50 @@ class LocalRun:
     """The learner and the simulated cars as spawned processes on this machine, each
     with its own status queue; a node is stopped with SIGTERM."""
 
-    def __init__(self, cfg: DistributedConfig, run_dir: str | Path):
-        from learner.inline import actor_config
-        from learner.supervision import kernel_for
-        from viable.commands.common import load_map
+    def __init__(self, cfg: DistributedConfig, run_dir: str | Path, on_stage: Callable[[str], None] | None = None):
+        from kernels.cache import kernel_for
+        from vehicle.actor_node import ActorNodeConfig
+        from vehicle.actor_loop import LoopConfig
 
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.track = load_map(cfg.map)
-        train = _train_config(cfg)
-        if cfg.kernel is None:
-            kernel_for(self.track, speed=train.speed)      # build once, cached, before the cars start
-        self._actor_config = actor_config(train, self.track)
+        self.track = cfg.track.load()
+        self.resuming = (self.run_dir / CHECKPOINT).is_file()
+        if self.resuming:
+            _check_same_run(self.run_dir, cfg.train)
+        if cfg.kernel is None:                  # build once, cached, before the cars start
+            kernel_for(self.track, speed=cfg.train.actor.speed, on_stage=on_stage)
+        actor = cfg.train.actor
         if cfg.flow_window is None:
             cfg = replace(cfg, flow_window=default_flow_window("sim", cfg.speedup, cfg.actors,
-                                                               1 + self._actor_config.counterfactuals))
+                                                               1 + actor.counterfactuals))
         self.cfg = cfg
+        self.recording = recording_path(self.run_dir) if cfg.record else None
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.ctx = mp.get_context("spawn")
         self.cars = [f"car{i}" for i in range(cfg.actors)]
+        self._loop = LoopConfig(period_s=0.1 / cfg.speedup, steps=cfg.train.steps,
+                                stop_after_clean_laps=cfg.clean_laps, flow_window=cfg.flow_window)
+        self._node = ActorNodeConfig(loop=self._loop, spool_batches=cfg.spool_batches)
         self.procs: dict[str, tuple] = {}             # name -> (process, status queue)
 
     def start_learner(self):
         return self._start("learner", learner_process, (self.cfg, str(self.run_dir), self.endpoint))
 
     def start_recorder(self):
-        return self._start("recorder", zenoh_recorder_process, (self.cfg, str(self.run_dir), self.endpoint))
+        rrd = str(self.recording) if self.recording is not None else None
+        return self._start("recorder", zenoh_recorder_process,
+                           (self.cfg.track, rrd, self.cfg.rerun_connect, str(self.run_dir), self.endpoint))
 
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),
         connecting to the learner's endpoint, or only to `endpoint` (e.g. a relay between)."""
         car = self.cars[i]
-        cfg = replace(self._actor_config, seed=self._actor_config.seed + 1000 * i)
-        return self._start(car, actor_process, (self.cfg, cfg, str(self.run_dir), endpoint or self.endpoint, car, i,
-                                               endpoint is not None))
+        node = replace(self._node, spool_dir=str(self.run_dir / "spool" / car))
+        cfg = self.cfg
+        return self._start(car, actor_process, (cfg.track, cfg.kernel, cfg.train.actor_for(self.track, i), node,
+                                                cfg.train.seed + 1000 * i, str(self.run_dir), endpoint or self.endpoint,
+                                                car, endpoint is not None))
 
     def _start(self, name: str, target, args):
         status = self.ctx.Queue()
@@ -266,13 +292,21 @@ class LocalRun:
 def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
                       on_status: Callable[[str, dict], None] | None = None) -> dict:
     """Run the learner and `cfg.actors` cars until the cars are done (or SIGINT/SIGTERM);
-    returns summary.json's object (`interrupted` when stopped early)."""
-    run = LocalRun(cfg, run_dir)
+    returns summary.json's object (`interrupted` when stopped early).  `on_status(who,
+    row)` hears the nodes' status rows, ("run", {"stage": ...}) while it builds the
+    kernel and starts them, and ("eval", LapRecord) for each lap of the evaluation."""
+    def stage(what: str) -> None:
+        if on_status is not None:
+            on_status("run", {"stage": what})
+
+    run = LocalRun(cfg, run_dir, on_stage=stage)
+    previous_sessions = _earlier_sessions(run.run_dir) if run.resuming else []
     start = time.monotonic()
     timeline: dict = {}
     interrupted = False
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM unwinds like Ctrl-C
     try:
+        stage("starting the learner and the cars")
         run.start_learner()
         if cfg.record or cfg.rerun_connect:
             run.start_recorder()
@@ -296,24 +330,64 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     failed = [p.name for p, _ in run.procs.values() if p.exitcode not in (0, None)]
     if failed and not interrupted:
         raise RuntimeError(f"{', '.join(failed)} failed; see the log above")
-    return _summarise(run.cfg, run.run_dir, run.track, run.cars, {k: round(v, 2) for k, v in timeline.items()},
-                      interrupted)
+    summary = _summarise(run, {k: round(v, 2) for k, v in timeline.items()}, interrupted)
+    summary["previous_sessions"] = previous_sessions
+    write_json(run.run_dir / SUMMARY, summary)
+    if cfg.train.eval_laps and not interrupted and "learner_updates" in summary:
+        from learner.evaluate import evaluate_run
+
+        summary["eval"] = evaluate_run(run.track, run.run_dir, cfg.train,
+                                       on_lap=lambda rec: on_status("eval", rec) if on_status else None)
+        write_json(run.run_dir / SUMMARY, summary)
+    return summary
 
 
-def _summarise(cfg: DistributedConfig, run_dir: Path, track, cars: list[str], timeline: dict,
-               interrupted: bool = False) -> dict:
+def _check_same_run(run_dir: Path, train: TrainConfig) -> None:
+    """A resumed run trains as it began: InputError naming what differs from the last
+    session's settings (summary.json's, where it got that far)."""
+    from shared.errors import InputError
+
+    try:
+        before = json.loads((run_dir / SUMMARY).read_text())["config"]["train"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    differ = train.same_run(before)
+    if differ:
+        raise InputError(run_dir, f"holds a run with other settings ({', '.join(differ)}); give the same ones to "
+                                  f"resume it, or another --out")
+
+
+def _earlier_sessions(run_dir: Path) -> list[dict]:
+    """The sessions before this one (summary.json's, kept in the next), and clear the
+    last one's per-node files so this session's figures are its own."""
+    before = run_dir / SUMMARY
+    sessions = []
+    if before.is_file():
+        try:
+            last = json.loads(before.read_text())
+            sessions = [*last.pop("previous_sessions", []), last]
+        except (OSError, ValueError):
+            pass
+    for stale in [run_dir / "learner.json", *(run_dir / "actors").glob("*.json")]:
+        stale.unlink(missing_ok=True)
+    return sessions
+
+
+def _summarise(run: LocalRun, timeline: dict, interrupted: bool = False) -> dict:
+    cfg, run_dir, cars = run.cfg, run.run_dir, run.cars
     actors = {car: json.loads((run_dir / "actors" / f"{car}.json").read_text()) for car in cars
               if (run_dir / "actors" / f"{car}.json").is_file()}
     learner_file = run_dir / "learner.json"
+    head = {"map": str(cfg.track), "run_dir": str(run_dir), "resumed": run.resuming,
+            "recording": str(run.recording) if run.recording is not None else None}
     if not actors or not learner_file.is_file():
-        return {"map": "builtin" if cfg.map is None else cfg.map, "wall_s": timeline["done"],
-                "timeline_s": timeline, "interrupted": interrupted, "cars_reported": sorted(actors),
-                "learner_reported": learner_file.is_file()}
+        return {**head, "wall_s": timeline["done"], "timeline_s": timeline, "interrupted": interrupted,
+                "cars_reported": sorted(actors), "learner_reported": learner_file.is_file()}
     learner = json.loads(learner_file.read_text())
     periods = [a["control_period_ms"] for a in actors.values()]
     latency = np.concatenate([a["weight_latency_ms_all"] for a in actors.values()] or [np.zeros(0)])
-    summary = {
-        "map": "builtin" if cfg.map is None else cfg.map,
+    return {
+        **head,
         "actors": len(cars),
         "speedup": cfg.speedup,
         "steps": sum(a["steps"] for a in actors.values()),
@@ -338,16 +412,10 @@ def _summarise(cfg: DistributedConfig, run_dir: Path, track, cars: list[str], ti
                              "learner_skipped": learner.get("transitions_skipped", 0)},
         "learner_updates": learner["learner_updates"],
         "policy_version": learner["policy_version"],
+        "learner_resumed_from": learner.get("resumed_from"),
         "cars": {car: {k: a[k] for k in ("steps", "laps", "clean_laps", "interventions", "control_period_ms")}
                  for car, a in actors.items()},
         "config": asdict(cfg),
         "interrupted": interrupted,
     }
-    if cfg.eval_laps and not interrupted:
-        from learner.evaluate import evaluate, policy_driver
-        from shared.policy import NumpyPolicy, load_policy
 
-        policy = NumpyPolicy(load_policy(run_dir))
-        summary["eval"] = evaluate(track, policy_driver(policy), laps=cfg.eval_laps, seed=cfg.seed).summary
-    write_json(run_dir / SUMMARY, summary)
-    return summary

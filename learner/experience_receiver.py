@@ -21,26 +21,28 @@ spool was full, or a previous learner acknowledged them and was lost without a
 checkpoint) are given up and counted in `skipped`, never waited for forever; so are the
 known gaps of a stream the car has left behind.
 
-Acks (`<car>/ack`: stream and highest contiguous seq) go out after storing
-(`ack="stored"`), or only when the caller says its checkpoint holds the data
-(`ack="manual"`, `acknowledge(state)`), so that a learner killed between checkpoints
-can still pull back what it lost from the actors' spools.  In both modes each car also
-hears, at most every `ack_every_s` while its stream advances, how far it is stored
-(the ack's `stored`; the durable `seq` unchanged): what a flow-controlled simulated car
-paces itself by.  A sink that only queues the batches for their owner (the learner
-node's inbox) makes that "handed to the sink", not "in replay"; with
-`confirm_stored=True` the owner says instead how far its replay holds each stream:
-`marks = stored_marks()` before it drains its queue, `confirm_stored(marks)` after.
+Two ways to take the batches:
+- a `sink` called on the worker thread (tests, benchmarks, a plain store): acks go out
+  after storing (`ack="stored"`), or when the caller says so (`ack="manual"`);
+- no sink (the learner node): the fresh batches wait in an inbox that the owner's
+  thread, which alone touches replay, empties with `drain(store)`.  Acks are manual:
+  `checkpoint_state(store)` drains and returns the seq state that matches exactly what
+  was stored, to save beside replay; `acknowledge(state)` once the checkpoints hold it,
+  so that a learner killed between checkpoints can still pull back what it lost from
+  the actors' spools.
+Either way each car also hears, at most every `ack_every_s` while its stream advances,
+how far its experience is stored (the ack's `stored`; the durable `seq` unchanged):
+what a flow-controlled simulated car paces itself by.  With an inbox that is how far
+`drain` has stored it, not how far it was queued.
 
-The state is exported/imported with the learner's checkpoint: take the snapshot of the
-replay buffer and `export_state()` together while holding `receiver.lock`, which the
-worker holds while it stores.  Zenoh callbacks only enqueue; decoding, storing, acks and
-pulls happen on the worker thread.  This module is torch-free.
+Zenoh callbacks only enqueue; decoding, the exactly-once bookkeeping, acks and pulls
+happen on the worker thread.  This module is torch-free.
 """
 
 from __future__ import annotations
 
 import bisect
+import collections
 import logging
 import math
 import queue
@@ -153,25 +155,31 @@ class _Stream:
 
 
 class ExperienceReceiver:
-    def __init__(self, session: zenoh.Session, fleet: FleetKeys, sink: Callable[[ExperienceBatch], None], *,
+    def __init__(self, session: zenoh.Session, fleet: FleetKeys,
+                 sink: Callable[[ExperienceBatch], None] | None = None, *,
                  obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
                  cars: Iterable[str] | None = None, max_streams: int = 1024,
                  queue_size: int = RECEIVER_QUEUE_BATCHES,
                  pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
-                 ack_every_s: float = 0.1, confirm_stored: bool = False):
+                 ack_every_s: float = 0.1):
+        """`sink` None: an inbox for `drain`, and manual acks (see the module docstring)."""
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
-        self.session, self.fleet, self.sink = session, fleet, sink
-        self.obs_dim, self.ack_mode = obs_dim, ack
+        self._inbox: collections.deque | None = collections.deque() if sink is None else None
+        self.session, self.fleet = session, fleet
+        self.sink = sink if sink is not None else self._inbox.append
+        self.obs_dim, self.ack_mode = obs_dim, "manual" if sink is None else ack
         self.only_cars = set(cars) if cars is not None else None
         self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
         self.ack_every_s = ack_every_s
-        self._confirmed: dict[tuple[str, str], int] | None = {} if confirm_stored else None
+        # with an inbox: how far the owner's `drain` has stored each stream
+        self._confirmed: dict[tuple[str, str], int] | None = {} if sink is None else None
         self._progress_due = 0.0                    # no progress ack is due before this (monotonic) ...
         self._progress_confirmed = None             # ... unless `_confirmed` is no longer this one
-        self.stored_changes = 0                     # counts stores and skips: marks to confirm moved
-        self.lock = threading.RLock()               # held by the worker while it stores
+        self._changes = 0                           # counts stores and skips: marks to confirm moved
+        self._drained_changes = -1                  # `_changes` when `drain` last confirmed
+        self._lock = threading.RLock()              # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
         if state:
@@ -231,8 +239,8 @@ class ExperienceReceiver:
 
     def export_state(self) -> dict:
         """{car: {"current": stream, "streams": {stream: {"next", "above", "stored",
-        "skipped", "closed"}}}}; hold `lock` to pair it with a replay-buffer snapshot."""
-        with self.lock:
+        "skipped", "closed"}}}} (with an inbox, `checkpoint_state` pairs it with what was stored)."""
+        with self._lock:
             out: dict = {}
             for (car, stream), st in self.streams.items():
                 entry = out.setdefault(car, {"current": self.current.get(car, ""), "streams": {}})
@@ -253,17 +261,31 @@ class ExperienceReceiver:
             if is_stream_id(entry.get("current")):
                 self.current[car] = entry["current"]
 
-    def stored_marks(self) -> dict[tuple[str, str], int]:
-        """{(car, stream): highest contiguous seq handed to the sink} now: every batch
-        behind these was handed over before this returns."""
-        with self.lock:
-            return {key: st.seqs.next - 1 for key, st in self.streams.items()}
+    def drain(self, store: Callable[[ExperienceBatch], None]) -> int:
+        """(No-sink receivers, on the owner's thread.)  `store` every batch waiting, in
+        arrival order, then let the progress acks say how far that stored each stream;
+        returns how many batches.  With nothing new since the last call it returns at
+        once, without the lock: the owner may call it on every pass of its loop."""
+        changes = self._changes                     # read first: a change after it makes the next call confirm
+        inbox = self._inbox
+        if not inbox and changes == self._drained_changes:
+            return 0
+        with self._lock:                            # everything behind these marks is in the inbox already
+            marks = {key: st.seqs.next - 1 for key, st in self.streams.items()}
+        n = len(inbox)
+        for _ in range(n):
+            store(inbox.popleft())
+        self._confirmed = marks                     # one reference swap, read by the worker
+        self._drained_changes = changes
+        return n
 
-    def confirm_stored(self, marks: dict[tuple[str, str], int]) -> None:
-        """The sink's owner holds `marks` (from `stored_marks`) in replay now: progress
-        acks may say so (with `confirm_stored=True`)."""
-        if self._confirmed is not None:
-            self._confirmed = marks                 # one reference swap, read by the worker
+    def checkpoint_state(self, store: Callable[[ExperienceBatch], None]) -> dict:
+        """Drain everything into `store` and return the seq state that matches what it
+        now holds (to save beside replay; `acknowledge` it once a checkpoint has it).
+        The worker waits meanwhile, so no batch is half-way between the two."""
+        with self._lock:
+            self.drain(store)
+            return self.export_state()
 
     def _stored_seq(self, key: tuple[str, str], st: "_Stream") -> int:
         """How far the stream is stored, as the progress acks say."""
@@ -331,7 +353,7 @@ class ExperienceReceiver:
                 raise MessageError("car", f"car {car!r} is not served")
             if len(self.streams) >= self.max_streams:
                 raise MessageError("stream", f"more than {self.max_streams} streams")
-            with self.lock:
+            with self._lock:
                 st = self.streams[car, stream] = _Stream(CarSeqs())
         return st
 
@@ -339,7 +361,7 @@ class ExperienceReceiver:
         """The car now sends `stream`: its previous stream is closed, and the gaps known
         in it can no longer be filled (they are counted as skipped)."""
         old = self.current.get(car)
-        with self.lock:
+        with self._lock:
             self.current[car] = stream
             if old is not None and (car, old) in self.streams and old != stream:
                 st = self.streams[car, old]
@@ -355,7 +377,7 @@ class ExperienceReceiver:
         """Hand the seqs not stored yet to the sink; a part the sink refuses (raises) stays
         unstored, so a later pull brings it again."""
         st = self._stream(batch.car, batch.stream)
-        with self.lock:
+        with self._lock:
             parts = st.seqs.fresh(batch.seq, batch.end)
             fresh = sum(b - a for a, b in parts)
             st.duplicates += batch.n - fresh
@@ -418,7 +440,7 @@ class ExperienceReceiver:
     def _skip_missing(self, car: str, stream: str, first: int, upto: int) -> None:
         """The reply covered [first, upto): what is still missing there is not in the spool."""
         st = self._stream(car, stream)
-        with self.lock:
+        with self._lock:
             for a, b in st.seqs.missing(upto):
                 a = max(a, first)
                 if a < b:
@@ -437,8 +459,8 @@ class ExperienceReceiver:
 
     def _stored_more(self, st: _Stream) -> None:
         """`st` has more stored than before: its progress ack is due once its last one is
-        `ack_every_s` old; and the sink's owner has marks to confirm (`stored_changes`)."""
-        self.stored_changes += 1
+        `ack_every_s` old; and an inbox's owner has marks to confirm (`drain`)."""
+        self._changes += 1
         self._progress_due = min(self._progress_due, st.reported_at + self.ack_every_s)
 
     def _ack_progress(self) -> None:
@@ -447,7 +469,7 @@ class ExperienceReceiver:
         `acknowledge` sent.  The worker calls this after every message, so it scans the
         streams only when one may be due: a stream with news not yet told waits out its
         `ack_every_s`; one without waits for a store (`_stored_more`) or a new
-        confirmation (`confirm_stored`)."""
+        confirmation (`drain`)."""
         now = time.monotonic()
         confirmed = self._confirmed
         if now < self._progress_due and confirmed is self._progress_confirmed:
@@ -483,9 +505,14 @@ class ExperienceReceiver:
         """Messages waiting for the worker thread (bounded by `queue_size`)."""
         return self._queue.qsize()
 
+    @property
+    def waiting(self) -> int:
+        """Batches waiting in the inbox for `drain` (0 with a sink)."""
+        return len(self._inbox) if self._inbox is not None else 0
+
     def stats(self) -> dict:
         """Counters, and per car: its current stream's seqs, and totals over its streams."""
-        with self.lock:
+        with self._lock:
             cars: dict = {}
             for (car, stream), st in self.streams.items():
                 c = cars.setdefault(car, {"stream": self.current.get(car), "streams": 0, "stored": 0,
@@ -501,48 +528,3 @@ class ExperienceReceiver:
                 "rejected": self.rejected.as_dict(), "cars": cars,
                 "stored": sum(c["stored"] for c in cars.values()),
                 "skipped": sum(c["skipped"] for c in cars.values())}
-
-
-class StoredCounter:
-    """A sink (or a wrapper around one) that counts how often each (car, stream, seq) was
-    stored: the evidence for "every transition stored exactly once"."""
-
-    def __init__(self, sink: Callable[[ExperienceBatch], None] | None = None):
-        self.sink = sink
-        self.counts: dict[tuple[str, str, int], int] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, batch: ExperienceBatch) -> None:
-        if self.sink is not None:
-            self.sink(batch)
-        with self._lock:
-            for seq in range(batch.seq, batch.end):
-                key = (batch.car, batch.stream, seq)
-                self.counts[key] = self.counts.get(key, 0) + 1
-
-    def _of(self, car: str, stream: str | None = None) -> dict[tuple[str, int], int]:
-        with self._lock:
-            return {(st, seq): c for (k, st, seq), c in self.counts.items()
-                    if k == car and (stream is None or st == stream)}
-
-    def report(self, car: str) -> tuple[int, int]:
-        """(distinct transitions stored, transitions stored more than once) for one car."""
-        mine = self._of(car)
-        return len(mine), sum(c > 1 for c in mine.values())
-
-    def streams(self, car: str) -> list[str]:
-        return sorted({st for st, _ in self._of(car)})
-
-    def seqs(self, car: str, stream: str | None = None) -> list[int]:
-        return sorted(seq for _, seq in self._of(car, stream))
-
-    def exactly_once(self, car: str, n: int, stream: str | None = None) -> bool:
-        """Seqs 0..n-1 of `car`'s stream (its only one, if not named) were each stored
-        once, and nothing else."""
-        if stream is None:
-            streams = self.streams(car)
-            if len(streams) != 1:
-                return False
-            stream = streams[0]
-        mine = self._of(car, stream)
-        return sorted(seq for _, seq in mine) == list(range(n)) and all(c == 1 for c in mine.values())

@@ -1,12 +1,12 @@
 """The learner as a node: experience in from every car, TD3 continuously, weights out.
 
-    ExperienceReceiver -> per-car n-step adder -> replay -> TD3 updates -> PolicyPublisher
+    ExperienceReceiver -> Trainer (per-car n-step adders, replay, TD3) -> PolicyPublisher
 
-One thread trains; the receiver's worker thread only appends validated batches to an
-inbox the training thread drains, so the replay buffer has one owner.  Updates are
-rate-limited to `updates_per_step` per stored (driven) transition — the same
-update-to-data ratio as the in-process loop — and new weights go out every
-`publish_every` updates.  Checkpoints (networks, optimisers, replay, each car's seq
+One thread trains; the receiver's worker thread only queues validated batches for the
+training thread to drain (`receiver.drain(trainer.store)`), so the replay buffer has one
+owner.  The `Trainer` is the in-process loop's too, so updates follow the same
+update-to-data ratio (`updates_per_step` per stored driven transition), and new weights
+go out every `publish_every` updates.  Checkpoints (networks, optimisers, replay, each car's seq
 state and n-step window, the policy version) are written atomically on a timer and at
 the end, the one before kept beside the latest (checkpoint.prev.pt).  Acks follow a
 checkpoint and cover only what *both* files hold (the previous checkpoint's state), so
@@ -14,16 +14,14 @@ a car deletes experience only once two checkpoints have it: a learner killed at 
 moment resumes without losing or repeating a transition, and one whose latest file
 turns out damaged falls back to the previous one and pulls the rest from the spools.
 Between those, every 0.1 s, each car hears how far its experience is in replay (an
-ack's `stored`, confirmed by this thread after it drained the inbox): what a
-flow-controlled simulated car paces itself by.
+ack's `stored`, as far as `drain` stored it): what a flow-controlled simulated car
+paces itself by.
 A restarted learner numbers its policies above any version a car reports running, so
 the cars, which refuse older versions, take its weights at once.
 """
 
 from __future__ import annotations
 
-import collections
-import json
 import logging
 import threading
 import time
@@ -36,8 +34,8 @@ import zenoh
 
 from learner.experience_receiver import ExperienceReceiver
 from learner.policy_publisher import PolicyPublisher
-from learner.replay import ReplayAdder, ReplayBuffer
-from learner.td3 import TD3, Checkpoint, TD3Config, load_checkpoint, previous_checkpoint, save_checkpoint
+from learner.td3 import Checkpoint, TD3Config, load_checkpoint, previous_checkpoint, save_checkpoint
+from learner.trainer import Trainer
 from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import (ExperienceBatch, LearnerReport, Rejections, decode_telemetry,
@@ -67,23 +65,10 @@ class LearnerNodeConfig:
 
 
 @dataclass
-class LearnerStats:
-    stored: int = 0                     # transitions in replay (driven + labelled)
-    driven: int = 0                     # driven transitions (what the update-to-data ratio counts)
-    updates: int = 0
+class NodeStats:
     published: int = 0
     checkpoints: int = 0
     checkpoint_errors: int = 0          # saves that failed (disk full, gone): nothing acknowledged for them
-    lag: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
-    by_car: dict = field(default_factory=dict)
-
-    def summary(self) -> dict:
-        lag = np.asarray(self.lag) if self.lag else np.zeros(1)
-        return {"transitions_stored": self.stored, "driven_transitions": self.driven,
-                "learner_updates": self.updates, "policies_published": self.published,
-                "checkpoints": self.checkpoints, "checkpoint_errors": self.checkpoint_errors,
-                "policy_lag": {"p50": float(np.percentile(lag, 50)), "max": int(lag.max())},
-                "by_car": dict(self.by_car)}
 
 
 class LearnerNode:
@@ -96,42 +81,22 @@ class LearnerNode:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.recorder, self.on_stats = recorder, on_stats
-        self.stats = LearnerStats()
-        self.version = 0
+        self.stats = NodeStats()
         self.fleet_version = -1             # the newest policy version a car reported running
-        receiver_state, windows = None, {}
-        ckpt_path = self.run_dir / CHECKPOINT
         self.resumed_from: str | None = None
         self.checkpoint_problems: list[str] = []
-        ckpt = self._resume(ckpt_path) if resume else None
+        ckpt = self._resume(self.run_dir / CHECKPOINT) if resume else None
+        self.trainer = Trainer(config.td3, ckpt)
+        receiver_state = ckpt.extra.get("receiver") if ckpt is not None else None
         if ckpt is not None:
-            self.agent, self.replay = ckpt.agent, ckpt.replay
-            extra = ckpt.extra
-            self.version = int(extra.get("version", 0))
-            receiver_state = extra.get("receiver")
-            windows = extra.get("windows", {})
-            for k in ("stored", "driven"):
-                setattr(self.stats, k, int(extra.get(k, 0)))
-            self.stats.by_car = dict(extra.get("by_car", {}))
-            self.stats.updates = self.agent.updates
-            log.info("resumed from %s: version %d, %d transitions", self.resumed_from, self.version,
-                     len(self.replay))
-        else:
-            cfg = config.td3
-            self.agent = TD3(cfg)
-            self.replay = ReplayBuffer(cfg.buffer_size, cfg.obs_size)
-        self.adders: dict[str, ReplayAdder] = {}
-        for car, rows in windows.items():
-            self._adder(car)._window.extend((np.asarray(o, np.float32), a, r, np.asarray(n, np.float32), t)
-                                            for o, a, r, n, t in rows)
-        self._owed = 0.0
-        self._inbox: collections.deque = collections.deque()
-        self._confirmed_changes = -1        # the receiver's stored_changes when _drain last confirmed
-        self.receiver = ExperienceReceiver(session, fleet, self._inbox.append, obs_dim=config.td3.obs_size,
-                                           ack="manual", state=receiver_state, confirm_stored=True)
+            log.info("resumed from %s: version %d, %d transitions", self.resumed_from, self.trainer.version,
+                     len(self.trainer.replay))
+        self.receiver = ExperienceReceiver(session, fleet, obs_dim=config.td3.obs_size, state=receiver_state)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
-        self._unacked = (receiver_state, self.stats.stored) if receiver_state is not None else None
+        stored = self.trainer.stats.stored
+        self._unacked = (receiver_state, stored) if receiver_state is not None else None
         self._acked_stored = 0
+        self._last_data = time.monotonic()
         self.publisher = PolicyPublisher(session, fleet)
         self._telemetry_rejections = Rejections("telemetry")
         self.tick = TickClock()
@@ -140,27 +105,32 @@ class LearnerNode:
         self._stats_pub = session.declare_publisher(fleet.learner_stats, congestion_control=zenoh.CongestionControl.DROP,
                                                     priority=zenoh.Priority.DATA_LOW)
 
+    @property
+    def version(self) -> int:
+        return self.trainer.version
+
+    @property
+    def replay(self):
+        return self.trainer.replay
+
     # --------------------------------------------------------------------- run
     def run(self, stop: threading.Event) -> dict:
-        cfg = self.config
+        cfg, trainer = self.config, self.trainer
         self.receiver.start()
         self.publisher.start()
         self._publish()                       # a late-starting actor gets the current policy at once
         last_ckpt = last_stats = self._last_data = time.monotonic()
-        rate_t, rate_n = last_stats, self.stats.updates
+        rate_t, rate_n = last_stats, trainer.updates
         try:
             while not stop.is_set():
                 self._drain()
-                n = self._updates_due()
+                before = trainer.updates
+                n = trainer.train(cfg.chunk if cfg.flat_out else trainer.updates_due(cfg.chunk))
                 if n == 0:
                     stop.wait(0.001)
-                else:
-                    self.agent.update_from(self.replay, n)
-                    before = self.stats.updates
-                    self.stats.updates = self.agent.updates
-                    if self._due_since is None and \
-                            self.stats.updates // cfg.publish_interval > before // cfg.publish_interval:
-                        self._due_since = time.time()
+                elif self._due_since is None and \
+                        trainer.updates // cfg.publish_interval > before // cfg.publish_interval:
+                    self._due_since = time.time()
                 if self._due_since is None and self.fleet_version >= self.version:
                     self._due_since = time.time()       # a car runs weights we never sent: renumber, resend
                 if self._due_since is not None and self._publish_now():
@@ -170,16 +140,17 @@ class LearnerNode:
                 # everything, so the previous checkpoint does too and all of it is
                 # acknowledged (the car's drain waits for that).  After a failed save the
                 # next try waits `checkpoint_when_quiet_s`.
-                latest_holds_all = self._unacked is not None and self._unacked[1] == self.stats.stored
-                quiet = (self.stats.stored > self._acked_stored
+                stored = trainer.stats.stored
+                latest_holds_all = self._unacked is not None and self._unacked[1] == stored
+                quiet = (stored > self._acked_stored
                          and now - self._last_data >= cfg.checkpoint_when_quiet_s
                          and (latest_holds_all or now - last_ckpt >= cfg.checkpoint_when_quiet_s))
                 if quiet or now - last_ckpt >= cfg.checkpoint_every_s:
                     self.checkpoint()
                     last_ckpt = now
                 if now - last_stats >= cfg.stats_every_s:
-                    ups = (self.stats.updates - rate_n) / (now - rate_t)
-                    rate_t, rate_n, last_stats = now, self.stats.updates, now
+                    ups = (trainer.updates - rate_n) / (now - rate_t)
+                    rate_t, rate_n, last_stats = now, trainer.updates, now
                     self._report(ups)
         finally:
             self._drain()
@@ -193,8 +164,13 @@ class LearnerNode:
         return self.summary()
 
     def summary(self) -> dict:
-        receiver = self.receiver.stats()
-        return {**self.stats.summary(), "policy_version": self.version,
+        receiver, t, s = self.receiver.stats(), self.trainer.stats, self.stats
+        lag = np.asarray(t.lag) if t.lag else np.zeros(1)
+        return {"transitions_stored": t.stored, "driven_transitions": t.driven,
+                "learner_updates": self.trainer.updates, "policies_published": s.published,
+                "checkpoints": s.checkpoints, "checkpoint_errors": s.checkpoint_errors,
+                "policy_lag": {"p50": float(np.percentile(lag, 50)), "max": int(lag.max())},
+                "by_car": dict(t.by_car), "policy_version": self.version,
                 "transitions_skipped": receiver["skipped"],
                 "resumed_from": self.resumed_from, "checkpoint_problems": list(self.checkpoint_problems),
                 "receiver": receiver, "publisher": self.publisher.stats()}
@@ -204,24 +180,20 @@ class LearnerNode:
         """Atomically save everything a restart needs (the previous file kept), then ack
         what the previous checkpoint held: it is now in both files.  A failed save is
         counted and acknowledges nothing; training goes on."""
-        with self.receiver.lock:            # no batch is half-way between the receiver and replay
-            self._drain()
-            state = self.receiver.export_state()
-            extra = {"version": self.version, "receiver": state, "stored": self.stats.stored,
-                     "driven": self.stats.driven, "by_car": dict(self.stats.by_car),
-                     "windows": {car: [[np.asarray(o).tolist(), float(a_), float(r), np.asarray(n).tolist(), bool(t)]
-                                       for o, a_, r, n, t in a._window] for car, a in self.adders.items()}}
-            try:
-                save_checkpoint(self.run_dir / CHECKPOINT, self.agent, self.replay, extra, keep_previous=True)
-            except OSError as e:
-                self.stats.checkpoint_errors += 1
-                log.error("checkpoint failed (%s); nothing more is acknowledged until one succeeds", e)
-                return
+        trainer = self.trainer
+        state = self.receiver.checkpoint_state(self._store)
+        try:
+            save_checkpoint(self.run_dir / CHECKPOINT, trainer.agent, trainer.replay,
+                            {**trainer.state(), "receiver": state}, keep_previous=True)
+        except OSError as e:
+            self.stats.checkpoint_errors += 1
+            log.error("checkpoint failed (%s); nothing more is acknowledged until one succeeds", e)
+            return
         self.stats.checkpoints += 1
         if self._unacked is not None:
             held, self._acked_stored = self._unacked
             self.receiver.acknowledge(held)
-        self._unacked = (state, self.stats.stored)
+        self._unacked = (state, trainer.stats.stored)
 
     def _resume(self, path: Path) -> Checkpoint | None:
         """The newest checkpoint that loads: the latest, else the previous one (the cars'
@@ -244,56 +216,20 @@ class LearnerNode:
         return None
 
     def export(self) -> None:
-        """The trained policy as the car runs it (policy.npz) and the learner's figures."""
-        average = self.config.export_average and self.agent.actor_average is not None
-        save_policy(self.run_dir / POLICY_FILE, self.agent.policy_weights(self.version, average=average))
+        """The trained policy as the car runs it (policy.npz)."""
+        agent = self.trainer.agent
+        average = self.config.export_average and agent.actor_average is not None
+        save_policy(self.run_dir / POLICY_FILE, agent.policy_weights(self.version, average=average))
 
     # --------------------------------------------------------------- internals
-    def _adder(self, car: str) -> ReplayAdder:
-        a = self.adders.get(car)
-        if a is None:
-            cfg = self.config.td3
-            a = self.adders[car] = ReplayAdder(self.replay, cfg.action_scale, cfg.n_step, cfg.gamma)
-        return a
-
     def _drain(self) -> None:
-        """Store what the inbox holds now (not what arrives meanwhile: a fast fleet would
-        keep this thread from training), then tell the receiver how far replay holds
-        each stream, which the cars' flow control goes by.  With nothing new since the
-        last confirmation (an empty inbox now and then) it returns at once: the training
-        loop calls it every pass and need not take the receiver's lock."""
-        changes = self.receiver.stored_changes      # read first: a change after it makes the next pass confirm
-        if not self._inbox and changes == self._confirmed_changes:
-            return
-        marks = self.receiver.stored_marks()        # everything behind these is in the inbox already
-        n = len(self._inbox)
-        if n:
+        """Store what the receiver has queued (not what arrives meanwhile: a fast fleet
+        would keep this thread from training)."""
+        if self.receiver.drain(self._store):
             self._last_data = time.monotonic()
-        for _ in range(n):
-            self._store(self._inbox.popleft())
-        self.receiver.confirm_stored(marks)
-        self._confirmed_changes = changes
 
-    def _store(self, b: ExperienceBatch) -> None:
-        adder = self._adder(b.car)
-        for i in range(b.n):
-            adder(_Row(b.obs[i], float(b.action[i, 0]), float(b.reward[i]), b.next_obs[i], bool(b.terminal[i]),
-                       bool(b.counterfactual[i])))
-        driven = int(b.n - b.counterfactual.sum())
-        self.stats.stored += b.n
-        self.stats.driven += driven
-        self._owed += driven * self.config.td3.updates_per_step
-        self.stats.lag.extend((self.version - b.policy_version[~b.counterfactual]).tolist())
-        self.stats.by_car[b.car] = self.stats.by_car.get(b.car, 0) + b.n
-
-    def _updates_due(self) -> int:
-        if len(self.replay) < self.config.td3.learning_starts:
-            return 0
-        if self.config.flat_out:
-            return self.config.chunk
-        n = min(int(self._owed), self.config.chunk)
-        self._owed -= n
-        return n
+    def _store(self, batch: ExperienceBatch) -> None:
+        self.trainer.store(batch)
 
     def _publish_now(self) -> bool:
         """Push due weights when they would be in use soonest: a few ms before the car's
@@ -309,19 +245,19 @@ class LearnerNode:
 
     def _publish(self) -> None:
         self._due_since = None
-        self.version = max(self.version, self.fleet_version) + 1     # above what any car runs
-        self.publisher.publish(self.agent.policy_weights(self.version))
+        self.publisher.publish(self.trainer.publish(above=self.fleet_version))     # above what any car runs
         self.stats.published += 1
 
     def _report(self, updates_per_s: float) -> None:
-        losses = self.agent.last_losses
-        row = {"wall": time.time(), "updates": self.stats.updates, "updates_per_s": round(updates_per_s, 1),
-               "stored": self.stats.stored, "buffer_size": len(self.replay), "policy_version": self.version,
-               "receiver_queued": self.receiver.queued, "inbox": len(self._inbox),
+        t = self.trainer
+        losses = t.agent.last_losses
+        row = {"wall": time.time(), "updates": t.updates, "updates_per_s": round(updates_per_s, 1),
+               "stored": t.stats.stored, "buffer_size": len(t.replay), "policy_version": self.version,
+               "receiver_queued": self.receiver.queued, "inbox": self.receiver.waiting,
                "critic_loss": losses["critic"], "actor_loss": losses["actor"], "q": losses.get("q"),
-               "lag_p50": float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0}
+               "lag_p50": t.lag_p50()}
         if self.recorder is not None:
-            self.recorder.log_learner(self.stats.stored, row)
+            self.recorder.log_learner(t.stats.stored, row)
         try:                                # for `viable view`; dropped when congested
             self._stats_pub.put(encode_learner_stats(LearnerReport(
                 row["wall"], row["updates"], row["updates_per_s"], row["stored"], row["buffer_size"],
@@ -368,15 +304,3 @@ class TickClock:
         if self.last is None or now - self.last > 5 * self.period:
             return None
         return self.period - ((now - self.last) % self.period)
-
-
-@dataclass(frozen=True)
-class _Row:
-    """What ReplayAdder reads from a transition."""
-
-    obs: np.ndarray
-    action: float
-    reward: float
-    next_obs: np.ndarray
-    terminal: bool
-    counterfactual: bool

@@ -41,6 +41,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -151,7 +152,8 @@ class Recorder:
             self._streams.append(rec)
         if connect_url:
             self.stats.viewer = "connecting"
-            self._viewer = _ViewerLink(self, connect_url, viewer_give_up_s)
+            self._viewer = _ViewerLink(self.stats, self._new_stream, self._log_track, self._error, connect_url,
+                                       viewer_give_up_s)
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
 
@@ -479,30 +481,35 @@ class _ViewerLink:
     from its own thread, checks it can deliver every few seconds, and is given up (its
     buffer freed) after `give_up_s` of failing."""
 
-    def __init__(self, recorder: Recorder, url: str, give_up_s: float, probe_s: float = 2.0):
-        self.recorder, self.url, self.give_up_s, self.probe_s = recorder, url, give_up_s, probe_s
+    def __init__(self, stats: RecorderStats, new_stream: Callable[[], rr.RecordingStream],
+                 log_track: Callable[[rr.RecordingStream], None], on_error: Callable[[Exception], None], url: str,
+                 give_up_s: float, probe_s: float = 2.0):
+        """The recorder hands over its stats, how it makes a stream and draws the track on
+        it, and where errors go."""
+        self.stats, self._new_stream, self._log_track, self._on_error = stats, new_stream, log_track, on_error
+        self.url, self.give_up_s, self.probe_s = url, give_up_s, probe_s
         self.stream: rr.RecordingStream | None = None
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        rec = self.recorder._new_stream()
+        rec = self._new_stream()
         try:
             rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint())   # may block ~5 s
-            self.recorder._log_track(rec)
+            self._log_track(rec)
         except Exception as e:              # noqa: BLE001
-            self.recorder._error(e)
+            self._on_error(e)
             self._give_up(rec, f"cannot stream to {self.url}: {e}")
             return
         self.stream = rec
-        self.recorder.stats.viewer = "connecting"
+        self.stats.viewer = "connecting"
         last_ok = time.monotonic()
         while not self._done.wait(self.probe_s):
             try:
                 rec.flush(timeout_sec=self.probe_s)
                 last_ok = time.monotonic()
-                self.recorder.stats.viewer = "connected"
+                self.stats.viewer = "connected"
             except Exception:               # noqa: BLE001 - not connected (yet)
                 if time.monotonic() - last_ok >= self.give_up_s:
                     self._give_up(rec, f"no rerun viewer at {self.url} for {self.give_up_s:.0f} s; stopped "
@@ -511,7 +518,7 @@ class _ViewerLink:
 
     def _give_up(self, rec: rr.RecordingStream, why: str) -> None:
         self.stream = None
-        self.recorder.stats.viewer = "unreachable"
+        self.stats.viewer = "unreachable"
         log.warning(why)
         rec.disconnect()                    # drops what it buffered (may take ~5 s, on this thread)
 

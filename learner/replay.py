@@ -102,14 +102,18 @@ class ReplayBuffer:
 
 
 class ReplayAdder:
-    """The actor's transitions into a replay buffer, the steering action divided by the
+    """One car's transitions into a replay buffer, the steering action divided by the
     action scale (the learner works in [-1, 1]).
 
-    With n_step > 1, consecutive transitions of one car are folded into n-step ones
-    (reward = discounted sum, next_obs n steps on, steps = n), so a terminal -1 reaches
-    the states n steps before it in one update; an episode's end flushes the window.
-    Counterfactual labels (terminal by definition) go in as they are.  Transitions must
-    arrive in order, as one car produces them (one adder per car).
+    With n_step > 1, consecutive transitions are folded into n-step ones (reward =
+    discounted sum, next_obs n steps on, steps = n), so a terminal -1 reaches the states
+    n steps before it in one update.  A window never spans a break: it is flushed (each
+    row with the return it has, bootstrapped from the last next_obs, or terminal) at a
+    terminal, before an episode's `first` transition, and before a row whose seq does not
+    follow the previous one (a drop, a gap pulled back late, another stream).
+    Counterfactual labels (terminal by definition) go in as they are.  Values are taken
+    as float32, as the wire carries them, so a transition stored in one process and one
+    sent over Zenoh give the same rows.
     """
 
     def __init__(self, replay: ReplayBuffer, action_scale: float, n_step: int = 1, gamma: float = 0.99):
@@ -117,25 +121,61 @@ class ReplayAdder:
             raise ValueError("n_step must be >= 1")
         self.replay, self.action_scale, self.n_step, self.gamma = replay, action_scale, n_step, gamma
         self._window: deque = deque()
+        self._last: tuple[str, int] | None = None       # (stream, seq) of the last row
 
-    def __call__(self, transition) -> None:
-        t = transition
-        row = (t.obs, t.action / self.action_scale, t.reward, t.next_obs, t.terminal)
-        if self.n_step == 1 or getattr(t, "counterfactual", False):
+    def __call__(self, t) -> None:
+        """One transition (`shared.messages.Transition`), in the car's order."""
+        self.add(np.asarray(t.obs, np.float32), np.float32(t.action), np.float32(t.reward),
+                 np.asarray(t.next_obs, np.float32), bool(t.terminal), counterfactual=bool(t.counterfactual),
+                 first=bool(t.first))
+
+    def add_batch(self, b) -> None:
+        """A batch of one car (`shared.messages.ExperienceBatch`), its seqs in order."""
+        for i in range(b.n):
+            self.add(b.obs[i], b.action[i, 0], b.reward[i], b.next_obs[i], bool(b.terminal[i]),
+                     counterfactual=bool(b.counterfactual[i]), first=bool(b.first[i]), at=(b.stream, b.seq + i))
+
+    def add(self, obs, action, reward, next_obs, terminal: bool, *, counterfactual: bool = False,
+            first: bool = False, at: tuple[str, int] | None = None) -> None:
+        """One row; `at` (stream, seq), where known, must follow the last one's."""
+        if at is not None:
+            if self._last is not None and at != (self._last[0], self._last[1] + 1):
+                first = True
+            self._last = at
+        row = (obs, float(action) / self.action_scale, float(reward), next_obs, terminal)
+        if self.n_step == 1 or counterfactual:
             self.replay.add(*row)
             return
-        w = self._window
-        w.append(row)
-        if t.terminal:
-            while w:
-                self._emit()
-                w.popleft()
-        elif len(w) == self.n_step:
+        if first:
+            self.flush()
+        self._window.append(row)
+        if terminal:
+            self.flush()
+        elif len(self._window) == self.n_step:
             self._emit()
-            w.popleft()
+
+    def flush(self) -> None:
+        """End the window: each row in it goes in with the return it has."""
+        while self._window:
+            self._emit()
 
     def _emit(self) -> None:
+        """The oldest row of the window, folded with the rest, into replay."""
         w = self._window
         reward = sum(self.gamma ** i * r[2] for i, r in enumerate(w))
         first, last = w[0], w[-1]
         self.replay.add(first[0], first[1], reward, last[3], last[4], steps=len(w))
+        w.popleft()
+
+    # ------------------------------------------------------------ checkpoint
+    def state_dict(self) -> dict:
+        return {"window": [[np.asarray(o).tolist(), a, r, np.asarray(n).tolist(), bool(t)]
+                           for o, a, r, n, t in self._window],
+                "last": list(self._last) if self._last is not None else None}
+
+    def load_state_dict(self, state: dict | list) -> None:
+        """`state_dict()`'s (or, from older checkpoints, a bare list of window rows)."""
+        rows, last = (state, None) if isinstance(state, list) else (state["window"], state.get("last"))
+        self._window = deque((np.asarray(o, np.float32), float(a), float(r), np.asarray(n, np.float32), bool(t))
+                             for o, a, r, n, t in rows)
+        self._last = (str(last[0]), int(last[1])) if last is not None else None

@@ -29,11 +29,12 @@ from learner.nets import Adam, BatchedMLP
 from learner.replay import ReplayBuffer
 from shared.atomic import replace_atomic, write_atomic
 from shared.policy import PolicyWeights, layer_names, mlp_architecture
+from shared.recipes import recipe
 
 
 @dataclass(frozen=True)
 class TD3Config:
-    """The paper's values (DESIGN.md §4) unless noted.  Noise is in units of the action
+    """The paper's values (docs/design.md §4) unless noted.  Noise is in units of the action
     range: 0.1 means a standard deviation of 0.1 x 0.4 rad."""
 
     obs_size: int = 20
@@ -46,7 +47,6 @@ class TD3Config:
     policy_noise: float = 0.2           # target policy smoothing
     noise_clip: float = 0.5
     policy_delay: int = 2               # critic updates per actor update
-    exploration_noise: float = 0.1      # the actor's Gaussian noise (applied on the car side)
     buffer_size: int = 100_000
     learning_starts: int = 500          # transitions stored before the first update
     updates_per_step: float = 2.0       # update-to-data ratio (the paper: 2)
@@ -67,6 +67,11 @@ class TD3Config:
     seed: int = 0
     threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
 
+    @classmethod
+    def from_recipe(cls, name: str, **changes) -> "TD3Config":
+        """The learner's half of a recipe (shared/recipes.py); `changes` win over it."""
+        return cls(**{**recipe(name).td3, **changes})
+
     def replace(self, **changes) -> "TD3Config":
         return TD3Config(**{**asdict(self), **changes})
 
@@ -80,6 +85,8 @@ class TD3Config:
         """The inverse of `to_dict` (a missing field takes its default); an unknown field
         or a value of the wrong type is a ValueError."""
         names = {f.name: f for f in fields(cls)}
+        if isinstance(d, dict):
+            d = {k: v for k, v in d.items() if k not in _RETIRED}
         if not isinstance(d, dict) or not set(d) <= set(names):
             raise ValueError(f"unknown TD3 config fields {sorted(set(d) - set(names)) if isinstance(d, dict) else d!r}")
         for name, value in d.items():
@@ -90,6 +97,9 @@ class TD3Config:
             if not ok:
                 raise ValueError(f"TD3 config field {name} = {value!r} has the wrong type")
         return cls(**{**d, "hidden": tuple(d.get("hidden", cls.hidden))})
+
+
+_RETIRED = {"exploration_noise"}       # fields older checkpoints hold: the actor's now (ActorConfig)
 
 
 @contextmanager

@@ -1,4 +1,6 @@
-"""Collision of the car's rectangular footprint with the occupancy grid.
+"""Collision of the car's rectangular footprint with the occupancy grid: what the
+simulator reports as a crash and what the supervisor's predictions test, so it sits
+with the vehicle model, beside both.
 
 Exact: the footprint collides when it overlaps the interior of an occupied cell (or
 leaves the map), by the separating-axis test between the rotated rectangle and each

@@ -1,6 +1,6 @@
 """Flow control's one size, shared by the car and the learner side.
 
-A flow-controlled simulated car (`ActorNodeConfig.flow_window` > 0) pauses while more
+A flow-controlled simulated car (`LoopConfig.flow_window` > 0) pauses while more
 than its window of transitions is not yet stored at the learner, so everything between
 the two -- its sender queue, the wire, the learner's receiver queue and inbox -- holds
 at most a window per car.  The window below keeps the receiver's queue (a batch an

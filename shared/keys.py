@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the wire contract (DESIGN.md §5), under `<root>/<fleet>/<car>/`.
+"""Zenoh key expressions of the wire contract (docs/design.md §5), under `<root>/<fleet>/<car>/`.
 
 Every key the actor and the learner use is built here, so the key space is written
 down once and ACLs can be checked against it.  Fleet and car ids are plain names: a

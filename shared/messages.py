@@ -1,4 +1,4 @@
-"""The wire messages (DESIGN.md §5): msgpack maps with validating decoders.
+"""The wire messages (docs/design.md §5, docs/wire.md): msgpack maps with validating decoders.
 
 Every message is a msgpack map with `schema` (SCHEMA_VERSION) and `kind`.  Arrays
 travel as packed little-endian bytes (float32, int64, uint8), never as lists, so a
@@ -66,7 +66,7 @@ class MessageError(ValueError):
 
 
 class Rejections:
-    """Counts bad messages by reason; logs the first one of each reason (DESIGN §5:
+    """Counts bad messages by reason; logs the first one of each reason (docs/design.md §5:
     counted, logged once, dropped).  Safe to call from any network thread."""
 
     def __init__(self, what: str, logger: logging.Logger | None = None):
@@ -239,6 +239,9 @@ class Transition:
     lap: bool = False
     policy_version: int = 0
     counterfactual: bool = False    # a candidate action the supervisor labelled, never driven
+    first: bool = False             # the first of an episode: obs does not follow the car's previous
+                                    # transition (a start, a reset, a hold, a restart), so no n-step
+                                    # return may reach back across it
 
 
 def new_stream_id() -> str:
@@ -269,6 +272,11 @@ class ExperienceBatch:
     lap: np.ndarray                 # bool (n,)
     counterfactual: np.ndarray      # bool (n,): labelled by the supervisor, not driven
     sent_at: float = 0.0            # sender's wall clock (time.time()) when encoded
+    first: np.ndarray | None = None     # bool (n,): an episode's first transition (None: all False)
+
+    def __post_init__(self):
+        if self.first is None:
+            object.__setattr__(self, "first", np.zeros(len(self.reward), dtype=bool))
 
     @property
     def n(self) -> int:
@@ -286,7 +294,7 @@ class ExperienceBatch:
         return ExperienceBatch(self.car, self.stream, self.seq + i, self.policy_version[cut], self.obs[cut],
                                self.action[cut], self.reward[cut], self.next_obs[cut],
                                self.terminal[cut], self.intervened[cut], self.lap[cut],
-                               self.counterfactual[cut], self.sent_at)
+                               self.counterfactual[cut], self.sent_at, self.first[cut])
 
     @classmethod
     def from_transitions(cls, car: str, stream: str, seq: int, transitions: list,
@@ -303,7 +311,8 @@ class ExperienceBatch:
                    np.array([t.intervened for t in ts], dtype=bool),
                    np.array([t.lap for t in ts], dtype=bool),
                    np.array([getattr(t, "counterfactual", False) for t in ts], dtype=bool),
-                   sent_at)
+                   sent_at,
+                   np.array([getattr(t, "first", False) for t in ts], dtype=bool))
 
 
 _EXPERIENCE_FIELDS = ("car", "stream", "seq", "n", "obs_dim", "action_dim", "policy_version", "obs", "action",
@@ -328,13 +337,14 @@ def encode_experience(b: ExperienceBatch) -> bytes:
         "intervened": np.ascontiguousarray(b.intervened, U8).tobytes(),
         "lap": np.ascontiguousarray(b.lap, U8).tobytes(),
         "counterfactual": np.ascontiguousarray(b.counterfactual, U8).tobytes(),
+        "first": np.ascontiguousarray(b.first, U8).tobytes(),
         "sent_at": float(b.sent_at),
     })
 
 
 def decode_experience(payload: bytes, obs_dim: int | None = None) -> ExperienceBatch:
     """Validate and decode an experience batch; `obs_dim`, if given, must match."""
-    m = _unpack(payload, MAX_EXPERIENCE_BYTES, "experience", _EXPERIENCE_FIELDS)
+    m = _unpack(payload, MAX_EXPERIENCE_BYTES, "experience", _EXPERIENCE_FIELDS, optional=("first",))
     return _experience_from_map(m, obs_dim)
 
 
@@ -356,7 +366,8 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
         _array(m, "reward", F32, n, finite=True),
         _array(m, "next_obs", F32, n * d, finite=True).reshape(n, d),
         _flags(m, "terminal", n), _flags(m, "intervened", n), _flags(m, "lap", n),
-        _flags(m, "counterfactual", n), _float(m, "sent_at"))
+        _flags(m, "counterfactual", n), _float(m, "sent_at"),
+        _flags(m, "first", n) if "first" in m else None)
 
 
 # ---------------------------------------------------------------------------------------

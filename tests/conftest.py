@@ -37,6 +37,14 @@ def ring_track(outer: float = 6.0, inner: float = 4.2, resolution: float = 0.05)
     return Track("ring", free, resolution, (-half, -half, 0.0), center, widths)
 
 
+# A scenario test decorated with this runs twice over: `bars` False in the default suite,
+# asserting behaviour with room for a loaded machine (a busy laptop's `python -m pytest`
+# must pass); `bars` True under the `realtime` marker, asserting the real-time bars too
+# (`python -m pytest -m realtime`, a step of its own in .ci/run, on a quiet machine).
+realtime_bars = pytest.mark.parametrize("bars", [pytest.param(False, id="behaviour"),
+                                                 pytest.param(True, id="bars", marks=pytest.mark.realtime)])
+
+
 @pytest.fixture
 def ring() -> Track:
     return ring_track()

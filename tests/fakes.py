@@ -15,7 +15,7 @@ import numpy as np
 from shared.policy import PolicyWeights, layer_names, mlp_architecture
 from shared.vehicle_model import RK4, VehicleParams, advance, initial_state
 from vehicle.pure_pursuit import PurePursuit
-from vehicle.sim.collision import footprint_collides
+from shared.collision import footprint_collides
 
 
 def constant_policy(action_rad: float, version: int = 0) -> PolicyWeights:

@@ -29,15 +29,22 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from learner.distributed import DistributedConfig, LocalRun
+from vehicle.spool import PRODUCED, STATE, ProducedCounter
 
 FAULTS = ("learner_killed", "learner_paused", "link_cut", "actor_killed", "spool_full", "checkpoint_corrupt")
 CAR = "car0"
+# After the fault the car drives its `steps`, and on until training has resumed (the
+# learner updated past where it was at the fault, the car took newer weights), for at
+# most this long; then it is stopped (SIGTERM: it drains and writes its figures).  On a
+# quiet machine that is at its `steps`; on a busy one a restarted learner (nice 10) can
+# take longer to come back than those steps last.
+RESUME_S = 180.0
 
 
 @dataclass(frozen=True)
 class FaultPlan:
     fault: str
-    steps: int = 300                # the car's steps (after a restart: the restarted actor's)
+    steps: int = 300                # the car's steps, at least (after a restart: the restarted actor's)
     speedup: float = 2.0            # 1: real time (10 Hz)
     at_step: int = 80               # inject when the car has driven this many steps
     down_s: float = 4.0             # how long the fault lasts
@@ -155,6 +162,18 @@ class Watch:
                 raise RuntimeError(f"{CAR} exited early (code {self.run.process(CAR).exitcode})")
         raise RuntimeError(f"{CAR} did not reach step {step} in {timeout} s")
 
+    def until_learner(self, timeout: float = 300.0) -> None:
+        """Until the learner reports (it is up: on a busy machine its start-up, at nice 10,
+        can take longer than a car's whole run, so the car starts after it)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.poll()
+            if self.last("learner") is not None:
+                return
+            if not self.run.process("learner").is_alive():
+                raise RuntimeError(f"the learner exited early (code {self.run.process('learner').exitcode})")
+        raise RuntimeError(f"the learner did not start in {timeout} s")
+
     def until_training(self, timeout: float = 120.0) -> None:
         """Until the learner stores experience and the car drives a trained policy."""
         deadline = time.monotonic() + timeout
@@ -172,6 +191,22 @@ class Watch:
         return None
 
 
+def spool_left(spool_dir: Path) -> dict:
+    """What a killed actor left in its spool directory, read without touching it (a Spool
+    opened on it would count the loss itself): `produced`, the transitions its control
+    loop had handed over (the memory-mapped counter); `spooled`, the seqs that had reached
+    the spool (its state's next seq, or the end of its last batch file if the kill came
+    between the two writes); `unspooled`, the loss counted before.  `produced - spooled`
+    is what the kill caught in the sender's queue (`produced` is None if the counter is
+    missing or not this stream's)."""
+    state = json.loads((spool_dir / STATE).read_text())
+    ends = [int(seq) + int(n) for seq, n in (p.stem.split("-") for p in spool_dir.glob("*.batch"))]
+    produced = ProducedCounter.read(spool_dir / PRODUCED, state["stream"])
+    spooled = max([state["next_seq"], *ends])
+    return {"produced": produced, "spooled": spooled,
+            "unspooled": state.get("unspooled", 0)}
+
+
 def corrupt(path: Path) -> None:
     """Damage a file in the middle, as a failing disk would: the size stays, bytes change."""
     data = bytearray(path.read_bytes())
@@ -184,8 +219,10 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
     """Drive, inject `plan.fault`, recover, finish; the figures (see the module docstring)."""
     if plan.fault not in FAULTS:
         raise ValueError(f"unknown fault {plan.fault!r}; known: {', '.join(FAULTS)}")
-    cfg = DistributedConfig(steps=plan.steps, clean_laps=0, eval_laps=0, record=False, speedup=plan.speedup,
-                            checkpoint_every_s=plan.checkpoint_every_s, spool_batches=plan.spool_batches)
+    cfg = DistributedConfig.from_recipe(steps=plan.steps + int(RESUME_S * 10 * plan.speedup), clean_laps=0,
+                                        eval_laps=0, record=False,
+                                        speedup=plan.speedup, checkpoint_every_s=plan.checkpoint_every_s,
+                                        spool_batches=plan.spool_batches)
     run = LocalRun(cfg, run_dir)
     relay = TcpRelay(run.endpoint) if plan.fault == "link_cut" else None
     watch = Watch(run)
@@ -193,6 +230,7 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         if relay is not None:
             relay.start()
         run.start_learner()
+        watch.until_learner()
         run.start_actor(0, endpoint=relay.endpoint if relay else None)
         watch.until_step(plan.at_step)
         watch.until_training()
@@ -200,14 +238,17 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         learner_before = watch.last("learner") or {"updates": 0, "stored": 0}
         t_fault = watch.now()
         _inject(plan, run, relay)
+        killed = spool_left(run.run_dir / "spool" / CAR) if plan.fault == "actor_killed" else None
         watch.sleep(plan.down_s)
         t_recover = watch.now()
         car_at_recover = watch.last(CAR)
         during = [r["stored"] for t, w, r in watch.rows if w == "learner" and t_fault + 1.0 <= t <= t_recover]
         _recover(plan, run, relay)
-        deadline = time.monotonic() + 300
+        deadline = time.monotonic() + RESUME_S + 120
         while run.cars_running() and time.monotonic() < deadline:
             watch.poll(0.2)
+            if _resumed(watch, plan, t_recover, car_at_recover, learner_before):
+                run.stop(CAR)
         learner_exit = run.stop("learner")
         t_done = watch.now()
     finally:
@@ -238,6 +279,8 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         "duplicates_received": seqs["duplicates"],
         "lost_at_car": {"spool_full": exp["spool_lost_transitions"], "unspooled": exp["spool_unspooled"],
                         "queue_full": exp["dropped_queue_full"]},
+        # what the killed actor left in its spool (actor_killed only; see spool_left)
+        "spool_left_by_kill": killed,
         "skipped_at_learner": seqs["skipped"],
         "pulls": seqs["pulls"],
         "streams": seqs["streams"],
@@ -253,6 +296,15 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         "checkpoint_problems": learner.get("checkpoint_problems", []),
         "relay_connections": relay.connections if relay else None,
     }
+
+
+def _resumed(watch: Watch, plan: FaultPlan, t_recover: float, car_at_recover: dict, learner_before: dict) -> bool:
+    """Whether the car, after the fault, has driven its steps and training has resumed
+    (see RESUME_S)."""
+    row = watch.last(CAR, since=t_recover)
+    learner = watch.last("learner", since=t_recover)
+    return (row is not None and row["step"] >= plan.steps and row["version"] > car_at_recover["version"]
+            and learner is not None and learner.get("updates", 0) > learner_before.get("updates", 0))
 
 
 def _inject(plan: FaultPlan, run: LocalRun, relay: TcpRelay | None) -> None:

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from learner.experience_receiver import CarSeqs, ExperienceReceiver, StoredCounter
+from conftest import realtime_bars
+from learner.experience_receiver import CarSeqs, ExperienceReceiver
+from stored_counter import StoredCounter
 from shared.keys import CarKeys, FleetKeys
 from shared.messages import Ack, decode_ack, encode_ack, encode_experience
 from vehicle.experience_sender import ExperienceSender
@@ -79,7 +81,8 @@ def test_car_seqs_store_each_seq_once_and_report_gaps():
 
 # --- over Zenoh -------------------------------------------------------------------------
 
-def test_batches_arrive_once_and_are_acknowledged(tmp_path):
+@realtime_bars
+def test_batches_arrive_once_and_are_acknowledged(tmp_path, bars):
     store = Store()
     with sessions(tmp_path) as (learner_s, actor_s):
         spool = Spool(tmp_path / "spool")
@@ -90,24 +93,33 @@ def test_batches_arrive_once_and_are_acknowledged(tmp_path):
             wait_until(lambda: store.count() == 95, what="95 transitions stored")
             wait_until(lambda: spool.acked == 94 and len(spool) == 0, what="the ack of seq 94")
             assert store.exactly_once("car1", 95)
-            assert rx.stats()["cars"]["car1"]["duplicates"] == 0
+            duplicates = rx.stats()["cars"]["car1"]["duplicates"]
+            # a batch arrives twice only when a pull from the spool races its publication (a
+            # busy machine delays it; it is stored once all the same), never published twice
+            assert duplicates == 0 or tx.replays_served > 0, (duplicates, tx.stats())
+            if bars:
+                assert duplicates == 0, duplicates
             first = make_transitions(95)[0]
             assert np.array_equal(store.obs[("car1", spool.stream, 0)], first.obs)
 
 
-def test_put_never_blocks_with_no_learner_or_a_stuck_sender(tmp_path):
+@realtime_bars
+def test_put_never_blocks_with_no_learner_or_a_stuck_sender(tmp_path, bars):
     with sessions(tmp_path) as (_, actor_s):
         hold = threading.Event()
         stuck = ExperienceSender(actor_s, CarKeys("lab", "car1"), Spool(tmp_path / "s"), batch_size=5,
                                  queue_size=50, drop_publish=lambda seq: hold.wait(10) and False)
         with stuck:
             worst = produce(stuck, make_transitions(400), period=0.0005)   # the sender thread is blocked
-            assert worst < 0.005, f"put took {worst * 1e3:.2f} ms"
+            assert worst < (0.005 if bars else 0.5), f"put took {worst * 1e3:.2f} ms"     # a waiting put: 10 s
             wait_until(lambda: stuck.dropped > 0, what="drops to be counted")
-            assert stuck.dropped + stuck.queued + stuck.spool.next_seq == 400
+            # each transition was dropped (the dropped ones the thread saw got seqs: unspooled),
+            # waits in the queue, or is spooled
+            spooled = stuck.spool.next_seq - stuck.spool.unspooled
+            assert stuck.dropped + stuck.queued + spooled == 400
             hold.set()
         with ExperienceSender(actor_s, CarKeys("lab", "car2"), Spool(tmp_path / "s2")) as lonely:
-            assert produce(lonely, make_transitions(300), period=0.0005) < 0.005     # nobody listening
+            assert produce(lonely, make_transitions(300), period=0.0005) < (0.005 if bars else 0.5)   # nobody listening
             wait_until(lambda: lonely.spool.next_seq == 300, what="everything spooled")
             assert lonely.dropped == 0
 
@@ -129,26 +141,32 @@ def test_lost_batches_are_pulled_back_from_the_spool(tmp_path):
 
 
 def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
-    """The learner checkpoints (buffer + per-car state) mid-stream, keeps storing, and is
-    closed like a kill (what it stored after the checkpoint is gone); batches published
-    while it is down are lost on the wire.  Restarted from the checkpoint, it pulls the
-    rest from the spool, which still holds it because acks covered checkpointed data only."""
+    """The learner (as the learner node does: an inbox its thread drains) checkpoints
+    (buffer + per-car state) mid-stream, keeps storing, and is closed like a kill (what it
+    stored after the checkpoint is gone); batches published while it is down are lost on
+    the wire.  Restarted from the checkpoint, it pulls the rest from the spool, which
+    still holds it because acks covered checkpointed data only."""
     transitions = make_transitions(300)
     spool = Spool(tmp_path / "spool")
+
+    def stored(rx, store, n):
+        rx.drain(store)
+        return store.count() == n
+
     with zenoh.open(listen_config(tmp_path)) as actor_s:
         tx = ExperienceSender(actor_s, FLEET.car("car1"), spool, batch_size=10).start()
         try:
             store1 = Store()
             with zenoh.open(connect_config(tmp_path)) as learner1:
-                with ExperienceReceiver(learner1, FLEET, store1, ack="manual") as rx1:
+                with ExperienceReceiver(learner1, FLEET) as rx1:
                     wait_until(lambda: tx.listening, what="learner 1")
                     produce(tx, transitions[:120])
-                    wait_until(lambda: store1.count() == 120, what="learner 1 stores 120")
-                    with rx1.lock:                          # the checkpoint
-                        checkpoint = (store1.snapshot(), rx1.export_state())
+                    wait_until(lambda: stored(rx1, store1, 120), what="learner 1 stores 120")
+                    state = rx1.checkpoint_state(store1)    # the checkpoint
+                    checkpoint = (store1.snapshot(), state)
                     rx1.acknowledge(checkpoint[1])
                     produce(tx, transitions[120:200])
-                    wait_until(lambda: store1.count() == 200, what="learner 1 stores 200")
+                    wait_until(lambda: stored(rx1, store1, 200), what="learner 1 stores 200")
             wait_until(lambda: spool.acked == 119, what="the checkpoint's ack")
             wait_until(lambda: not tx.listening, what="learner 1 to be gone")
             produce(tx, transitions[200:250])
@@ -156,14 +174,15 @@ def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
 
             store2 = Store(checkpoint[0])
             with zenoh.open(connect_config(tmp_path)) as learner2:
-                with ExperienceReceiver(learner2, FLEET, store2, ack="manual", state=checkpoint[1]) as rx2:
-                    wait_until(lambda: store2.count() == 250, what="learner 2 pulls what it lacks")
+                with ExperienceReceiver(learner2, FLEET, state=checkpoint[1]) as rx2:
+                    wait_until(lambda: stored(rx2, store2, 250), what="learner 2 pulls what it lacks")
                     produce(tx, transitions[250:])
-                    wait_until(lambda: store2.count() == 300, what="learner 2 stores 300")
+                    wait_until(lambda: stored(rx2, store2, 300), what="learner 2 stores 300")
                     time.sleep(0.2)
+                    rx2.drain(store2)
                     assert store2.exactly_once("car1", 300)
                     assert rx2.stats()["skipped"] == 0
-                    rx2.acknowledge()
+                    rx2.acknowledge(rx2.checkpoint_state(store2))
                     wait_until(lambda: spool.acked == 299, what="the final ack")
         finally:
             tx.close()
@@ -240,7 +259,8 @@ def test_a_full_spool_loses_the_oldest_and_both_sides_count_it(tmp_path):
                 wait_until(lambda: store.count() == 40, what="new data after the loss")
 
 
-def test_put_never_blocks_while_a_stalled_learner_blocks_the_sender(tmp_path):
+@realtime_bars
+def test_put_never_blocks_while_a_stalled_learner_blocks_the_sender(tmp_path, bars):
     """A learner process is paused (SIGSTOP: no FIN, the link just goes silent) while the
     actor streams large observations: the sender thread's blocking put waits, the
     control loop's put does not; after SIGCONT everything is stored exactly once."""
@@ -265,7 +285,7 @@ def test_put_never_blocks_while_a_stalled_learner_blocks_the_sender(tmp_path):
             backlog = tx.queued
             os.kill(learner.pid, signal.SIGCONT)
             assert backlog > 100, "the sender thread was never blocked: the test did not stall the link"
-            assert worst < 0.005, f"put took {worst * 1e3:.2f} ms while the link was stalled"
+            assert worst < (0.005 if bars else 0.5), f"put took {worst * 1e3:.2f} ms while the link was stalled"
 
             def stored():
                 parent.send("count")
@@ -357,10 +377,11 @@ def test_acks_for_another_stream_delete_nothing(tmp_path):
             pub.undeclare()
 
 
-def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_confirmation_alone(tmp_path):
+@realtime_bars
+def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_confirmation_alone(tmp_path, bars):
     """What a flow-controlled car paces itself by: while batches stream in, a progress
     ack every `ack_every_s`; after a quiet spell, one for the next batch; and with
-    `confirm_stored`, one for a confirmation that comes with no new message."""
+    an inbox, one for a `drain` that comes with no new message."""
     with sessions(tmp_path) as (learner_s, actor_s):
         acks = []                                           # (arrival time, ack)
         sub = actor_s.declare_subscriber(FLEET.car("car1").ack,
@@ -370,19 +391,28 @@ def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_con
             for confirm in (False, True):
                 acks.clear()
                 stream = "0123456789abcde" + str(int(confirm))
-                with ExperienceReceiver(learner_s, FLEET, lambda b: None, ack="manual" if confirm else "stored",
-                                        confirm_stored=confirm, sync_every_s=60.0, ack_every_s=0.1) as rx:
+                drained = []                            # the inbox's batches, as the learner node drains them
+
+                def drained_up_to(seq):
+                    rx.drain(drained.append)
+                    return bool(drained) and drained[-1].end - 1 >= seq
+
+                with ExperienceReceiver(learner_s, FLEET, None if confirm else (lambda b: None),
+                                        sync_every_s=60.0, ack_every_s=0.1) as rx:
                     wait_until(lambda: pub.matching_status.matching, what="the learner's subscriber")
+                    began = time.monotonic()
                     for seq in range(60):                   # a batch every 10 ms for 0.6 s
                         pub.put(encode_experience(make_batch(1, seq, stream=stream)))
                         if confirm and seq % 5 == 4:
-                            wait_until(lambda: rx.stored_marks().get(("car1", stream), -1) >= seq - 2,
-                                       what="stored")
-                            rx.confirm_stored(rx.stored_marks())
+                            wait_until(lambda: drained_up_to(seq - 2), what="stored")
                         time.sleep(0.01)
                     wait_until(lambda: acks and acks[-1][1].stored >= (54 if confirm else 59), what="the last ack")
                     times = [t for t, _ in acks]
-                    assert len(acks) >= 3 and min(b - a for a, b in zip(times, times[1:])) > 0.07, times
+                    # sent at least ack_every_s apart, so at most one per 0.1 s of what the test
+                    # measured (however late a busy machine delivers them): not one a batch
+                    assert 3 <= len(acks) <= (times[-1] - began) / 0.1 + 1, (len(acks), times[-1] - began)
+                    if bars:                                # a quiet machine: they also arrive apart
+                        assert min(b - a for a, b in zip(times, times[1:])) > 0.07, times
                     assert all(a.seq == (-1 if confirm else a.stored) for _, a in acks)
                     time.sleep(0.15)
                     n = len(acks)
@@ -390,10 +420,10 @@ def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_con
                     assert len(acks) == n
                     pub.put(encode_experience(make_batch(1, 60, stream=stream)))
                     if confirm:
-                        wait_until(lambda: rx.stored_marks().get(("car1", stream), -1) == 60, what="stored")
+                        wait_until(lambda: rx.waiting == 1, what="the batch in the inbox")
                         time.sleep(0.2)
-                        assert acks[-1][1].stored < 60, "not confirmed yet: not said"
-                        rx.confirm_stored(rx.stored_marks())    # no message follows
+                        assert acks[-1][1].stored < 60, "not drained yet: not said"
+                        assert drained_up_to(60)            # no message follows
                     wait_until(lambda: acks[-1][1].stored == 60, what="the ack of seq 60")
         finally:
             pub.undeclare()

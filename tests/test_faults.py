@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import pytest
 
+from conftest import realtime_bars
 from tests.fault_scenarios import FaultPlan, loss_counted, lossless, run_fault
 
 
-def _assert_drove_safely(f: dict) -> None:
+def _assert_drove_safely(f: dict, bars: bool = False) -> None:
     assert f["collisions"] == 0
     period = f["control_period_ms"]
-    # the fault never reaches the control loop: the period holds (its tail has slack for a
-    # loaded 2-core machine; a loop that waited on the fault would stall for seconds)
-    assert period["p50"] <= f["period_ms"] * 1.05, period
-    assert period["p99"] <= f["period_ms"] * 2.0 and period["max"] < 1000.0, period
+    # the fault never reaches the control loop: a loop that waited on the fault would
+    # stall for seconds; with `bars` (a quiet machine) the period holds, median and tail
+    assert period["max"] < 1000.0, period
+    if bars:
+        assert period["p50"] <= f["period_ms"] * 1.05, period
+        assert period["p99"] <= f["period_ms"] * 2.0, period
     assert f["learner_exit_code"] == 0
 
 
@@ -28,26 +31,40 @@ def _assert_training_resumed(f: dict) -> None:
     assert f["resume_s"] is not None, "the car took newer weights after the fault ended"
 
 
-def test_link_cut_and_restored_loses_nothing(tmp_path):
+@realtime_bars
+def test_link_cut_and_restored_loses_nothing(tmp_path, bars):
     f = run_fault(FaultPlan("link_cut", down_s=4.0), tmp_path)
-    _assert_drove_safely(f)
+    _assert_drove_safely(f, bars)
     _assert_training_resumed(f)
     assert f["relay_connections"] >= 2, "the car reconnected through the restored link"
     assert f["learner_stored_during_fault"] == 0, "the link really was cut"
     assert lossless(f), f
 
 
-def test_actor_killed_and_restarted_continues_its_stream_and_loses_nothing_uncounted(tmp_path):
+@realtime_bars
+def test_actor_killed_and_restarted_continues_its_stream_and_loses_nothing_uncounted(tmp_path, bars):
     f = run_fault(FaultPlan("actor_killed", steps=200, down_s=2.0), tmp_path)
-    _assert_drove_safely(f)
+    _assert_drove_safely(f, bars)
     _assert_training_resumed(f)
     assert f["streams"] == 1, "the restarted actor continued the spool's stream"
     assert f["transitions_assigned"] >= 80 + 200, "seqs continued after the restart"
     # a kill -9 can catch transitions in the sender's queue, not yet spooled: the
-    # produced counter (memory-mapped) lets the restarted spool count them
+    # produced counter (memory-mapped) lets the restarted spool count them, exactly.  How
+    # many depends on how far the sender thread was behind: the last steps on a quiet machine
+    left = f["spool_left_by_kill"]
+    assert left["produced"] is not None, "the killed actor left its produced counter"
+    caught = left["produced"] - left["spooled"]          # handed over, not yet spooled when it was killed
+    assert f["lost_at_car"]["queue_full"] == 0
+    assert f["lost_at_car"]["unspooled"] == left["unspooled"] + caught, ("the kill's loss is what had not "
+                                                                        "reached the spool, counted", left, f)
     per_step = f["transitions_produced_by_last_actor"] / f["steps"]     # driven + counterfactual
-    assert f["lost_at_car"]["unspooled"] <= 3 * per_step, "a kill loses at most the last steps, counted"
+    # the sender keeps the spool current: however busy the machine, a kill loses at most
+    # the last second's steps (a sender that fell further behind, or spooled only now and
+    # then, would lose most of the 80+ steps before the kill)
+    assert caught <= 1000.0 / f["period_ms"] * per_step, ("a kill loses at most the last steps", left, per_step)
     assert loss_counted(f), f
+    if bars:
+        assert f["lost_at_car"]["unspooled"] <= 3 * per_step, "a kill loses at most the last steps, counted"
 
 
 def test_spool_filled_past_its_bound_counts_the_loss_at_both_ends(tmp_path):

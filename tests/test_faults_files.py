@@ -95,9 +95,9 @@ def test_learner_falls_back_to_the_previous_checkpoint(tmp_path):
     cfg = LearnerNodeConfig(td3=TD3Config(hidden=(8, 8), buffer_size=64))
     with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
         node = LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
-        node.version = 7
+        node.trainer.version = 7
         node.checkpoint()
-        node.version = 8
+        node.trainer.version = 8
         node.checkpoint()
         node.receiver.close()
         corrupt(tmp_path / CHECKPOINT)

@@ -8,11 +8,13 @@ import threading
 import time
 
 from fakes import LookaheadSupervisor, constant_policy
-from learner.experience_receiver import ExperienceReceiver, StoredCounter
+from learner.experience_receiver import ExperienceReceiver
+from stored_counter import StoredCounter
 from shared.flow import RECEIVER_QUEUE_BATCHES, default_flow_window, flow_window
 from shared.keys import CarKeys, FleetKeys
 from vehicle.actor import Actor, ActorConfig
-from vehicle.actor_node import ActorNodeConfig, run_actor
+from vehicle.actor_loop import LoopConfig
+from vehicle.actor_node import ActorNodeConfig, run_node
 from vehicle.sim import SimCar
 from vehicle.sim.platform import SimPlatform
 
@@ -31,12 +33,13 @@ class Car(threading.Thread):
                       ActorConfig(exploration_noise=0.1, counterfactuals=2, seed=hash(name) % 1000))
         self.platform = SimPlatform(SimCar(ring), seed=0)
         self.args = (self.platform, actor, session, CarKeys(FLEET, name),
-                     ActorNodeConfig(period_s=BURST, steps=steps, spool_dir=str(tmp_path / "spool" / name),
-                                     fetch_timeout_s=0.1, drain_timeout_s=drain_s, flow_window=window))
+                     ActorNodeConfig(LoopConfig(period_s=BURST, steps=steps, flow_window=window),
+                                     spool_dir=str(tmp_path / "spool" / name), fetch_timeout_s=0.1,
+                                     drain_timeout_s=drain_s))
         self.stop, self.steps, self.result = threading.Event(), 0, None
 
     def run(self):
-        self.result = run_actor(*self.args, self.stop, on_step=self._on_step, reset=self.platform.reset)
+        self.result = run_node(*self.args, self.stop, on_step=self._on_step, reset=self.platform.reset)
 
     def _on_step(self, step, _s, _info):
         self.steps = step
@@ -70,30 +73,31 @@ def test_a_flow_controlled_car_pauses_without_a_learner_and_resumes_when_it_stor
 
 
 def test_batches_queued_for_replay_but_not_yet_in_it_hold_the_car(ring, tmp_path):
-    """The learner node's receiver hands batches to an inbox its training thread drains:
-    only what that thread confirms is in replay lets the car go on."""
-    window, inbox, store = 60, [], StoredCounter()
+    """The learner node's receiver queues batches in an inbox its training thread drains:
+    only what that thread has stored lets the car go on."""
+    window, store = 60, StoredCounter()
     with sessions(tmp_path) as (car_session, learner_session):
-        receiver = ExperienceReceiver(learner_session, FleetKeys(FLEET), inbox.append, ack="manual",
-                                      confirm_stored=True)
+        receiver = ExperienceReceiver(learner_session, FleetKeys(FLEET))
         car = Car(ring, car_session, tmp_path, "car1", steps=300, window=window, drain_s=0.1)
         with receiver:
             car.start()
             try:
-                wait_until(lambda: len(inbox) > 0, what="batches in the inbox")
+                wait_until(lambda: receiver.waiting > 0, what="batches in the inbox")
                 time.sleep(1.0)
                 paused_at = car.steps
                 time.sleep(0.5)
                 assert car.steps == paused_at <= window, "handed over is not stored: the car waits"
                 assert receiver.stats()["stored"] > 0
-                while car.is_alive():                       # the training thread: drain, then confirm
-                    marks = receiver.stored_marks()
-                    n = len(inbox)
-                    for batch in inbox[:n]:
-                        store(batch)
-                    del inbox[:n]
-                    receiver.confirm_stored(marks)
+                while car.is_alive():                       # the training thread
+                    receiver.drain(store)
                     car.join(0.005)
+                # the car's last batches may still be on their way (a busy machine): stored as they land
+                produced = car.result["transitions_produced"]
+
+                def all_stored():
+                    receiver.drain(store)
+                    return store.exactly_once("car1", produced)
+                wait_until(all_stored, what="every transition stored")
             finally:
                 car.stop.set()
                 car.join(10)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from shared.track import Track
-from vehicle.sim.collision import footprint_collides
+from shared.collision import footprint_collides
 from vehicle.sim.lidar import Lidar, step_grid
 
 RES = 0.05

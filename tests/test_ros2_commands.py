@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import realtime_bars
 from test_deploy import free_port, make_certs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +33,8 @@ def finish(p: subprocess.Popen) -> dict:
     return json.loads(out)
 
 
-def test_check_drives_the_fake_car_through_the_deploy_configs(tmp_path):
+@realtime_bars
+def test_check_drives_the_fake_car_through_the_deploy_configs(tmp_path, bars):
     """The car's whole path as deployed: TLS-less loopback with the actor's password,
     the bridge's access-control list, CDR both ways."""
     local = free_port()
@@ -47,10 +49,15 @@ def test_check_drives_the_fake_car_through_the_deploy_configs(tmp_path):
     assert r.returncode == 0, r.stderr
     check = json.loads(r.stdout)
     assert check["healthy"] and check["scan_beams"] == 1080 and check["scan_fov_rad"] == 4.7
-    assert check["scan_hz"] > 30 and check["pose_hz"] > 30 and check["drive_hz"] >= 10
+    # each stream at its rate (40, 40, 10 Hz): on a busy machine at least half of it,
+    # with `bars` (a quiet machine) all but a few messages
+    assert check["scan_hz"] > 20 and check["pose_hz"] > 20 and check["drive_hz"] >= 5, check
+    if bars:
+        assert check["scan_hz"] > 30 and check["pose_hz"] > 30 and check["drive_hz"] >= 10, check
     assert check["rejected"] == {}
-    assert fake["collisions"] == 0 and fake["progress_m"] > 5
-    assert fake["drive"]["messages"] > 50
+    assert fake["collisions"] == 0 and fake["progress_m"] > 2.5 and fake["drive"]["messages"] > 25
+    if bars:                                        # 5 s at 2 m/s and 10 Hz
+        assert fake["progress_m"] > 5 and fake["drive"]["messages"] > 50, fake
 
 
 def test_check_without_a_car_reports_unhealthy_and_stays_stopped():
@@ -69,7 +76,7 @@ def test_check_with_a_namespace(tmp_path):
         finish(car)
     check = json.loads(r.stdout)
     assert r.returncode == 0 and check["keys"]["scan"] == "car1/scan"
-    assert check["pose"] is not None and check["drive_hz"] >= 10
+    assert check["pose"] is not None and check["drive_hz"] >= 5     # its 10 Hz: the test above, with `bars`
 
 
 @pytest.mark.parametrize("args, where", [

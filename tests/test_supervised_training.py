@@ -9,12 +9,14 @@ import pytest
 pytest.importorskip("vehicle.supervisor", reason="the supervisor is not in this installation")
 
 from learner.evaluate import evaluate  # noqa: E402
-from learner.inline import recipe_config, train_inline  # noqa: E402
-from learner.supervision import kernel_for, load_supervisor  # noqa: E402
+from kernels.cache import kernel_for  # noqa: E402
+from learner.config import TrainConfig  # noqa: E402
+from learner.inline import train_inline  # noqa: E402
 from fakes import constant_policy  # noqa: E402
 from vehicle.actor import Actor, ActorConfig  # noqa: E402
 from vehicle.sim import SimCar  # noqa: E402
 from vehicle.sim.platform import SimPlatform  # noqa: E402
+from vehicle.supervisor import supervisor_for  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +25,7 @@ def ring_supervisor(tmp_path_factory):
 
     track = ring_track()
     cache = tmp_path_factory.mktemp("kernels")
-    return track, cache, load_supervisor(track, cache=cache)
+    return track, cache, supervisor_for(track, cache=cache)
 
 
 def test_kernels_are_built_once_then_loaded_from_the_cache(ring_supervisor):
@@ -53,7 +55,7 @@ def test_the_supervisor_stops_a_driver_steering_into_the_wall(ring_supervisor):
 
 def test_supervised_training_never_crashes_and_evaluates(ring_supervisor, tmp_path):
     track, _, supervisor = ring_supervisor
-    cfg = recipe_config("fast", steps=300, seed=0, td3={"learning_starts": 200})
+    cfg = TrainConfig.from_recipe("fast", steps=300, seed=0, td3={"learning_starts": 200})
     s = train_inline(track, cfg, supervisor, tmp_path / "run")
     assert s["crashes"] == 0 and s["counterfactual_labels"] > 300 * 16
     ev = evaluate(track, lambda sensors: 0.0, laps=1, supervisor=supervisor).summary

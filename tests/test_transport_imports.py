@@ -1,12 +1,14 @@
-"""The transport pieces run on the car: importing them must not pull in torch or rerun."""
+"""What runs on the car (and in the simulated cars' processes): importing it must not pull in torch or rerun."""
 
 import subprocess
 import sys
 from pathlib import Path
 
-MODULES = ("shared.keys", "shared.messages", "shared.zenoh_session", "shared.presence", "vehicle.spool",
-           "vehicle.experience_sender", "vehicle.policy_subscriber", "vehicle.telemetry",
-           "learner.experience_receiver", "learner.policy_publisher")
+MODULES = ("shared.keys", "shared.messages", "shared.zenoh_session", "shared.presence", "shared.recipes",
+           "vehicle.spool", "vehicle.experience_sender", "vehicle.policy_subscriber", "vehicle.telemetry",
+           "vehicle.actor_loop", "vehicle.actor_node", "vehicle.supervisor", "kernels.cache",
+           "learner.experience_receiver", "learner.policy_publisher",
+           "learner.distributed")        # its simulated cars' processes import it (and no torch)
 
 
 def test_transport_modules_are_torch_and_rerun_free():

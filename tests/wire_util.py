@@ -78,7 +78,8 @@ def wait_until(condition, timeout: float = 10.0, what: str = "condition", poll: 
 def learner_process(endpoint_: str, conn) -> None:
     """A learner in its own (spawned) process: an experience receiver whose sink counts
     every (car, seq); answers "count" with {car: (stored, stored more than once)}."""
-    from learner.experience_receiver import ExperienceReceiver, StoredCounter
+    from learner.experience_receiver import ExperienceReceiver
+    from stored_counter import StoredCounter
     from shared.keys import FleetKeys
     from shared.zenoh_session import session
 

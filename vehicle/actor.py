@@ -3,11 +3,13 @@
     sensors -> observation -> policy + exploration noise -> supervisor -> steering
 
 `Actor.step(sensors)` also closes the previous step's transition, now that its outcome
-is known, and hands it to an *adder*: in one process that is the learner's replay
-buffer; over Zenoh it is a sender thread.  New weights arrive through `set_policy`
-(from any thread) and are swapped in at the start of the next step.
+is known, and hands it to an *adder* (the actor loop's seam, vehicle/actor_loop.py):
+the experience sender over Zenoh, the learner's store in one process.  Each transition
+says whether it starts an episode (`first`), so the learner's n-step returns never
+reach back across a start, an intervention, a reset or a hold.  New weights arrive
+through `set_policy` (from any thread) and are swapped in at the start of the next step.
 
-Rewards (DESIGN.md §4):
+Rewards (docs/design.md §4):
 - supervised (the paper's method): 0 per step; when the supervisor intervenes the
   transition stores the agent's *rejected* action with -1 and is terminal.  The car is
   not reset: the supervisor's action is applied, driving goes on and a new episode
@@ -25,6 +27,7 @@ import numpy as np
 
 from shared.messages import Transition as WireTransition
 from shared.policy import NumpyPolicy, PolicyWeights
+from shared.recipes import recipe
 from vehicle.platform import Sensors
 
 
@@ -65,6 +68,11 @@ class ActorConfig:
     progress_above_pursuit: bool = True   # False: a gain over pure pursuit counts as 0 (shortfalls only)
     seed: int | None = None
 
+    @classmethod
+    def from_recipe(cls, name: str, **changes) -> "ActorConfig":
+        """The actor's half of a recipe (shared/recipes.py); `changes` win over it."""
+        return cls(**{**recipe(name).actor, **changes})
+
 
 @dataclass(frozen=True)
 class ActorStep:
@@ -87,6 +95,7 @@ class _Pending:
     intervened: bool
     progress: float
     policy_version: int
+    first: bool                     # the first step of an episode
 
 
 @dataclass
@@ -154,15 +163,16 @@ class Actor:
             self.stats.emergencies += emergency
             if self.config.counterfactuals and not emergency:
                 self._counterfactuals(sensors, obs, action)
-        if self._pending is None:
-            self.stats.episodes += 1
+        first = self._pending is None
+        self.stats.episodes += first
         self._pending = _Pending(obs, action, applied, intervened, float(info.get("progress_m", 0.0)),
-                                 self.policy.version)
+                                 self.policy.version, first)
         self.stats.steps += 1
         return ActorStep(applied, action, intervened, emergency, transition)
 
     def end_episode(self) -> None:
-        """Forget the open step (the platform was reset by someone else)."""
+        """Forget the open step (the platform held or reset the car): the next transition
+        starts a new episode (`first`), so no n-step return reaches back across the break."""
         self._pending = None
 
     # -------------------------------------------------------------- internals
@@ -247,7 +257,7 @@ class Actor:
             reward += cfg.lap_reward
             self.stats.laps += 1
         tr = Transition(p.obs, p.action, reward, obs, terminal, p.intervened, lap, p.policy_version,
-                        applied=p.applied)
+                        first=p.first, applied=p.applied)
         self._pending = None if terminal else self._pending
         self.stats.transitions += 1
         if self.adder is not None:

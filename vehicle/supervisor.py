@@ -23,17 +23,19 @@ microseconds when the agent's action is safe.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numba
 import numpy as np
 
+from kernels.check import check_start
 from kernels.kernel import Kernel, MapInfo, contains
+from shared.collision import footprint_collides
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import (INTEGRATORS, SLIP, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold,
                                   steady_state)
 from vehicle.pure_pursuit import LOOKAHEAD, pure_pursuit
-from vehicle.sim.collision import footprint_collides
 
 
 @dataclass(frozen=True)
@@ -203,19 +205,26 @@ class Supervisor:
     `check` is the only call on the control loop that drives the car; `accepts` asks
     about an action without driving it (the learner's supervisor labels); `reset` forgets
     pure pursuit's place on the centerline (call it when the car is put somewhere else).
+    A kernel for another map, vehicle or model step, or with no safe start state, is
+    refused here, before a car drives under it; `kernel_file` names it in the error.
+    `start_state=False` skips the start check, for a track whose reference path is not
+    one a car starts on (a test's deliberately bad path).
     """
 
     def __init__(self, kernel: Kernel, track: Track, vehicle: VehicleParams = VehicleParams(),
-                 config: SupervisorConfig = SupervisorConfig()):
+                 config: SupervisorConfig = SupervisorConfig(), kernel_file: str | None = None,
+                 start_state: bool = True):
+        where = str(kernel_file) if kernel_file else f"the kernel for {kernel.map.name}"
         if not kernel.map.same_map(MapInfo.of(track)):
-            raise InputError(kernel.map.name, f"the kernel was built for map '{kernel.map.name}', "
-                                              f"not for '{track.name}'")
+            raise InputError(where, f"the kernel was built for map '{kernel.map.name}', not for '{track.name}'")
         if kernel.vehicle != vehicle:
-            raise InputError(kernel.map.name, "the kernel was built for other vehicle parameters")
+            raise InputError(where, "the kernel was built for other vehicle parameters")
         if (kernel.params.physics_dt, kernel.params.integrator) != (config.physics_dt, config.integrator):
-            raise InputError(kernel.map.name, f"the kernel steps the model at {kernel.params.physics_dt} s with "
-                                              f"{kernel.params.integrator}, the supervisor at {config.physics_dt} s "
-                                              f"with {config.integrator}")
+            raise InputError(where, f"the kernel steps the model at {kernel.params.physics_dt} s with "
+                                    f"{kernel.params.integrator}, the supervisor at {config.physics_dt} s "
+                                    f"with {config.integrator}")
+        if start_state:
+            check_start(kernel, track, where, "rebuild it with a lower --speed or --margin")
         self.kernel, self.track, self.vehicle, self.config = kernel, track, vehicle, config
         self._p = vehicle.array()
         self._modes = kernel.mode_angles().astype(np.float64)
@@ -291,3 +300,13 @@ class Supervisor:
         return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
                          np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
                          cfg.lookahead, periods, float(heading_margin))
+
+
+def supervisor_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,
+                   cache: str | Path | None = None, on_stage=None) -> Supervisor:
+    """The supervisor for `track`: under the kernel file `kernel_path` (checked against
+    the track), or the map's kernel at `speed`, built and cached on first use."""
+    from kernels.cache import kernel_for
+
+    return Supervisor(kernel_for(track, kernel_path, speed, cache, on_stage=on_stage), track,
+                      kernel_file=kernel_path)

@@ -16,7 +16,7 @@ from shared.observation import beam_indices, observe
 from shared.track import LapCounter, Track
 from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleParams, advance,
                                   initial_state)
-from vehicle.sim.collision import footprint_collides
+from shared.collision import footprint_collides
 from vehicle.sim.lidar import Lidar, step_grid
 
 

@@ -2,7 +2,7 @@
 
 Opens the Zenoh session a config file describes (deploy/car.json5, or a plain
 loopback config from deploy/loopback/), takes the fleet and car from its
-`metadata.viable`, and runs `run_actor` on a platform:
+`metadata.viable`, and runs the actor loop (`run_node`) on a platform:
 - `--platform ros2`: the real car through zenoh-bridge-ros2dds (`Ros2Platform`, the
   config's `metadata.viable.ros2` topics), or `viable fake-car` standing in for it; the
   supervisor checks every action from the particle filter's pose, and while the
@@ -26,7 +26,10 @@ import os
 import sys
 from pathlib import Path
 
-from viable.commands.common import Parser, Status, emit_json, load_map, map_name, non_negative_int
+from shared.recipes import DEFAULT, RECIPES, describe
+from shared.vehicle_model import MAX_SPEED
+from viable.commands.common import (Parser, Status, add_map_argument, emit_json, load_map, map_name, non_negative_float,
+                                    non_negative_int, positive_float, speed_arg, track_source, writable_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,15 +41,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the actor's Zenoh config (deploy/car.json5 from make-certs.sh, or deploy/loopback/*.json5)")
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="the map's viability kernel (required with ros2; sim default: built for the map, cached)")
-    p.add_argument("--map", metavar="M.yaml", default=None,
-                   help="the map the kernel was built for, the one the particle filter localises in "
-                        "(default: the built-in track)")
+    add_map_argument(p, help="the map the kernel was built for, the one the particle filter localises in "
+                             "(default: the built-in track)")
     p.add_argument("--steps", type=non_negative_int, default=0,
                    help="stop after N control steps (default: 0 = until stopped)")
     p.add_argument("--clean-laps", type=non_negative_int, default=0, metavar="N",
                    help="stop after N laps in a row without an intervention (default: 0 = never)")
-    p.add_argument("--speed", type=float, default=2.0, help="speed, m/s: the kernel's (default: 2.0)")
-    p.add_argument("--speedup", type=float, default=1.0, metavar="X",
+    p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
+                   help=f"speed, m/s: the kernel's, at most {MAX_SPEED:g} (default: 2.0)")
+    p.add_argument("--speedup", type=positive_float, default=1.0, metavar="X",
                    help="run the control loop X times faster: the simulator, or a `viable fake-car --speedup X`; "
                         "never a real car (default: 1 = 10 Hz)")
     p.add_argument("--flow-window", type=non_negative_int, default=None, metavar="N",
@@ -54,15 +57,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "default with --speedup > 1: the learner's receiver queue less one step, 4063 with the fast "
                         "recipe, for a car alone; with C such cars, 4096/C - 33 keeps that queue from ever "
                         "overflowing; else 0)")
-    p.add_argument("--recipe", choices=("fast", "paper"), default="fast",
-                   help="what the actor labels per step; the learner's recipe (default: fast)")
+    p.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT,
+                   help=f"what the actor labels per step; give the learner the same one ({describe()})")
     p.add_argument("--seed", type=int, default=0, help="seed of the exploration noise (and the simulator)")
     p.add_argument("--spool", metavar="DIR", default=None,
                    help="where unacknowledged experience waits, kept across restarts "
                         "(default: $VIABLE_CACHE/spool/<fleet>/<car>, VIABLE_CACHE=~/.cache/viable)")
-    p.add_argument("--drain", type=float, default=3.0, metavar="S",
+    p.add_argument("--drain", type=non_negative_float, default=3.0, metavar="S",
                    help="at the end, wait up to S seconds for the learner to acknowledge everything (default: 3)")
-    p.add_argument("--wait-ready", type=float, default=30.0, metavar="S",
+    p.add_argument("--wait-ready", type=positive_float, default=30.0, metavar="S",
                    help="ros2: give up if no scan and pose arrive within S seconds (default: 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object when it stops")
     return p
@@ -72,30 +75,28 @@ def run(args) -> int:
     from shared.errors import InputError
     from shared.flow import default_flow_window
     from shared.zenoh_session import load_config, session, shutdown_on_signals
-    from vehicle.actor import Actor
-    from vehicle.actor_node import ActorNodeConfig, run_actor, untrained_policy
-    from vehicle.recipes import actor_recipe
+    from vehicle.actor import Actor, ActorConfig
+    from vehicle.actor_loop import LoopConfig
+    from vehicle.actor_node import ActorNodeConfig, run_node, untrained_policy
 
-    if not 0 < args.speed <= 10:
-        raise InputError("--speed", f"must be in (0, 10] m/s, got {args.speed}")
-    if not args.speedup > 0 or args.drain < 0 or not args.wait_ready > 0:
-        raise InputError("--speedup/--drain/--wait-ready", "must be positive")
     if args.platform == "ros2" and args.flow_window:
         raise InputError("--flow-window", "only a simulated car may wait for the learner; a car's (and the fake "
                                           "car's) clock does not stop")
     node_config = load_config(args.config)
-    track = load_map(args.map)
+    source = track_source(args)
+    track = load_map(source)
+    keys = node_config.car_keys
+    spool = writable_dir(args.spool or Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" / "viable"))
+                         / "spool" / keys.fleet / keys.car, "--spool")
     supervisor = _supervisor(args, track)
     actor = Actor(untrained_policy(), supervisor, None,
-                  actor_recipe(args.recipe, speed=args.speed, seed=args.seed, track_length=track.length))
-    keys = node_config.car_keys
-    spool = Path(args.spool) if args.spool else (Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" /
-                                                                     "viable")) / "spool" / keys.fleet / keys.car)
+                  ActorConfig.from_recipe(args.recipe, speed=args.speed, seed=args.seed, track_length=track.length))
     window = args.flow_window
     if window is None:
         window = default_flow_window(args.platform, args.speedup, 1, 1 + actor.config.counterfactuals)
-    loop = ActorNodeConfig(period_s=0.1 / args.speedup, steps=args.steps, stop_after_clean_laps=args.clean_laps,
-                           spool_dir=str(spool), drain_timeout_s=args.drain, flow_window=window)
+    loop = ActorNodeConfig(LoopConfig(period_s=0.1 / args.speedup, steps=args.steps,
+                                      stop_after_clean_laps=args.clean_laps, flow_window=window),
+                           spool_dir=str(spool), drain_timeout_s=args.drain)
     stop = shutdown_on_signals()
 
     with session(node_config) as s:
@@ -106,7 +107,7 @@ def run(args) -> int:
                       f"check the bridge with `viable ros2-check --config {args.config}`", file=sys.stderr)
                 return 1
             print(f"viable actor: car {keys.car!r} of fleet {keys.fleet!r} on {args.platform} "
-                  f"({map_name(args.map)}), spool {spool}; Ctrl-C to stop", file=sys.stderr, flush=True)
+                  f"({map_name(source)}), spool {spool}; Ctrl-C to stop", file=sys.stderr, flush=True)
             interventions = collections.deque(maxlen=21)        # the count at each of the last 20 steps
 
             with Status("actor", total=args.steps or None) as status:
@@ -116,15 +117,15 @@ def run(args) -> int:
                     status.update(step, laps=actor.stats.laps, int_per_20=interventions[-1] - interventions[0],
                                   version=actor.policy_version, **({"held": held.kind} if held else {}))
 
-                result = run_actor(platform, actor, s, keys, loop, stop, on_step=on_step,
-                                   reset=platform.reset if args.platform == "sim" else None,
-                                   park=platform.close if args.platform == "ros2" else None)
+                result = run_node(platform, actor, s, keys, loop, stop, on_step=on_step,
+                                  reset=platform.reset if args.platform == "sim" else None,
+                                  park=platform.close if args.platform == "ros2" else None)
             extra = {"ros2": platform.stats()} if args.platform == "ros2" else {}
         finally:
             platform.close()
     result.pop("weight_latency_ms_all", None)
     summary = json.loads(json.dumps({"fleet": keys.fleet, "car": keys.car, "platform": args.platform,
-                                     "map": map_name(args.map), "spool": str(spool), **result, **extra},
+                                     "map": map_name(source), "spool": str(spool), **result, **extra},
                                     default=float))
     if args.json:
         emit_json(summary)
@@ -148,15 +149,15 @@ def _supervisor(args, track):
         if args.platform == "ros2":
             raise InputError("--kernel", "the car needs its map's kernel: viable kernel build --map M.yaml "
                                          "-o M.kernel")
-        from learner.supervision import load_supervisor     # builds on the laptop; imports no torch
+        from vehicle.supervisor import supervisor_for     # builds on the laptop; imports no torch
 
-        return load_supervisor(track, None, speed=args.speed)
+        return supervisor_for(track, None, speed=args.speed)
     from kernels.file import load_kernel
 
     kernel = load_kernel(args.kernel, track)
     if abs(kernel.params.speed - args.speed) > 1e-9:
         raise InputError("--speed", f"{args.kernel} was built for {kernel.params.speed:g} m/s, not {args.speed:g}")
-    return Supervisor(kernel, track)
+    return Supervisor(kernel, track, kernel_file=args.kernel)
 
 
 def _platform(args, session, node_config, track):

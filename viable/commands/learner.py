@@ -16,7 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from viable.commands.common import Parser, Status, add_recording_arguments, emit_json, load_map, map_name
+from shared.recipes import DEFAULT, RECIPES, describe
+from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json, load_map,
+                                    map_name, positive_float, track_source, writable_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,14 +31,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", metavar="RUN_DIR", default=None,
                    help="checkpoint.pt, policy.npz, recording.rrd and learner.json; resumed when it holds a "
                         "checkpoint (default: runs/<fleet>-learner)")
-    p.add_argument("--map", metavar="M.yaml", default=None,
-                   help="the track the recording draws the cars on (default: the built-in track)")
-    p.add_argument("--recipe", choices=("fast", "paper"), default="fast",
-                   help="TD3 settings; give the actor the same one (default: fast)")
+    add_map_argument(p, help="the track the recording draws the cars on (default: the built-in track)")
+    p.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT,
+                   help=f"TD3 settings; give the actor the same one ({describe()})")
     p.add_argument("--seed", type=int, default=0, help="seed of the networks and replay sampling (default: 0)")
     p.add_argument("--flat-out", action="store_true",
                    help="train continuously instead of at the recipe's updates per driven step (a load test)")
-    p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="S",
+    p.add_argument("--checkpoint-every", type=positive_float, default=30.0, metavar="S",
                    help="seconds between checkpoints while experience flows (default: 30)")
     add_recording_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object when it stops")
@@ -45,31 +46,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from shared.atomic import write_json
-    from shared.errors import InputError
     from shared.zenoh_session import load_config, session, shutdown_on_signals
 
-    if not args.checkpoint_every > 0:
-        raise InputError("--checkpoint-every", f"must be > 0, got {args.checkpoint_every}")
     node_config = load_config(args.config)
-    track = load_map(args.map)
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / f"{node_config.fleet}-learner"
+    source = track_source(args)
+    track = load_map(source)
+    run_dir = writable_dir(args.run_dir or Path("runs") / f"{node_config.fleet}-learner", "--run-dir")
     stop = shutdown_on_signals()
 
-    from learner.inline import recipe_config
     from learner.learner_node import LearnerNode, LearnerNodeConfig
 
     # hand the GIL over often, so the receiver's and publisher's threads are not held up
     # behind a training chunk (weights reach the car sooner, acks go out on time)
     sys.setswitchinterval(0.0005)
-    td3 = recipe_config(args.recipe, td3={"seed": args.seed}).td3
+    from learner.distributed import recording_path
+    from learner.td3 import TD3Config
+
+    td3 = TD3Config.from_recipe(args.recipe, seed=args.seed)
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
     recorder = None
+    rrd = recording_path(run_dir) if args.record else None      # a resumed run's earlier recordings are kept
     if args.record or args.rerun_connect:      # in a process of its own: no GIL shared with training
         from learner.recorder_process import RecorderProcess
 
         run_dir.mkdir(parents=True, exist_ok=True)
-        recorder = RecorderProcess(track, rrd_path=str(run_dir / "recording.rrd") if args.record else None,
-                                   connect_url=args.rerun_connect)
+        recorder = RecorderProcess(track, rrd_path=str(rrd) if rrd else None, connect_url=args.rerun_connect)
     start = time.monotonic()
     try:
         with session(node_config) as s, Status("learner", unit="update") as status:
@@ -82,15 +83,16 @@ def run(args) -> int:
             print(f"viable learner: fleet {node_config.fleet!r}, "
                   + (f"resumed from {run_dir / node.resumed_from} (version {node.version}, {len(node.replay)} "
                      f"transitions)" if resumed else f"a new run in {run_dir}")
-                  + "; Ctrl-C to stop", file=sys.stderr, flush=True)
+                  + (f", recording to {rrd}" if rrd else "") + "; Ctrl-C to stop", file=sys.stderr, flush=True)
             summary = node.run(stop)
     finally:
         if recorder is not None:
             recorder.close()
             if args.record:
-                write_json(run_dir / "recording.json", recorder.stats.as_dict())
+                write_json(rrd.with_suffix(".json"), recorder.stats.as_dict())
     summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir), "resumed": resumed,
-                                     "map": map_name(args.map), "wall_s": round(time.monotonic() - start, 2),
+                                     "recording": str(rrd) if rrd else None,
+                                     "map": map_name(source), "wall_s": round(time.monotonic() - start, 2),
                                      **summary}, default=float))
     write_json(run_dir / "learner.json", summary)
     if args.json:

@@ -1,0 +1,62 @@
+"""The kernel for a map: a kernel file checked against it, or one built for it and cached.
+
+Built kernels are cached by the map's content (occupancy grid and centerline) and the
+kernel parameters, under $VIABLE_CACHE (default ~/.cache/viable/kernels), so a second
+run on the same map starts at once.  Kernels are never written into the repository.
+The car's commands (a simulated car without a kernel file) and the learner's use it
+alike; `vehicle.supervisor.supervisor_for` wraps it in the supervisor.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from shared.errors import InputError
+from shared.track import Track
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" / "viable")) / "kernels"
+
+
+def _track_digest(track: Track) -> str:
+    h = hashlib.sha256()
+    h.update(track.free.tobytes())
+    h.update(repr((track.free.shape, track.resolution, tuple(track.origin))).encode())
+    h.update(track.centerline.tobytes())
+    return h.hexdigest()[:16]
+
+
+def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,
+               cache: str | Path | None = None, on_stage=None):
+    """Load `kernel_path` (checked against the track), or the cached kernel for this map
+    and speed, building and caching it on first use; a built kernel with no safe start
+    state is refused (InputError naming --speed), not cached."""
+    from kernels.build import build_kernel
+    from kernels.file import load_kernel, save_kernel
+    from kernels.params import KernelParams
+    from kernels.check import check_start
+
+    if kernel_path is not None:
+        return load_kernel(kernel_path, track)
+    params = KernelParams(speed=speed)
+    key = hashlib.sha256(json.dumps(params.to_dict() if hasattr(params, "to_dict") else repr(params),
+                                    sort_keys=True, default=str).encode()).hexdigest()[:12]
+    folder = Path(cache) if cache is not None else cache_dir()
+    path = folder / f"{track.name}-{_track_digest(track)}-{key}.kernel"
+    kernel = None
+    if path.is_file():
+        try:
+            kernel = load_kernel(path, track)
+        except InputError:          # a stale cache entry (another format or build): build anew
+            path.unlink(missing_ok=True)
+    if kernel is None:
+        kernel = build_kernel(track, params, on_stage=on_stage)
+        check_start(kernel, track, "--speed", "lower --speed")      # an unusable kernel is not cached
+        folder.mkdir(parents=True, exist_ok=True)
+        save_kernel(kernel, path)           # atomic: a concurrent builder's file is whole too
+    check_start(kernel, track, "--speed", "lower --speed")
+    return kernel

@@ -1,0 +1,179 @@
+"""The one actor loop: sensors -> actor (policy, supervisor) -> drive, through two seams.
+
+    run_actor(platform, actor, adder, policies, LoopConfig(period_s=0.1), stop)
+
+The car, the simulated cars of `viable train --sim` and `viable train --sim --inline`
+all run it; they differ only behind its seams (docs/design.md §3):
+- `adder(transition)`, never blocking: the experience sender over Zenoh, the learner's
+  store in one process;
+- `policies.take()`, never blocking: the policy subscriber, or `LatestPolicy`;
+and in the pacing: `period_s` 0.1 s on the car, less for a faster simulator, 0 for none
+(the in-process learner's updates then interleave deterministically, in `on_step`).
+
+While the platform holds the car (`sensors().info["stop"]`: the watchdog saw a stale
+scan or pose, a jump, an overrun) the actor does not act: speed 0, the episode ends,
+nothing is recorded.  A crashed car (the baseline's) is put back by `reset`.  A
+simulated car faster than real time may be flow-controlled (`flow_window` > 0 and an
+`in_flight` count): after a step it pauses while more than the window of its
+transitions are not yet stored at the learner; a real car's clock never waits (0).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, Protocol
+
+import numpy as np
+
+from shared.policy import NumpyPolicy, PolicyWeights
+from vehicle.actor import Actor, ActorStep, Transition
+from vehicle.platform import Sensors
+
+Adder = Callable[[Transition], None]
+
+
+class PolicySource(Protocol):
+    def take(self) -> NumpyPolicy | PolicyWeights | None:
+        """The newest weights not taken before, or None; never blocks."""
+
+
+class LatestPolicy:
+    """The in-process policy source: the learner `put`s weights, the loop `take`s the newest."""
+
+    def __init__(self):
+        self._newest = None
+
+    def put(self, weights: NumpyPolicy | PolicyWeights) -> None:
+        self._newest = weights
+
+    def take(self):
+        newest, self._newest = self._newest, None
+        return newest
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    period_s: float = 0.1               # the control period (10 Hz on the car; 0: no pacing)
+    steps: int = 0                      # stop after this many control steps (0: until stopped)
+    stop_after_clean_laps: int = 0      # stop after this many consecutive laps without an intervention
+    flow_window: int = 0                # simulated cars only: pause while more transitions than this are
+                                        # not yet stored at the learner (0: never pause; a real car's value)
+
+
+# on_step(step, s, sensors): after each driven step (`step` counts from 1), with the
+# sensors the action was chosen from.  observe(step, tick, sensors, s, hold): every
+# iteration, held ones too (s None, hold the reason): what telemetry publishes.
+OnStep = Callable[[int, ActorStep, Sensors], None]
+Observe = Callable[[int, float, Sensors, "ActorStep | None", str], None]
+
+
+def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, config: LoopConfig,
+              stop: threading.Event | None = None, *, on_step: OnStep | None = None,
+              observe: Observe | None = None, reset: Callable[[], None] | None = None,
+              in_flight: Callable[[], int] | None = None) -> dict:
+    """Drive until `stop` is set, `config.steps` are done or the clean-lap goal is met;
+    returns the run's figures.  `reset` puts a crashed car back (the simulator)."""
+    stop = stop if stop is not None else threading.Event()
+    actor.adder = adder
+    _warm_up(platform, actor)
+    paced = config.period_s > 0
+    periods, overruns = [], 0                         # ms between control steps; deadlines missed
+    flow_waits, flow_wait_s = 0, 0.0                  # pauses for the learner (flow control) and their time
+    speed = actor.config.speed
+    clean_laps = lap_interventions = step = 0
+    held, holds = 0, {}                               # iterations the platform held the car, by reason
+    steering = 0.0                                    # the last steering commanded
+    start = deadline = time.monotonic()
+    last = None
+    while not stop.is_set() and (config.steps == 0 or step < config.steps):
+        now = time.monotonic()
+        tick = time.time()                            # telemetry's stamp: when this step began
+        if last is not None and paced:
+            periods.append((now - last) * 1000.0)
+        last = now
+
+        new = policies.take()
+        if new is not None:
+            actor.set_policy(new)
+        sensors = platform.sensors()
+        hold = sensors.info.get("stop")
+        if hold:                                      # the platform holds the car: no action, no experience
+            actor.end_episode()
+            held += 1
+            kind = hold.split(":", 1)[0]
+            holds[kind] = holds.get(kind, 0) + 1
+            platform.drive(steering, 0.0)             # keeps the command fresh, so the car may go on
+            if observe is not None:
+                observe(step, tick, sensors, None, hold)
+        else:
+            s = actor.step(sensors)
+            if s.crashed and reset is not None:       # the baseline's crash: put the car back, act from there
+                reset()
+                sensors = platform.sensors()
+                s = replace(actor.step(sensors), transition=s.transition, crashed=True)
+            steering = s.steering
+            platform.drive(steering, speed)
+            if s.transition is not None and s.transition.lap:     # the lap the actor just counted
+                clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
+                lap_interventions = 0
+            lap_interventions += s.intervened
+            if observe is not None:
+                observe(step, tick, sensors, s, "")
+            step += 1
+            if on_step is not None:
+                on_step(step, s, sensors)
+            if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
+                break
+
+        if in_flight is not None and config.flow_window > 0:   # a paused simulator's clock stops
+            waited = _wait_for_learner(in_flight, config.flow_window, stop)
+            if waited:
+                flow_waits, flow_wait_s = flow_waits + 1, flow_wait_s + waited
+                deadline += waited
+                last += waited
+        if paced:
+            deadline += config.period_s
+            wait = deadline - time.monotonic()
+            if wait > 0:
+                stop.wait(wait)
+            else:                                     # late: count it, do not try to catch up
+                overruns += 1
+                deadline = time.monotonic()
+    st = actor.stats
+    return {"steps": step, "wall_s": round(time.monotonic() - start, 3), "laps": st.laps,
+            "clean_laps": clean_laps, "interventions": st.interventions, "emergencies": st.emergencies,
+            "crashes": st.crashes, "transitions_produced": st.transitions + st.counterfactuals,
+            "policy_version": actor.policy_version, "policy_swaps": st.policy_swaps,
+            "held_steps": held, "held_by_reason": holds, "control_period_ms": _period_summary(periods, overruns),
+            "flow_waits": flow_waits, "flow_wait_s": round(flow_wait_s, 3)}
+
+
+def _period_summary(periods: list, overruns: int) -> dict:
+    p = np.asarray(periods) if periods else np.zeros(1)
+    return {"p50": round(float(np.percentile(p, 50)), 2), "p99": round(float(np.percentile(p, 99)), 2),
+            "max": round(float(p.max()), 2), "overruns": overruns}
+
+
+def _warm_up(platform, actor: Actor) -> None:
+    """Call what the loop calls once before the clock starts (numba loads compiled code
+    on first use); the supervisor forgets the call."""
+    sensors = platform.sensors()
+    actor.policy.act(sensors.observation())
+    sup = actor.supervisor
+    if sup is not None:
+        sup.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=0.0)
+        if hasattr(sup, "reset"):
+            sup.reset()
+
+
+def _wait_for_learner(in_flight: Callable[[], int], window: int, stop: threading.Event) -> float:
+    """Flow control: sleep (briefly, stop-aware) while more than `window` transitions are
+    not yet stored at the learner; returns the seconds waited."""
+    if in_flight() <= window:
+        return 0.0
+    start = time.monotonic()
+    while in_flight() > window and not stop.wait(0.002):
+        pass
+    return time.monotonic() - start
