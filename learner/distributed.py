@@ -45,7 +45,9 @@ class DistributedConfig:
     train: TrainConfig = field(default_factory=lambda: _train_config(steps=6000, eval_laps=20))
     track: TrackSource = field(default_factory=TrackSource)
     kernel: str | None = None           # kernel file (None: built for the map, cached)
-    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row
+    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row; the run
+                                        # then exports the actor that drove them, not the averaged one (after
+                                        # as few as ~1,000 steps the average still leans on the first weights)
     actors: int = 1
     speedup: float = 1.0                # 1: real time, 10 Hz
     record: bool = True                 # RUN_DIR/recording.rrd (then recording-2.rrd, ... for resumed sessions)
@@ -117,7 +119,7 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     with session(make_config("peer", listen=[endpoint])) as s:
         node = LearnerNode(s, FleetKeys(FLEET), run_dir,
                            LearnerNodeConfig(td3=cfg.train.td3, checkpoint_every_s=cfg.checkpoint_every_s,
-                                             flat_out=cfg.flat_out),
+                                             flat_out=cfg.flat_out, export_average=cfg.clean_laps == 0),
                            on_stats=lambda row: status.put(("learner", row)))
         status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
                                 "stored": node.trainer.stats.stored}))
