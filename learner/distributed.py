@@ -307,21 +307,31 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     timeline: dict = {}
     interrupted = False
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)   # SIGTERM unwinds like Ctrl-C
+    def forward(rows) -> None:
+        for who, row in rows:
+            if who in run.cars:
+                timeline.setdefault("drive", time.monotonic() - start)
+            if on_status is not None and who != "recorder":
+                on_status(who, row)
+        if not run.process("learner").is_alive():
+            raise RuntimeError(f"the learner exited early (code {run.process('learner').exitcode})")
+
     try:
-        stage("starting the learner and the cars")
+        stage("starting the learner")
         run.start_learner()
         if cfg.record or cfg.rerun_connect:
             run.start_recorder()
+        # the cars start once the learner is up (it reports first): on a busy machine its
+        # start-up can outlast a short run, whose experience would then wait in the spools
+        rows: list = []
+        while not any(who == "learner" for who, _ in rows):
+            rows = run.poll()
+            forward(rows)
+        timeline["learner_up"] = time.monotonic() - start
         for i in range(cfg.actors):
             run.start_actor(i)
         while run.cars_running():
-            for who, row in run.poll():
-                if who in run.cars:
-                    timeline.setdefault("drive", time.monotonic() - start)
-                if on_status is not None and who != "recorder":
-                    on_status(who, row)
-            if not run.process("learner").is_alive():
-                raise RuntimeError(f"the learner exited early (code {run.process('learner').exitcode})")
+            forward(run.poll())
         timeline["cars_done"] = time.monotonic() - start
     except KeyboardInterrupt:
         interrupted = True
