@@ -33,7 +33,7 @@ def bench_track(track, steps: int) -> dict:
     start = time.perf_counter()
     for _ in range(steps):
         _, _, terminated, _, info = car.step(pp.steer(*info["pose"]))
-        poses.append(car._map_pose())
+        poses.append(car.map_pose())
         if terminated:
             _, info = car.reset()
             pp.reset()
@@ -43,7 +43,7 @@ def bench_track(track, steps: int) -> dict:
     per_scan = []
     for p in poses[: min(len(poses), 2000)]:
         t = time.perf_counter_ns()
-        lidar.scan(car._grid, res, *p, rng)
+        lidar.scan(car.grid, res, *p, rng)
         per_scan.append((time.perf_counter_ns() - t) / 1000)
     return {
         "agent_steps_per_s": round(steps / wall),

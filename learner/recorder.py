@@ -255,7 +255,7 @@ class Recorder:
         self.stats.errors += 1
         self.stats.last_error = f"{type(e).__name__}: {e}"
 
-    def _px(self, x, y) -> np.ndarray:
+    def pixels(self, x, y) -> np.ndarray:
         """World metres -> map pixels (x right, y down from the top edge of the image)."""
         mx, my = self.track.world_to_map(np.asarray(x, float), np.asarray(y, float))
         return np.stack([np.asarray(mx) / self.track.resolution,
@@ -268,7 +268,7 @@ class Recorder:
         rec.log("map/occupancy", rr.EncodedImage(contents=png.getvalue(), media_type="image/png", draw_order=-10),
                 static=True)
         loop = np.vstack([self.track.centerline, self.track.centerline[:1]])
-        rec.log("map/centerline", rr.LineStrips2D([self._px(loop[:, 0], loop[:, 1])], colors=[[150, 150, 150]],
+        rec.log("map/centerline", rr.LineStrips2D([self.pixels(loop[:, 0], loop[:, 1])], colors=[[150, 150, 150]],
                                                   radii=0.5, draw_order=-5), static=True)
         for car, state in list(self._cars.items()):
             for path, archetype in self._car_styles(car, state):
@@ -324,8 +324,8 @@ class Recorder:
                                           rr.TimeColumn("wall", timestamp=walls[rows])]
 
         x, y, yaw = pose[:, 0], pose[:, 1], pose[:, 2]
-        p = self._px(x, y)
-        heading = self._px(x + 0.6 * np.cos(yaw), y + 0.6 * np.sin(yaw)) - p
+        p = self.pixels(x, y)
+        heading = self.pixels(x + 0.6 * np.cos(yaw), y + 0.6 * np.sin(yaw)) - p
         out.columns(f"map/cars/{car}/pose", index(), rr.Arrows2D.columns(origins=p, vectors=heading))
         state.trail.extend(p)
         state.trail_dirty = True
@@ -337,7 +337,7 @@ class Recorder:
 
         scans = [i for i, t in enumerate(msgs) if t.step % self.scan_every == 0 and len(t.scan)]
         if scans:
-            hits = [self._scan_hits(msgs[i]) for i in scans]
+            hits = [self.scan_hits(msgs[i]) for i in scans]
             out.columns(f"map/cars/{car}/scan", index(np.array(scans)),
                         rr.Points2D.columns(positions=np.concatenate(hits).reshape(-1, 2))
                         .partition([len(h) for h in hits]))
@@ -399,12 +399,12 @@ class Recorder:
             out.columns(f"plots/reward_per_20/{car}", index, rr.Scalars.columns(scalars=rewards))
             out.columns(f"plots/interventions_per_20/{car}", index, rr.Scalars.columns(scalars=counts))
 
-    def _scan_hits(self, t: Telemetry) -> np.ndarray:
+    def scan_hits(self, t: Telemetry) -> np.ndarray:
         r = np.asarray(t.scan, dtype=np.float64)[:: self.scan_stride]
         a = t.scan_angle_min + t.scan_angle_increment * self.scan_stride * np.arange(len(r))
         ok = np.isfinite(r) & (r > 0.0) & (r < 29.9)
         x, y, yaw = t.pose
-        return self._px(x + r[ok] * np.cos(yaw + a[ok]), y + r[ok] * np.sin(yaw + a[ok])).reshape(-1, 2)
+        return self.pixels(x + r[ok] * np.cos(yaw + a[ok]), y + r[ok] * np.sin(yaw + a[ok])).reshape(-1, 2)
 
     def _learner_batch(self, out: "_Batch", rows: list) -> None:
         for key in LEARNER_SERIES:

@@ -90,6 +90,15 @@ class RecorderProcess:
             else:
                 self.stats.dropped += 1
 
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (for a supervisor, or a test that stops it)."""
+        return self._proc.pid
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
     def close(self, timeout: float = 15.0) -> None:
         """Let the child log what it was sent and close its sinks (at most `timeout` in
         all; after that it is killed, and the file keeps what was written)."""

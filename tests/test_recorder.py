@@ -87,8 +87,8 @@ def test_the_scan_is_in_the_world_frame(tmp_path):
     try:
         t = Telemetry("car0", 0, 0.0, (1.0, 0.5, 0.0), 1.0, 0.0, 0.0, False, 0, scan=np.array([3.0], np.float32),
                       scan_angle_min=0.0, scan_angle_increment=0.1)
-        hits = rec._scan_hits(t)
-        assert np.allclose(hits, rec._px(4.0, 0.5)[None], atol=1e-4)
+        hits = rec.scan_hits(t)
+        assert np.allclose(hits, rec.pixels(4.0, 0.5)[None], atol=1e-4)
     finally:
         rec.close()
 
@@ -178,7 +178,7 @@ def _make_recorder_and_die(path: str, conn) -> None:
     import os
 
     rec = RecorderProcess(builtin_track(), rrd_path=path)
-    conn.send(rec._proc.pid)
+    conn.send(rec.pid)
     conn.close()
     os._exit(1)                         # as a kill -9 would: nothing closes the recorder
 
@@ -207,9 +207,9 @@ def test_closing_a_stuck_recorder_process_takes_its_timeout_not_more(tmp_path):
     import signal
 
     rec = RecorderProcess(builtin_track(), rrd_path=tmp_path / "r.rrd")
-    os.kill(rec._proc.pid, signal.SIGSTOP)
+    os.kill(rec.pid, signal.SIGSTOP)
     start = time.perf_counter()
     rec.close(timeout=2.0)
     took = time.perf_counter() - start
-    assert not rec._proc.is_alive()
+    assert not rec.alive
     assert took < 4.0, f"close took {took:.1f} s"

@@ -68,7 +68,7 @@ class SimCar:
         self._obs_idx = beam_indices(self.lidar.angle_min, self.lidar.angle_increment, config.lidar_beams)
         self._integrator = INTEGRATORS[config.integrator]
         self._dist = track.distance
-        self._grid = step_grid(track.free)
+        self.grid = step_grid(track.free)
         self._half_len, self._half_wid = vehicle.length / 2, vehicle.width / 2
         self.laps = LapCounter(track.length)
         self.rng = np.random.default_rng()
@@ -123,7 +123,8 @@ class SimCar:
         return obs, reward, self.collided, truncated, self._info(lap, lap_time)
 
     # ------------------------------------------------------------- internals
-    def _map_pose(self):
+    def map_pose(self):
+        """The pose in the map's frame (what the LiDAR and the collision test take)."""
         mx, my = self.track.world_to_map(self.state[X], self.state[Y])
         return float(mx), float(my), float(self.state[YAW] - self.track.origin[2])
 
@@ -137,13 +138,13 @@ class SimCar:
         return r
 
     def _collides(self) -> bool:
-        mx, my, myaw = self._map_pose()
+        mx, my, myaw = self.map_pose()
         return bool(footprint_collides(self._dist, self.track.resolution, mx, my, myaw,
                                        self._half_len, self._half_wid))
 
     def _sense(self) -> np.ndarray:
-        mx, my, myaw = self._map_pose()
-        self.scan = self.lidar.scan(self._grid, self.track.resolution, mx, my, myaw, self.rng)
+        mx, my, myaw = self.map_pose()
+        self.scan = self.lidar.scan(self.grid, self.track.resolution, mx, my, myaw, self.rng)
         return observe(self.scan, self._obs_idx)
 
     def true_pose(self) -> tuple[float, float, float]:
