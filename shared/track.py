@@ -68,20 +68,23 @@ class Track:
         self.widths = np.ascontiguousarray(self.widths, dtype=np.float64)
         if self.centerline.ndim != 2 or self.centerline.shape[0] < 3 or self.centerline.shape[1] != 2:
             raise InputError(self.name, "the reference path needs at least 3 (x, y) points")
-        seg = np.diff(np.vstack([self.centerline, self.centerline[:1]]), axis=0)
-        self.segment_lengths = np.hypot(seg[:, 0], seg[:, 1])
-        if np.any(self.segment_lengths <= 0):
-            # Repeated points (e.g. a closing point equal to the first) carry no direction.
-            keep = self.segment_lengths > 1e-9
-            self.centerline = np.ascontiguousarray(self.centerline[keep])
-            self.widths = np.ascontiguousarray(self.widths[keep])
-            seg = np.diff(np.vstack([self.centerline, self.centerline[:1]]), axis=0)
-            self.segment_lengths = np.hypot(seg[:, 0], seg[:, 1])
-        # arc[i] = arc length at centerline[i]; arc[N] = length (the closing point)
-        self.arc = np.concatenate([[0.0], np.cumsum(self.segment_lengths)])
+        keep, self.arc = closed_polyline(self.centerline)
+        self.centerline = np.ascontiguousarray(self.centerline[keep])
+        self.widths = np.ascontiguousarray(self.widths[keep])
+        self.segment_lengths = np.diff(self.arc)
         self.length = float(self.arc[-1])
         yaw = self.origin[2]
         self._cos, self._sin = math.cos(yaw), math.sin(yaw)
+
+    @cached_property
+    def raceline_path(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The raceline as a closed path: (points (M, 2), arc lengths (M + 1,), speed
+        profile (M,) m/s), repeated points dropped; None without a raceline."""
+        if self.raceline is None or self.raceline_speed is None:
+            return None
+        keep, arc = closed_polyline(self.raceline)
+        return (np.ascontiguousarray(self.raceline[keep], dtype=np.float64), arc,
+                np.ascontiguousarray(self.raceline_speed[keep], dtype=np.float64))
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -153,6 +156,17 @@ class Track:
         i = int(np.searchsorted(self.arc, s % self.length, side="right") - 1) % len(self.centerline)
         a, b = self.centerline[i], self.centerline[(i + 1) % len(self.centerline)]
         return math.atan2(b[1] - a[1], b[0] - a[0])
+
+
+def closed_polyline(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the points to keep, their arc lengths) of a closed polyline: a point repeating the
+    next one (e.g. a closing point equal to the first) carries no direction and is
+    dropped; arc[i] is the length up to kept point i, arc[-1] the loop's length."""
+    seg = np.diff(np.vstack([points, points[:1]]), axis=0)
+    keep = np.hypot(seg[:, 0], seg[:, 1]) > 1e-9
+    kept = points[keep]
+    seg = np.diff(np.vstack([kept, kept[:1]]), axis=0)
+    return keep, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
 
 
 PROJECT_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)

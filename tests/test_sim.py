@@ -44,6 +44,40 @@ def test_pure_pursuit_laps_the_paper_maps(name):
     assert result["lap_times_s"][0] == pytest.approx(track.length / 2.0, rel=0.06)
 
 
+# minimum-time lap of each map's raceline speed profile, s (the maps' README)
+PROFILE_LAP = {"f1_aut": 19.95, "f1_esp": 44.89, "f1_gbr": 36.13, "f1_mco": 32.82}
+
+
+@pytest.mark.parametrize("name", PAPER_MAPS)
+def test_the_raceline_driver_laps_near_the_profile_at_its_own_speed(name):
+    """Pure pursuit on the raceline at its speed profile: no collision, and once on the
+    line (the first lap starts from the centerline) each lap within 5 % of the profile's."""
+    track = load_track(map_yaml(name))
+    steps = int(2.4 * PROFILE_LAP[name] / 0.1)
+    result = drive(SimCar(track), make_driver("raceline", track), steps, seed=0)
+    assert result["collisions"] == 0 and result["laps"] == 2
+    assert result["lap_times_s"][1] == pytest.approx(PROFILE_LAP[name], rel=0.05)
+    assert result["mean_speed_mps"] > 4.0
+
+
+def test_a_fixed_speed_driver_reports_its_speed_and_the_laps_it_drove():
+    track = builtin_track()
+    result = drive(SimCar(track), make_driver("pure-pursuit", track), 400, seed=0)
+    assert result["mean_speed_mps"] == pytest.approx(2.0)
+
+
+def test_viable_sim_refuses_a_raceline_it_cannot_drive(tmp_path):
+    """The built-in track has no raceline; a fixed-speed kernel cannot govern the
+    raceline's speeds: one line each, exit 2."""
+    no_raceline = _viable("sim", "--policy", "raceline", "--steps", "5")
+    assert no_raceline.returncode == 2 and "builtin" in no_raceline.stderr and "raceline" in no_raceline.stderr
+    assert len(no_raceline.stderr.strip().splitlines()) == 1
+    kernel = tmp_path / "k.kernel"
+    kernel.write_bytes(b"")
+    governed = _viable("sim", "--policy", "raceline", "--supervisor", str(kernel), "--steps", "5")
+    assert governed.returncode == 2 and "--policy raceline" in governed.stderr
+
+
 def test_straight_collides_and_resets_to_the_start():
     track = builtin_track()
     car = SimCar(track)

@@ -1,39 +1,51 @@
-"""Scripted drivers for `viable sim`: the first driver (pure pursuit) and agents meant
-to break the supervisor (random, bang-bang, straight)."""
+"""Scripted drivers for `viable sim`: the first driver (pure pursuit), the racing
+reference (pure pursuit on the raceline at its speed profile) and agents meant to break
+the supervisor (random, bang-bang, straight).
+
+A driver's `act(obs, info)` is the steering angle; `speed(info)` the speed target, None
+for the car's constant speed (every driver but `raceline` drives at that).
+"""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from shared.errors import InputError
 from shared.track import Track
 from shared.vehicle_model import VehicleParams
 from vehicle.pure_pursuit import PurePursuit
 
 
-class Straight:
-    """Wheels straight: drives into the first wall ahead."""
+class Driver:
+    """Steers; drives at the car's constant speed."""
 
     def reset(self) -> None:
         pass
+
+    def speed(self, info) -> float | None:
+        return None
+
+
+class Straight(Driver):
+    """Wheels straight: drives into the first wall ahead."""
 
     def act(self, obs, info) -> float:
         return 0.0
 
 
-class RandomSteer:
+class RandomSteer(Driver):
     """A uniformly random steering angle every step."""
 
     def __init__(self, max_steer: float, rng: np.random.Generator):
         self.max_steer, self.rng = max_steer, rng
 
-    def reset(self) -> None:
-        pass
-
     def act(self, obs, info) -> float:
         return float(self.rng.uniform(-self.max_steer, self.max_steer))
 
 
-class BangBang:
+class BangBang(Driver):
     """Full lock, switching sides at random (on average every `mean_hold` steps)."""
 
     def __init__(self, max_steer: float, rng: np.random.Generator, mean_hold: float = 5.0):
@@ -49,7 +61,7 @@ class BangBang:
         return self.side * self.max_steer
 
 
-class PurePursuitDriver:
+class PurePursuitDriver(Driver):
     """Pure pursuit on the centerline from the reported pose."""
 
     def __init__(self, track: Track, lookahead: float = 1.5):
@@ -62,7 +74,44 @@ class PurePursuitDriver:
         return self.pp.steer(*info["pose"])
 
 
-DRIVERS = ("pure-pursuit", "random", "bang-bang", "straight")
+class RacelineDriver(PurePursuitDriver):
+    """Pure pursuit on the map's raceline at its speed profile: what a conventional
+    racing stack does, and the lap a supervisor at racing speed should not slow.  The
+    lookahead is 0.5 m + 0.15 s of speed; the speed target is the profile's `lead` s
+    ahead of the car, so it brakes for a corner before it reaches it.  From the start
+    line, which lies on the centerline, it joins the raceline at no more than
+    `settle_speed` until it is within `settle_m` of it and heads along it (within
+    `settle_rad`): pure pursuit overshoots at racing speed."""
+
+    def __init__(self, track: Track, lookahead: float = 0.5, gain: float = 0.15, lead: float = 0.3,
+                 settle_m: float = 0.1, settle_rad: float = 0.1, settle_speed: float = 3.0):
+        if track.raceline_path is None:
+            raise InputError(track.name, "has no raceline to drive (a <map>_raceline.csv beside it, or --raceline)")
+        path, arc, self.profile = track.raceline_path
+        self.pp = PurePursuit(track, lookahead, path=(path, arc), gain=gain)
+        self.lead, self.settle_m, self.settle_rad, self.settle_speed = lead, settle_m, settle_rad, settle_speed
+        self.joined = False
+
+    def reset(self) -> None:
+        super().reset()
+        self.joined = False
+
+    def act(self, obs, info) -> float:
+        return self.pp.steer(*info["pose"], speed=info["speed"])
+
+    def speed(self, info) -> float:
+        arc = self.pp.arc
+        x, y, yaw = info["pose"]
+        s, off, heading = self.pp.locate(x, y)
+        ahead = (s + self.lead * max(info["speed"], 1.0)) % arc[-1]
+        i = min(int(np.searchsorted(arc, ahead, side="right")) - 1, len(self.profile) - 1)
+        speed = float(self.profile[i])
+        self.joined = self.joined or (off <= self.settle_m and
+                                      abs(math.remainder(yaw - heading, math.tau)) <= self.settle_rad)
+        return speed if self.joined else min(speed, self.settle_speed)
+
+
+DRIVERS = ("pure-pursuit", "raceline", "random", "bang-bang", "straight")
 
 
 def make_driver(name: str, track: Track, seed: int | None = None,
@@ -70,6 +119,8 @@ def make_driver(name: str, track: Track, seed: int | None = None,
     rng = np.random.default_rng(seed)
     if name == "pure-pursuit":
         return PurePursuitDriver(track)
+    if name == "raceline":
+        return RacelineDriver(track)
     if name == "random":
         return RandomSteer(vehicle.s_max, rng)
     if name == "bang-bang":

@@ -42,18 +42,27 @@ def pure_pursuit(x, y, yaw, path, arc, hint, lookahead, wheelbase, max_steer):
 
 
 class PurePursuit:
-    """Pure pursuit bound to a track; remembers where it last was on the centerline."""
+    """Pure pursuit bound to a track's centerline (or `path`, with its arc lengths);
+    remembers where it last was.  The lookahead grows with speed by `gain` s, so a fast
+    car looks far enough ahead to stay stable and not so far that it cuts corners."""
 
     def __init__(self, track: Track, lookahead: float = LOOKAHEAD, wheelbase: float = 0.3302,
-                 max_steer: float = 0.4189):
-        self.path, self.arc = track.centerline, track.arc
-        self.lookahead, self.wheelbase, self.max_steer = lookahead, wheelbase, max_steer
+                 max_steer: float = 0.4189, path: tuple[np.ndarray, np.ndarray] | None = None, gain: float = 0.0):
+        self.path, self.arc = path if path is not None else (track.centerline, track.arc)
+        self.lookahead, self.wheelbase, self.max_steer, self.gain = lookahead, wheelbase, max_steer, gain
         self.hint = -1
 
     def reset(self) -> None:
         self.hint = -1
 
-    def steer(self, x: float, y: float, yaw: float) -> float:
+    def steer(self, x: float, y: float, yaw: float, speed: float = 0.0) -> float:
         steer, self.hint = pure_pursuit(x, y, yaw, self.path, self.arc, self.hint,
-                                        self.lookahead, self.wheelbase, self.max_steer)
+                                        self.lookahead + self.gain * speed, self.wheelbase, self.max_steer)
         return steer
+
+    def locate(self, x: float, y: float) -> tuple[float, float, float]:
+        """(arc length, distance, the path's heading) of (x, y)'s nearest point on the
+        path (searched near the last steering point)."""
+        s, i, d2 = project(x, y, self.path, self.arc, self.hint, PROJECT_WINDOW)
+        a, b = self.path[i], self.path[(i + 1) % len(self.path)]
+        return s, math.sqrt(d2), math.atan2(b[1] - a[1], b[0] - a[0])

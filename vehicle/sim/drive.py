@@ -3,7 +3,8 @@
 A collision ends the episode: the car is put back at the start (or wherever `start`
 says) and the count goes up.  With a supervisor, every action the driver picks is checked
 first and the applied action may be the supervisor's; the report then counts its
-interventions and emergencies.
+interventions and emergencies.  A driver with a speed target of its own (`raceline`)
+drives it; a fixed-speed supervisor cannot govern one.
 """
 
 from __future__ import annotations
@@ -36,15 +37,20 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
     laps = 0
     reasons: Counter[str] = Counter()
     emergencies = 0
+    distance = speeds = 0.0
     begin = time.perf_counter()
     for step in range(steps):
-        action = driver.act(obs, info)
+        action, speed = driver.act(obs, info), driver.speed(info)
+        if supervisor is not None and speed is not None:
+            raise ValueError("a fixed-speed supervisor cannot govern a driver's own speed")
         if supervisor is not None:
             decision = supervisor.check(info["pose"], info["speed"], info["steering"], action)
             reasons[decision.reason] += 1
             emergencies += decision.emergency
             action = decision.action
-        obs, _, terminated, truncated, info = car.step(action)
+        obs, _, terminated, truncated, info = car.step(action, speed=speed)
+        speeds += info["speed"]
+        distance += info["speed"] * car.config.agent_dt
         if info["lap_completed"]:
             laps += 1
             lap_times.append(round(info["lap_time_s"], 3))
@@ -63,12 +69,13 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
         "lap_times_s": lap_times,
         "mean_lap_time_s": round(sum(lap_times) / len(lap_times), 3) if lap_times else None,
         "progress_m": round(progress, 3),
+        "mean_speed_mps": round(speeds / steps, 3) if steps else None,
         "wall_s": round(wall, 3),
         "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
     }
     if supervisor is not None:
         interventions = steps - reasons["safe"]
-        laps_driven = steps * car.config.speed * car.config.agent_dt / car.track.length   # track lengths driven
+        laps_driven = distance / car.track.length           # track lengths driven
         result.update({
             "interventions": interventions,
             "interventions_per_lap": round(interventions / laps_driven, 2) if laps_driven > 0 else None,

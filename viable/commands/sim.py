@@ -15,7 +15,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "(and, with --supervisor, interventions and emergencies).")
     add_map_argument(p)
     from vehicle.drivers import DRIVERS
-    p.add_argument("--policy", choices=DRIVERS, default="pure-pursuit", help="the driver (default: pure-pursuit)")
+    p.add_argument("--policy", choices=DRIVERS, default="pure-pursuit",
+                   help="the driver (default: pure-pursuit); raceline: pure pursuit on the map's raceline at its "
+                        "speed profile (not under a fixed-speed --supervisor)")
     p.add_argument("--steps", type=positive_int, default=3000, metavar="N", help="agent steps at 10 Hz (default: 3000)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed for noise and random drivers (default: 0)")
     p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
@@ -48,6 +50,9 @@ def run(args) -> int:
     config = SimConfig(speed=args.speed, pose_noise=args.pose_noise, heading_noise=args.heading_noise,
                        lidar_noise=args.lidar_noise, friction_scale=args.friction_scale)
     supervisor, start = None, None
+    if args.supervisor is not None and args.policy == "raceline":
+        raise InputError("--policy raceline", "drives the raceline's speed profile; a fixed-speed --supervisor "
+                                              "cannot govern it")
     if args.supervisor is not None:
         import numpy as np
 
@@ -77,7 +82,7 @@ def run(args) -> int:
     else:
         lap = f", mean lap {result['mean_lap_time_s']} s" if result["laps"] else ""
         print(f"{result['map']}: {args.policy}, {result['steps']} steps, {result['collisions']} collisions, "
-              f"{result['laps']} laps{lap}, {result['progress_m']} m")
+              f"{result['laps']} laps{lap}, {result['progress_m']} m, mean speed {result['mean_speed_mps']} m/s")
         if supervisor is not None:
             print(f"supervisor: {result['interventions']} interventions ({result['interventions_per_lap']} per lap), "
                   f"{result['emergencies']} emergencies, agent's own action {100 * result['agent_action_fraction']:.1f} %"
