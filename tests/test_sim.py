@@ -66,6 +66,23 @@ def test_a_fixed_speed_driver_reports_its_speed_and_the_laps_it_drove():
     assert result["mean_speed_mps"] == pytest.approx(2.0)
 
 
+def test_the_breaking_agents_drive_a_speed_range_when_given_one():
+    """random: uniform speeds in the range; bang-bang and full-speed: its top; without a
+    range, all three leave the car at its constant speed (random's steering sequence as
+    before, so the 2 m/s safety figures stand)."""
+    track = builtin_track()
+    info = {"pose": track.start_pose(), "speed": 2.0}
+    rand = make_driver("random", track, seed=0, speeds=(2.0, 8.0))
+    speeds = [rand.speed(info) for _ in range(200)]
+    assert 2.0 <= min(speeds) < 2.5 and 7.5 < max(speeds) <= 8.0
+    assert make_driver("bang-bang", track, seed=0, speeds=(2.0, 8.0)).speed(info) == 8.0
+    assert make_driver("full-speed", track, seed=0, speeds=(2.0, 8.0)).speed(info) == 8.0
+    for name in ("random", "bang-bang", "full-speed"):
+        assert make_driver(name, track, seed=0).speed(info) is None
+    plain, ranged = make_driver("random", track, seed=4), make_driver("full-speed", track, seed=4)
+    assert [plain.act(None, info) for _ in range(5)] == [ranged.act(None, info) for _ in range(5)]
+
+
 def test_viable_sim_refuses_a_raceline_it_cannot_drive(tmp_path):
     """The built-in track has no raceline; a fixed-speed kernel cannot govern the
     raceline's speeds: one line each, exit 2."""

@@ -1,9 +1,10 @@
 """Scripted drivers for `viable sim`: the first driver (pure pursuit), the racing
 reference (pure pursuit on the raceline at its speed profile) and agents meant to break
-the supervisor (random, bang-bang, straight).
+the supervisor (random, bang-bang, full-speed, straight).
 
 A driver's `act(obs, info)` is the steering angle; `speed(info)` the speed target, None
-for the car's constant speed (every driver but `raceline` drives at that).
+for the car's constant speed (`raceline` drives its profile; `random`, `bang-bang` and
+`full-speed` a speed range when given one).
 """
 
 from __future__ import annotations
@@ -36,21 +37,35 @@ class Straight(Driver):
 
 
 class RandomSteer(Driver):
-    """A uniformly random steering angle every step."""
+    """A uniformly random steering angle every step; with a speed range (lo, hi), a
+    uniformly random speed too (`top`: always the top speed)."""
 
-    def __init__(self, max_steer: float, rng: np.random.Generator):
-        self.max_steer, self.rng = max_steer, rng
+    def __init__(self, max_steer: float, rng: np.random.Generator, speeds: tuple[float, float] | None = None,
+                 top: bool = False):
+        self.max_steer, self.rng, self.speeds, self.top = max_steer, rng, speeds, top
 
     def act(self, obs, info) -> float:
         return float(self.rng.uniform(-self.max_steer, self.max_steer))
 
+    def speed(self, info) -> float | None:
+        if self.speeds is None:
+            return None
+        lo, hi = self.speeds
+        return hi if self.top else float(self.rng.uniform(lo, hi))
+
 
 class BangBang(Driver):
-    """Full lock, switching sides at random (on average every `mean_hold` steps)."""
+    """Full lock, switching sides at random (on average every `mean_hold` steps), at the
+    top of the speed range where there is one."""
 
-    def __init__(self, max_steer: float, rng: np.random.Generator, mean_hold: float = 5.0):
+    def __init__(self, max_steer: float, rng: np.random.Generator, mean_hold: float = 5.0,
+                 speeds: tuple[float, float] | None = None):
         self.max_steer, self.rng, self.p_switch = max_steer, rng, 1.0 / mean_hold
         self.side = 1.0
+        self.top_speed = speeds[1] if speeds is not None else None
+
+    def speed(self, info) -> float | None:
+        return self.top_speed
 
     def reset(self) -> None:
         self.side = 1.0 if self.rng.random() < 0.5 else -1.0
@@ -111,20 +126,22 @@ class RacelineDriver(PurePursuitDriver):
         return speed if self.joined else min(speed, self.settle_speed)
 
 
-DRIVERS = ("pure-pursuit", "raceline", "random", "bang-bang", "straight")
+DRIVERS = ("pure-pursuit", "raceline", "random", "bang-bang", "full-speed", "straight")
 
 
 def make_driver(name: str, track: Track, seed: int | None = None,
-                vehicle: VehicleParams = VehicleParams()):
+                vehicle: VehicleParams = VehicleParams(), speeds: tuple[float, float] | None = None):
+    """`speeds` (lo, hi): the range `random`, `bang-bang` and `full-speed` drive in (a
+    racing kernel's); None: the car's constant speed, where `full-speed` is `random`."""
     rng = np.random.default_rng(seed)
     if name == "pure-pursuit":
         return PurePursuitDriver(track)
     if name == "raceline":
         return RacelineDriver(track)
-    if name == "random":
-        return RandomSteer(vehicle.s_max, rng)
+    if name in ("random", "full-speed"):
+        return RandomSteer(vehicle.s_max, rng, speeds, top=name == "full-speed")
     if name == "bang-bang":
-        return BangBang(vehicle.s_max, rng)
+        return BangBang(vehicle.s_max, rng, speeds=speeds)
     if name == "straight":
         return Straight()
     raise ValueError(f"unknown driver {name!r}; choose from {', '.join(DRIVERS)}")
