@@ -54,3 +54,18 @@ def footprint_collides(dist, res, x, y, yaw, half_length, half_width):
                 continue
             return True
     return False
+
+
+def map_frame(track, half_length: float, half_width: float) -> tuple:
+    """What `collides_at` needs to test a world-frame pose on `track`'s grid: the map
+    origin (x, y, cos and sin of its yaw, the yaw) and the footprint's half extents."""
+    ox, oy, yaw0 = (float(v) for v in track.origin)
+    return (ox, oy, math.cos(yaw0), math.sin(yaw0), yaw0, float(half_length), float(half_width))
+
+
+@numba.njit(cache=True)
+def collides_at(dist, res, frame, x, y, yaw):
+    """`footprint_collides` for a world-frame pose (`frame` from `map_frame`)."""
+    ox, oy, c, sn, yaw0, half_length, half_width = frame
+    dx, dy = x - ox, y - oy
+    return footprint_collides(dist, res, c * dx + sn * dy, -sn * dx + c * dy, yaw - yaw0, half_length, half_width)

@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, fields
 import numba
 import numpy as np
 
+from shared.collision import collides_at
+
 X, Y, STEER, SPEED, YAW, YAW_RATE, SLIP = range(7)
 STATE_SIZE = 7
 
@@ -180,6 +182,22 @@ def advance(state, steer_targets, speed_target, p, dt, integrator):
     k = np.empty((5, STATE_SIZE))
     for i in range(steer_targets.shape[0]):
         _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
+
+
+@numba.njit(cache=True)
+def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator, dist, res, frame, trace):
+    """`advance`, testing the footprint against the walls after every physics step; stops
+    at the first step whose footprint touches a wall and returns its index (-1: none did),
+    so a crash is seen where it happens, however far the car moves per agent step.
+    `trace[i]` is the state after step i, for the steps run; `dist`, `res` and `frame`
+    are `collides_at`'s."""
+    k = np.empty((5, STATE_SIZE))
+    for i in range(steer_targets.shape[0]):
+        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
+        trace[i] = state
+        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
+            return i
+    return -1
 
 
 @numba.njit(cache=True)

@@ -30,7 +30,7 @@ import numpy as np
 
 from kernels.check import check_start
 from kernels.kernel import Kernel, MapInfo, contains
-from shared.collision import footprint_collides
+from shared.collision import collides_at, map_frame
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import (INTEGRATORS, SLIP, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold,
@@ -102,13 +102,11 @@ def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, perio
     """Lower is better: the period at which holding `target` gets back into the kernel, or
     past `periods` less the periods it stays clear of walls."""
     s = state.copy()
-    ox, oy, c, sn, yaw0, half_len, half_wid = frame
     for k in range(periods):
         hold(s, target, speed, p, dt, n, integrator)
         if contains(lut, s[X], s[Y], s[YAW], s[STEER]):
             return k
-        dx, dy = s[X] - ox, s[Y] - oy
-        if footprint_collides(dist, res, c * dx + sn * dy, -sn * dx + c * dy, s[YAW] - yaw0, half_len, half_wid):
+        if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
             return 2 * periods - k
     return periods
 
@@ -231,9 +229,7 @@ class Supervisor:
         self._n = int(round(config.horizon / config.physics_dt))
         self._periods = 2 if config.second_check else 1
         self._integrator = INTEGRATORS[config.integrator]
-        ox, oy, yaw0 = track.origin
-        self._frame = (ox, oy, float(np.cos(yaw0)), float(np.sin(yaw0)), yaw0,
-                       vehicle.length / 2, vehicle.width / 2)
+        self._frame = map_frame(track, vehicle.length / 2, vehicle.width / 2)
         self._dist = track.distance
         self.reset()
 

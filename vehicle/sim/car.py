@@ -1,8 +1,11 @@
 """The simulated F1Tenth car with a Gymnasium-style API (no gymnasium needed).
 
 One `step` is one agent step (0.1 s): the steering action is held for 10 physics steps
-of the shared vehicle model at a constant speed target, then the LiDAR scans, the
-footprint is tested against the map and progress along the centerline is updated.
+of the shared vehicle model at a constant speed target, the footprint tested against the
+map after every one of them, then the LiDAR scans and progress along the centerline is
+updated.  A crash ends the step at the physics step that hit, so the car is reported at
+the wall (at most one physics step, speed x 0.01 s, inside it) and a car moving 0.8 m
+per agent step at 8 m/s cannot pass a corner between two tests.
 """
 
 from __future__ import annotations
@@ -14,9 +17,9 @@ import numpy as np
 
 from shared.observation import beam_indices, observe
 from shared.track import LapCounter, Track
-from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleParams, advance,
-                                  initial_state)
-from shared.collision import footprint_collides
+from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, VehicleParams,
+                                  advance_until_contact, initial_state)
+from shared.collision import footprint_collides, map_frame
 from vehicle.sim.lidar import Lidar, step_grid
 
 
@@ -70,6 +73,8 @@ class SimCar:
         self._dist = track.distance
         self.grid = step_grid(track.free)
         self._half_len, self._half_wid = vehicle.length / 2, vehicle.width / 2
+        self._frame = map_frame(track, self._half_len, self._half_wid)
+        self._trace = np.empty((config.substeps, STATE_SIZE))
         self.laps = LapCounter(track.length)
         self.rng = np.random.default_rng()
         self.state = initial_state(*track.start_pose(), speed=config.speed)
@@ -107,7 +112,8 @@ class SimCar:
         speed = cfg.speed if speed is None or not math.isfinite(speed) else float(speed)
         targets = np.concatenate([self._pending, np.full(cfg.substeps, steer)])
         self._pending = targets[cfg.substeps:]
-        advance(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt, self._integrator)
+        hit = advance_until_contact(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt,
+                                    self._integrator, self._dist, self.track.resolution, self._frame, self._trace)
         self.steps += 1
         self.time += cfg.agent_dt
 
@@ -116,7 +122,7 @@ class SimCar:
         if lap:
             lap_time = self.time - self._lap_start
             self._lap_start = self.time
-        self.collided = self._collides()
+        self.collided = hit >= 0
         obs = self._sense()
         reward = (-1.0 if self.collided else self._reward_progress()) + (1.0 if lap else 0.0)
         truncated = bool(cfg.max_steps and self.steps >= cfg.max_steps)
