@@ -1,8 +1,8 @@
 """The kernel for a map: a kernel file checked against it, or one built for it and cached.
 
-Built kernels are cached by the map's content (occupancy grid and centerline) and the
-kernel parameters, under $VIABLE_CACHE (default ~/.cache/viable/kernels), so a second
-run on the same map starts at once.  Kernels are never written into the repository.
+Built kernels are cached by the map's content (occupancy grid and centerline), the
+kernel parameters and the vehicle model's revision, under $VIABLE_CACHE (default
+~/.cache/viable/kernels), so a second run on the same map starts at once.  Kernels are never written into the repository.
 The car's commands (a simulated car without a kernel file) and the learner's use it
 alike; `vehicle.supervisor.supervisor_for` wraps it in the supervisor.
 """
@@ -16,6 +16,7 @@ from pathlib import Path
 
 from shared.errors import InputError
 from shared.track import Track
+from shared.vehicle_model import MODEL_REVISION
 
 
 def cache_dir() -> Path:
@@ -43,7 +44,7 @@ def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float
     if kernel_path is not None:
         return load_kernel(kernel_path, track)
     params = KernelParams(speed=speed)
-    key = hashlib.sha256(json.dumps(params.to_dict() if hasattr(params, "to_dict") else repr(params),
+    key = hashlib.sha256(json.dumps({"params": params.to_dict(), "model": MODEL_REVISION},
                                     sort_keys=True, default=str).encode()).hexdigest()[:12]
     folder = Path(cache) if cache is not None else cache_dir()
     path = folder / f"{track.name}-{_track_digest(track)}-{key}.kernel"

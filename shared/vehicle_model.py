@@ -7,6 +7,11 @@ State (gym order): x, y, steering angle, speed, yaw, yaw rate, slip angle.
 Input per physics step: a steering target and a speed target; the controllers turn
 them into a steering rate and an acceleration within the car's limits.  Below
 `v_kinematic` the kinematic model replaces the dynamic one (its 1/v terms blow up).
+
+The gym's tyres are linear and never saturate; here each axle's lateral force stops at
+its share of the friction circle and the yaw rate at mu g / v (docs/safety.md, "The
+friction limit"), so at speed the car slides wide instead of cornering at several g.
+Below the limit (every state of the 2 m/s car) the gym's arithmetic runs unchanged.
 """
 
 from __future__ import annotations
@@ -24,6 +29,10 @@ STATE_SIZE = 7
 
 RK4, EULER = 0, 1
 INTEGRATORS = {"rk4": RK4, "euler": EULER}
+
+# Goes up whenever the model's equations change, so that kernels cached with another are
+# built again (2: the friction limit; the same transitions as 1 at 2 m/s, not at speed).
+MODEL_REVISION = 2
 
 # The fastest constant speed (m/s) any command accepts.  The car drives one fixed speed,
 # the kernel's, and the agent sees 10 m of LiDAR (one second at this speed) while a
@@ -110,16 +119,56 @@ def _constrain(state, sv, acc, p):
         acc = 0.0
     else:
         acc = min(pos_limit, max(-p[_AMAX], acc))
-    return sv, acc
+    limit = p[_MU] * _G           # the tyres cannot push the car along harder than friction either
+    return sv, min(limit, max(-limit, acc))
 
 
 @numba.njit(cache=True)
-def derivatives(state, sv, acc, p, out):
-    """d(state)/dt of the single-track model into `out` (kinematic at low speed)."""
+def lateral_grip(acc, mu):
+    """The part of the friction circle left for cornering while accelerating at `acc`: each
+    axle's lateral force is at most mu * its load * this."""
+    used = acc / (mu * _G)
+    return math.sqrt(max(0.0, 1.0 - used * used))
+
+
+@numba.njit(cache=True)
+def yaw_rate_limit(v, p):
+    """The fastest the car turns at speed v: lateral acceleration v * yaw rate = mu g."""
+    return p[_MU] * _G / max(abs(v), 1e-9)
+
+
+@numba.njit(cache=True)
+def _slip_angles(state, p):
+    """Front and rear tyre slip angles of the dynamic model."""
+    steer, v, r, beta = state[STEER], state[SPEED], state[YAW_RATE], state[SLIP]
+    return steer - beta - p[_LF] * r / v, p[_LR] * r / v - beta
+
+
+@numba.njit(cache=True)
+def grip_used(state, acc, p):
+    """How much of the grip left by `lateral_grip` the state asks of its tyres: the larger
+    axle's |C_S * slip angle| (kinematic regime: |v * yaw rate| / mu g) over it.  Up to 1
+    the linear tyres hold; past 1 their forces saturate."""
+    grip = lateral_grip(acc, p[_MU])
+    v = state[SPEED]
+    if abs(v) < p[_VKIN]:
+        demand = abs(v * v / (p[_LF] + p[_LR]) * math.tan(state[STEER])) / (p[_MU] * _G)
+    else:
+        slip_front, slip_rear = _slip_angles(state, p)
+        demand = max(abs(p[_CSF] * slip_front), abs(p[_CSR] * slip_rear))
+    return demand / grip if grip > 0.0 else (math.inf if demand > 0.0 else 0.0)
+
+
+@numba.njit(cache=True)
+def _derivatives(state, sv, acc, p, out, saturate):
+    """`derivatives`; with `saturate` False, the gym's linear tyres everywhere (the
+    affine model `steady_state` solves)."""
     sv, acc = _constrain(state, sv, acc, p)
     steer, v, yaw, r, beta = state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
     lf, lr = p[_LF], p[_LR]
     lwb = lf + lr
+    mu = p[_MU]
+    grip = lateral_grip(acc, mu) if saturate else math.inf
     out[STEER] = sv
     out[SPEED] = acc
     if abs(v) < p[_VKIN]:
@@ -128,19 +177,44 @@ def derivatives(state, sv, acc, p, out):
         out[YAW] = v / lwb * math.tan(steer)
         out[YAW_RATE] = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
         out[SLIP] = 0.0
+        if abs(v * out[YAW]) > mu * _G * grip:       # past the grip: turn at mu g, no tighter
+            out[YAW] = math.copysign(mu * _G * grip / abs(v), out[YAW])
+            out[YAW_RATE] = 0.0
         return
-    mu, csf, csr, h, m, inertia = p[_MU], p[_CSF], p[_CSR], p[_H], p[_M], p[_I]
+    csf, csr, h, m, inertia = p[_CSF], p[_CSR], p[_H], p[_M], p[_I]
     front = csf * (_G * lr - acc * h)
     rear = csr * (_G * lf + acc * h)
     out[X] = v * math.cos(beta + yaw)
     out[Y] = v * math.sin(beta + yaw)
     out[YAW] = r
-    out[YAW_RATE] = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
-                     + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
-                     + mu * m / (inertia * lwb) * lf * front * steer)
-    out[SLIP] = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
-                 - mu / (v * lwb) * (rear + front) * beta
-                 + mu / (v * lwb) * front * steer)
+    slip_front, slip_rear = _slip_angles(state, p)
+    if abs(csf * slip_front) <= grip and abs(csr * slip_rear) <= grip:
+        # linear tyres: the gym's expressions as they were, so below the limit nothing changes
+        out[YAW_RATE] = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
+                         + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
+                         + mu * m / (inertia * lwb) * lf * front * steer)
+        out[SLIP] = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
+                     - mu / (v * lwb) * (rear + front) * beta
+                     + mu / (v * lwb) * front * steer)
+    else:
+        # saturated: an axle's lateral force per unit mass, mu / lwb * (C_S * load term) * slip,
+        # stops where C_S * |slip| = grip, i.e. at mu * its load * grip; so |a_y| <= mu g grip
+        limit_f, limit_r = grip / csf, grip / csr
+        force_f = mu / lwb * front * min(limit_f, max(-limit_f, slip_front))
+        force_r = mu / lwb * rear * min(limit_r, max(-limit_r, slip_rear))
+        out[YAW_RATE] = m / inertia * (lf * force_f - lr * force_r)
+        out[SLIP] = (force_f + force_r) / v - r
+    if saturate and abs(r) >= yaw_rate_limit(v, p) and out[YAW_RATE] * r > 0.0:
+        # with both axles at their limit the yaw moment vanishes at any yaw rate, so a yaw
+        # rate overshot at turn-in would stay and spin the car; it is held at the path's
+        out[YAW_RATE] = 0.0
+
+
+@numba.njit(cache=True)
+def derivatives(state, sv, acc, p, out):
+    """d(state)/dt of the single-track model into `out` (kinematic at low speed), tyre
+    forces limited by the friction circle."""
+    _derivatives(state, sv, acc, p, out, True)
 
 
 @numba.njit(cache=True)
@@ -165,8 +239,11 @@ def _step(state, steer_target, speed_target, p, dt, integrator, k):
         derivatives(tmp, sv, acc, p, k4)
         for i in range(STATE_SIZE):
             state[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-    # integration can step a hair past the limit; the car's steering cannot
+    # integration can step a hair past the limits; the car's steering and grip cannot
     state[STEER] = min(p[_SMAX], max(p[_SMIN], state[STEER]))
+    limit = yaw_rate_limit(state[SPEED], p)
+    if abs(state[YAW_RATE]) > limit and abs(state[SPEED]) >= p[_VKIN]:
+        state[YAW_RATE] = math.copysign(limit, state[YAW_RATE])
 
 
 @numba.njit(cache=True)
@@ -235,24 +312,40 @@ def steady_state(x, y, yaw, speed, steer, p):
 
     A localiser reports pose, speed and steering but not yaw rate or slip; the kernel's
     transitions and the supervisor's prediction both start from this state, so they agree.
+
+    Past the friction limit both axles saturate together and the model is at rest at yaw
+    rate mu g / v with any slip angle beyond both axles' limits: the one where the nearer
+    axle just reaches its limit is taken, which is where a cornering car settles.
     """
     state = np.zeros(STATE_SIZE)
     state[X], state[Y], state[YAW], state[SPEED], state[STEER] = x, y, yaw, speed, steer
+    limit = p[_MU] * _G
     if abs(speed) < p[_VKIN]:
         state[YAW_RATE] = speed / (p[_LF] + p[_LR]) * math.tan(steer)
+        if abs(speed * state[YAW_RATE]) > limit:
+            state[YAW_RATE] = math.copysign(limit / abs(speed), state[YAW_RATE])
         return state
     # yaw-rate and slip derivatives are affine in (yaw rate, slip): solve d/dt = 0
     d0 = np.empty(STATE_SIZE)
     dr = np.empty(STATE_SIZE)
     db = np.empty(STATE_SIZE)
-    derivatives(state, 0.0, 0.0, p, d0)
+    _derivatives(state, 0.0, 0.0, p, d0, False)
     state[YAW_RATE] = 1.0
-    derivatives(state, 0.0, 0.0, p, dr)
+    _derivatives(state, 0.0, 0.0, p, dr, False)
     state[YAW_RATE], state[SLIP] = 0.0, 1.0
-    derivatives(state, 0.0, 0.0, p, db)
+    _derivatives(state, 0.0, 0.0, p, db, False)
     a11, a12 = dr[YAW_RATE] - d0[YAW_RATE], db[YAW_RATE] - d0[YAW_RATE]
     a21, a22 = dr[SLIP] - d0[SLIP], db[SLIP] - d0[SLIP]
     det = a11 * a22 - a12 * a21
     state[YAW_RATE] = (-d0[YAW_RATE] * a22 + d0[SLIP] * a12) / det
     state[SLIP] = (-d0[SLIP] * a11 + d0[YAW_RATE] * a21) / det
+    if abs(speed * state[YAW_RATE]) > limit:
+        # at the limit (the linear solution asks both axles for the same share of grip)
+        side = math.copysign(1.0, speed * state[YAW_RATE])
+        r = side * limit / speed
+        lf, lr = p[_LF], p[_LR]
+        front_edge = steer - lf * r / speed - side / p[_CSF]     # slip at which each axle reaches it
+        rear_edge = lr * r / speed - side / p[_CSR]
+        state[YAW_RATE] = r
+        state[SLIP] = min(front_edge, rear_edge) if side > 0 else max(front_edge, rear_edge)
     return state

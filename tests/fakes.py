@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.policy import PolicyWeights, layer_names, mlp_architecture
-from shared.vehicle_model import RK4, VehicleParams, advance, initial_state
+from shared.vehicle_model import RK4, VehicleParams, advance, steady_state
 from vehicle.pure_pursuit import PurePursuit
 from shared.collision import footprint_collides
 
@@ -52,7 +52,9 @@ class LookaheadSupervisor:
                                        float(state[4] - t.origin[2]), self.half_len, self.half_wid))
 
     def _safe(self, pose, speed, steering, action) -> bool:
-        state = initial_state(*pose, speed=speed, steer=steering)
+        # from steady cornering, as the real supervisor predicts: a state at full lock with no
+        # yaw rate asks the front tyres for more than their grip
+        state = steady_state(*(float(v) for v in pose), float(speed), float(steering), self.params)
         follow = PurePursuit(self.track)
         follow.hint = self.pp.hint
         u = action

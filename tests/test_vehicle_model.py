@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from shared.vehicle_model import (EULER, RK4, SPEED, STEER, X, Y, YAW, VehicleParams, advance,
-                                  initial_state, rollout)
+from shared.vehicle_model import (EULER, RK4, SLIP, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, _derivatives,
+                                  advance, derivatives, grip_used, initial_state, rollout, steady_state,
+                                  yaw_rate_limit)
 
 P = VehicleParams()
 PA = P.array()
@@ -87,3 +88,81 @@ def test_lower_friction_widens_the_turn_at_speed():
     grip = rollout(initial_state(0, 0, 0, speed=4.0), 0.3, 4.0, PA, 0.01, 300, RK4)
     slip = rollout(initial_state(0, 0, 0, speed=4.0), 0.3, 4.0, slippery, 0.01, 300, RK4)
     assert _fit_circle(slip[150:, :2]) > _fit_circle(grip[150:, :2])
+
+
+def test_the_gyms_parameters():
+    # f1tenth_gym's vehicle: mu 1.0489, a_max 9.51 m/s^2 falling as a_max * v_switch / v
+    # above v_switch 7.319 m/s, steering rate 3.2 rad/s
+    assert (P.mu, P.a_max, P.v_switch, P.sv_max, P.sv_min) == (1.0489, 9.51, 7.319, 3.2, -3.2)
+    out = np.empty(7)
+    for speed, most in ((5.0, P.a_max), (10.0, P.a_max * P.v_switch / 10.0)):
+        derivatives(initial_state(0, 0, 0, speed=speed), 0.0, 100.0, PA, out)
+        assert out[SPEED] == pytest.approx(most)
+
+
+MU_G = P.mu * 9.81
+
+
+def _path_acceleration(states: np.ndarray, speed: float) -> np.ndarray:
+    """The lateral acceleration of the path: speed x the turn rate of the velocity's heading."""
+    course = states[:, YAW] + states[:, SLIP]
+    return speed * np.diff(course) / 0.01
+
+
+@pytest.mark.parametrize("speed", [4.0, 5.0, 8.0])
+@pytest.mark.parametrize("friction", [1.0, 0.5])
+@pytest.mark.parametrize("start", [0.0, P.s_min])
+def test_cornering_never_exceeds_the_friction_limit(speed, friction, start):
+    # the gym's linear tyres corner at 2.5 g at 5 m/s and 5 g at 8 m/s at full lock
+    p = P.replace(mu=P.mu * friction).array()
+    limit = MU_G * friction
+    states = rollout(steady_state(0, 0, 0, speed, start, p), P.s_max, speed, p, 0.01, 400, RK4)
+    assert np.abs(_path_acceleration(states, speed)).max() <= limit * (1 + 1e-6)
+    assert np.abs(states[:, YAW_RATE]).max() <= limit / speed * (1 + 1e-12)
+    # it slides wide, on a circle no tighter than v^2 / (mu g), without spinning
+    assert _fit_circle(states[200:, :2]) == pytest.approx(speed ** 2 / limit, rel=0.01)
+    assert np.abs(states[:, SLIP]).max() < 0.2
+    assert states[-1, YAW_RATE] == pytest.approx(limit / speed)
+
+
+@pytest.mark.parametrize("friction", [1.0, 0.9])
+def test_at_2_m_s_the_tyres_never_reach_the_limit_so_the_model_is_the_gyms(friction):
+    # lock to lock and back, the hardest the 2 m/s car can ask of its tyres: below the
+    # limit the linear branch runs, i.e. the gym's arithmetic, bit for bit
+    p = P.replace(mu=P.mu * friction).array()
+    linear, out = np.empty(7), np.empty(7)
+    state = steady_state(0.0, 0.0, 0.0, 2.0, P.s_min, p)
+    worst = 0.0
+    for target in (P.s_max, P.s_min, P.s_max, 0.0):
+        for s in rollout(state, target, 2.0, p, 0.01, 50, RK4):
+            worst = max(worst, grip_used(s, 0.0, p))
+            assert abs(s[YAW_RATE]) < 0.6 * yaw_rate_limit(2.0, p)
+            for sv in (-3.2, 0.0, 3.2):
+                derivatives(s, sv, 0.0, p, out)
+                _derivatives(s, sv, 0.0, p, linear, False)
+                assert np.array_equal(out, linear)
+        state = s
+    assert worst < 0.8            # 0.72 of the grip at the gym's friction, 0.77 at 90 % of it
+
+
+def test_steady_state_at_the_limit_is_at_rest():
+    out = np.empty(7)
+    for speed, steer in ((8.0, 0.4), (5.0, -0.3), (2.0, 0.4)):
+        state = steady_state(0.0, 0.0, 0.0, speed, steer, PA)
+        assert abs(speed * state[YAW_RATE]) <= MU_G * (1 + 1e-12)
+        derivatives(state, 0.0, 0.0, PA, out)
+        assert abs(out[YAW_RATE]) < 1e-9 and abs(out[SLIP]) < 1e-9
+    # past the limit: the front slides, the rear is just at its limit
+    state = steady_state(0.0, 0.0, 0.0, 8.0, 0.4, PA)
+    assert grip_used(state, 0.0, PA) > 1.0
+    assert P.C_Sr * (P.lr * state[YAW_RATE] / 8.0 - state[SLIP]) == pytest.approx(1.0)
+
+
+def test_acceleration_is_limited_by_friction_too():
+    slippery = P.replace(mu=P.mu * 0.5).array()       # mu g 5.1 m/s^2, below a_max
+    speed = np.concatenate([[0.0], rollout(initial_state(0, 0, 0), 0.0, 5.0, slippery, 0.01, 100, RK4)[:, SPEED]])
+    assert np.diff(speed).max() / 0.01 == pytest.approx(MU_G * 0.5)
+    # the kinematic regime turns no tighter than the grip allows either
+    icy = P.replace(mu=0.02).array()
+    states = rollout(initial_state(0, 0, 0, speed=0.4, steer=0.4), 0.4, 0.4, icy, 0.01, 100, RK4)
+    assert np.abs(_path_acceleration(states, 0.4)).max() <= 0.02 * 9.81 * (1 + 1e-9)
