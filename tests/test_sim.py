@@ -79,6 +79,40 @@ def test_steering_delay_holds_the_old_command():
     assert info["steering"] > 0.25
 
 
+def test_pose_latency_reports_the_pose_of_that_many_physics_steps_ago():
+    track = builtin_track()
+    late = SimCar(track, SimConfig(pose_latency=0.1))        # one agent step
+    now = SimCar(track)
+    driver = make_driver("pure-pursuit", track)             # on the track: no crash cuts a step short
+    _, info = late.reset(seed=0)
+    obs, now_info = now.reset(seed=0)
+    assert info["pose"] == info["true_pose"], "before the first step the car is where it starts"
+    truth = [now.true_pose()]
+    for _ in range(50):
+        action = driver.act(obs, now_info)
+        _, _, _, _, info = late.step(action)
+        obs, _, _, _, now_info = now.step(action)
+        truth.append(now_info["true_pose"])
+        assert info["true_pose"] == truth[-1], "latency changes what is reported, not the car"
+        assert info["pose"] == truth[-2]
+    # rounded to the nearest physics step: 0.034 s is 3 steps; on a straight at 2 m/s, 6 cm behind
+    assert SimConfig(pose_latency=0.034).pose_latency_steps == 3
+    car = SimCar(track, SimConfig(pose_latency=0.034))
+    _, info = car.reset(seed=0, options={"pose": (0.0, 0.0, 0.0)})
+    for _ in range(3):
+        _, _, _, _, info = car.step(0.0)
+    assert info["true_pose"][0] - info["pose"][0] == pytest.approx(0.06, abs=1e-9)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("pose_latency", -0.01), ("pose_latency", float("nan")), ("pose_latency", 1.5),
+    ("steer_delay", -1), ("steer_delay", 2.5), ("steer_delay", 101),
+])
+def test_bad_fault_knobs_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        SimConfig(**{field: value})
+
+
 def _viable(*args):
     return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=120)
 
@@ -92,6 +126,15 @@ def test_viable_sim_json():
     assert result["map"] == "builtin" and result["collisions"] == 0 and result["laps"] >= 2
 
 
+def test_viable_sim_with_a_late_pose_and_a_slow_servo():
+    out = _viable("sim", "--policy", "pure-pursuit", "--steps", "300", "--pose-latency", "0.05",
+                  "--steer-delay", "2", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["faults"]["pose_latency"] == 0.05 and result["faults"]["steer_delay"] == 2
+    assert result["collisions"] == 0 and result["progress_m"] > 50
+
+
 def test_viable_sim_straight_says_it_collided():
     out = _viable("sim", "--policy", "straight", "--steps", "300")
     assert out.returncode == 0 and "collisions" in out.stdout
@@ -102,6 +145,12 @@ def test_viable_sim_straight_says_it_collided():
     (["--map", "/no/such/map.yaml"], "/no/such/map.yaml: map file not found"),
     (["--steps", "0"], "must be > 0"),
     (["--policy", "teleport"], "invalid choice"),
+    (["--pose-latency", "-0.1"], "argument --pose-latency: must be a finite number in [0, 1] s, got -0.1"),
+    (["--pose-latency", "inf"], "argument --pose-latency: must be a finite number"),
+    (["--pose-latency", "2"], "argument --pose-latency: must be a finite number in [0, 1] s, got 2"),
+    (["--steer-delay", "-1"], "argument --steer-delay: must be a whole number in [0, 100] physics steps"),
+    (["--steer-delay", "0.5"], "argument --steer-delay: must be a whole number"),
+    (["--steer-delay", "1000"], "argument --steer-delay: must be a whole number in [0, 100]"),
 ])
 def test_viable_sim_bad_input_exits_2_with_one_line(args, needle):
     out = _viable("sim", *args)

@@ -11,6 +11,7 @@ per agent step at 8 m/s cannot pass a corner between two tests.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,12 @@ from shared.collision import footprint_collides, map_frame
 from vehicle.sim.lidar import Lidar, step_grid
 
 
+# The fault knobs' ranges: a localiser a second late, or a servo a second behind, is
+# broken rather than slow (and the history either keeps is bounded).
+MAX_POSE_LATENCY = 1.0            # s
+MAX_STEER_DELAY = 100             # physics steps
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """How the simulated car and its sensors behave.  Noise and friction knobs exist to
@@ -32,13 +39,14 @@ class SimConfig:
     physics_dt: float = 0.01      # s
     agent_dt: float = 0.1         # s, the planner period
     integrator: str = "rk4"       # or "euler"
-    steer_delay: int = 0          # physics steps between command and steering servo
+    steer_delay: int = 0          # physics steps between command and steering servo (the gym's: 2)
     lidar_beams: int = 1080
     lidar_fov: float = 4.7        # rad
     lidar_range: float = 30.0     # m
     lidar_noise: float = 0.01     # m, Gaussian
     pose_noise: float = 0.0       # m, Gaussian on the reported position
     heading_noise: float = 0.0    # rad, Gaussian on the reported heading
+    pose_latency: float = 0.0     # s: the reported pose is the true one this long ago (whole physics steps)
     friction_scale: float = 1.0   # the car's mu relative to the model's
     max_steps: int = 0            # truncate an episode after this many steps (0: never)
 
@@ -48,10 +56,21 @@ class SimConfig:
         ratio = self.agent_dt / self.physics_dt
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
             raise ValueError("agent_dt must be a whole multiple of physics_dt")
+        if not (isinstance(self.steer_delay, numbers.Integral) and not isinstance(self.steer_delay, bool)
+                and 0 <= self.steer_delay <= MAX_STEER_DELAY):
+            raise ValueError(f"steer_delay must be a whole number of physics steps in [0, {MAX_STEER_DELAY}], "
+                             f"got {self.steer_delay!r}")
+        if not (math.isfinite(self.pose_latency) and 0 <= self.pose_latency <= MAX_POSE_LATENCY):
+            raise ValueError(f"pose_latency must be in [0, {MAX_POSE_LATENCY:g}] s, got {self.pose_latency!r}")
 
     @property
     def substeps(self) -> int:
         return int(round(self.agent_dt / self.physics_dt))
+
+    @property
+    def pose_latency_steps(self) -> int:
+        """The pose latency in physics steps, rounded to the nearest."""
+        return int(round(self.pose_latency / self.physics_dt))
 
 
 class SimCar:
@@ -60,7 +79,7 @@ class SimCar:
 
     The reward is the conventional one (progress / track length, +1 per lap, -1 on a
     crash); supervised training ignores it.  `info["pose"]` is what a localiser would
-    report (with pose noise); `info["true_pose"]` is the ground truth.
+    report (`pose_latency` old, with pose noise); `info["true_pose"]` is the ground truth.
     """
 
     def __init__(self, track: Track, config: SimConfig = SimConfig(),
@@ -91,6 +110,9 @@ class SimCar:
         self.state = initial_state(x, y, yaw, speed=options.get("speed", self.config.speed),
                                    steer=options.get("steering", 0.0))
         self._pending = np.full(self.config.steer_delay, self.state[STEER])
+        # true poses of the last pose_latency_steps + 1 physics steps, oldest first (before
+        # the reset the car is taken to have been where it starts)
+        self._poses = np.tile([x, y, yaw], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
         self.steps = 0
         self.time = 0.0
         self._lap_start = 0.0
@@ -114,6 +136,9 @@ class SimCar:
         self._pending = targets[cfg.substeps:]
         hit = advance_until_contact(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt,
                                     self._integrator, self._dist, self.track.resolution, self._frame, self._trace)
+        if cfg.pose_latency_steps:
+            ran = self._trace[:cfg.substeps if hit < 0 else hit + 1]
+            self._poses = np.concatenate([self._poses, ran[:, [X, Y, YAW]]])[-len(self._poses):]
         self.steps += 1
         self.time += cfg.agent_dt
 
@@ -157,8 +182,8 @@ class SimCar:
         return float(self.state[X]), float(self.state[Y]), float(self.state[YAW])
 
     def measured_pose(self) -> tuple[float, float, float]:
-        x, y, yaw = self.true_pose()
         cfg = self.config
+        x, y, yaw = (float(v) for v in self._poses[0]) if cfg.pose_latency_steps else self.true_pose()
         if cfg.pose_noise > 0:
             x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
         if cfg.heading_noise > 0:

@@ -90,6 +90,22 @@ def positive_int(text: str) -> int:
     return value
 
 
+def int_arg(low: int, high: int, unit: str = ""):
+    """An argparse type: a whole number in [low, high], refused where it is parsed, in a
+    message naming the flag."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be a whole number in [{low}, {high}]{unit}, got {text!r}")
+        return value
+
+    return parse
+
+
 def tcp_port(text: str) -> int:
     value = int(text)
     if not 0 < value < 65536:

@@ -1,13 +1,16 @@
 """`viable sim`: drive one simulated car with a scripted driver and report what happened,
-optionally under the supervisor, with the faults a real car has (noise, less grip)."""
+optionally under the supervisor, with the faults a real car has (noise, less grip, a late
+pose, a slow steering servo)."""
 
 from __future__ import annotations
 
 import argparse
 
 from shared.vehicle_model import MAX_SPEED
-from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_float,
-                                    positive_float, positive_int, progress, speed_arg, track_source)
+from vehicle.sim.car import MAX_POSE_LATENCY, MAX_STEER_DELAY
+from viable.commands.common import (Parser, add_map_argument, emit_json, float_arg, int_arg, load_map, map_name,
+                                    non_negative_float, positive_float, positive_int, progress, speed_arg,
+                                    track_source)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="σ of the Gaussian noise on each LiDAR range, m (default: 0.01)")
     faults.add_argument("--friction-scale", type=positive_float, default=1.0, metavar="X",
                         help="the car's tyre friction relative to the model's (default: 1.0)")
+    faults.add_argument("--pose-latency", type=float_arg(0, MAX_POSE_LATENCY, unit=" s"), default=0.0, metavar="S",
+                        help="the reported pose is the true one S seconds old, to the nearest 0.01 s physics step "
+                             f"(at most {MAX_POSE_LATENCY:g}; default: 0)")
+    faults.add_argument("--steer-delay", type=int_arg(0, MAX_STEER_DELAY, unit=" physics steps"), default=0,
+                        metavar="N", help="physics steps (0.01 s) between a steering command and the servo "
+                                          f"(the F1Tenth gym's: 2; at most {MAX_STEER_DELAY}; default: 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -46,7 +55,8 @@ def run(args) -> int:
     source = track_source(args)
     track = load_map(source)
     config = SimConfig(speed=args.speed, pose_noise=args.pose_noise, heading_noise=args.heading_noise,
-                       lidar_noise=args.lidar_noise, friction_scale=args.friction_scale)
+                       lidar_noise=args.lidar_noise, friction_scale=args.friction_scale,
+                       pose_latency=args.pose_latency, steer_delay=args.steer_delay)
     supervisor, start = None, None
     if args.supervisor is not None:
         import numpy as np
@@ -71,7 +81,8 @@ def run(args) -> int:
     result = {"map": map_name(source), "policy": args.policy, "seed": args.seed,
               "track_length_m": round(track.length, 3), "supervisor": args.supervisor,
               "faults": {"pose_noise": args.pose_noise, "heading_noise": args.heading_noise,
-                         "lidar_noise": args.lidar_noise, "friction_scale": args.friction_scale}, **result}
+                         "lidar_noise": args.lidar_noise, "friction_scale": args.friction_scale,
+                         "pose_latency": args.pose_latency, "steer_delay": args.steer_delay}, **result}
     if args.json:
         emit_json(result)
     else:
