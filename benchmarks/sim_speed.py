@@ -1,5 +1,5 @@
-"""Simulator speed: agent steps per second (10 physics steps + one 1080-beam scan +
-collision + progress) and the time of one 1080-beam scan, on one core.
+"""Simulator speed: agent steps per second (10 physics steps, the footprint tested after
+each, + one 1080-beam scan + progress) and the time of one 1080-beam scan, on one core.
 
     python benchmarks/sim_speed.py [--maps DIR] [--steps N]
 
