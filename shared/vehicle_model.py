@@ -38,7 +38,7 @@ MODEL_REVISION = 2
 # the kernel's, and the agent sees 10 m of LiDAR (one second at this speed) while a
 # kernel transition holds its mode for 0.2 s: 2 m, over three car lengths, at this speed.
 # Whether a track allows a speed is the kernel's answer: one with no safe start state is
-# refused (on the built-in track that happens from about 8 m/s).
+# refused (on the built-in track that happens from about 4.5 m/s, 7 m/s with linear tyres).
 MAX_SPEED = 10.0
 
 

@@ -113,7 +113,7 @@ def _path_acceleration(states: np.ndarray, speed: float) -> np.ndarray:
 @pytest.mark.parametrize("friction", [1.0, 0.5])
 @pytest.mark.parametrize("start", [0.0, P.s_min])
 def test_cornering_never_exceeds_the_friction_limit(speed, friction, start):
-    # the gym's linear tyres corner at 2.5 g at 5 m/s and 5 g at 8 m/s at full lock
+    # the gym's linear tyres corner at 2.7 g at 5 m/s and 5.4 g at 8 m/s at full lock
     p = P.replace(mu=P.mu * friction).array()
     limit = MU_G * friction
     states = rollout(steady_state(0, 0, 0, speed, start, p), P.s_max, speed, p, 0.01, 400, RK4)
