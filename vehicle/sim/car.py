@@ -1,23 +1,33 @@
 """The simulated F1Tenth car with a Gymnasium-style API (no gymnasium needed).
 
 One `step` is one agent step (0.1 s): the steering action is held for 10 physics steps
-of the shared vehicle model at a constant speed target, then the LiDAR scans, the
-footprint is tested against the map and progress along the centerline is updated.
+of the shared vehicle model at a constant speed target, the footprint tested against the
+map after every one of them, then the LiDAR scans and progress along the centerline is
+updated.  A crash ends the step at the physics step that hit, so the car is reported at
+the wall (at most one physics step, speed x 0.01 s, inside it) and a car moving 0.8 m
+per agent step at 8 m/s cannot pass a corner between two tests.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.observation import beam_indices, observe
 from shared.track import LapCounter, Track
-from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleParams, advance,
-                                  initial_state)
-from shared.collision import footprint_collides
+from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, VehicleParams,
+                                  advance_until_contact, initial_state)
+from shared.collision import footprint_collides, map_frame
 from vehicle.sim.lidar import Lidar, step_grid
+
+
+# The fault knobs' ranges: a localiser a second late, or a servo a second behind, is
+# broken rather than slow (and the history either keeps is bounded).
+MAX_POSE_LATENCY = 1.0            # s
+MAX_STEER_DELAY = 100             # physics steps
 
 
 @dataclass(frozen=True)
@@ -29,13 +39,14 @@ class SimConfig:
     physics_dt: float = 0.01      # s
     agent_dt: float = 0.1         # s, the planner period
     integrator: str = "rk4"       # or "euler"
-    steer_delay: int = 0          # physics steps between command and steering servo
+    steer_delay: int = 0          # physics steps between command and steering servo (the gym's: 2)
     lidar_beams: int = 1080
     lidar_fov: float = 4.7        # rad
     lidar_range: float = 30.0     # m
     lidar_noise: float = 0.01     # m, Gaussian
     pose_noise: float = 0.0       # m, Gaussian on the reported position
     heading_noise: float = 0.0    # rad, Gaussian on the reported heading
+    pose_latency: float = 0.0     # s: the reported pose is the true one this long ago (whole physics steps)
     friction_scale: float = 1.0   # the car's mu relative to the model's
     max_steps: int = 0            # truncate an episode after this many steps (0: never)
 
@@ -45,10 +56,21 @@ class SimConfig:
         ratio = self.agent_dt / self.physics_dt
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
             raise ValueError("agent_dt must be a whole multiple of physics_dt")
+        if not (isinstance(self.steer_delay, numbers.Integral) and not isinstance(self.steer_delay, bool)
+                and 0 <= self.steer_delay <= MAX_STEER_DELAY):
+            raise ValueError(f"steer_delay must be a whole number of physics steps in [0, {MAX_STEER_DELAY}], "
+                             f"got {self.steer_delay!r}")
+        if not (math.isfinite(self.pose_latency) and 0 <= self.pose_latency <= MAX_POSE_LATENCY):
+            raise ValueError(f"pose_latency must be in [0, {MAX_POSE_LATENCY:g}] s, got {self.pose_latency!r}")
 
     @property
     def substeps(self) -> int:
         return int(round(self.agent_dt / self.physics_dt))
+
+    @property
+    def pose_latency_steps(self) -> int:
+        """The pose latency in physics steps, rounded to the nearest."""
+        return int(round(self.pose_latency / self.physics_dt))
 
 
 class SimCar:
@@ -57,7 +79,7 @@ class SimCar:
 
     The reward is the conventional one (progress / track length, +1 per lap, -1 on a
     crash); supervised training ignores it.  `info["pose"]` is what a localiser would
-    report (with pose noise); `info["true_pose"]` is the ground truth.
+    report (`pose_latency` old, with pose noise); `info["true_pose"]` is the ground truth.
     """
 
     def __init__(self, track: Track, config: SimConfig = SimConfig(),
@@ -70,6 +92,8 @@ class SimCar:
         self._dist = track.distance
         self.grid = step_grid(track.free)
         self._half_len, self._half_wid = vehicle.length / 2, vehicle.width / 2
+        self._frame = map_frame(track, self._half_len, self._half_wid)
+        self._trace = np.empty((config.substeps, STATE_SIZE))
         self.laps = LapCounter(track.length)
         self.rng = np.random.default_rng()
         self.state = initial_state(*track.start_pose(), speed=config.speed)
@@ -86,6 +110,9 @@ class SimCar:
         self.state = initial_state(x, y, yaw, speed=options.get("speed", self.config.speed),
                                    steer=options.get("steering", 0.0))
         self._pending = np.full(self.config.steer_delay, self.state[STEER])
+        # true poses of the last pose_latency_steps + 1 physics steps, oldest first (before
+        # the reset the car is taken to have been where it starts)
+        self._poses = np.tile([x, y, yaw], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
         self.steps = 0
         self.time = 0.0
         self._lap_start = 0.0
@@ -107,7 +134,11 @@ class SimCar:
         speed = cfg.speed if speed is None or not math.isfinite(speed) else float(speed)
         targets = np.concatenate([self._pending, np.full(cfg.substeps, steer)])
         self._pending = targets[cfg.substeps:]
-        advance(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt, self._integrator)
+        hit = advance_until_contact(self.state, targets[:cfg.substeps], speed, self.params, cfg.physics_dt,
+                                    self._integrator, self._dist, self.track.resolution, self._frame, self._trace)
+        if cfg.pose_latency_steps:
+            ran = self._trace[:cfg.substeps if hit < 0 else hit + 1]
+            self._poses = np.concatenate([self._poses, ran[:, [X, Y, YAW]]])[-len(self._poses):]
         self.steps += 1
         self.time += cfg.agent_dt
 
@@ -116,7 +147,7 @@ class SimCar:
         if lap:
             lap_time = self.time - self._lap_start
             self._lap_start = self.time
-        self.collided = self._collides()
+        self.collided = hit >= 0
         obs = self._sense()
         reward = (-1.0 if self.collided else self._reward_progress()) + (1.0 if lap else 0.0)
         truncated = bool(cfg.max_steps and self.steps >= cfg.max_steps)
@@ -151,8 +182,8 @@ class SimCar:
         return float(self.state[X]), float(self.state[Y]), float(self.state[YAW])
 
     def measured_pose(self) -> tuple[float, float, float]:
-        x, y, yaw = self.true_pose()
         cfg = self.config
+        x, y, yaw = (float(v) for v in self._poses[0]) if cfg.pose_latency_steps else self.true_pose()
         if cfg.pose_noise > 0:
             x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
         if cfg.heading_noise > 0:
