@@ -27,8 +27,14 @@ class SimPlatform:
         return self._sensors
 
     def drive(self, steering: float, speed: float | None = None) -> None:
-        _, _, _, _, info = self.car.step(steering)
-        self._sensors = self._read(info)
+        self.step(steering)
+
+    def step(self, steering: float):
+        """`drive`, returning the car's own (obs, reward, terminated, truncated, info): the
+        one step both the actor loop and the Gymnasium env take (vehicle/sim/gym_env.py)."""
+        out = self.car.step(steering)
+        self._sensors = self._read(out[4])
+        return out
 
     def close(self) -> None:
         pass

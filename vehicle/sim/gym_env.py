@@ -1,0 +1,103 @@
+"""The simulated car as a `gymnasium.Env` (the `gym` extra), for off-the-shelf RL libraries.
+
+    env = gymnasium.make("viable/F1Tenth-v0", map="M.yaml")     # registered by `import viable`
+
+One step is `SimPlatform.step`, the same call the actor loop drives through: the
+steering held for 0.1 s of the vehicle model at the fixed speed, then the scan, the
+collision test and the lap count.  The observation is our agent's (20 beams over 4.7
+rad, / 10 m, in [0, 1]); the action is the steering angle in rad, within our actor's
+range (±0.4).  The reward is the conventional one (progress / track length, +1 a lap, -1
+on a crash); `terminated` means the car hit a wall; `truncated` only comes from a
+`max_episode_steps` given to `gymnasium.make` (no time limit otherwise: a good policy
+never ends an episode).  `info` is the simulator's: pose (as localised) and true_pose,
+speed, steering, progress_m, laps, lap_completed, lap_time_s, collision, time_s, step,
+plus `reset` after a reset.
+
+`reset(seed=...)` reseeds everything random (the LiDAR noise, any pose noise), so a seed
+gives the same episode every time; `options` takes pose=(x, y, yaw), speed, steering,
+or continue=True: keep the car where it is (what `SupervisedEnv` asks after an
+intervention; a car that crashed is put back at the start anyway).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from shared.observation import OBS_BEAMS
+from shared.policy import ACTION_SCALE
+from shared.track import Track, TrackSource
+from vehicle.sim.car import SimCar, SimConfig
+from vehicle.sim.platform import SimPlatform
+from vehicle.sim.top_view import TopView
+
+
+def steering_of(action, low: float, high: float) -> float:
+    """The steering angle in an action (an array of one, or a number), clipped to
+    [low, high]; NaN reads as straight on, as in the simulator."""
+    if type(action) is np.ndarray and action.shape == (1,):      # the usual case, in a fraction of a µs
+        steer = float(action[0])
+    else:
+        steer = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
+    return min(high, max(low, steer)) if steer == steer else 0.0
+
+
+class F1TenthEnv(gymnasium.Env):
+    """The bare simulated car: no supervisor (see vehicle/sim/supervised_env.py).
+
+    `map` is a map_server YAML (its centerline beside it, or `centerline=` / `raceline=`),
+    a loaded `Track`, or None for the built-in track; a missing or malformed file is an
+    `InputError` naming it.  `sim` changes the simulator's settings (a `SimConfig` or a
+    dict of its fields: noise, friction, integrator...)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, map: str | Path | Track | None = None, centerline: str | Path | None = None,
+                 raceline: str | Path | None = None, speed: float = 2.0, sim: SimConfig | dict | None = None,
+                 render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                             f"got {render_mode!r}")
+        self.track = map if isinstance(map, Track) else TrackSource(map, centerline, raceline).load()
+        config = sim if isinstance(sim, SimConfig) else SimConfig(**(sim or {}))
+        config = replace(config, speed=float(speed), max_steps=0)    # time limits are TimeLimit's job
+        self.car = SimCar(self.track, config)
+        self.platform = SimPlatform(self.car, seed=0)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": round(1 / config.agent_dt)}
+        self.observation_space = spaces.Box(0.0, 1.0, (OBS_BEAMS,), np.float32)
+        self.action_space = spaces.Box(-ACTION_SCALE, ACTION_SCALE, (1,), np.float32)
+        self._low, self._high = -ACTION_SCALE, ACTION_SCALE
+        self._obs: np.ndarray | None = None
+        self._info: dict = {}
+        self._view: TopView | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        if options.pop("continue", False) and self._obs is not None and not self.car.collided:
+            self._info = {**self._info, "reset": "continued"}
+            return self._obs.copy(), dict(self._info)
+        self.car.rng = self.np_random          # one generator for everything random, seeded by `seed`
+        sensors = self.platform.reset(options=options)
+        obs, info = sensors.observation(), sensors.info
+        self._obs, self._info = obs, {**info, "reset": "pose" if "pose" in options else "start"}
+        return obs.copy(), dict(self._info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.platform.step(steering_of(action, self._low, self._high))
+        self._obs, self._info = obs, info
+        return obs.copy(), float(reward), bool(terminated), bool(truncated), dict(info)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._view is None:
+            self._view = TopView(self.track)
+        lidar, v = self.car.lidar, self.car.vehicle
+        return self._view.frame(self.car.true_pose(), self.car.scan, lidar.angle_min, lidar.angle_increment,
+                                lidar.max_range, v.length / 2, v.width / 2)

@@ -1,0 +1,103 @@
+"""`SupervisedEnv`: the supervisor on every action, with the paper's reformulation, as a
+plain `gymnasium.Wrapper` (docs/gymnasium.md).
+
+    env = gymnasium.make("viable/F1TenthSupervised-v0", map="M.yaml")   # the map's default kernel
+
+Each step the supervisor checks the agent's steering from the car's state (the pose,
+speed and steering angle in the last `info`, as our actor reads them from the sensors).
+An action it lets through is driven and rewarded as the `reward` option says.  An action
+it replaces earns `intervention_reward` (-1) with `terminated=True`: that is the outcome
+of the *agent's* action, the one an off-the-shelf algorithm stores with it, while the car
+drives on under the supervisor's action.  The next `reset()` then continues from where
+the car is (no teleport, as on the real car); a seeded reset, a reset with a pose, or a
+car that crashed all the same, starts at the start pose.
+
+Rewards (`reward=`):
+- "supervised" (the paper): 0 a step; the only signal is the -1 of an intervention.
+- "conventional": the bare env's (progress / track length, +1 a lap, -1 on a crash).
+- "racing": the metres of progress along the track this step.
+A crash (the car is not the supervisor's model, so it is rare, not impossible) is -1 and
+terminal in all three.
+
+`info` adds: agent_action (what the agent asked, clipped to the action space),
+applied_action (what the car drove), intervened, emergency, reason (the supervisor's:
+"safe", "pure-pursuit", "mode", "emergency", "no-safe-mode").
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+
+from shared.errors import InputError
+from shared.track import Track
+from vehicle.sim.gym_env import F1TenthEnv, steering_of
+from vehicle.supervisor import Supervisor, supervisor_for
+
+REWARDS = ("supervised", "conventional", "racing")
+
+
+class SupervisedEnv(gymnasium.Wrapper):
+    """Wraps an env whose `info` has pose, speed and steering (and progress_m for the
+    racing reward) in `supervisor`; see the module docstring.  `interventions` and
+    `collisions` count them over the wrapper's life."""
+
+    def __init__(self, env: gymnasium.Env, supervisor: Supervisor, reward: str = "supervised",
+                 intervention_reward: float = -1.0):
+        super().__init__(env)
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+        self.supervisor, self.reward_mode, self.intervention_reward = supervisor, reward, float(intervention_reward)
+        self._low = float(np.asarray(env.action_space.low).reshape(-1)[0])
+        self._high = float(np.asarray(env.action_space.high).reshape(-1)[0])
+        self._state: dict | None = None          # the last info: where the car is now
+        self.interventions = self.collisions = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        options = dict(options or {})
+        restart = self._state is None or seed is not None or "pose" in options or self._state["collision"]
+        if not restart:
+            options["continue"] = True
+        obs, info = self.env.reset(seed=seed, options=options)
+        if info.get("reset") != "continued":
+            self.supervisor.reset()              # the car was put somewhere: forget where it was
+        self._state = info
+        return obs, info
+
+    def step(self, action):
+        if self._state is None:
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        agent = steering_of(action, self._low, self._high)
+        s = self._state
+        d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent)
+        obs, reward, terminated, truncated, info = self.env.step(np.array([d.action]))
+        if self.reward_mode == "supervised":
+            reward = 0.0
+        elif self.reward_mode == "racing":
+            reward = info["progress_m"] - s["progress_m"]
+        if info["collision"]:                    # (the supervisor's model is not the car: rare, not never)
+            reward = -1.0
+        if d.intervened:
+            reward, terminated = self.intervention_reward, True
+            self.interventions += 1
+        self.collisions += bool(info["collision"])
+        self._state = info
+        info = {**info, "agent_action": agent, "applied_action": d.action, "intervened": d.intervened,
+                "emergency": d.emergency, "reason": d.reason}
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+
+def make_supervised_env(map: str | Path | Track | None = None, kernel: str | Path | None = None,
+                        reward: str = "supervised", speed: float = 2.0, cache: str | Path | None = None,
+                        **env_kwargs) -> SupervisedEnv:
+    """`SupervisedEnv(F1TenthEnv(map, ...))` under the kernel file `kernel`, or the map's
+    default kernel at `speed`, built and cached on first use as `viable train` does
+    (kernels/cache.py).  The registered `viable/F1TenthSupervised-v0`."""
+    env = F1TenthEnv(map, speed=speed, **env_kwargs)
+    supervisor = supervisor_for(env.track, kernel, speed=speed, cache=cache)
+    if abs(supervisor.speed - speed) > 1e-9:
+        raise InputError(kernel, f"the kernel was built for {supervisor.speed:g} m/s, the car drives at "
+                                 f"{speed:g} m/s; give speed={supervisor.speed:g} or another kernel")
+    return SupervisedEnv(env, supervisor, reward=reward)
