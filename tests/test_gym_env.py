@@ -234,3 +234,9 @@ def test_viable_imports_without_gymnasium():
             "print('ok')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_a_speed_out_of_range_is_refused(track):
+    for speed in (0.0, -1.0, 11.0):
+        with pytest.raises(InputError, match="speed"):
+            gymnasium.make(BARE, map=track, speed=speed)

@@ -28,9 +28,11 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from shared.errors import InputError
 from shared.observation import OBS_BEAMS
 from shared.policy import ACTION_SCALE
 from shared.track import Track, TrackSource
+from shared.vehicle_model import MAX_SPEED
 from vehicle.sim.car import SimCar, SimConfig
 from vehicle.sim.platform import SimPlatform
 from vehicle.sim.top_view import TopView
@@ -62,6 +64,8 @@ class F1TenthEnv(gymnasium.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
+        if not 0 < speed <= MAX_SPEED:
+            raise InputError("speed", f"must be in (0, {MAX_SPEED:g}] m/s, got {speed!r}")
         self.track = map if isinstance(map, Track) else TrackSource(map, centerline, raceline).load()
         config = sim if isinstance(sim, SimConfig) else SimConfig(**(sim or {}))
         config = replace(config, speed=float(speed), max_steps=0)    # time limits are TimeLimit's job

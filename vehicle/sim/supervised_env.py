@@ -57,7 +57,7 @@ class SupervisedEnv(gymnasium.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         options = dict(options or {})
-        restart = self._state is None or seed is not None or "pose" in options or self._state["collision"]
+        restart = self._state is None or seed is not None or "pose" in options or self._state.get("collision", False)
         if not restart:
             options["continue"] = True
         obs, info = self.env.reset(seed=seed, options=options)
