@@ -76,26 +76,24 @@ class F1TenthEnv(gymnasium.Env):
         self.observation_space = spaces.Box(0.0, 1.0, (OBS_BEAMS,), np.float32)
         self.action_space = spaces.Box(-ACTION_SCALE, ACTION_SCALE, (1,), np.float32)
         self._low, self._high = -ACTION_SCALE, ACTION_SCALE
-        self._obs: np.ndarray | None = None
-        self._info: dict = {}
+        self._info: dict | None = None            # the last step's or reset's
         self._view: TopView | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
-        if options.pop("continue", False) and self._obs is not None and not self.car.collided:
-            self._info = {**self._info, "reset": "continued"}
-            return self._obs.copy(), dict(self._info)
+        if options.pop("continue", False) and self._info is not None and not self.car.collided:
+            self._info = {**self._info, "reset": "continued"}          # no time passes, nothing moves
+            return self.platform.sensors().observation(), dict(self._info)
         self.car.rng = self.np_random          # one generator for everything random, seeded by `seed`
         sensors = self.platform.reset(options=options)
-        obs, info = sensors.observation(), sensors.info
-        self._obs, self._info = obs, {**info, "reset": "pose" if "pose" in options else "start"}
-        return obs.copy(), dict(self._info)
+        self._info = {**sensors.info, "reset": "pose" if "pose" in options else "start"}
+        return sensors.observation(), dict(self._info)
 
     def step(self, action):
-        obs, reward, terminated, truncated, info = self.platform.step(steering_of(action, self._low, self._high))
-        self._obs, self._info = obs, info
-        return obs.copy(), float(reward), bool(terminated), bool(truncated), dict(info)
+        out = self.platform.step(steering_of(action, self._low, self._high))
+        self._info = out[4]
+        return out
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -19,11 +19,15 @@ class SimPlatform:
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> Sensors:
         """Put the car back (at the start pose, or options["pose"]); returns the sensors."""
-        _, info = self.car.reset(seed=seed, options=options)
-        self._sensors = self._read(info)
-        return self._sensors
+        _, self._info = self.car.reset(seed=seed, options=options)
+        self._sensors = None
+        return self.sensors()
 
     def sensors(self) -> Sensors:
+        """The readings after the last step, made when first asked for (the Gymnasium env
+        steps without asking)."""
+        if self._sensors is None:
+            self._sensors = self._read(self._info)
         return self._sensors
 
     def drive(self, steering: float, speed: float | None = None) -> None:
@@ -33,7 +37,7 @@ class SimPlatform:
         """`drive`, returning the car's own (obs, reward, terminated, truncated, info): the
         one step both the actor loop and the Gymnasium env take (vehicle/sim/gym_env.py)."""
         out = self.car.step(steering)
-        self._sensors = self._read(out[4])
+        self._info, self._sensors = out[4], None
         return out
 
     def close(self) -> None:
