@@ -203,6 +203,11 @@ def test_rgb_array_is_a_top_view_with_the_car(track):
     assert car.sum() >= 4 and scan.sum() >= 20
     env.step(np.array([0.0], np.float32))
     assert not np.array_equal(env.render(), frame)
+    collected = gymnasium.wrappers.RenderCollection(gymnasium.make(SUPERVISED, map=track, render_mode="rgb_array"))
+    collected.reset(seed=0)
+    for _ in range(3):
+        collected.step(np.array([0.0], np.float32))
+    assert len(collected.render()) == 4                 # what a video wrapper gathers: a frame per reset and step
     no_render = gymnasium.make(BARE, map=track)
     no_render.reset(seed=0)
     assert no_render.render() is None
