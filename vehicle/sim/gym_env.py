@@ -81,11 +81,11 @@ class F1TenthEnv(gymnasium.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self.car.rng = self.np_random          # one generator for everything random, seeded by `seed`
         options = dict(options or {})
         if options.pop("continue", False) and self._info is not None and not self.car.collided:
             self._info = {**self._info, "reset": "continued"}          # no time passes, nothing moves
             return self.platform.sensors().observation(), dict(self._info)
-        self.car.rng = self.np_random          # one generator for everything random, seeded by `seed`
         sensors = self.platform.reset(options=options)
         self._info = {**sensors.info, "reset": "pose" if "pose" in options else "start"}
         return sensors.observation(), dict(self._info)

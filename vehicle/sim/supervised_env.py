@@ -40,9 +40,9 @@ REWARDS = ("supervised", "conventional", "racing")
 
 
 class SupervisedEnv(gymnasium.Wrapper):
-    """Wraps an env whose `info` has pose, speed and steering (and progress_m for the
-    racing reward) in `supervisor`; see the module docstring.  `interventions` and
-    `collisions` count them over the wrapper's life."""
+    """Wraps an env whose `info` has pose, speed, steering and collision (and progress_m
+    for the racing reward) in `supervisor`; see the module docstring.  `interventions`
+    and `collisions` count them over the wrapper's life."""
 
     def __init__(self, env: gymnasium.Env, supervisor: Supervisor, reward: str = "supervised",
                  intervention_reward: float = -1.0):
