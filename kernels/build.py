@@ -7,13 +7,13 @@ from typing import Callable
 
 import numpy as np
 
-from kernels.fixed_point import greatest_fixed_point
-from kernels.footprint import safe_footprints
+from kernels.fixed_point import greatest_fixed_point, k0_states
+from kernels.footprint import k0_rows, safe_footprints
 from kernels.grid import cell_grid, pack_mask
-from kernels.lattice import Lattice, count_bits, gather_states
+from kernels.lattice import Lattice, gather_states
 from kernels.kernel import Kernel, MapInfo, track_sections
 from kernels.params import KernelParams
-from kernels.transitions import transition_table
+from kernels.transitions import substate_map, transition_table
 from shared.errors import InputError
 from shared.track import Track
 from shared.vehicle_model import VehicleParams
@@ -34,22 +34,32 @@ def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: V
     if n_cells == 0:
         raise InputError(track.name, "no track cell: the free space is narrower than a cell")
     stage("transitions")
+    spacing = params.top_speed * params.period / params.checks
+    if params.racing and spacing >= vehicle.length:
+        raise InputError(track.name, f"checked points {spacing:.2f} m apart at {params.top_speed:g} m/s, not closer "
+                                     f"than the car's {vehicle.length:g} m length: a transition could jump a "
+                                     "wall; raise --checks")
     table = transition_table(params, vehicle)
-    lattice = Lattice.of(grid, table)
+    substates = substate_map(params, vehicle)
+    rows = k0_rows(substates, params.headings)
+    lattice = Lattice.of(grid, table, params, rows)
     working = lattice.size * 10           # the bitmaps (8 bytes a word) and marks
     if working > MAX_BYTES:
         raise InputError(track.name, f"would need {working / 2**30:.1f} GiB; lower --cells-per-m or --headings")
     stage("footprints")
-    k0 = safe_footprints(grid, params, vehicle, lattice)
+    k0 = safe_footprints(grid, params, vehicle, lattice, table.transient).ravel()
     stage("fixed point")
     sweeps: list[int] = []
-    bits = greatest_fixed_point(k0.ravel(), lattice, on_sweep=sweeps.append)
+    bits = greatest_fixed_point(k0, rows, lattice, on_sweep=sweeps.append)
     words, rank = pack_mask(grid.track)
-    build = {"k0_states": count_bits(k0) * params.steering_states,
+    build = {"k0_states": k0_states(k0, rows, lattice.plane_words),
              "sweeps": len(sweeps), "seconds": round(time.perf_counter() - start, 4)}
+    if params.racing:
+        build["transient_margin_m"] = [round(float(m), 6) for m in table.transient]
     return Kernel(params=params, vehicle=vehicle, map=MapInfo.of(track), rows=grid.rows, cols=grid.cols,
                   n_cells=n_cells, mask_words=words, rank=rank, safe=pack_states(bits, lattice, n_cells),
-                  table=table, build=build, track_data=track_sections(track))
+                  table=table, build=build, track_data=track_sections(track),
+                  substates=substates)
 
 
 def pack_states(bits: np.ndarray, lattice: Lattice, n_cells: int) -> np.ndarray:

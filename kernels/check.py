@@ -20,33 +20,35 @@ import numba
 import numpy as np
 from numba import prange
 
-from kernels.fixed_point import greatest_fixed_point
-from kernels.footprint import safe_footprints
+from kernels.fixed_point import greatest_fixed_point, k0_states
+from kernels.footprint import k0_rows, safe_footprints
 from kernels.grid import cell_grid, popcount
 from kernels.kernel import Kernel
-from kernels.lattice import Lattice, count_bits, open_bits, scatter_states
-from kernels.transitions import transition_table
+from kernels.lattice import Lattice, open_bits, scatter_states
+from kernels.transitions import substate_map, transition_table
 from shared.errors import InputError
 from shared.track import Track
 
 
 @numba.njit(parallel=True, cache=True)
-def _tally(safe, k0, S, active, plane_words, offset, shift, valid):
+def _tally(safe, k0, rows, active, plane_words, offset, shift, valid, k0_offset, k0_shift, k0_count):
     """Over all words: (safe states with no safe mode, removed states of K0 with a safe
-    mode, safe states outside K0).  k0 is per heading, plane-major."""
+    mode, safe states outside K0).  k0 is row-major, plane p's row rows[p]."""
     planes = offset.shape[0]
     unsafe, addable, outside = 0, 0, 0
     for a in prange(active.shape[0]):
         j = active[a]
         base = j * planes
         for p in range(planes):
-            live, free = safe[base + p], k0[(p // S) * plane_words + j]
+            live, free = safe[base + p], k0[rows[p] * plane_words + j]
             if live != 0:
-                unsafe += popcount(live & ~open_bits(live, safe, p, base, offset, shift, valid))
+                unsafe += popcount(live & ~open_bits(live, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
+                                                     k0_count))
                 outside += popcount(live & ~free)
             removed = free & ~live
             if removed != 0:
-                addable += popcount(open_bits(removed, safe, p, base, offset, shift, valid))
+                addable += popcount(open_bits(removed, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
+                                                     k0_count))
     return unsafe, addable, outside
 
 
@@ -65,27 +67,29 @@ def _differ(a, b):
 def check_kernel(kernel: Kernel, track: Track) -> dict:
     """Verify `kernel` against `track` (already matched by digest); returns the findings."""
     start = time.perf_counter()
-    p, S = kernel.params, kernel.params.steering_states
+    p = kernel.params
     grid = cell_grid(track, p.cell)
     cells_match = (grid.rows, grid.cols) == (kernel.rows, kernel.cols) and np.array_equal(grid.track,
                                                                                           kernel.track_mask())
-    table_matches = transition_table(p, kernel.vehicle).equal(kernel.table)
+    table = transition_table(p, kernel.vehicle)
+    table_matches = table.equal(kernel.table) and np.array_equal(substate_map(p, kernel.vehicle), kernel.substates)
     result = {"states": kernel.n_states, "safe_states": kernel.safe_states, "cells_match": bool(cells_match),
               "table_matches_model": bool(table_matches)}
     if not cells_match:
         return {**result, "closed": False, "maximal": False, "greatest": False, "inside_k0": False,
                 "seconds": round(time.perf_counter() - start, 3)}
-    lattice = Lattice.of(grid, kernel.table)
-    k0 = safe_footprints(grid, p, kernel.vehicle, lattice).ravel()
+    rows = k0_rows(kernel.substates, p.headings)
+    lattice = Lattice.of(grid, kernel.table, p, rows)
+    k0 = safe_footprints(grid, p, kernel.vehicle, lattice, table.transient).ravel()
     safe = np.zeros(lattice.size, dtype=np.uint64)
     packed = np.zeros(kernel.n_states // 64 + 2, dtype=np.uint64)
     packed.view(np.uint8)[:kernel.safe.size] = kernel.safe
     scatter_states(packed, lattice.track, lattice.active, lattice.planes, kernel.n_cells, safe)
     closure_violations, could_be_added, safe_outside_k0 = (int(v) for v in _tally(
-        safe, k0, S, lattice.active, lattice.plane_words, *lattice.evaluation()))
-    differ = int(_differ(greatest_fixed_point(k0, lattice), safe))
+        safe, k0, rows, lattice.active, lattice.plane_words, *lattice.evaluation()))
+    differ = int(_differ(greatest_fixed_point(k0, rows, lattice), safe))
     return {**result, "closed": closure_violations == 0, "maximal": could_be_added == 0, "greatest": differ == 0,
-            "inside_k0": safe_outside_k0 == 0, "k0_states": count_bits(k0) * S,
+            "inside_k0": safe_outside_k0 == 0, "k0_states": k0_states(k0, rows, lattice.plane_words),
             "closure_violations": closure_violations, "removed_with_a_safe_mode": could_be_added,
             "states_differing_from_the_fixed_point": differ, "safe_outside_k0": safe_outside_k0,
             "seconds": round(time.perf_counter() - start, 3)}
@@ -101,5 +105,6 @@ def check_start(kernel: Kernel, track: Track, where: str, fix: str = "lower --sp
     safe = kernel.safe_states
     share = f"{100 * safe / kernel.n_states:.1f} % of track states are viable, not the start" if safe \
         else "0 % of track states are viable"
-    raise InputError(where, f"the kernel built for {kernel.params.speed:g} m/s has no safe start state on "
+    speeds = "/".join(f"{v:g}" for v in kernel.params.speed_levels())
+    raise InputError(where, f"the kernel built for {speeds} m/s has no safe start state on "
                             f"{track.name} ({share}): {fix}")

@@ -13,9 +13,11 @@ Layout (little-endian):
 Sections: the packed track-cell mask and its rank directory, the packed safe bits
 (plane-major), and the transition table; since version 2 also the track it was built on
 (the packed free cells, the reference path and the raceline: well under 1 % of the file),
-so `viable kernel check` needs no map files.  Version 1 files still load.  Every field
-and section is checked on load; anything off gives one `InputError` naming the file and
-what is wrong.
+so `viable kernel check` needs no map files.  Version 3 is a racing kernel's (speed levels
+in the state): version 2's sections, the (speed, steering) pairs a state can hold
+(`substates`) and the raceline's speed profile; fixed-speed kernels are still written as
+version 2, byte for byte as before.  Version 1 files still load.  Every field and section
+is checked on load; anything off gives one `InputError` naming the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ from shared.vehicle_model import VehicleParams
 
 MAGIC = b"VKERNEL\n"
 FORMAT_VERSION = 2
-READS_VERSIONS = (1, 2)         # version 1: no track sections, no grid digest
+RACE_FORMAT_VERSION = 3
+READS_VERSIONS = (1, 2, 3)      # version 1: no track sections, no grid digest; 3: a racing kernel
 _PREAMBLE = struct.Struct("<8sII32s")
 _ALIGN = 64
 _MAX_HEADER = 1 << 20
@@ -49,13 +52,21 @@ _SECTIONS = {
     "d_row": "<i2", "d_col": "<i2", "heading": "<i2", "steer": "<i2", "valid": "u1",
 }
 _TRACK_SECTIONS = {"track_free": "u1", "track_centerline": "<f8", "track_widths": "<f8", "track_raceline": "<f8"}
+_RACE_SECTIONS = {"substates": "<i8", "track_raceline_speed": "<f8"}
 
 
 def _sections(kernel: Kernel) -> dict[str, np.ndarray]:
     t = kernel.table
-    return {"mask_words": kernel.mask_words, "rank": kernel.rank, "safe": kernel.safe,
-            "d_row": t.d_row, "d_col": t.d_col, "heading": t.heading, "steer": t.steer,
-            "valid": t.valid.astype(np.uint8), **(kernel.track_data or {})}
+    out = {"mask_words": kernel.mask_words, "rank": kernel.rank, "safe": kernel.safe,
+           "d_row": t.d_row, "d_col": t.d_col, "heading": t.heading, "steer": t.steer,
+           "valid": t.valid.astype(np.uint8)}
+    track = dict(kernel.track_data or {})
+    speed = track.pop("track_raceline_speed", None)
+    out.update(track)
+    if kernel.params.racing:
+        out["substates"] = kernel.substates
+        out["track_raceline_speed"] = np.zeros(0) if speed is None else speed
+    return out
 
 
 def save_kernel(kernel: Kernel, path: str | Path) -> int:
@@ -63,7 +74,8 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
     returns its size."""
     path = Path(path)
     # each section as its raw bytes, a view (no copy) of the array: hashed and written as is
-    dtypes = {**_SECTIONS, **_TRACK_SECTIONS}
+    dtypes = {**_SECTIONS, **_TRACK_SECTIONS, **_RACE_SECTIONS}
+    version = RACE_FORMAT_VERSION if kernel.params.racing else FORMAT_VERSION
     arrays = {name: np.ascontiguousarray(a, dtype=dtypes[name]).reshape(-1).view(np.uint8)
               for name, a in _sections(kernel).items()}
     shapes = {name: list(np.shape(a)) for name, a in _sections(kernel).items()}
@@ -74,7 +86,7 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
         end = offset + a.nbytes
         offset += -(-a.nbytes // _ALIGN) * _ALIGN
     header = {
-        "format": "viable-kernel", "version": FORMAT_VERSION,
+        "format": "viable-kernel", "version": version,
         "params": kernel.params.to_dict(), "vehicle": asdict(kernel.vehicle), "map": asdict(kernel.map),
         "grid": {"rows": kernel.rows, "cols": kernel.cols, "cells": kernel.n_cells},
         "states": kernel.n_states, "safe_states": kernel.safe_states,
@@ -84,7 +96,7 @@ def save_kernel(kernel: Kernel, path: str | Path) -> int:
     start = -(-(_PREAMBLE.size + len(head)) // _ALIGN) * _ALIGN
 
     def write(f) -> None:
-        f.write(_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(head), hashlib.sha256(head).digest()))
+        f.write(_PREAMBLE.pack(MAGIC, version, len(head), hashlib.sha256(head).digest()))
         f.write(head)
         f.write(b"\0" * (start - f.tell()))
         for name, a in arrays.items():
@@ -179,7 +191,12 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
     layout = _field(header, path, "sections", kind=dict)
 
     arrays, end = {}, start
-    expected = {**_SECTIONS, **(_TRACK_SECTIONS if any(name in layout for name in _TRACK_SECTIONS) else {})}
+    racing = header["version"] == RACE_FORMAT_VERSION
+    if racing != kparams.racing:
+        raise InputError(path, f"corrupted kernel file (version {header['version']} with "
+                               f"{'no ' if not kparams.racing else ''}speed levels)")
+    expected = {**_SECTIONS, **(_TRACK_SECTIONS if any(name in layout for name in _TRACK_SECTIONS) else {}),
+                **(_RACE_SECTIONS if racing else {})}
     for name, dtype in expected.items():
         sec = _field(layout, path, name, kind=dict)
         try:
@@ -201,7 +218,14 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
 
     if end != len(data):
         raise InputError(path, f"corrupted kernel file ({len(data) - end} bytes after the last section)")
-    H, S, M, C = kparams.headings, kparams.steering_states, kparams.modes, kparams.checks
+    H, M, C = kparams.headings, kparams.table_modes, kparams.checks
+    substates = arrays["substates"] if racing else None
+    S = kparams.steering_states
+    if racing:
+        if substates.shape != (len(kparams.speeds), S) or not np.array_equal(
+                substates[substates >= 0], np.arange(int((substates >= 0).sum()))) or (substates < -1).any():
+            raise InputError(path, "corrupted kernel file (the speed and steering states are malformed)")
+        S = int((substates >= 0).sum())
     n_states = n_cells * H * S
     expect = {"mask_words": (-(-rows * cols // 64),), "rank": (-(-rows * cols // 64),), "safe": (-(-n_states // 8),),
               "d_row": (H, S, M, C), "d_col": (H, S, M, C), "heading": (H, S, M, C), "steer": (H, S, M, C),
@@ -236,5 +260,8 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
                         arrays["valid"].astype(bool))
     build = header.get("build") if isinstance(header.get("build"), dict) else {}
     track_data = {name: arrays[name] for name in _TRACK_SECTIONS} if "track_free" in arrays else None
+    if track_data is not None and racing:
+        track_data["track_raceline_speed"] = arrays["track_raceline_speed"]
     return Kernel(params=kparams, vehicle=kvehicle, map=info, rows=rows, cols=cols, n_cells=n_cells,
-                  mask_words=words, rank=rank, safe=arrays["safe"], table=table, build=build, track_data=track_data)
+                  mask_words=words, rank=rank, safe=arrays["safe"], table=table, build=build, track_data=track_data,
+                  substates=substates)

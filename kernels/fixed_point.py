@@ -4,7 +4,8 @@ in time linear in states x modes, 64 states per machine word.
 The state set lives in bitmaps (`kernels/lattice.py`); a word holds 64 neighbouring
 cells of one (heading, steering) plane, the planes of a grid word side by side, and
 `open_bits` tests all of them at once: the states that still have a mode whose checked
-points are all alive.  Dropping the others is one step of the recursion for those 64
+points are all alive (those between a racing kernel's decision points: clear of walls,
+in K0, which never changes and so marks nothing).  Dropping the others is one step of the recursion for those 64
 states.
 
 One rule: a word is tested again only if a word it reads has lost states.  When a word
@@ -60,8 +61,8 @@ def _mark_readers(bits, x, lost, planes, rev_start, rev_offset, rev_shift, marks
 
 
 @numba.njit(parallel=True, cache=True)
-def _sweep(bits, todo, marks, everything, mark, backward, active, offset, shift, valid,
-           rev_start, rev_offset, rev_shift):
+def _sweep(bits, todo, marks, everything, mark, backward, k0, active, offset, shift, valid, k0_offset, k0_shift,
+           k0_count, rev_start, rev_offset, rev_shift):
     """Test in place every live word (`everything`) or those set in `todo` (clearing them);
     with `mark`, mark in `marks` the readers of words that lost states.  `backward` runs
     grid words and planes in reverse order.  Returns (dead states, newly marked words)."""
@@ -86,7 +87,7 @@ def _sweep(bits, todo, marks, everything, mark, backward, active, offset, shift,
             live = bits[x]
             if live == 0:
                 continue
-            keep = open_bits(live, bits, p, base, offset, shift, valid)
+            keep = open_bits(live, bits, p, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count)
             if keep != live:
                 bits[x] = keep
                 deaths += popcount(live & ~keep)
@@ -96,7 +97,8 @@ def _sweep(bits, todo, marks, everything, mark, backward, active, offset, shift,
 
 
 @numba.njit(cache=True)
-def _worklist(bits, seeds, marks, capacity, offset, shift, valid, rev_start, rev_offset, rev_shift):
+def _worklist(bits, seeds, marks, capacity, k0, offset, shift, valid, k0_offset, k0_shift, k0_count, rev_start,
+              rev_offset, rev_shift):
     """Test the words `seeds` (set in `marks`), and the readers of those that change, until
     none is left.  A word is queued once at a time and only while it has live states, so
     `capacity` (the number of live words at most) bounds the queue."""
@@ -110,7 +112,7 @@ def _worklist(bits, seeds, marks, capacity, offset, shift, valid, rev_start, rev
         marks[y] = 0
         live = bits[y]
         p = y % planes
-        keep = open_bits(live, bits, p, y - p, offset, shift, valid)
+        keep = open_bits(live, bits, p, y - p, offset, shift, valid, k0, k0_offset, k0_shift, k0_count)
         if keep != live:
             bits[y] = keep
             lost = live & ~keep
@@ -128,19 +130,23 @@ def _worklist(bits, seeds, marks, capacity, offset, shift, valid, rev_start, rev
                     top += 1
 
 
-def greatest_fixed_point(k0: np.ndarray, lattice: Lattice, on_sweep=None) -> np.ndarray:
+def k0_states(k0: np.ndarray, rows: np.ndarray, plane_words: int) -> int:
+    """States in K0: each row's set bits times the planes that start from it."""
+    uses = np.bincount(rows, minlength=k0.size // plane_words)
+    return sum(int(n) * count_bits(k0[r * plane_words:(r + 1) * plane_words]) for r, n in enumerate(uses) if n)
+
+
+def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_sweep=None) -> np.ndarray:
     """The kernel as bitmaps (uint64 [grid word * planes + plane], `kernels/lattice.py`)
-    from K0's (uint64 [heading * plane_words + grid word], the same for every steering
-    state).  `on_sweep(deaths)` after each sweep."""
-    headings = k0.shape[0] // lattice.plane_words
-    S = lattice.planes // headings
+    from K0's (uint64 [row * plane_words + grid word]; plane p starts from row rows[p],
+    `kernels/footprint.py: k0_rows`).  `on_sweep(deaths)` after each sweep."""
     # zeroed pages are mapped when first touched: only the words near the track ever are
     bits = np.zeros(lattice.size, dtype=np.uint64)
-    spread_k0(k0, lattice.active, lattice.plane_words, S, bits)
+    spread_k0(k0, rows, lattice.active, lattice.plane_words, bits)
     todo = np.zeros(lattice.size, dtype=np.uint8)
     marks = np.zeros(lattice.size, dtype=np.uint8)
-    arrays = (lattice.active, *lattice.evaluation(), *lattice.predecessors())
-    live = count_bits(k0) * S
+    arrays = (k0, lattice.active, *lattice.evaluation(), *lattice.predecessors())
+    live = k0_states(k0, rows, lattice.plane_words)
     # full passes while whole layers die; then one full pass that marks; then marked passes
     everything, mark, backward = True, False, False
     while True:
@@ -157,6 +163,6 @@ def greatest_fixed_point(k0: np.ndarray, lattice: Lattice, on_sweep=None) -> np.
         if marked < MIN_SWEEP:
             break
     seeds = np.flatnonzero(todo)
-    _worklist(bits, seeds, todo, lattice.active.size * lattice.planes, *lattice.evaluation(),
+    _worklist(bits, seeds, todo, lattice.active.size * lattice.planes, k0, *lattice.evaluation(),
               *lattice.predecessors())
     return bits

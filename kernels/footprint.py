@@ -29,28 +29,29 @@ from kernels.params import KernelParams
 from shared.vehicle_model import VehicleParams
 
 
-def covering_footprint(params: KernelParams, vehicle: VehicleParams) -> tuple[float, float]:
+def covering_footprint(params: KernelParams, vehicle: VehicleParams, extra: float = 0.0) -> tuple[float, float]:
     """Half length and half width of the rectangle, at a cell centre and a bin's heading,
-    that holds the car's footprint plus the margin at *every* pose of that cell and bin.
+    that holds the car's footprint plus the margin (and `extra`: a racing kernel's
+    transient margin, `kernels/transitions.py`) at *every* pose of that cell and bin.
 
     Turning a rectangle (a, b) by up to half a bin d stays inside (a cos d + b sin d,
     b cos d + a sin d); moving its centre anywhere in the cell shifts it by at most
     cell / sqrt(2) along either of its axes.  So a state of K0 is safe for the car however
     it sits in its cell and bin, not just at the centre.
     """
-    a = 0.5 * vehicle.length + params.margin
-    b = 0.5 * vehicle.width + params.margin
+    a = 0.5 * vehicle.length + params.margin + extra
+    b = 0.5 * vehicle.width + params.margin + extra
     d = 0.5 * params.heading_bin
     shift = params.cell / math.sqrt(2.0)
     return a * math.cos(d) + b * math.sin(d) + shift, b * math.cos(d) + a * math.sin(d) + shift
 
 
-def stencils(params: KernelParams, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray, int]:
+def stencils(params: KernelParams, vehicle: VehicleParams, extra: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
     """Column intervals lo[h, r], hi[h, r] (r = row offset + D) of cells whose square
     overlaps the covering footprint's interior when the car sits at the centre of cell
     (0, 0).  Empty rows have lo > hi.  Returns (lo, hi, D)."""
     e = params.cell
-    a, b = covering_footprint(params, vehicle)
+    a, b = covering_footprint(params, vehicle, extra)
     reach = math.hypot(a, b) + e
     D = int(math.ceil(reach / e)) + 1
     offsets = np.arange(-D, D + 1)
@@ -120,10 +121,27 @@ def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, out
                     plane[r * words + w] &= ~m
 
 
-def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams, lattice: Lattice) -> np.ndarray:
-    """K0 as bitmaps, uint64 [heading, plane_words] on the lattice's padded grid."""
-    lo, hi, D = stencils(params, vehicle)
+def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams, lattice: Lattice,
+                    extra=None) -> np.ndarray:
+    """K0 as bitmaps, uint64 [heading, plane_words] on the lattice's padded grid; with
+    `extra` (m per speed level: a racing kernel's transient margins, which grow the
+    footprint on every side), one such block per level: [level * headings + heading]."""
     runs = boundary_walls(grid)
-    out = np.empty((params.headings, lattice.plane_words), dtype=np.uint64)
-    _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.row0, lattice.col0, out)
+    extras = np.zeros(1) if extra is None else np.asarray(extra, dtype=np.float64)
+    out = np.empty((len(extras) * params.headings, lattice.plane_words), dtype=np.uint64)
+    for i, e in enumerate(extras):
+        lo, hi, D = stencils(params, vehicle, float(e))
+        _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.row0, lattice.col0,
+               out[i * params.headings:(i + 1) * params.headings])
     return out
+
+
+def k0_rows(substates: np.ndarray, headings: int) -> np.ndarray:
+    """int64 [plane]: the row of `safe_footprints` (one per speed level and heading) that
+    is K0 for each plane (heading x states per heading + state, `kernels/lattice.py`)."""
+    Q = int(substates.max()) + 1
+    level = np.empty(Q, dtype=np.int64)
+    for v, q in zip(*np.nonzero(substates >= 0)):
+        level[substates[v, q]] = v
+    h = np.repeat(np.arange(headings), Q)
+    return (np.tile(level, headings) * headings + h).astype(np.int64)

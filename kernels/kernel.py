@@ -1,7 +1,10 @@
 """A viability kernel in memory, and the lookups the car makes (numpy and numba only).
 
-`Kernel.contains(x, y, yaw, steering)` answers in world coordinates; compiled code calls
-`contains(kernel.lut, x, y, yaw, steering)` with the arrays in `kernel.lut`.
+`Kernel.contains(x, y, yaw, steering[, speed])` answers in world coordinates; compiled code
+calls `contains(kernel.lut, x, y, yaw, steering[, speed])` with the arrays in `kernel.lut`.
+A fixed-speed kernel ignores the speed; a racing kernel looks a speed up at the lowest
+level at or above it (a car between two levels counts as the faster), and a speed above
+its top level, or a steering angle the tyres cannot hold at that level, is not safe.
 """
 
 from __future__ import annotations
@@ -16,8 +19,8 @@ import numba
 import numpy as np
 
 from kernels.grid import count_bits, packed_index
-from kernels.params import KernelParams, heading_index, steering_state_index
-from kernels.transitions import Transitions
+from kernels.params import KernelParams, heading_index, speed_level_index, steering_state_index
+from kernels.transitions import Transitions, substate_map
 from shared.track import MapFiles, Track
 from shared.vehicle_model import VehicleParams
 
@@ -89,14 +92,18 @@ class MapInfo:
 
 def track_sections(track) -> dict[str, np.ndarray]:
     """The track a kernel is built on, as its file stores it (the packed free cells, the
-    reference path and the raceline: what `kernel check` rebuilds the cells from)."""
+    reference path and the raceline: what `kernel check` rebuilds the cells from; and the
+    raceline's speed profile, which a racing kernel's file keeps for `kernel show`)."""
     race = track.raceline if track.raceline is not None else np.zeros((0, 2))
+    speed = track.raceline_speed if track.raceline is not None and track.raceline_speed is not None \
+        else np.zeros(len(race))
     return {"track_free": np.packbits(track.free, axis=None), "track_centerline": track.centerline,
-            "track_widths": track.widths, "track_raceline": np.asarray(race, dtype=np.float64)}
+            "track_widths": track.widths, "track_raceline": np.asarray(race, dtype=np.float64),
+            "track_raceline_speed": np.asarray(speed, dtype=np.float64)}
 
 
 # geometry vector layout for the compiled lookup
-_OX, _OY, _COS, _SIN, _YAW0, _CELL, _COLS, _H, _S, _MAXSTEER, _SPACING, _NCELLS = range(12)
+_OX, _OY, _COS, _SIN, _YAW0, _CELL, _COLS, _H, _S, _MAXSTEER, _SPACING, _NCELLS, _Q = range(13)
 
 
 @dataclass
@@ -113,6 +120,7 @@ class Kernel:
     table: Transitions
     build: dict                     # how it was built (seconds, sweeps, ...)
     track_data: dict[str, np.ndarray] | None = field(default=None, repr=False)   # track_sections(), or None
+    substates: np.ndarray | None = None   # int64 [speed level, steering]: index within a heading (racing), or None
 
     def built_track(self):
         """The track the kernel was built on, from its own record (None for older files)."""
@@ -122,24 +130,40 @@ class Kernel:
         d = self.track_data
         free = np.unpackbits(d["track_free"], count=rows * cols).reshape(rows, cols).astype(bool)
         race = d["track_raceline"] if len(d["track_raceline"]) else None
+        speed = d.get("track_raceline_speed")
+        speed = speed if race is not None and speed is not None and len(speed) == len(race) and speed.any() else None
         return Track(name=self.map.name, free=free, resolution=self.map.resolution, origin=self.map.origin,
                      centerline=d["track_centerline"], widths=d["track_widths"], raceline=race,
+                     raceline_speed=speed,
                      files=MapFiles(None, None, None, self.map.yaml_sha256, self.map.image_sha256))
 
     def __post_init__(self):
         p = self.params
         spacing = 2 * p.max_steer / (p.modes - 1) if p.modes > 1 else 1.0
         ox, oy, yaw0 = self.map.origin
+        if self.substates is None:
+            self.substates = substate_map(p)            # a fixed-speed kernel: every steering state
+        self.substates = np.ascontiguousarray(self.substates, dtype=np.int64)
         self.geom = np.array([ox, oy, math.cos(yaw0), math.sin(yaw0), yaw0, p.cell, self.cols,
-                              p.headings, p.steering_states, p.max_steer, spacing, self.n_cells])
-        self.lut = (self.mask_words, self.rank, self.safe, self.geom)
+                              p.headings, p.steering_states, p.max_steer, spacing, self.n_cells,
+                              self.table.shape[1]])
+        self.lut = (self.mask_words, self.rank, self.safe, self.geom, self.substates, p.speed_levels())
         self._cells = None
 
     # ------------------------------------------------------------- sizes
     @property
+    def per_heading(self) -> int:
+        """States per (cell, heading): steering states, or a racing kernel's (speed, steering) pairs."""
+        return int(self.table.shape[1])
+
+    @property
     def planes(self) -> int:
-        """(heading, steering) pairs: states per cell."""
-        return self.params.headings * self.params.steering_states
+        """(heading, steering[, speed]) states per cell."""
+        return self.params.headings * self.per_heading
+
+    def substate(self, speed_level: int, steering_state: int) -> int:
+        """Index within a heading of a (speed level, steering state) pair, or -1 (not a state)."""
+        return int(self.substates[speed_level, steering_state])
 
     @property
     def n_states(self) -> int:
@@ -153,7 +177,8 @@ class Kernel:
 
     @property
     def memory_bytes(self) -> int:
-        arrays = [self.mask_words, self.rank, self.safe] + [getattr(self.table, n) for n in Transitions.ARRAYS]
+        arrays = [self.mask_words, self.rank, self.safe, self.substates] + [getattr(self.table, n)
+                                                                             for n in Transitions.ARRAYS]
         return int(sum(a.nbytes for a in arrays))
 
     def mode_angles(self) -> np.ndarray:
@@ -168,18 +193,23 @@ class Kernel:
         bits = np.unpackbits(self.mask_words.view(np.uint8), count=self.rows * self.cols, bitorder="little")
         return bits.reshape(self.rows, self.cols).astype(bool)
 
-    def random_pose(self, rng: np.random.Generator, steering: float = 0.0,
+    def random_pose(self, rng: np.random.Generator, steering: float = 0.0, speed: float | None = None,
                     tries: int = 100000) -> tuple[float, float, float]:
-        """A world pose drawn uniformly from the safe states holding `steering` (anywhere in
-        the state's cell and heading bin)."""
+        """A world pose drawn uniformly from the safe states holding `steering` (and, for a
+        racing kernel, `speed`; default its lowest level), anywhere in the state's cell and
+        heading bin."""
         p = self.params
-        S = p.steering_states
-        s = steering_state_index(steering, p.max_steer, p.modes) if S > 1 else 0
+        s = steering_state_index(steering, p.max_steer, p.modes) if p.steering_states > 1 else 0
+        level = speed_level_index(p.speed_levels()[0] if speed is None else speed, p.speed_levels())
+        q = self.substate(level, s) if level >= 0 else -1
+        if q < 0:
+            raise ValueError(f"no state holds steering {steering} at speed {speed}")
+        S = self.per_heading
         if self._cells is None:
             self._cells = np.flatnonzero(self.track_mask())
         for _ in range(tries):
             cell, h = int(rng.integers(self.n_cells)), int(rng.integers(p.headings))
-            state = (h * S + s) * self.n_cells + cell
+            state = (h * S + q) * self.n_cells + cell
             if (self.safe[state >> 3] >> (state & 7)) & 1:
                 row, col = divmod(int(self._cells[cell]), self.cols)
                 mx, my = (col + rng.random()) * p.cell, (row + rng.random()) * p.cell
@@ -189,16 +219,20 @@ class Kernel:
                 return x, y, yaw0 + (h + rng.random() - 0.5) * p.heading_bin
         raise ValueError("no safe state found: the kernel is empty")
 
-    def contains(self, x: float, y: float, yaw: float, steering: float = 0.0) -> bool:
-        """Whether the state at world pose (x, y, yaw), holding `steering`, is in the kernel
-        (steering matters only for a kernel that tracks it)."""
-        return bool(contains(self.lut, float(x), float(y), float(yaw), float(steering)))
+    def contains(self, x: float, y: float, yaw: float, steering: float = 0.0, speed: float | None = None) -> bool:
+        """Whether the state at world pose (x, y, yaw), holding `steering` at `speed`, is in
+        the kernel (steering matters only for a kernel that tracks it, speed only for a
+        racing kernel: default its lowest level)."""
+        speed = float(self.params.speed_levels()[0]) if speed is None else float(speed)
+        return bool(contains(self.lut, float(x), float(y), float(yaw), float(steering), speed))
 
 
 @numba.njit(cache=True)
-def state_index(lut, x, y, yaw, steer):
-    """The kernel state of a world pose and steering angle, or -1 off the track cells."""
-    words, rank, _, g = lut
+def state_index(lut, x, y, yaw, steer, speed=0.0):
+    """The kernel state of a world pose, steering angle and speed, or -1 off the track
+    cells (or, for a racing kernel, above its top speed or at a steering angle the tyres
+    cannot hold at that speed)."""
+    words, rank, _, g, substates, levels = lut
     dx, dy = x - g[_OX], y - g[_OY]
     mx = g[_COS] * dx + g[_SIN] * dy
     my = -g[_SIN] * dx + g[_COS] * dy
@@ -210,13 +244,19 @@ def state_index(lut, x, y, yaw, steer):
     h = heading_index(yaw - g[_YAW0], int(g[_H]))
     S = int(g[_S])
     s = steering_state_index(steer, g[_MAXSTEER], S) if S > 1 else 0
-    return (h * S + s) * int(g[_NCELLS]) + cell
+    level = speed_level_index(speed, levels)
+    if level < 0:
+        return -1
+    q = substates[level, s]
+    if q < 0:
+        return -1
+    return (h * int(g[_Q]) + q) * int(g[_NCELLS]) + cell
 
 
 @numba.njit(cache=True)
-def contains(lut, x, y, yaw, steer):
-    """True when the state of (x, y, yaw, steer) is safe; off the track cells is not."""
-    state = state_index(lut, x, y, yaw, steer)
+def contains(lut, x, y, yaw, steer, speed=0.0):
+    """True when the state of (x, y, yaw, steer[, speed]) is safe; off the track cells is not."""
+    state = state_index(lut, x, y, yaw, steer, speed)
     if state < 0:
         return False
     safe = lut[2]

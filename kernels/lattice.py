@@ -1,6 +1,7 @@
 """State sets as bitmaps: one bit per (cell, plane) on a padded grid, 64 cells per word.
 
-plane = heading * S + steering.  The grid is the track cells' bounding box, `rows` x
+plane = heading * S + s, s the state within the heading (the steering state; for a racing
+kernel the (speed, steering) pair, `kernels/transitions.py`).  The grid is the track cells' bounding box, `rows` x
 `words` uint64 words, padded all round so that every checked point of a track cell
 stays inside it; padding bits are 0, i.e. off the map is unsafe (never clamped onto the
 edge).  Word x = j * planes + p holds the 64 cells of grid word j (row * words + w) in
@@ -12,7 +13,12 @@ touched in memory (the rest of the box stays unallocated zero pages).
 The transition table becomes word offsets: mode u's k-th checked point from a cell of
 plane p lies in plane t at (row + dr, col + dc), so the 64 cells of a word read 64
 consecutive bits of plane t, `dr` rows and `dc` bits away: one or two word loads and a
-shift.  `open_bits` tests all 64 states of a word at once.
+shift.  `open_bits` tests all 64 states of a word at once.  A checked point that need only
+be clear of walls (`KernelParams.kernel_checks`) reads K0 instead, which never changes:
+the same loads from K0's rows (one per heading and speed level, `k0_offset`), and no
+reverse entry; of those, a transition reads only as many as keep its read points at most
+`KernelParams.check_spacing` apart (a slow transition's recorded points are closer than
+that, and the footprints of points that close overlap anyway: `k0_count`).
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import numpy as np
 from numba import prange
 
 from kernels.grid import CellGrid, count_bits, popcount  # noqa: F401  (count_bits: re-exported)
+from kernels.params import mode_test_order
 
 
 @dataclass
@@ -38,6 +45,10 @@ class Lattice:
     offset: np.ndarray         # int64 [plane, mode, check]: (dr * words + (dc >> 6)) * planes + target plane
     shift: np.ndarray          # int64 [plane, mode, check]: dc & 63
     valid: np.ndarray          # bool [plane, mode]   (modes and checks in test order, see `of`)
+    k0_offset: np.ndarray      # int64 [plane, mode, K0 check]: K0 row of the target * plane_words + dr * words
+                               #        + (dc >> 6), from the grid word
+    k0_shift: np.ndarray       # int64 [plane, mode, K0 check]: dc & 63
+    k0_count: np.ndarray       # int64 [plane, mode]: K0 checks read (the first ones of k0_offset)
     rev_start: np.ndarray      # int64 [plane + 1]: CSR over target planes of ...
     rev_offset: np.ndarray     # int64: ... how far back the reading word is, (dr * words + (dc >> 6)) * planes
                                #        + target - source, and
@@ -54,8 +65,13 @@ class Lattice:
         return self.plane_words * self.planes
 
     @classmethod
-    def of(cls, grid: CellGrid, table) -> "Lattice":
+    def of(cls, grid: CellGrid, table, params=None, k0_rows=None) -> "Lattice":
+        """The lattice of a grid under the table of `params` (None: a fixed-speed table,
+        every checked point a kernel state); `k0_rows` (`kernels/footprint.py`) places the
+        K0 of the checked points that need only that."""
         H, S, M, C = table.shape
+        speed_modes = params.speed_modes if params is not None else 1
+        in_k = params.kernel_checks() if params is not None else np.ones(C, dtype=bool)
         reach_r = int(np.abs(table.d_row).max(initial=0))
         reach_c = int(np.abs(table.d_col).max(initial=0))
         pad_rows = reach_r + 1
@@ -77,26 +93,69 @@ class Lattice:
         shift = dc & 63
         # test order (the result does not depend on it): straight modes first, the end of a
         # transition before its middle - the likeliest to cover a word, the likeliest to fail
-        order = np.array(sorted(range(M), key=lambda u: abs(u - (M - 1) / 2)))
+        order = mode_test_order(M // speed_modes, speed_modes)
+        k0_offset = np.zeros((P, M, 0), dtype=np.int64)
+        if not in_k.all():
+            k0_offset = k0_rows[target[:, :, ~in_k]] * (rows * words) + dr[:, :, ~in_k] * words + (dc[:, :, ~in_k] >> 6)
+        k0_shift = shift[:, :, ~in_k]
+        spacing = params.check_spacing / grid.cell if params is not None else 0.0
+        k0_offset, k0_shift, k0_count = _thin(k0_offset, k0_shift, dr, dc, in_k, spacing)
+        first_k0 = (slice(None), order, slice(None))          # _thin put them farthest first already
+        dr, dc, target, offset, shift = (a[:, :, in_k] for a in (dr, dc, target, offset, shift))
+        Ck = int(in_k.sum())
         first = (slice(None), order, slice(None, None, -1))
         # predecessors: per target plane, the distinct (source plane, dr, dc) that read it
-        src = np.broadcast_to(np.arange(P)[:, None, None], (P, M, C))
-        keep = np.broadcast_to(valid[:, :, None], (P, M, C))
+        src = np.broadcast_to(np.arange(P)[:, None, None], (P, M, Ck))
+        keep = np.broadcast_to(valid[:, :, None], (P, M, Ck))
         key = np.unique(np.stack([target[keep], src[keep], dr[keep], dc[keep]], axis=1), axis=0)
         rev_start = np.searchsorted(key[:, 0], np.arange(P + 1)).astype(np.int64)
         return cls(rows=rows, words=words, row0=r0 - pad_rows, col0=c0 - pad_cols, planes=P, track=track,
                    active=active, offset=np.ascontiguousarray(offset[first]),
                    shift=np.ascontiguousarray(shift[first]), valid=np.ascontiguousarray(valid[:, order]),
+                   k0_offset=np.ascontiguousarray(k0_offset[first_k0]),
+                   k0_shift=np.ascontiguousarray(k0_shift[first_k0]),
+                   k0_count=np.ascontiguousarray(k0_count[:, order]),
                    rev_start=rev_start,
                    rev_offset=(key[:, 2] * words + (key[:, 3] >> 6)) * P + key[:, 0] - key[:, 1],
                    rev_shift=key[:, 3] & 63)
 
     def evaluation(self):
-        """The arrays `open_bits` needs."""
-        return self.offset, self.shift, self.valid
+        """The arrays `open_bits` needs (but K0)."""
+        return self.offset, self.shift, self.valid, self.k0_offset, self.k0_shift, self.k0_count
 
     def predecessors(self):
         return self.rev_start, self.rev_offset, self.rev_shift
+
+
+@numba.njit(cache=True)
+def _thin(k0_offset, k0_shift, dr, dc, in_k, spacing):
+    """Of each transition's K0 checks, those that keep the points read - the start, these,
+    the kernel checks - at most `spacing` cells apart (dr, dc: every check's cell offset,
+    in time order): a K0 check is left out when the next point is within `spacing` of the
+    last one kept.  Returns the kept ones first, farthest first (the likeliest to fail),
+    and how many."""
+    P, M, C = dr.shape
+    offset, shift = np.zeros_like(k0_offset), np.zeros_like(k0_shift)
+    count = np.zeros((P, M), dtype=np.int64)
+    kept = np.empty(C, dtype=np.int64)
+    for p in range(P):
+        for u in range(M):
+            lr, lc, n, i0 = 0.0, 0.0, 0, 0
+            for i in range(C):
+                if in_k[i]:
+                    lr, lc = dr[p, u, i], dc[p, u, i]
+                    continue
+                # the next point exists: the last check is a kernel check
+                if (dr[p, u, i + 1] - lr) ** 2 + (dc[p, u, i + 1] - lc) ** 2 > spacing * spacing:
+                    kept[n] = i0
+                    n += 1
+                    lr, lc = dr[p, u, i], dc[p, u, i]
+                i0 += 1
+            for k in range(n):
+                offset[p, u, k] = k0_offset[p, u, kept[n - 1 - k]]
+                shift[p, u, k] = k0_shift[p, u, kept[n - 1 - k]]
+            count[p, u] = n
+    return offset, shift, count
 
 
 @numba.njit(cache=True, inline="always")
@@ -109,10 +168,12 @@ def read_bits(bits, at, shift, stride):
 
 
 @numba.njit(cache=True, inline="always")
-def open_bits(live, bits, plane, base, offset, shift, valid):
+def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count):
     """Of the states set in `live` (word base + plane, base = grid word * planes), those
-    with a mode whose checked points are all set in `bits`."""
+    with a mode whose kernel checked points are all set in `bits` and whose other checked
+    points are all set in `k0` (row-major, `spread_k0`)."""
     stride = offset.shape[0]
+    j = base // stride
     covered = np.uint64(0)
     for u in range(offset.shape[1]):
         if not valid[plane, u]:
@@ -122,6 +183,10 @@ def open_bits(live, bits, plane, base, offset, shift, valid):
             m &= read_bits(bits, offset[plane, u, k] + base, shift[plane, u, k], stride)
             if m == 0:
                 break
+        for k in range(k0_count[plane, u]):
+            if m == 0:
+                break
+            m &= read_bits(k0, k0_offset[plane, u, k] + j, k0_shift[plane, u, k], 1)
         covered |= m
         if covered == live:
             break
@@ -129,14 +194,15 @@ def open_bits(live, bits, plane, base, offset, shift, valid):
 
 
 @numba.njit(parallel=True, cache=True)
-def spread_k0(k0, active, plane_words, S, bits):
-    """Every steering state of a heading starts from the heading's K0 (k0: uint64
-    [heading * plane_words + grid word]); only the track's grid words are written."""
+def spread_k0(k0, rows, active, plane_words, bits):
+    """Every plane p starts from its K0, row rows[p] of k0 (uint64 [row * plane_words +
+    grid word]: one row per heading, and per speed level for a racing kernel,
+    `kernels/footprint.py: k0_rows`); only the track's grid words are written."""
     P = bits.shape[0] // plane_words
     for a in prange(active.shape[0]):
         j = active[a]
         for p in range(P):
-            bits[j * P + p] = k0[(p // S) * plane_words + j]
+            bits[j * P + p] = k0[rows[p] * plane_words + j]
 
 
 @numba.njit(cache=True, inline="always")

@@ -13,7 +13,7 @@ import pytest
 
 from kernels import KernelParams, build_kernel, contains, load_kernel, save_kernel, state_index
 from kernels.check import check_kernel
-from kernels.file import FORMAT_VERSION, read_header
+from kernels.file import READS_VERSIONS, read_header
 from kernels.footprint import covering_footprint, safe_footprints
 from kernels.lattice import Lattice, dense_planes
 from kernels.grid import cell_grid
@@ -146,7 +146,11 @@ def test_a_transition_cannot_jump_a_thin_wall():
     assert build_kernel(cut, FAST).safe_states == 0
     point = VehicleParams(length=0.0, width=0.0)
     assert build_kernel(cut, KernelParams(cells_per_m=20, headings=32, modes=5, checks=1), point).safe_states > 0
-    assert build_kernel(cut, KernelParams(cells_per_m=20, headings=32, modes=5, checks=10), point).safe_states == 0
+    # checked every 0.04 m, closer than the wall is thick; only the end of a transition a
+    # state (10 checked states per 0.2 s would round every turn away: an empty kernel anywhere)
+    dense = KernelParams(cells_per_m=20, headings=32, modes=5, checks=10, decisions=1)
+    assert build_kernel(ring, dense, point).safe_states > 0
+    assert build_kernel(cut, dense, point).safe_states == 0
 
 
 # ------------------------------------------------------------- the public maps
@@ -225,7 +229,7 @@ def test_bad_kernel_files_are_refused_with_one_clear_message(tmp_path):
     corrupt = bytearray(data)
     corrupt[100] ^= 0x01                                            # inside the JSON header
     refused(bytes(corrupt), "corrupted")
-    refused(data[:8] + (FORMAT_VERSION + 1).to_bytes(4, "little") + data[12:], "format version")
+    refused(data[:8] + (max(READS_VERSIONS) + 1).to_bytes(4, "little") + data[12:], "format version")
     refused(b"hello" + data, "not a kernel file")
     refused(data, "built for map", track=ring_track(3.0, 1.7))
     refused(data, "other kernel parameters.*headings", params=KernelParams(cells_per_m=20, headings=33, modes=5))
