@@ -160,3 +160,65 @@ def _hue(f: float) -> tuple[float, float, float]:
     import colorsys
 
     return colorsys.hsv_to_rgb(f % 1.0, 0.85, 0.9)
+
+
+def envelope_png(kernel: Kernel, path: str) -> dict:
+    """A racing kernel's speed envelope to a PNG: along the centerline (arc length), the
+    highest speed at which the car there - facing along it, steering its curve - is a safe
+    state, beside the raceline's speed profile (where the track has one) placed at the
+    nearest centerline point; below, the track with the centerline coloured by the
+    envelope.  Returns what it shows (the raceline's share inside the kernel among it)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from kernels.envelope import centerline_profile, raceline_coverage, speed_envelope
+    from shared.atomic import write_atomic
+
+    track = kernel.built_track()
+    if track is None:
+        raise ValueError("an older kernel file without its track")
+    p = kernel.params
+    envelope = speed_envelope(kernel, track)
+    coverage = raceline_coverage(kernel, track)
+    rows, cols = track.free.shape
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 4 + 6 * rows / max(cols, 1)),
+                                      gridspec_kw={"height_ratios": [1, 1.6]})
+    s = track.arc[:-1]
+    top.step(s, envelope, where="mid", color="tab:blue", lw=1.4, label="kernel: highest safe speed on the centerline")
+    if coverage["points"]:
+        rs, rv = centerline_profile(track)
+        top.plot(rs, rv, color="tab:red", lw=1.0, label="raceline speed profile (at the nearest centerline point)")
+    top.set_xlim(0, track.length)
+    top.set_ylim(0, p.top_speed * 1.1)
+    top.set_yticks(p.speed_levels())
+    top.set_xlabel("centerline arc length (m)")
+    top.set_ylabel("speed (m/s)")
+    top.grid(alpha=0.3)
+    top.legend(loc="lower right", fontsize=8)
+    inside = f"; raceline inside the kernel: {100 * coverage['inside']:.1f} % of {coverage['points']} points" \
+        if coverage["points"] else ""
+    top.set_title(f"{kernel.map.name}: speed envelope, levels {', '.join(f'{v:g}' for v in p.speed_levels())} m/s, "
+                  f"{p.cells_per_m} cells/m, {p.headings} headings, {p.modes} modes{inside}", fontsize=9)
+    ox, oy, _ = track.origin
+    extent = (ox, ox + cols * track.resolution, oy, oy + rows * track.resolution)
+    bottom.imshow(~track.free, origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6,
+                  interpolation="nearest")
+    dots = bottom.scatter(track.centerline[:, 0], track.centerline[:, 1], c=envelope, s=6, cmap="viridis",
+                          vmin=0, vmax=p.top_speed)
+    fig.colorbar(dots, ax=bottom, label="highest safe speed (m/s)", shrink=0.8)
+    bottom.set_aspect("equal")
+    bottom.set_xticks([])
+    bottom.set_yticks([])
+    fig.tight_layout()
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=110)
+    plt.close(fig)
+    write_atomic(path, lambda f: f.write(png.getvalue()))
+    return {"envelope_mean_speed": round(float(envelope.mean()), 3),
+            "envelope_at_top_speed": round(float((envelope >= p.top_speed).mean()), 4),
+            "raceline_inside": coverage.get("inside"), "raceline_points": coverage["points"],
+            "raceline_inside_by_level": {k: v["inside"] for k, v in coverage.get("by_level", {}).items()}}
