@@ -43,12 +43,12 @@ def _tally(safe, k0, rows, active, plane_words, offset, shift, valid, k0_offset,
             live, free = safe[base + p], k0[rows[p] * plane_words + j]
             if live != 0:
                 unsafe += popcount(live & ~open_bits(live, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
-                                                     k0_count))
+                                                     k0_count)[0])
                 outside += popcount(live & ~free)
             removed = free & ~live
             if removed != 0:
                 addable += popcount(open_bits(removed, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
-                                                     k0_count))
+                                              k0_count)[0])
     return unsafe, addable, outside
 
 

@@ -61,8 +61,8 @@ def _mark_readers(bits, x, lost, planes, rev_start, rev_offset, rev_shift, marks
 
 
 @numba.njit(parallel=True, cache=True)
-def _sweep(bits, todo, marks, everything, mark, backward, k0, active, offset, shift, valid, k0_offset, k0_shift,
-           k0_count, rev_start, rev_offset, rev_shift):
+def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, offset, shift, valid, k0_offset,
+           k0_shift, k0_count, rev_start, rev_offset, rev_shift):
     """Test in place every live word (`everything`) or those set in `todo` (clearing them);
     with `mark`, mark in `marks` the readers of words that lost states.  `backward` runs
     grid words and planes in reverse order.  Returns (dead states, newly marked words)."""
@@ -87,7 +87,8 @@ def _sweep(bits, todo, marks, everything, mark, backward, k0, active, offset, sh
             live = bits[x]
             if live == 0:
                 continue
-            keep = open_bits(live, bits, p, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count)
+            keep, hints[x] = open_bits(live, bits, p, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count,
+                                       hints[x])
             if keep != live:
                 bits[x] = keep
                 deaths += popcount(live & ~keep)
@@ -97,8 +98,8 @@ def _sweep(bits, todo, marks, everything, mark, backward, k0, active, offset, sh
 
 
 @numba.njit(cache=True)
-def _worklist(bits, seeds, marks, capacity, k0, offset, shift, valid, k0_offset, k0_shift, k0_count, rev_start,
-              rev_offset, rev_shift):
+def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_offset, k0_shift, k0_count,
+              rev_start, rev_offset, rev_shift):
     """Test the words `seeds` (set in `marks`), and the readers of those that change, until
     none is left.  A word is queued once at a time and only while it has live states, so
     `capacity` (the number of live words at most) bounds the queue."""
@@ -112,7 +113,8 @@ def _worklist(bits, seeds, marks, capacity, k0, offset, shift, valid, k0_offset,
         marks[y] = 0
         live = bits[y]
         p = y % planes
-        keep = open_bits(live, bits, p, y - p, offset, shift, valid, k0, k0_offset, k0_shift, k0_count)
+        keep, hints[y] = open_bits(live, bits, p, y - p, offset, shift, valid, k0, k0_offset, k0_shift, k0_count,
+                                   hints[y])
         if keep != live:
             bits[y] = keep
             lost = live & ~keep
@@ -145,12 +147,13 @@ def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_
     spread_k0(k0, rows, lattice.active, lattice.plane_words, bits)
     todo = np.zeros(lattice.size, dtype=np.uint8)
     marks = np.zeros(lattice.size, dtype=np.uint8)
+    hints = np.zeros(lattice.size, dtype=np.uint8)      # per word, the mode that last kept its states
     arrays = (k0, lattice.active, *lattice.evaluation(), *lattice.predecessors())
     live = k0_states(k0, rows, lattice.plane_words)
     # full passes while whole layers die; then one full pass that marks; then marked passes
     everything, mark, backward = True, False, False
     while True:
-        deaths, marked = _sweep(bits, todo, marks, everything, mark, backward, *arrays)
+        deaths, marked = _sweep(bits, todo, marks, everything, mark, backward, hints, *arrays)
         backward = not backward
         live -= int(deaths)
         if on_sweep is not None:
@@ -163,6 +166,6 @@ def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_
         if marked < MIN_SWEEP:
             break
     seeds = np.flatnonzero(todo)
-    _worklist(bits, seeds, todo, lattice.active.size * lattice.planes, k0, *lattice.evaluation(),
+    _worklist(bits, seeds, todo, lattice.active.size * lattice.planes, hints, k0, *lattice.evaluation(),
               *lattice.predecessors())
     return bits

@@ -168,14 +168,21 @@ def read_bits(bits, at, shift, stride):
 
 
 @numba.njit(cache=True, inline="always")
-def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count):
+def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count, start=0):
     """Of the states set in `live` (word base + plane, base = grid word * planes), those
     with a mode whose kernel checked points are all set in `bits` and whose other checked
-    points are all set in `k0` (row-major, `spread_k0`)."""
+    points are all set in `k0` (row-major, `spread_k0`); and the first mode that kept any.
+    Modes are tried from `start` on (the word's last witness: the likeliest again), round
+    the test order."""
     stride = offset.shape[0]
+    modes = offset.shape[1]
     j = base // stride
     covered = np.uint64(0)
-    for u in range(offset.shape[1]):
+    first = start
+    for i in range(modes):
+        u = start + i
+        if u >= modes:
+            u -= modes
         if not valid[plane, u]:
             continue
         m = live & ~covered
@@ -187,10 +194,12 @@ def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_s
             if m == 0:
                 break
             m &= read_bits(k0, k0_offset[plane, u, k] + j, k0_shift[plane, u, k], 1)
+        if m != 0 and covered == 0:
+            first = u
         covered |= m
         if covered == live:
             break
-    return covered
+    return covered, first
 
 
 @numba.njit(parallel=True, cache=True)
