@@ -21,11 +21,11 @@ from kernels.footprint import k0_rows, safe_footprints
 from kernels.grid import cell_grid
 from kernels.lattice import Lattice, dense_planes
 from kernels.transitions import _speed_commands, cornering, substate_map, transition_table
-from shared.builtin_track import builtin_track, export_builtin
+from shared.builtin_track import export_builtin
 from shared.errors import InputError
-from shared.track import Track
-from shared.vehicle_model import SLIP, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, rollout, steady_state
-from tests.conftest import ring_track
+from shared.track import Track, load_track
+from shared.vehicle_model import SPEED, X, Y, YAW, VehicleParams, rollout, steady_state
+from tests.conftest import PAPER_MAPS, map_yaml, ring_track
 from tests.reference_kernel import reference_kernel
 
 # small and quick: two levels on a coarse grid (the default racing kernel has five, 17 modes)
@@ -284,3 +284,18 @@ def test_bad_racing_flags_are_refused_in_one_line(tmp_path, args, flag):
     assert run.returncode == 2, run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and flag in lines[0], run.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", PAPER_MAPS)
+def test_default_racing_kernel_on_the_paper_maps(name):
+    """The default racing kernel of each paper map: closed, maximal and greatest, and most
+    of the raceline's (pose, speed) profile inside it (docs/kernels.md has the figures)."""
+    track = load_track(map_yaml(name))
+    kernel = build_kernel(track, KernelParams.race())
+    result = check_kernel(kernel, track)
+    assert result["table_matches_model"] and result["inside_k0"]
+    assert result["closed"] and result["maximal"] and result["greatest"]
+    assert raceline_coverage(kernel, track)["inside"] > 0.85
+    x, y, yaw = track.start_pose()
+    assert kernel.contains(x, y, yaw, 0.0, 2.0)
