@@ -218,7 +218,7 @@ def load_kernel(path: str | Path, track=None, params: KernelParams | None = None
 
     if end != len(data):
         raise InputError(path, f"corrupted kernel file ({len(data) - end} bytes after the last section)")
-    H, M, C = kparams.headings, kparams.table_modes, kparams.checks
+    H, M, C = kparams.headings, kparams.table_modes, kparams.table_checks
     substates = arrays["substates"] if racing else None
     S = kparams.steering_states
     if racing:

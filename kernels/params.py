@@ -49,6 +49,8 @@ class KernelParams:
     grip: float = 0.9             # racing: a (speed, steering) state corners steadily on at most this share of mu g
     decisions: int = 0            # checked points that must be kernel states (evenly spaced, the last at the
                                   # end); the others need only a clear footprint (K0).  0: every one
+    spread: float = 0.0           # also end each transition in kernel states from the headings this share of
+                                  # half a bin either side of the bin's centre (0: from the centre only)
 
     def __post_init__(self):
         problems = []
@@ -88,9 +90,11 @@ class KernelParams:
         if not (isinstance(self.checks, int) and 1 <= self.checks <= max(1, self.physics_steps)):
             problems.append(f"checks must be a whole number in 1..{self.physics_steps}, got {self.checks!r}")
         if not problems and not (isinstance(self.decisions, int) and self.decisions >= 0
-                                 and int(self.kernel_checks().sum()) == (self.decisions or self.checks)):
+                                 and int(self.kernel_checks()[:self.checks].sum()) == (self.decisions or self.checks)):
             problems.append(f"decisions must be 0 or a whole number of evenly spaced checked points, got "
                             f"{self.decisions!r} with {self.checks} checks")
+        if not (isinstance(self.spread, (int, float)) and 0 <= self.spread <= 1):
+            problems.append(f"spread must be a number in [0, 1], got {self.spread!r}")
         if self.integrator not in INTEGRATORS:
             problems.append(f"integrator must be one of {sorted(INTEGRATORS)}, got {self.integrator!r}")
         if problems:
@@ -109,7 +113,7 @@ class KernelParams:
         the gentle curves the car can take at 6.5-8 m/s have a mode); 8 checked points
         (0.2 m apart at 8 m/s, as 0.1 m at 2 m/s today), of which the two at 0.1 and 0.2 s, where
         the supervisor decides, must be kernel states and the others clear of walls."""
-        return cls(**{"speeds": RACE_SPEEDS, "modes": 17, "checks": 8, "decisions": 1, **changes})
+        return cls(**{"speeds": RACE_SPEEDS, "modes": 17, "checks": 8, "decisions": 1, "spread": 0.9, **changes})
 
     # ------------------------------------------------------------ derived sizes
     @property
@@ -176,6 +180,12 @@ class KernelParams:
         n = self.physics_steps
         return np.array([int(round((k + 1) * n / self.checks)) for k in range(self.checks)], dtype=np.int64)
 
+    @property
+    def table_checks(self) -> int:
+        """Checked points per transition in the table: `checks` along it from the bin's
+        centre, and with `spread` the ends of the transitions from the two bin edges."""
+        return self.checks + (2 if self.spread else 0)
+
     def kernel_checks(self) -> np.ndarray:
         """bool [check]: the checked points that must be kernel states (the others: K0).
         With `decisions` d, those at multiples of period / d.  A checked point treated as a
@@ -184,9 +194,10 @@ class KernelParams:
         rounds the turn away): every chain of first checked points runs straight into a
         wall, and the kernel is empty (5 or more checks per 0.2 s at 41 headings)."""
         steps = self.check_steps()
+        edges = np.ones(self.table_checks - self.checks, dtype=bool)
         if self.decisions == 0:
-            return np.ones(len(steps), dtype=bool)
-        return (steps * self.decisions) % self.physics_steps == 0
+            return np.ones(self.table_checks, dtype=bool)
+        return np.concatenate([(steps * self.decisions) % self.physics_steps == 0, edges])
 
     # ---------------------------------------------------------------- record
     def to_dict(self) -> dict:
@@ -223,7 +234,7 @@ def mode_test_order(modes: int, speed_modes: int = 1) -> np.ndarray:
 
 
 RACE_SPEEDS = (2.0, 3.5, 5.0, 6.5, 8.0)
-_RACING_FIELDS = ("speeds", "grip", "decisions")     # left out of a fixed-speed kernel's record at their defaults
+_RACING_FIELDS = ("speeds", "grip", "decisions", "spread")     # left out of a fixed-speed kernel's record at their defaults
 
 
 @numba.njit(cache=True)

@@ -99,7 +99,7 @@ def substate_map(params: KernelParams, vehicle: VehicleParams = VehicleParams())
 def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParams()) -> Transitions:
     qmap = substate_map(params, vehicle)
     Q = int(qmap.max()) + 1
-    H, M, C = params.headings, params.table_modes, params.checks
+    H, M, C = params.headings, params.table_modes, params.table_checks
     shape = (H, Q, M, C)
     d_row, d_col = np.zeros(shape, np.int16), np.zeros(shape, np.int16)
     heading, steer = np.zeros(shape, np.int16), np.zeros(shape, np.int16)
@@ -113,8 +113,9 @@ def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParam
     _speed_commands(angles, params.steering, levels, qmap, vehicle.sv_max * params.period + 1e-9, lateral, grip,
                     params.period, *model, commands)
     at = params.check_steps() - 1
+    edges = np.array([-0.5, 0.5]) * params.spread * params.heading_bin if params.spread else np.zeros(0)
     _rollouts(angles, params.steering, levels, qmap, commands, params.heading_bin, params.cell, *model, at,
-              params.max_steer, d_row, d_col, heading, steer, valid)
+              params.max_steer, edges, d_row, d_col, heading, steer, valid)
     transient = None
     if params.racing:
         radius = math.hypot(0.5 * vehicle.length + params.margin, 0.5 * vehicle.width + params.margin)
@@ -178,9 +179,10 @@ def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, period
 
 @numba.njit(parallel=True, cache=True)
 def _rollouts(angles, steering, levels, qmap, commands, heading_bin, cell, p, dt, n_steps, integrator, at,
-              max_steer, d_row, d_col, heading, steer, valid):
+              max_steer, edges, d_row, d_col, heading, steer, valid):
     """One rollout per (heading, state, allowed mode), in compiled code: the table in
-    milliseconds rather than a Python loop's tenth of a second.  A mode stays disallowed
+    milliseconds rather than a Python loop's tenth of a second; and one from each heading
+    offset in `edges`, whose end is a further checked point.  A mode stays disallowed
     (and its row zero) if a checked point's (speed, steering) is not a state."""
     H, Q, Mt, C = d_row.shape
     V, S = qmap.shape
@@ -200,9 +202,13 @@ def _rollouts(angles, steering, levels, qmap, commands, heading_bin, cell, p, dt
                     start_angle = angles[s] if steering else angles[u]
                     state = steady_state(0.5 * cell, 0.5 * cell, yaw0, levels[v], start_angle, p)
                     points = rollout(state, angles[u], commands[q, m], p, dt, n_steps, integrator)
+                    ends = np.empty((edges.shape[0], points.shape[1]))
+                    for e in range(edges.shape[0]):
+                        edge = steady_state(0.5 * cell, 0.5 * cell, yaw0 + edges[e], levels[v], start_angle, p)
+                        ends[e] = rollout(edge, angles[u], commands[q, m], p, dt, n_steps, integrator)[n_steps - 1]
                     ok = True
                     for k in range(C):
-                        point = points[at[k]]
+                        point = points[at[k]] if k < at.shape[0] else ends[k - at.shape[0]]
                         row[0, k] = math.floor(point[Y] / cell)
                         row[1, k] = math.floor(point[X] / cell)
                         row[2, k] = heading_index(point[YAW], H)

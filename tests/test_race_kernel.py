@@ -73,7 +73,7 @@ def _reference(track: Track, params: KernelParams) -> np.ndarray:
     return reference_kernel(k0_dense, table, rows, params.kernel_checks(), params.check_spacing / params.cell)
 
 
-@pytest.mark.parametrize("params", [SMALL, KernelParams.race(cells_per_m=10, headings=24, modes=5,
+@pytest.mark.parametrize("params", [SMALL, KernelParams.race(cells_per_m=10, headings=32, modes=5, spread=0.5,
                                                              speeds=(2.0, 3.0, 4.0), checks=6, margin=0.02)],
                          ids=["two-levels", "three-levels-coarse"])
 def test_racing_builder_matches_the_plain_recursion_state_for_state(params):
@@ -142,7 +142,8 @@ def test_table_and_checked_points():
     for v, speed in enumerate(params.speed_levels()):   # straight along +x, holding: speed x 0.2 s, 40 cells/m
         assert table.d_col[0, qmap[v, mid], hold, -1] == round(speed * 0.2 * 40)
         assert table.steer[0, qmap[v, mid], hold, -1] == qmap[v, mid]
-    assert params.check_spacing == pytest.approx(0.2) and params.kernel_checks().tolist() == [False] * 7 + [True]
+    assert params.check_spacing == pytest.approx(0.2) and params.kernel_checks().tolist() == [False] * 7 + [True] * 3
+    assert table.shape[3] == params.table_checks == 10                  # 8 along it, the ends from the bin edges
     with pytest.raises(InputError, match="checked points 0.80 m apart"):
         build_kernel(ring_track(3.0, 1.6), KernelParams.race(cells_per_m=20, headings=32, modes=5, checks=2))
 
