@@ -1,5 +1,7 @@
 """Viability kernels: which (cell, heading[, steering]) states of a track a car at constant
-speed can keep safe forever, built offline in about a second and looked up on the car."""
+speed can keep safe forever - or, a racing kernel, which (cell, heading, steering, speed
+level) states some choice of steering and speed can - built offline in seconds and looked
+up on the car."""
 
 from kernels.build import build_kernel
 from kernels.file import FORMAT_VERSION, load_kernel, save_kernel

@@ -30,10 +30,11 @@ def build_params(args):
     racing = args.race or (args.speeds is not None and len(args.speeds) > 1)
     if racing and args.speed is not None:
         raise InputError("--speed", "a racing kernel has speed levels, not one speed: give them with --speeds")
-    if args.grip is not None and not racing:
-        raise InputError("--grip", "only a racing kernel (--race or --speeds with two or more levels) has a grip")
+    for flag, value in (("--grip", args.grip), ("--spread", args.spread)):
+        if value is not None and not racing:
+            raise InputError(flag, f"only a racing kernel (--race or --speeds with two or more levels) takes {flag}")
     given = {name: getattr(args, name) for name in ("cells_per_m", "headings", "modes", "max_steer", "margin",
-                                                    "period", "checks", "steering", "grip")
+                                                    "period", "checks", "steering", "grip", "spread")
              if getattr(args, name) is not None}
     if racing:
         levels = {"speeds": args.speeds} if args.speeds is not None else {}
@@ -76,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="speed levels, m/s, ascending: two or more make a racing kernel, one is --speed")
     b.add_argument("--grip", type=float_arg(0, 1, above=True), default=None, metavar="F",
                    help=f"racing: the share of the tyres' friction a state may corner on (default {r.grip})")
+    b.add_argument("--spread", type=float_arg(0, 1), default=None, metavar="F",
+                   help=f"racing: transitions also end in kernel states from this share of half a heading bin "
+                        f"either side of its centre (default {r.spread}; 0: from the centre only)")
     b.add_argument("--margin", type=non_negative_float, default=None, metavar="M",
                    help=f"m added around the car's footprint (default {d.margin})")
     b.add_argument("--period", type=positive_float, default=None, metavar="S",
