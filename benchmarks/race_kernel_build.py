@@ -1,19 +1,20 @@
 """Racing kernel build: time, peak memory, size and safe fraction for 1..N speed levels on
-the paper's maps at the paper's resolution (40 cells/m, 41 headings), with the fixed-speed
-default kernel as the baseline in the same run, and how much of each map's raceline
-(pose, speed) profile the default racing kernel holds safe.
+the paper's maps at the paper's resolution (40 cells/m, 41 headings), with the fixed-
+speed default kernel as the baseline in the same run, and how much of each map's
+raceline (pose, speed) profile the default racing kernel holds safe.
 
-    python benchmarks/race_kernel_build.py [--maps DIR] [--repeats N] [--levels N] [--extra-map NAME]
+    python benchmarks/race_kernel_build.py [--maps DIR] [--repeats N] [--levels 1,2,3,4,5] [--extra-map NAME]
 
-Prints one JSON object.  Every configuration runs in a fresh process (so its peak memory,
+Prints one JSON object. Every configuration runs in a fresh process (so its peak memory,
 `resource.getrusage` maxrss, is its own), numba's cache warm: one build to warm up, then
 N timed builds end to end (load the map, cells, transitions, K0, fixed point, save the
-file); best and median wall seconds, least CPU seconds.  `levels` n takes the first n of
+file); best and median wall seconds, least CPU seconds. `levels` n takes the first n of
 the default racing levels (n = 1: one level, the racing kernel's other parameters); the
-extra map also gets six levels (2, 3, 4, 5, 6.5, 8) and seven (2, 3, ..., 8 m/s).  `max_rss_mb` is the peak resident
-memory of the process through its first build (interpreter, imports and map included).  The load average before and after
-is recorded: other work on a shared machine slows a build, the barrier-synchronised
-fixed point more than its share.
+extra map also gets six levels (2, 3, 4, 5, 6.5, 8) and seven (2, 3, ..., 8 m/s).
+`max_rss_mb` is the peak resident memory of the process through its first build
+(interpreter, imports and map included). The load average before and after is recorded:
+other work on a shared machine slows a build, the barrier-synchronised fixed point more
+than its share.
 """
 
 from __future__ import annotations

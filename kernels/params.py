@@ -234,7 +234,8 @@ def mode_test_order(modes: int, speed_modes: int = 1) -> np.ndarray:
 
 
 RACE_SPEEDS = (2.0, 3.5, 5.0, 6.5, 8.0)
-_RACING_FIELDS = ("speeds", "grip", "decisions", "spread")     # left out of a fixed-speed kernel's record at their defaults
+# left out of a fixed-speed kernel's record at their defaults (so it is the record from before them)
+_RACING_FIELDS = ("speeds", "grip", "decisions", "spread")
 
 
 @numba.njit(cache=True)
