@@ -45,6 +45,9 @@ from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleP
                                   steady_state)
 
 _G = 9.81
+# The margin is measured one transition deep and scaled by this: sampled two and three
+# transitions deep, checked points stray at most 1.38 times as far (tests check 1.5).
+TRANSIENT_DEPTH = 1.5
 
 
 @dataclass
@@ -110,8 +113,9 @@ def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParam
     # the friction circle: a mode that changes speed leaves less grip for cornering
     lateral = cornering(params, vehicle) if params.racing else np.zeros(qmap.shape)
     grip = params.grip * vehicle.mu * _G if params.racing else np.inf
+    friction = vehicle.mu * _G if params.racing else np.inf
     _speed_commands(angles, params.steering, levels, qmap, vehicle.sv_max * params.period + 1e-9, lateral, grip,
-                    params.period, *model, commands)
+                    friction, params.period, *model, commands)
     at = params.check_steps() - 1
     edges = np.array([-0.5, 0.5]) * params.spread * params.heading_bin if params.spread else np.zeros(0)
     _rollouts(angles, params.steering, levels, qmap, commands, params.heading_bin, params.cell, *model, at,
@@ -121,6 +125,7 @@ def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParam
         radius = math.hypot(0.5 * vehicle.length + params.margin, 0.5 * vehicle.width + params.margin)
         transient = np.zeros(len(levels))
         _transient_deviation(angles, levels, qmap, commands, *model, at, params.max_steer, radius, transient)
+        transient *= TRANSIENT_DEPTH
     return Transitions(d_row, d_col, heading, steer, valid, transient)
 
 
@@ -144,12 +149,15 @@ def _command(state, steer_target, speed, p, dt, n_steps, integrator):
 
 
 @numba.njit(cache=True)
-def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, period, p, dt, n_steps, integrator, out):
+def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, friction, period, p, dt, n_steps, integrator,
+                    out):
     """out[state, mode]: the mode's speed command from the state, NaN where the mode is not
     allowed (steering out of the period's reach, a target pair the tyres cannot hold, a
     speed change whose deceleration or acceleration, with the steady cornering of the pair
     it starts or ends at (`lateral`), needs more than `grip` of the friction circle, a
-    level the acceleration limits cannot reach).  Speed does not depend on heading, so
+    rollout that leaves the tyres' circle, `friction` = mu g, on the way (`_within_grip`:
+    the controller brakes at its full 9.51 m/s^2 for most of a period), a level the acceleration
+    limits cannot reach).  Speed does not depend on heading, so
     once for all headings."""
     V, S = qmap.shape
     M = angles.shape[0]
@@ -170,11 +178,31 @@ def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, period
                         continue
                     if along != 0.0 and max(lateral[v, s], lateral[w, u]) ** 2 + along ** 2 > grip ** 2:
                         continue
-                    if w == v:
-                        out[q, d * M + u] = levels[v]
-                    else:
-                        state = steady_state(0.0, 0.0, 0.0, levels[v], start_angle, p)
-                        out[q, d * M + u] = _command(state, angles[u], levels[w], p, dt, n_steps, integrator)
+                    state = steady_state(0.0, 0.0, 0.0, levels[v], start_angle, p)
+                    command = levels[v] if w == v else _command(state, angles[u], levels[w], p, dt, n_steps,
+                                                                 integrator)
+                    if np.isfinite(command) and _within_grip(state, angles[u], command, friction, p, dt, n_steps,
+                                                             integrator):
+                        out[q, d * M + u] = command
+
+
+@numba.njit(cache=True)
+def _within_grip(state, steer, command, limit, p, dt, n_steps, integrator):
+    """Whether the car stays inside the friction circle all along the mode's rollout:
+    sqrt(a_x^2 + a_y^2) <= limit at every physics step, a_x from the speed change and
+    a_y = speed x yaw rate.  The pairs' steady cornering alone does not see a transient
+    that brakes while it swings the steering in: load moves to the front axle, the yaw
+    rate overshoots and a model with saturating tyres spins."""
+    if not math.isfinite(limit):
+        return True
+    points = rollout(state, steer, command, p, dt, n_steps, integrator)
+    speed = state[SPEED]
+    for i in range(n_steps):
+        along = (points[i, SPEED] - speed) / dt
+        speed = points[i, SPEED]
+        if along * along + (points[i, SPEED] * points[i, 5]) ** 2 > limit * limit:
+            return False
+    return True
 
 
 @numba.njit(parallel=True, cache=True)

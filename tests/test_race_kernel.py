@@ -113,7 +113,8 @@ def test_speed_modes_reach_exactly_the_next_level_within_the_limits():
     commands = np.full((Q, params.table_modes), np.nan)
     lateral = cornering(params, vehicle)
     grip = params.grip * vehicle.mu * 9.81
-    _speed_commands(angles, True, levels, qmap, vehicle.sv_max * params.period + 1e-9, lateral, grip, params.period,
+    _speed_commands(angles, True, levels, qmap, vehicle.sv_max * params.period + 1e-9, lateral, grip, vehicle.mu * 9.81,
+                    params.period,
                     p, params.physics_dt, params.physics_steps, 0, commands)
     mid = M // 2
     for v in range(len(levels)):
@@ -148,10 +149,12 @@ def test_table_and_checked_points():
         build_kernel(ring_track(3.0, 1.6), KernelParams.race(cells_per_m=20, headings=32, modes=5, checks=2))
 
 
-def test_transient_margin_holds_for_two_transitions_in_a_row():
-    """The margin is measured over a transient one transition deep; the yaw rate and slip
-    settle within a period, so two transitions deep the checked points stay within it
-    too (sampled sequences of allowed modes)."""
+@pytest.mark.parametrize("depth", [2, 3])
+def test_transient_margin_holds_for_two_transitions_in_a_row(depth):
+    """The margin is measured over a transient one transition deep and scaled by
+    TRANSIENT_DEPTH; the yaw rate and slip settle within about a period, so two and three
+    transitions deep the checked points stay within it (sampled sequences of allowed
+    modes)."""
     params, vehicle = KernelParams.race(), VehicleParams()
     p, levels, angles = vehicle.array(), params.speed_levels(), params.mode_angles()
     table = transition_table(params, vehicle)
@@ -165,19 +168,19 @@ def test_transient_margin_holds_for_two_transitions_in_a_row():
         q = int(rng.integers(len(pair)))
         v, s = pair[q]
         car = steady_state(0, 0, 0, levels[v], angles[s], p)
-        for depth in range(3):
+        for step in range(depth + 1):
             modes = np.flatnonzero(table.valid[0, q])
             m = int(rng.choice(modes))
             w, u = v + m // M - 1, m % M
             command = _command_for(levels[v], levels[w], p)
-            if depth == 2:       # the third mode from the transient against the same from steady cornering
+            if step == depth:    # the last mode from the transient against the same from steady cornering
                 steady = steady_state(0, 0, 0, levels[v], angles[s], p)
                 real = rollout(car, angles[u], command, p, 0.01, 20, 0)
                 model = rollout(steady, angles[u], command, p, 0.01, 20, 0)
                 for k in at:
                     dev = math.hypot(*(real[k, :2] - model[k, :2])) + radius * abs(real[k, YAW] - model[k, YAW])
                     level = int(np.searchsorted(levels, model[k, SPEED] - 1e-6))
-                    assert dev <= table.transient[level] + 1e-3, (dev, level)
+                    assert dev <= table.transient[level], (dev, level)
                 break
             car = rollout(car, angles[u], command, p, 0.01, 20, 0)[-1].copy()
             car[X] = car[Y] = car[YAW] = 0.0
