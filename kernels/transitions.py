@@ -41,7 +41,7 @@ import numpy as np
 from numba import prange
 
 from kernels.params import KernelParams, heading_index, speed_level_index, steering_state_index
-from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, VehicleParams, rollout,
+from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, rollout,
                                   steady_state)
 
 _G = 9.81
@@ -200,7 +200,7 @@ def _within_grip(state, steer, command, limit, p, dt, n_steps, integrator):
     for i in range(n_steps):
         along = (points[i, SPEED] - speed) / dt
         speed = points[i, SPEED]
-        if along * along + (points[i, SPEED] * points[i, 5]) ** 2 > limit * limit:
+        if along * along + (points[i, SPEED] * points[i, YAW_RATE]) ** 2 > limit * limit:
             return False
     return True
 
