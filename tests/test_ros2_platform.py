@@ -16,7 +16,7 @@ from shared.builtin_track import builtin_track
 from shared.errors import InputError
 from shared.observation import beam_indices, observe
 from vehicle.ros2 import Ros2Platform, Ros2Config, bridge_key
-from shared.vehicle_model import SPEED
+from shared.vehicle_model import SPEED, STEER
 from vehicle.ros2.cdr import encode_drive, encode_odometry, encode_scan
 from vehicle.ros2.check import PursuitLoop
 from vehicle.ros2.fake_car import FakeCar, bridge_config
@@ -159,6 +159,72 @@ def test_a_stale_sensor_stops_the_car_within_200_ms_and_it_resumes(rig, sensor, 
     assert platform.stops[f"{sensor}_stale"] >= before + 1
     if bars:
         assert platform.stops[f"{sensor}_stale"] == 1
+
+
+@realtime_bars
+def test_at_8_m_s_a_pose_50_ms_old_stops_the_car_on_its_last_steering(sessions, track, bars):
+    bridge, actor = sessions
+    car = FakeCar(bridge, track).start()
+    platform = Ros2Platform(actor)
+    loop = None
+    try:
+        assert platform.wait_ready(2.0)
+        loop = PursuitLoop(platform, track, speed=8.0).start()       # down the 17 m main straight
+        assert wait_for(lambda: platform.sensors().speed >= 7.5, 5.0), platform.sensors().speed
+        car.publish_pose = False
+        paused = time.monotonic()
+        stopped = wait_for(lambda: first_drive(car, paused, moving=False), 1.0)
+        assert stopped is not None
+        last = car.pose_times[-1]
+        # a busy machine may starve the 40 Hz scan past 50 ms too: a scan_stale blip between
+        assert wait_for(lambda: platform.stop and platform.stop.kind == "pose_stale", 1.0)
+        speed = platform.sensors().speed                             # the newest pose's
+        assert speed >= 7.0
+        bound = 0.4 / speed                                          # 0.4 m unseen: ~50 ms, not 200 ms
+        assert platform.watchdog.stale_after(0.2) == pytest.approx(bound) and bound < 0.06
+        detail = platform.sensors().info["stop"]
+        assert detail.startswith("pose_stale: last pose ") and " m at " in detail, detail
+        if bars:
+            assert bound - 0.005 <= stopped - last <= bound + 0.03, (stopped - last, bound)
+
+        assert wait_for(lambda: car.car.state[SPEED] < 0.05, 3.0), car.car.state[SPEED]   # braked to a stop
+        assert car.collisions == 0
+        assert platform.stop is not None and platform.stops["pose_stale"] >= 1
+        if bars:
+            assert platform.stop.kind == "pose_stale" and platform.stops["pose_stale"] == 1
+        drives = list(car.drives)
+        steering = [steer for t, steer, speed in drives if t < stopped and speed > 0][-1]
+        after = [(steer, speed) for t, steer, speed in drives if t >= stopped]
+        assert len(after) >= 10                                      # repeated while braking
+        assert all(speed == 0.0 and steer == steering for steer, speed in after)
+        assert car.car.state[STEER] == pytest.approx(steering, abs=1e-3)  # the wheels held it
+    finally:
+        if loop is not None:
+            loop.stop()
+        platform.close()
+        car.close()
+
+
+def test_a_stop_holds_the_last_published_steering_whatever_the_loop_asks(sessions, track):
+    bridge, actor = sessions
+    with FakeCar(bridge, track) as car:
+        platform = Ros2Platform(actor)
+        try:
+            assert platform.wait_ready(2.0)
+            platform.drive(0.1, 0.5)
+            assert wait_for(lambda: first_drive(car, 0, moving=True), 1.0)
+            car.publish_pose = False
+            paused = time.monotonic()
+            stopped = wait_for(lambda: first_drive(car, paused, moving=False), 1.0)
+            assert stopped is not None and platform.stop.kind == "pose_stale"
+            for steering in (-0.3, 0.4, 0.0):           # the loop steers on from the stale pose
+                platform.drive(steering, 0.5)
+                time.sleep(0.06)
+            held = [(steer, speed) for t, steer, speed in list(car.drives) if t >= stopped]
+            assert len(held) >= 4
+            assert all(steer == pytest.approx(0.1, abs=1e-6) and speed == 0.0 for steer, speed in held), held
+        finally:
+            platform.close()
 
 
 @realtime_bars

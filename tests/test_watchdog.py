@@ -96,8 +96,48 @@ def test_next_change_is_when_the_first_fresh_input_turns_stale():
     assert w.next_change(10.0, 9.0, 9.99, 9.0) == pytest.approx(0.19)
 
 
+def at_speed(speed, t=10.0):
+    """A watchdog whose newest pose reports `speed` (m/s), arrived at `t`."""
+    w = Watchdog()
+    w.pose(0.0, 0.0, 0.0, speed, stamp=t, arrival=t)
+    return w
+
+
+@pytest.mark.parametrize("sensor", ["scan", "pose"])
+def test_at_speed_staleness_is_bounded_in_distance(sensor):
+    # 0.06 s old: 0.48 m at 8 m/s, past the 0.4 m bound; 0.12 m at 2 m/s
+    def check(w):
+        old, new = 10.0 - 0.06, 10.0 - 0.01
+        scan, pose = (old, new) if sensor == "scan" else (new, old)
+        return w.check(10.0, scan, pose, command_time=10.0 - 0.01)
+
+    stop = check(at_speed(8.0))
+    assert stop is not None and stop.kind == f"{sensor}_stale"
+    assert stop.detail == f"last {sensor} 0.060 s ago, 0.48 m at 8.0 m/s"
+    assert check(at_speed(-8.0)).kind == f"{sensor}_stale"          # reversing counts the same
+    assert check(at_speed(2.0)) is None
+
+
+def test_at_2_m_s_the_distance_bound_is_the_200_ms_limit():
+    w = at_speed(2.0)
+    assert w.stale_after(0.2) == 0.2
+    assert w.check(10.0, 10.0 - 0.199, 10.0, 10.0) is None
+    assert w.check(10.0, 10.0 - 0.201, 10.0, 10.0).kind == "scan_stale"
+    assert at_speed(0.0).stale_after(0.2) == 0.2 and Watchdog().stale_after(0.2) == 0.2
+
+
+def test_next_change_wakes_at_the_distance_bound():
+    w = at_speed(8.0)                               # 0.4 m / 8 m/s = 50 ms
+    assert w.next_change(10.0, 9.99, 9.98, 9.99) == pytest.approx(0.03)
+    assert w.check(10.0 + 0.03 + 1e-6, 9.99, 9.98, 9.99).kind == "pose_stale"
+    assert w.check(10.0 + 0.03 - 1e-6, 9.99, 9.98, 9.99) is None
+    assert at_speed(2.0).next_change(10.0, 9.99, 9.98, 9.99) == pytest.approx(0.18)
+
+
 def test_bad_configs_are_refused():
     with pytest.raises(ValueError):
         WatchdogConfig(max_scan_age=0)
+    with pytest.raises(ValueError):
+        WatchdogConfig(max_stale_m=0)
     with pytest.raises(ValueError):
         WatchdogConfig(settle_poses=0)

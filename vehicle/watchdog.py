@@ -4,6 +4,11 @@ The real car's actor trusts its scan and its localisation only while they are fr
 and consistent.  `Watchdog.check` says, from when the scan, pose and last command
 arrived, whether the car may drive, and if not, why.  It holds no lock and starts no
 thread; the ROS 2 platform asks it before every /drive it publishes.
+
+Staleness is bounded in distance as well as in time: at speed, a scan or pose counts as
+stale once the car has covered `max_stale_m` since it (at the newest pose's speed), so
+the stretch the car drives unseen stays the same however fast it goes (0.4 m: 0.2 s at
+2 m/s, 50 ms at 8 m/s).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from dataclasses import dataclass
 class WatchdogConfig:
     max_scan_age: float = 0.2      # s; ackermann_mux itself drops /drive after 0.2 s
     max_pose_age: float = 0.2      # s
+    max_stale_m: float = 0.4       # m the car drives unseen (at its last speed): 0.05 s at 8 m/s
     max_command_age: float = 0.2   # s; the 10 Hz loop has missed a step: it overran
     jump_m: float = 0.3            # m a pose may move beyond what the speed allows
     speed_margin: float = 1.0      # m/s added to the reported speed for that allowance
@@ -24,7 +30,8 @@ class WatchdogConfig:
     settle_poses: int = 3          # consistent poses after a jump before driving again
 
     def __post_init__(self):
-        for name in ("max_scan_age", "max_pose_age", "max_command_age", "jump_m", "jump_rad"):
+        for name in ("max_scan_age", "max_pose_age", "max_stale_m", "max_command_age", "jump_m",
+                     "jump_rad"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
         if self.settle_poses < 1:
@@ -81,6 +88,23 @@ class Watchdog:
         return False
 
     # -------------------------------------------------------------- the decision
+    @property
+    def speed(self) -> float:
+        """The newest pose's speed, unsigned (0 before any pose)."""
+        return abs(self._last[3]) if self._last else 0.0
+
+    def stale_after(self, max_age: float) -> float:
+        """Seconds after which a scan or pose is stale: `max_age`, or sooner at speed, the
+        time the car takes to cover `max_stale_m`."""
+        speed = self.speed
+        return min(max_age, self.config.max_stale_m / speed) if speed > 0 else max_age
+
+    def _stale(self, what: str, age: float) -> Stop:
+        detail, speed = f"last {what} {age:.3f} s ago", self.speed
+        if speed > 0:
+            detail += f", {age * speed:.2f} m at {speed:.1f} m/s"
+        return Stop(f"{what}_stale", detail)
+
     def check(self, now: float, scan_time: float | None, pose_time: float | None,
               command_time: float | None) -> Stop | None:
         """None when the car may drive, else the first reason it may not.  Times are
@@ -88,12 +112,12 @@ class Watchdog:
         c = self.config
         if scan_time is None:
             return Stop("no_scan", "no scan received yet")
-        if now - scan_time > c.max_scan_age:
-            return Stop("scan_stale", f"last scan {now - scan_time:.3f} s ago")
+        if now - scan_time > self.stale_after(c.max_scan_age):
+            return self._stale("scan", now - scan_time)
         if pose_time is None:
             return Stop("no_pose", "no pose received yet")
-        if now - pose_time > c.max_pose_age:
-            return Stop("pose_stale", f"last pose {now - pose_time:.3f} s ago")
+        if now - pose_time > self.stale_after(c.max_pose_age):
+            return self._stale("pose", now - pose_time)
         if self._unsettled:
             return Stop("pose_jump", self._jump)
         if command_time is None:
@@ -108,7 +132,8 @@ class Watchdog:
         caller can wake exactly then instead of polling."""
         c = self.config
         due = math.inf
-        for t, limit in ((scan_time, c.max_scan_age), (pose_time, c.max_pose_age),
+        for t, limit in ((scan_time, self.stale_after(c.max_scan_age)),
+                         (pose_time, self.stale_after(c.max_pose_age)),
                          (command_time, c.max_command_age)):
             if t is not None and now - t <= limit:
                 due = min(due, t + limit - now)

@@ -13,7 +13,9 @@ Never blocks the control loop:
   falls below `repeat_hz` (ackermann_mux drops navigation input after 0.2 s), and sends
   speed 0 whenever the watchdog says the scan or pose is stale, the pose jumped or the
   loop overran -- waking exactly when an input turns stale, and at once on a jump or
-  when fresh data returns.  Why it stopped is in
+  when fresh data returns.  A stop holds the steering last published, at every repeat,
+  whatever the loop asks meanwhile: the car brakes along the arc it was driving, the one
+  the supervisor checked.  Why it stopped is in
   `sensors().info["stop"]` and counted in `stats()`.
 """
 
@@ -189,8 +191,11 @@ class Ros2Platform:
             command = self._command
             stop = self.watchdog.check(now, scan_t, pose_t, command[2] if command else None)
             self._note(stop)
-            steering = command[0] if command else self._published[0]
-            speed = 0.0 if stop or command is None else command[1]
+            if stop is None:
+                steering, speed = command[0], command[1]
+            else:
+                # brake along the arc last driven; a command sent meanwhile was steered from stale inputs
+                steering, speed = self._published[0], 0.0
             try:
                 self._publisher.put(encode_drive(steering, speed, self._wall(), self._frame_id))
                 self._published = (steering, speed)
