@@ -2,41 +2,51 @@
 API, on the actions of agents meant to break it (a realistic mix of safe actions, pure
 pursuit, mode fallbacks and, with pose noise, emergencies).
 
-    python benchmarks/supervisor_speed.py [--maps DIR] [--steps N]
+    python benchmarks/supervisor_speed.py [--maps DIR] [--steps N] [--race]
 
 Prints one JSON object.  For each map: `random` and `bang-bang` drive the simulated car
 (pose noise 0.02 m, 10 % less grip) for N steps each under the supervisor; every check is
-timed with perf_counter_ns.
+timed with perf_counter_ns.  With --race: under the default racing kernel
+(`KernelParams.race()`, which governs speed too), `random`, `bang-bang` and `full-speed`
+drive its speed range, on the racing benchmark's faulty car (benchmarks/race_safety.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from collections import Counter
 import numpy as np
 
-from kernels import build_kernel
-from tracks import MAPS_DIR, benchmark_tracks
+from kernels import KernelParams, build_kernel
+from tracks import MAPS_DIR, PAPER_MAPS, benchmark_tracks
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.supervisor import Supervisor
 
+FAULTY = {"pose_noise": 0.02, "friction_scale": 0.9}
+RACE_FAULTY = {**FAULTY, "pose_latency": 0.025, "steer_delay": 2}
+
+
 def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int) -> tuple[list[float], Counter]:
-    car = SimCar(track, SimConfig(pose_noise=0.02, friction_scale=0.9))
-    driver = make_driver(agent, track, seed=seed)
+    speeds = supervisor.speed_range if supervisor.racing else None
+    car = SimCar(track, SimConfig(speed=supervisor.speed, **(RACE_FAULTY if supervisor.racing else FAULTY)))
+    driver = make_driver(agent, track, seed=seed, speeds=speeds)
     obs, info = car.reset(seed=seed)
     supervisor.reset()
     times, reasons = [], Counter()
     for _ in range(steps):
         action = driver.act(obs, info)
+        if speeds is not None:
+            action = (action, driver.speed(info))
         start = time.perf_counter_ns()
         decision = supervisor.check(info["pose"], info["speed"], info["steering"], action)
         times.append((time.perf_counter_ns() - start) / 1000)
         reasons[decision.reason] += 1
-        obs, _, terminated, _, info = car.step(decision.action)
+        obs, _, terminated, _, info = car.step(decision.action, speed=decision.speed if speeds else None)
         if terminated:
             obs, info = car.reset()
             supervisor.reset()
@@ -47,14 +57,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", default=str(MAPS_DIR))
     ap.add_argument("--steps", type=int, default=10000, help="steps per agent and map")
+    ap.add_argument("--race", action="store_true", help="the default racing kernel, speed governed too")
     args = ap.parse_args()
-    tracks = benchmark_tracks(args.maps)
+    tracks = benchmark_tracks(args.maps, names=PAPER_MAPS + (("BrandsHatch",) if args.race else ()))
+    agents = ("random", "bang-bang", "full-speed") if args.race else ("random", "bang-bang")
     per_map, everything, reasons = {}, [], Counter()
     for name, track in tracks.items():
-        supervisor = Supervisor(build_kernel(track), track)
+        supervisor = Supervisor(build_kernel(track, KernelParams.race() if args.race else KernelParams()), track)
         time_checks(track, supervisor, "random", 200, seed=99)          # compile / warm up
         times = []
-        for seed, agent in enumerate(("random", "bang-bang")):
+        for seed, agent in enumerate(agents):
             t, r = time_checks(track, supervisor, agent, args.steps, seed)
             times += t
             reasons += r
@@ -64,8 +76,9 @@ def main() -> None:
         everything += times
     print(json.dumps({
         "benchmark": "supervisor_speed", "python": platform.python_version(), "machine": platform.machine(),
-        "conditions": {"agents": ["random", "bang-bang"], "pose_noise": 0.02, "friction_scale": 0.9},
-        "bar": {"median_us_max": 20, "p99_us_max": 100},
+        "kernel": "race" if args.race else "fixed-speed", "load": [round(v, 2) for v in os.getloadavg()],
+        "conditions": {"agents": list(agents), **(RACE_FAULTY if args.race else FAULTY)},
+        "bar": {"median_us_max": 30, "p99_us_max": 150} if args.race else {"median_us_max": 20, "p99_us_max": 100},
         "median_us": round(float(np.median(everything)), 2),
         "p99_us": round(float(np.percentile(everything, 99)), 2),
         "checks_per_s": round(1e6 / float(np.mean(everything))),

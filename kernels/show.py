@@ -162,6 +162,15 @@ def _hue(f: float) -> tuple[float, float, float]:
     return colorsys.hsv_to_rgb(f % 1.0, 0.85, 0.9)
 
 
+def envelope_reaches(envelope: np.ndarray, s: np.ndarray, profile_s: np.ndarray, profile_v: np.ndarray,
+                     length: float) -> float:
+    """The share of centerline points (arc lengths `s`) where the envelope is at or above
+    the raceline's profile there (interpolated round the lap, looked up at the level at
+    or above it, as the kernel looks a speed up)."""
+    wanted = np.interp(s, profile_s, profile_v, period=length)
+    return float((envelope >= wanted - 1e-6).mean())
+
+
 def envelope_png(kernel: Kernel, path: str) -> dict:
     """A racing kernel's speed envelope to a PNG: along the centerline (arc length), the
     highest speed at which the car there - facing along it, steering its curve - is a safe
@@ -189,9 +198,11 @@ def envelope_png(kernel: Kernel, path: str) -> dict:
                                       gridspec_kw={"height_ratios": [1, 1.6]})
     s = track.arc[:-1]
     top.step(s, envelope, where="mid", color="tab:blue", lw=1.4, label="kernel: highest safe speed on the centerline")
+    reaches = None
     if coverage["points"]:
         rs, rv = centerline_profile(track)
         top.plot(rs, rv, color="tab:red", lw=1.0, label="raceline speed profile (at the nearest centerline point)")
+        reaches = envelope_reaches(envelope, s, rs, rv, track.length)
     top.set_xlim(0, track.length)
     top.set_ylim(0, p.top_speed * 1.1)
     top.set_yticks(p.speed_levels())
@@ -199,8 +210,8 @@ def envelope_png(kernel: Kernel, path: str) -> dict:
     top.set_ylabel("speed (m/s)")
     top.grid(alpha=0.3)
     top.legend(loc="lower right", fontsize=8)
-    inside = f"; raceline inside the kernel: {100 * coverage['inside']:.1f} % of {coverage['points']} points" \
-        if coverage["points"] else ""
+    inside = f"; raceline inside the kernel: {100 * coverage['inside']:.1f} % of {coverage['points']} points, " \
+             f"envelope at or above its profile on {100 * reaches:.1f} % of the centerline" if coverage["points"] else ""
     top.set_title(f"{kernel.map.name}: speed envelope, levels {', '.join(f'{v:g}' for v in p.speed_levels())} m/s, "
                   f"{p.cells_per_m} cells/m, {p.headings} headings, {p.modes} modes{inside}", fontsize=9)
     ox, oy, _ = track.origin
@@ -219,6 +230,7 @@ def envelope_png(kernel: Kernel, path: str) -> dict:
     plt.close(fig)
     write_atomic(path, lambda f: f.write(png.getvalue()))
     return {"envelope_mean_speed": round(float(envelope.mean()), 3),
+            "envelope_reaches_profile": None if reaches is None else round(reaches, 4),
             "envelope_at_top_speed": round(float((envelope >= p.top_speed).mean()), 4),
             "raceline_inside": coverage.get("inside"), "raceline_points": coverage["points"],
             "raceline_inside_by_level": {k: v["inside"] for k, v in coverage.get("by_level", {}).items()}}

@@ -287,6 +287,19 @@ def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
 
 
 @numba.njit(cache=True)
+def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integrator, dist, res, frame):
+    """`hold`, testing the footprint after every physics step (`collides_at`'s `dist`,
+    `res`, `frame`): False at the first step that touches a wall (the state left there),
+    True when all n_steps are clear.  At 8 m/s a car moves 0.8 m in a 0.1 s period."""
+    k = np.empty((5, STATE_SIZE))
+    for _ in range(n_steps):
+        _step(state, steer_target, speed_target, p, dt, integrator, k)
+        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
 def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """States after each of n_steps physics steps with a constant target: (n_steps, 7).
     `state` is not modified."""

@@ -245,3 +245,36 @@ def test_a_speed_out_of_range_is_refused(track):
     for speed in (0.0, -1.0, 11.0):
         with pytest.raises(InputError, match="speed"):
             gymnasium.make(BARE, map=track, speed=speed)
+
+
+def test_a_racing_kernel_makes_the_action_steering_and_speed(track, tmp_path):
+    """Under a racing kernel the supervised env's action is (steering, speed) over the
+    kernel's speed range; the supervisor governs both, and check_env passes (but for its
+    advice to rescale an asymmetric space: the action is in rad and m/s)."""
+    from kernels import KernelParams, build_kernel, save_kernel
+
+    path = tmp_path / "race.kernel"
+    save_kernel(build_kernel(track, KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=(2.0, 3.5))), path)
+    env = gymnasium.make(SUPERVISED, map=track, kernel=str(path), reward="racing")
+    assert env.action_space.shape == (2,) and list(env.action_space.low) == [-0.4, 2.0]
+    assert list(env.action_space.high) == [pytest.approx(0.4), 3.5]
+    assert [w for w in _check_env_warnings(env) if "different from the unwrapped" not in w
+            and "symmetric and normalized" not in w] == []
+    env.reset(seed=0)
+    speeds, collisions = [], 0
+    for _ in range(200):
+        _, _, terminated, truncated, info = env.step(np.array([0.0, 3.5], np.float32))
+        assert len(info["applied_action"]) == 2 and 0.0 <= info["applied_action"][1] <= 3.5
+        speeds.append(info["speed"])
+        collisions += info["collision"]
+        if terminated or truncated:
+            env.reset()
+    assert collisions == 0 and max(speeds) > 2.5        # it drove faster than the lowest level
+    bare = gymnasium.make(BARE, map=track, speeds=(2.0, 3.5))
+    assert bare.action_space.shape == (2,)
+    bare.reset(seed=0)
+    for _ in range(10):
+        info = bare.step(np.array([0.0, 3.5], np.float32))[4]
+    assert info["speed"] > 3.0
+    with pytest.raises(InputError, match="speeds"):
+        gymnasium.make(BARE, map=track, speeds=(3.0, 2.0))

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from shared.builtin_track import builtin_track
+from shared.builtin_track import builtin_track, export_builtin
 from shared.track import load_track
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
@@ -89,10 +89,19 @@ def test_viable_sim_refuses_a_raceline_it_cannot_drive(tmp_path):
     no_raceline = _viable("sim", "--policy", "raceline", "--steps", "5")
     assert no_raceline.returncode == 2 and "builtin" in no_raceline.stderr and "raceline" in no_raceline.stderr
     assert len(no_raceline.stderr.strip().splitlines()) == 1
+    from kernels import KernelParams, build_kernel, save_kernel
+
     kernel = tmp_path / "k.kernel"
-    kernel.write_bytes(b"")
-    governed = _viable("sim", "--policy", "raceline", "--supervisor", str(kernel), "--steps", "5")
-    assert governed.returncode == 2 and "--policy raceline" in governed.stderr
+    save_kernel(build_kernel(track := builtin_track(), KernelParams(cells_per_m=20, headings=32, modes=5)), kernel)
+    race = tmp_path / "race.csv"
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track.centerline, axis=0).T))])
+    np.savetxt(race, np.column_stack([s, track.centerline, np.zeros((len(s), 2)), np.full(len(s), 2.0)]),
+               delimiter=",")
+    yaml_path = export_builtin(tmp_path / "map")
+    governed = _viable("sim", "--map", str(yaml_path), "--raceline", str(race), "--policy", "raceline",
+                       "--supervisor", str(kernel), "--steps", "5")
+    assert governed.returncode == 2 and "--policy raceline" in governed.stderr, governed.stderr
+    assert len(governed.stderr.strip().splitlines()) == 1
 
 
 def test_straight_collides_and_resets_to_the_start():

@@ -1,20 +1,35 @@
-"""The supervisor: every steering action the agent picks is checked against the viability
-kernel before it reaches the car, and replaced when it is unsafe.
+"""The supervisor: every action the agent picks is checked against the viability kernel
+before it reaches the car, and replaced when it is unsafe.
 
-From the car's state now (pose, speed, steering angle) the shared vehicle model predicts
-where the action takes the car over the planning period (0.1 s), and, with the second
-check, over two periods holding it (0.2 s).  Every predicted state must be in the kernel.
+An action is a steering target (rad) under a fixed-speed kernel, where the car holds the
+kernel's speed, or a (steering, speed) target pair under a racing kernel, which governs
+both.  From the car's state now (pose, speed, steering angle) the shared vehicle model
+predicts where the action takes the car over the planning period (0.1 s), and, with the
+second check, over two periods holding it (0.2 s).  Every predicted state must be in the
+kernel, looked up at its predicted speed.  Under a racing kernel, which promises only the
+ends of its 0.2 s periods, the footprint must instead be clear of walls at every physics
+step on the way (0.08 m apart at 8 m/s) and the end of the 0.2 s in the kernel, by the
+model and by the model with 10 % less friction (a floor slipperier than the model's); and
+the agent's own action must not make the car slide (its slip angle at most 0.2 rad at the
+end of each period): docs/kernels.md, "The supervisor at speed".
 Then, in this order:
 
 1. the agent's action, if its prediction is safe ("safe");
-2. else pure pursuit's action, if its prediction is safe ("pure-pursuit");
-3. else the kernel mode closest to pure pursuit whose prediction is safe ("mode") — a
-   state inside the kernel always has one in the discrete model; the paper applies pure
-   pursuit unchecked, we do not;
+2. else the fallback driver's action, if its prediction is safe ("pure-pursuit"): pure
+   pursuit on the centerline at the kernel's speed (fixed-speed), or on the map's raceline
+   at its speed profile (racing; a map with no raceline: the centerline at the kernel's
+   lowest speed level);
+3. else the kernel mode nearest to the fallback's action whose prediction is safe
+   ("mode") - a state inside the kernel always has one in the discrete model; the paper
+   applies pure pursuit unchecked, we do not.  A racing mode is a steering angle of the
+   kernel with a speed target one level down, the same or one level up from the car's
+   (or 0, the hardest braking, tried last), never faster than the fallback's; the last
+   decision's action, for what is left of its checked 0.2 s, comes after the modes;
 4. if the car is already outside the kernel (a disturbance, a bad pose), or no mode is
    safe (the continuous car is not the discrete model), the best recovery mode: the one
    that gets back into the kernel soonest, else the one that stays clear of the walls
-   longest; flagged as an emergency ("emergency", "no-safe-mode").
+   longest; under a racing kernel at the hardest braking.  Flagged as an emergency
+   ("emergency", "no-safe-mode").
 
 The whole decision is one compiled call (numpy and numba only, no torch): a few
 microseconds when the agent's action is safe.
@@ -33,10 +48,9 @@ from kernels.kernel import Kernel, MapInfo, contains
 from shared.collision import collides_at, map_frame
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
-from shared.vehicle_model import (INTEGRATORS, SLIP, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold,
-                                  steady_state)
+from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE,
+                                  VehicleParams, hold, hold_until_contact, steady_state)
 from vehicle.pure_pursuit import LOOKAHEAD, pure_pursuit
-
 
 @dataclass(frozen=True)
 class SupervisorConfig:
@@ -44,8 +58,16 @@ class SupervisorConfig:
     second_check: bool = True         # also hold the action for a second period and check at 0.2 s
     physics_dt: float = 0.01          # s: the vehicle model's step (the simulator's)
     integrator: str = "rk4"
-    lookahead: float = LOOKAHEAD      # m: the pure-pursuit fallback's
+    lookahead: float = LOOKAHEAD      # m: the pure-pursuit fallback's on the centerline
     recovery_periods: int = 10        # how far (in periods) an emergency looks for a way back
+    # racing: the raceline fallback (the raceline driver's, vehicle/drivers.py)
+    race_lookahead: float = 0.5       # m, plus race_gain s of speed
+    race_gain: float = 0.15
+    race_lead: float = 0.3            # s: the speed target is the profile this far ahead
+    race_grip: float = 0.9            # racing: an action must also be safe by the model with this share of its
+                                      # friction (a car on a slipperier floor than the model's)
+    race_join_m: float = 0.25         # m: farther than this from the raceline, the fallback joins it at no more
+    race_join_speed: float = 0.0      # than this speed (m/s; 0: at the profile's)
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -55,6 +77,8 @@ class SupervisorConfig:
             raise ValueError("horizon must be a whole multiple of physics_dt")
         if self.recovery_periods < 1:
             raise ValueError("recovery_periods must be >= 1")
+        if not 0 < self.race_grip <= 1:
+            raise ValueError("race_grip must be in (0, 1]")
 
 
 @dataclass(frozen=True)
@@ -63,6 +87,7 @@ class Decision:
     intervened: bool     # True when the agent's action was replaced
     emergency: bool      # True when the car was outside the kernel, or nothing was safe
     reason: str          # "safe", "pure-pursuit", "mode", "emergency", "no-safe-mode"
+    speed: float | None = None   # m/s to command: the kernel's (fixed-speed) or the decided one (racing)
 
 
 REASONS = ("safe", "pure-pursuit", "mode", "emergency", "no-safe-mode")
@@ -79,32 +104,93 @@ def _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried):
     return state
 
 
+# m/s under the level below that a between-levels car brakes for, so that the proportional
+# speed controller ends the period at or under the level, not a hair above it
+_UNDERSHOOT = 0.15
+# rad: an agent's racing action whose predicted slip angle passes this at the end of a
+# period makes the car slide, where the kernel models steady cornering (held at the limit,
+# the friction-limited model settles under 0.16 rad; beyond it the car is spinning).  Full
+# throttle from low speed at a steering angle does it.  The fallbacks are not held to it:
+# they are what brings a sliding car back.
+_MAX_SLIP = 0.2
+
+
 @numba.njit(cache=True)
-def _safe_under(lut, state, target, speed, p, dt, n, periods, integrator, first):
-    """Holding steering `target`, is the car in the kernel after each of `periods` periods?
-    The state after the first period is left in `first`."""
-    first[:] = state
-    if periods < 1:
+def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
+    """Is the car in state `s` safe by the kernel?  A kernel state at its speed (looked up
+    at the level at or above it); or, for a racing kernel's car between two levels, one
+    whose braking to the level below, steering `target`, is clear of walls and ends a
+    kernel period (2n physics steps) later in the kernel: the kernel's promise one braking
+    period on, checked by the model, instead of the faster level's."""
+    if contains(lut, s[X], s[Y], s[YAW], s[STEER], s[SPEED]):
         return True
-    hold(first, target, speed, p, dt, n, integrator)
-    if not contains(lut, first[X], first[Y], first[YAW], first[STEER]):
+    if not sweep:
         return False
-    s = first.copy()
-    for _ in range(periods - 1):
-        hold(s, target, speed, p, dt, n, integrator)
-        if not contains(lut, s[X], s[Y], s[YAW], s[STEER]):
-            return False
+    levels = lut[5]
+    below = -1
+    for i in range(levels.shape[0]):
+        if levels[i] < s[SPEED] - 1e-6:
+            below = i
+    if below < 0 or below == levels.shape[0] - 1:
+        return False           # under the lowest level (looked up there already), or above the top
+    t = s.copy()
+    if not hold_until_contact(t, target, levels[below] - _UNDERSHOOT, p, dt, 2 * n, integrator, dist, res, frame):
+        return False
+    return contains(lut, t[X], t[Y], t[YAW], t[STEER], t[SPEED])
+
+
+@numba.njit(cache=True)
+def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep,
+                first, max_slip=np.inf):
+    """Holding (steering `target`, `speed`) for `periods` periods, is the car safe: in the
+    kernel after each period (fixed-speed), or, with `sweep` (racing), clear of walls at
+    every physics step, its slip angle at most `max_slip` at the end of each period, and
+    in the kernel at the end (a racing kernel promises the ends of its 0.2 s periods, not
+    the states between)?  The state after the first period is left in `first`."""
+    first[:] = state
+    s = first
+    for k in range(periods):
+        if k == 1:
+            s = first.copy()
+        if sweep:
+            if not hold_until_contact(s, target, speed, p, dt, n, integrator, dist, res, frame):
+                return False
+            if abs(s[SLIP]) > max_slip:
+                return False
+            if k == periods - 1 and not _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
+                return False
+        else:
+            hold(s, target, speed, p, dt, n, integrator)
+            if not contains(lut, s[X], s[Y], s[YAW], s[STEER], s[SPEED]):
+                return False
     return True
 
 
 @numba.njit(cache=True)
-def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator):
-    """Lower is better: the period at which holding `target` gets back into the kernel, or
-    past `periods` less the periods it stays clear of walls."""
+def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+          max_slip=np.inf):
+    """`_safe_under` by the model, and, racing, by the model with less grip (`p_low`) as
+    well: an action is safe only if it is safe on both tyres (the state after the first
+    period, in `first`, is the model's)."""
+    if sweep and not _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
+                                 sweep, np.empty_like(first), max_slip):
+        return False
+    return _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
+                       max_slip)
+
+
+@numba.njit(cache=True)
+def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep):
+    """Lower is better: the period at which holding (`target`, `speed`) gets back into the
+    kernel, or past `periods` less the periods it stays clear of walls."""
     s = state.copy()
     for k in range(periods):
-        hold(s, target, speed, p, dt, n, integrator)
-        if contains(lut, s[X], s[Y], s[YAW], s[STEER]):
+        if sweep:
+            if not hold_until_contact(s, target, speed, p, dt, n, integrator, dist, res, frame):
+                return 2 * periods - k
+        else:
+            hold(s, target, speed, p, dt, n, integrator)
+        if contains(lut, s[X], s[Y], s[YAW], s[STEER], s[SPEED]):
             return k
         if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
             return 2 * periods - k
@@ -112,61 +198,126 @@ def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, perio
 
 
 @numba.njit(cache=True)
-def _choose(lut, dist, res, frame, path, arc, hint, p, modes, state, action, speed_target,
-            dt, n, periods, integrator, lookahead, recovery_periods, first):
-    """(applied steering, reason code, pure pursuit's new hint) for the car in `state`;
-    `first` is left holding the state one period after the applied steering."""
-    x, y, yaw, steer = state[X], state[Y], state[YAW], state[STEER]
-    inside = contains(lut, x, y, yaw, steer)
-    if inside and _safe_under(lut, state, action, speed_target, p, dt, n, periods, integrator, first):
-        return action, _SAFE, hint
-    pp, hint = pure_pursuit(x, y, yaw, path, arc, hint, lookahead, p[3] + p[4], p[9])
-    if inside and _safe_under(lut, state, pp, speed_target, p, dt, n, periods, integrator, first):
-        return pp, _PURE_PURSUIT, hint
-    order = np.argsort(np.abs(modes - pp), kind="mergesort")
-    if inside:
-        for j in order:
-            if _safe_under(lut, state, modes[j], speed_target, p, dt, n, periods, integrator, first):
-                return modes[j], _MODE, hint
-    # emergency: the best way back
-    best, best_score = pp, _recovery_score(lut, dist, res, frame, state, pp, speed_target, p, dt, n,
-                                           recovery_periods, integrator)
-    for j in order:
-        score = _recovery_score(lut, dist, res, frame, state, modes[j], speed_target, p, dt, n, recovery_periods,
-                                integrator)
-        if score < best_score:
-            best, best_score = modes[j], score
-    first[:] = state
-    hold(first, best, speed_target, p, dt, n, integrator)
-    return best, (_EMERGENCY if not inside else _NO_SAFE_MODE), hint
+def _fallback(x, y, yaw, speed, route, hint, p):
+    """The fallback driver's (steering, speed target, hint): pure pursuit on the route's
+    path, its lookahead `lookahead + gain x speed`, at the route's profile `lead` s ahead
+    (or its fixed speed when the profile is empty); farther than `join_m` from the path,
+    at no more than `join_speed` (a car pushed off the raceline joins it gently, as the
+    raceline driver does from the start line)."""
+    path, arc, profile, lookahead, gain, lead, fixed_speed, join_m, join_speed = route
+    steer, hint = pure_pursuit(x, y, yaw, path, arc, hint, lookahead + gain * speed, p[3] + p[4], p[9])
+    if profile.shape[0] == 0:
+        return steer, fixed_speed, hint
+    s, _, d2 = project(x, y, path, arc, hint, PROJECT_WINDOW)
+    ahead = (s + lead * max(speed, 1.0)) % arc[path.shape[0]]
+    i = min(np.searchsorted(arc, ahead, side="right") - 1, profile.shape[0] - 1)
+    return steer, (profile[i] if d2 <= join_m * join_m or join_speed <= 0 else min(profile[i], join_speed)), hint
 
 
 @numba.njit(cache=True)
-def _decide(lut, dist, res, frame, path, arc, hint, p, modes, x, y, yaw, speed, steer, yaw_rate, slip, carried,
-            action, speed_target, dt, n, periods, integrator, lookahead, recovery_periods):
+def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, action,
+            speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first):
+    """(applied steering, speed target, reason code, the fallback's new hint, whether the
+    action was checked for all `periods`) for the car in `state`; `first` is left holding
+    the state one period after the applied action.  `speeds` are the speed targets a mode
+    may take (the fixed speed alone, or 0 and the racing levels); `steer_per_speed` weighs
+    a speed difference against a steering one when ordering modes by nearness to the
+    fallback; `brake` is the emergency's speed target; `plan` the last decision's
+    (steering, speed, periods of its check still ahead)."""
+    x, y, yaw, steer = state[X], state[Y], state[YAW], state[STEER]
+    # fixed-speed: only from a kernel state; racing: any action whose whole prediction is
+    # checked, since between the ends of its periods the car is not expected to be in it
+    # (whether it is, is asked only to name an emergency)
+    may = sweep or contains(lut, x, y, yaw, steer, state[SPEED])
+    if may and agent_ok and _safe(lut, dist, res, frame, state, action, speed_target, p, p_low, dt, n, periods,
+                                  integrator, sweep, first, _MAX_SLIP):
+        return action, speed_target, _SAFE, hint, True
+    pp, pp_speed, hint = _fallback(x, y, yaw, state[SPEED], route, hint, p)
+    # racing: the fallback and the modes change speed by at most a level per decision, as
+    # the kernel's modes do (a target far above the car's speed is full throttle in a turn)
+    lo_v, hi_v = 0.0, np.inf
+    if speeds.shape[0] > 1:
+        cur = speeds.shape[0] - 1
+        for j in range(speeds.shape[0] - 1, 0, -1):
+            if speeds[j] >= state[SPEED] - 1e-6:
+                cur = j
+        lo_v, hi_v = speeds[max(cur - 1, 1)], speeds[min(cur + 1, speeds.shape[0] - 1)]
+        pp_speed = min(pp_speed, hi_v)
+    if may and _safe(lut, dist, res, frame, state, pp, pp_speed, p, p_low, dt, n, periods, integrator, sweep,
+                     first):
+        return pp, pp_speed, _PURE_PURSUIT, hint, True
+    if may:
+        m = modes.shape[0]
+        cost = np.empty(m * speeds.shape[0])
+        for j in range(speeds.shape[0]):
+            slower = speeds[j] <= max(pp_speed, speeds[0]) + 1e-9 and (speeds[j] == 0.0 or speeds[j] >= lo_v)
+            # stopping (racing: speed 0, the first of `speeds`) only when no mode moves on
+            last = 1e3 if speeds.shape[0] > 1 and speeds[j] == 0.0 else 0.0
+            for i in range(m):
+                cost[j * m + i] = (last + abs(modes[i] - pp) + steer_per_speed * abs(speeds[j] - pp_speed)) \
+                    if slower else np.inf
+        for k in np.argsort(cost, kind="mergesort"):
+            if not np.isfinite(cost[k]):
+                break
+            target, v = modes[k % m], speeds[k // m]
+            if _safe(lut, dist, res, frame, state, target, v, p, p_low, dt, n, periods, integrator, sweep,
+                     first):
+                return target, v, _MODE, hint, True
+        # racing: the last decision's action for what is left of its checked periods, to
+        # the kernel state its check ended in (where the kernel promises a mode)
+        if sweep and plan[2] > 0 and _safe(lut, dist, res, frame, state, plan[0], plan[1], p, p_low, dt, n,
+                                           int(plan[2]), integrator, sweep, first):
+            return plan[0], plan[1], _MODE, hint, False
+    # emergency: the best way back, braking as hard as a racing car can (a car stopped
+    # outside the kernel may also move on at the lowest level)
+    best, best_v = pp, brake
+    best_score = _recovery_score(lut, dist, res, frame, state, pp, brake, p, dt, n, recovery_periods, integrator,
+                                 sweep)
+    creep = 2 if sweep and state[SPEED] < speeds[1] else 1
+    for c in range(creep):
+        v = brake if c == 0 else speeds[1]
+        for j in np.argsort(np.abs(modes - pp), kind="mergesort"):
+            score = _recovery_score(lut, dist, res, frame, state, modes[j], v, p, dt, n, recovery_periods,
+                                    integrator, sweep)
+            if score < best_score:
+                best, best_v, best_score = modes[j], v, score
+    first[:] = state
+    hold(first, best, best_v, p, dt, n, integrator)
+    inside = _in_kernel(lut, dist, res, frame, state, steer, p, dt, n, integrator, sweep) if sweep else may
+    return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
+
+
+@numba.njit(cache=True)
+def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, x, y, yaw, speed,
+            steer, yaw_rate, slip, carried, action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep,
+            recovery_periods):
     """One whole decision: the model state now, the choice, and the yaw rate and slip the
     model expects one period later (for the next decision).  Returns (applied steering,
-    reason code, hint, yaw rate, slip)."""
+    speed target, reason code, hint, checked for all periods, yaw rate, slip)."""
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
-    hint = project(x, y, path, arc, hint, PROJECT_WINDOW)[1]     # pure pursuit's place, kept current
+    hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
     first = np.empty_like(state)
-    applied, code, hint = _choose(lut, dist, res, frame, path, arc, hint, p, modes, state, action, speed_target,
-                                  dt, n, periods, integrator, lookahead, recovery_periods, first)
-    return applied, code, hint, first[YAW_RATE], first[SLIP]
+    applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
+                                           steer_per_speed, brake, state, action, speed_target, agent_ok, plan, dt,
+                                           n, periods, integrator, sweep, recovery_periods, first)
+    return applied, v, code, hint, full, first[YAW_RATE], first[SLIP]
 
 
 @numba.njit(cache=True)
-def _accepts(lut, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, yaw_offsets, speed_target, dt, n,
-             periods, integrator):
+def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, speed_targets,
+             yaw_offsets, dt, n, periods, integrator, sweep):
     """Per action: would `_decide` let it through from this state, the heading off by its
     `yaw_offsets` entry?  The decision's first branch alone."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
     first = np.empty(STATE_SIZE)
     for i in range(actions.shape[0]):
         h = yaw + yaw_offsets[i]
-        if np.isfinite(actions[i]) and contains(lut, x, y, h, steer):
-            state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
-            out[i] = _safe_under(lut, state, actions[i], speed_target, p, dt, n, periods, integrator, first)
+        if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
+            continue
+        state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
+        if sweep or contains(lut, x, y, h, steer, speed):
+            out[i] = _safe(lut, dist, res, frame, state, actions[i], speed_targets[i], p, p_low, dt, n, periods,
+                           integrator, sweep, first, _MAX_SLIP)
     return out
 
 
@@ -198,15 +349,18 @@ def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, inte
 
 
 class Supervisor:
-    """Checks the agent's steering against a kernel; see the module docstring.
+    """Checks the agent's actions against a kernel; see the module docstring.
 
     `check` is the only call on the control loop that drives the car; `accepts` asks
     about an action without driving it (the learner's supervisor labels); `reset` forgets
-    pure pursuit's place on the centerline (call it when the car is put somewhere else).
+    the fallback's place on its path (call it when the car is put somewhere else).
     A kernel for another map, vehicle or model step, or with no safe start state, is
     refused here, before a car drives under it; `kernel_file` names it in the error.
     `start_state=False` skips the start check, for a track whose reference path is not
     one a car starts on (a test's deliberately bad path).
+
+    Under a racing kernel (`racing`) an action is (steering, speed) and the decision's
+    `speed` is what to command; the fallback drives the raceline at its profile.
     """
 
     def __init__(self, kernel: Kernel, track: Track, vehicle: VehicleParams = VehicleParams(),
@@ -225,59 +379,115 @@ class Supervisor:
             check_start(kernel, track, where, "rebuild it with a lower --speed or --margin")
         self.kernel, self.track, self.vehicle, self.config = kernel, track, vehicle, config
         self._p = vehicle.array()
+        self._p_low = vehicle.replace(mu=vehicle.mu * config.race_grip).array()     # racing: also safe on these tyres
         self._modes = kernel.mode_angles().astype(np.float64)
         self._n = int(round(config.horizon / config.physics_dt))
         self._periods = 2 if config.second_check else 1
         self._integrator = INTEGRATORS[config.integrator]
         self._frame = map_frame(track, vehicle.length / 2, vehicle.width / 2)
         self._dist = track.distance
+        self.racing = kernel.params.racing
+        levels = kernel.params.speed_levels()
+        empty = np.zeros(0)
+        if not self.racing:        # today's supervisor, exactly: one speed, the centerline, no sweep
+            self._speeds, self._steer_per_speed, self._brake = levels, 0.0, float(levels[0])
+            self._route = (track.centerline, track.arc, empty, config.lookahead, 0.0, 0.0, float(levels[0]), 0.0,
+                           0.0)
+        else:
+            self._speeds = np.concatenate([[0.0], levels])
+            self._brake = 0.0
+            # a speed level's gap weighs as much as a steering mode's
+            self._steer_per_speed = (float(self._modes[1] - self._modes[0]) / float(np.min(np.diff(levels))))
+            race = track.raceline_path
+            if race is not None:
+                path, arc, profile = race
+                self._route = (path, arc, np.minimum(profile, levels[-1]), config.race_lookahead, config.race_gain,
+                               config.race_lead, 0.0, config.race_join_m, config.race_join_speed)
+            else:
+                self._route = (track.centerline, track.arc, empty, config.lookahead, 0.0, 0.0, float(levels[0]), 0.0,
+                               0.0)
         self.reset()
 
     @property
     def speed(self) -> float:
-        """The speed the kernel was built for (the car's constant speed target)."""
-        return self.kernel.params.speed
+        """The speed the kernel was built for (the car's constant speed target); a racing
+        kernel's lowest level."""
+        return float(self.kernel.params.speed_levels()[0])
+
+    @property
+    def speed_range(self) -> tuple[float, float]:
+        """The speeds the kernel holds safe (m/s): its lowest and top level."""
+        levels = self.kernel.params.speed_levels()
+        return float(levels[0]), float(levels[-1])
 
     def reset(self) -> None:
-        """Forget where the car was: pure pursuit's place on the centerline, and the yaw
-        rate and slip carried from the last decision."""
+        """Forget where the car was: the fallback's place on its path, and the yaw rate and
+        slip carried from the last decision."""
         self.hint = -1
         self._carried = (0.0, 0.0, False)
         self._last_start = self._carried
+        self._plan = (0.0, 0.0, 0)          # the last decision's (steering, speed), if it was checked safe
 
-    def check(self, pose: tuple[float, float, float], speed: float, steering: float, action: float) -> Decision:
+    def _targets(self, action, speed: float) -> tuple[float, float, bool]:
+        """(steering, speed target, usable) of an action: a fixed-speed kernel drives its
+        own speed whatever the action says; a racing kernel's action is (steering, speed)
+        (a bare steering angle holds the car's speed).  A non-finite steering angle is 0
+        (a broken agent is just unsafe, never a crash of the loop); under a racing kernel a
+        non-finite action is never let through."""
+        if np.ndim(action) == 0:
+            steer, target = float(action), float(speed)
+        else:
+            steer, target = (float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)[:2])
+        if not self.racing:
+            return (steer if np.isfinite(steer) else 0.0), self.speed, True
+        ok = bool(np.isfinite(steer) and np.isfinite(target))
+        return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
+
+    def check(self, pose: tuple[float, float, float], speed: float, steering: float, action) -> Decision:
         x, y, yaw = (float(v) for v in pose)
-        action = float(action)
-        if not np.isfinite(action):
-            action = 0.0               # a broken agent is just unsafe, never a crash of the loop
+        steer, target, ok = self._targets(action, float(speed))
         # A localiser reports pose, speed and steering but not yaw rate or slip: those come
         # from the last decision's prediction (exact when the car is the model), or, after a
         # reset, the values of steady cornering.
         cfg = self.config
         self._last_start = self._carried
-        applied, code, self.hint, r, b = _decide(
-            self.kernel.lut, self._dist, self.track.resolution, self._frame, self.track.centerline, self.track.arc,
-            self.hint, self._p, self._modes, x, y, yaw, float(speed), float(steering), *self._carried, action,
-            self.speed, cfg.physics_dt, self._n, self._periods, self._integrator, cfg.lookahead, cfg.recovery_periods)
+        applied, v, code, self.hint, full, r, b = _decide(
+            self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,
+            self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake, x, y, yaw, float(speed),
+            float(steering),
+            *self._carried, steer, target, ok, self._plan, cfg.physics_dt, self._n, self._periods, self._integrator,
+            self.racing, cfg.recovery_periods)
         self._carried = (r, b, True)
+        # what is left of the applied action's check after this period (racing: the fallback
+        # of the next decision)
+        self._plan = (float(applied), float(v), self._periods - 1 if full else max(int(self._plan[2]) - 1, 0))
         return Decision(action=float(applied), intervened=code != _SAFE, emergency=code >= _EMERGENCY,
-                        reason=REASONS[code])
+                        reason=REASONS[code], speed=float(v))
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):
         """Would the last `check` have let each action through (a non-finite action:
-        never)?  A bool for one action, a bool array for an array of them.  The same
-        state (the yaw rate and slip that check started from; the heading off by
-        `yaw_offsets`, rad, per action, if given), and nothing about the supervisor changes: the next `check` starts from the prediction of the action
-        that was driven, not from these.  One compiled call for all of them, and cheaper
-        than `check` for a rejected action (no fallback is sought)."""
+        never)?  A bool for one action, a bool array for an array of them (racing: rows of
+        (steering, speed)).  The same state (the yaw rate and slip that check started
+        from; the heading off by `yaw_offsets`, rad, per action, if given), and nothing
+        about the supervisor changes: the next `check` starts from the prediction of the
+        action that was driven, not from these.  One compiled call for all of them, and
+        cheaper than `check` for a rejected action (no fallback is sought)."""
         x, y, yaw = (float(v) for v in pose)
-        one = np.ndim(actions) == 0
-        actions = np.atleast_1d(np.asarray(actions, np.float64))
-        offsets = np.zeros(len(actions)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
+        actions = np.asarray(actions, np.float64)
+        one = actions.ndim == (1 if self.racing else 0)
+        if self.racing:
+            pairs = np.atleast_2d(actions)
+            steers, targets = np.ascontiguousarray(pairs[:, 0]), np.clip(pairs[:, 1], 0.0, MAX_SPEED)
+        else:
+            steers = np.atleast_1d(actions)
+            targets = np.full(len(steers), self.speed)
+        offsets = np.zeros(len(steers)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
         cfg = self.config
-        out = _accepts(self.kernel.lut, self._p, x, y, yaw, float(speed), float(steering), *self._last_start,
-                       actions, offsets, self.speed, cfg.physics_dt, self._n, self._periods, self._integrator)
+        out = _accepts(self.kernel.lut, self._dist, self.track.resolution, self._frame, self._p, self._p_low, x, y,
+                       yaw,
+                       float(speed), float(steering), *self._last_start, steers, targets, offsets, cfg.physics_dt,
+                       self._n, self._periods, self._integrator, self.racing)
         return bool(out[0]) if one else out
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
@@ -288,7 +498,9 @@ class Supervisor:
         car would leave the kernel, or would leave it were its heading `heading_margin`
         rad off (a line that skims the kernel's edge gains nothing from there on).  From
         the state the last `check` started from; nothing about the supervisor changes.
-        The lap-time labels (vehicle/actor.py)."""
+        The lap-time labels (vehicle/actor.py), for a fixed-speed kernel."""
+        if self.racing:
+            raise ValueError("progress_gain steers at one speed; a racing kernel's labels are not built yet")
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
         state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)

@@ -60,12 +60,18 @@ class F1TenthEnv(gymnasium.Env):
 
     def __init__(self, map: str | Path | Track | None = None, centerline: str | Path | None = None,
                  raceline: str | Path | None = None, speed: float = 2.0, sim: SimConfig | dict | None = None,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, speeds: tuple[float, float] | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
         if not 0 < speed <= MAX_SPEED:
             raise InputError("speed", f"must be in (0, {MAX_SPEED:g}] m/s, got {speed!r}")
+        if speeds is not None:
+            lo, hi = (float(v) for v in speeds)
+            if not 0 <= lo < hi <= MAX_SPEED:
+                raise InputError("speeds", f"must be (low, high) m/s with 0 <= low < high <= {MAX_SPEED:g}, "
+                                           f"got {speeds!r}")
+            speed = max(lo, min(speed, hi))
         self.track = map if isinstance(map, Track) else TrackSource(map, centerline, raceline).load()
         config = sim if isinstance(sim, SimConfig) else SimConfig(**(sim or {}))
         config = replace(config, speed=float(speed), max_steps=0)    # time limits are TimeLimit's job
@@ -74,8 +80,13 @@ class F1TenthEnv(gymnasium.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1 / config.agent_dt)}
         self.observation_space = spaces.Box(0.0, 1.0, (OBS_BEAMS,), np.float32)
-        self.action_space = spaces.Box(-ACTION_SCALE, ACTION_SCALE, (1,), np.float32)
         self._low, self._high = -ACTION_SCALE, ACTION_SCALE
+        self.speeds = None if speeds is None else (lo, hi)
+        if speeds is None:
+            self.action_space = spaces.Box(-ACTION_SCALE, ACTION_SCALE, (1,), np.float32)
+        else:       # racing: the speed target is the second action
+            self.action_space = spaces.Box(np.array([-ACTION_SCALE, lo], np.float32),
+                                           np.array([ACTION_SCALE, hi], np.float32), dtype=np.float32)
         self._info: dict | None = None            # the last step's or reset's
         self._view: TopView | None = None
 
@@ -91,9 +102,18 @@ class F1TenthEnv(gymnasium.Env):
         return sensors.observation(), dict(self._info)
 
     def step(self, action):
-        out = self.platform.step(steering_of(action, self._low, self._high))
+        out = self.platform.step(steering_of(action, self._low, self._high), self.speed_of(action))
         self._info = out[4]
         return out
+
+    def speed_of(self, action) -> float | None:
+        """The speed target of a racing action (its second entry, clipped to `speeds`; NaN:
+        the lowest), or None: the fixed speed."""
+        if self.speeds is None:
+            return None
+        speed = float(np.asarray(action, dtype=np.float64).reshape(-1)[1])
+        lo, hi = self.speeds
+        return min(hi, max(lo, speed)) if speed == speed else lo
 
     def render(self):
         if self.render_mode != "rgb_array":

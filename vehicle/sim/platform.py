@@ -2,8 +2,8 @@
 
 `drive` advances the simulation by one agent step (0.1 s) right away, so an actor that
 calls sensors() -> step -> drive() in a plain loop runs as fast as the CPU allows and
-repeats exactly for a seed.  The simulated car holds its configured speed
-(`SimConfig.speed`); the speed argument of `drive` is accepted for the interface.
+repeats exactly for a seed.  `drive` drives the speed it is given (a racing supervisor's
+decision); the loop's constant speed is the car's configured one (`SimConfig.speed`).
 """
 
 from __future__ import annotations
@@ -31,12 +31,13 @@ class SimPlatform:
         return self._sensors
 
     def drive(self, steering: float, speed: float | None = None) -> None:
-        self.step(steering)
+        self.step(steering, speed)
 
-    def step(self, steering: float):
+    def step(self, steering: float, speed: float | None = None):
         """`drive`, returning the car's own (obs, reward, terminated, truncated, info): the
-        one step both the actor loop and the Gymnasium env take (vehicle/sim/gym_env.py)."""
-        out = self.car.step(steering)
+        one step both the actor loop and the Gymnasium env take (vehicle/sim/gym_env.py).
+        `speed` None: the car's constant speed (`SimConfig.speed`)."""
+        out = self.car.step(steering, speed=speed)
         self._info, self._sensors = out[4], None
         return out
 

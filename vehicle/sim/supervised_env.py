@@ -3,7 +3,8 @@ plain `gymnasium.Wrapper` (docs/gymnasium.md).
 
     env = gymnasium.make("viable/F1TenthSupervised-v0", map="M.yaml")   # the map's default kernel
 
-Each step the supervisor checks the agent's steering from the car's state (the pose,
+Each step the supervisor checks the agent's steering (under a racing kernel, its steering
+and speed) from the car's state (the pose,
 speed and steering angle in the last `info`, as our actor reads them from the sensors).
 An action it lets through is driven and rewarded as the `reward` option says.  An action
 it replaces earns `intervention_reward` (-1) with `terminated=True`: that is the outcome
@@ -32,7 +33,8 @@ import gymnasium
 import numpy as np
 
 from shared.errors import InputError
-from shared.track import Track
+from shared.track import Track, TrackSource
+from shared.vehicle_model import MAX_SPEED
 from vehicle.sim.gym_env import F1TenthEnv, steering_of
 from vehicle.supervisor import Supervisor, supervisor_for
 
@@ -49,6 +51,9 @@ class SupervisedEnv(gymnasium.Wrapper):
         super().__init__(env)
         if reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {reward!r}")
+        if supervisor.racing != (getattr(env.unwrapped, "speeds", None) is not None):
+            raise ValueError("a racing kernel's supervisor needs an env with a speed action (speeds=...), "
+                             "a fixed-speed one an env without")
         self.supervisor, self.reward_mode, self.intervention_reward = supervisor, reward, float(intervention_reward)
         self._low = float(np.asarray(env.action_space.low).reshape(-1)[0])
         self._high = float(np.asarray(env.action_space.high).reshape(-1)[0])
@@ -70,9 +75,12 @@ class SupervisedEnv(gymnasium.Wrapper):
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         agent = steering_of(action, self._low, self._high)
+        if self.supervisor.racing:          # (steering, speed): the supervisor governs both
+            agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
         d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent)
-        obs, reward, terminated, truncated, info = self.env.step(np.array([d.action]))
+        applied = np.array([d.action, d.speed] if self.supervisor.racing else [d.action])
+        obs, reward, terminated, truncated, info = self.env.step(applied)
         if self.reward_mode == "supervised":
             reward = 0.0
         elif self.reward_mode == "racing":
@@ -84,7 +92,8 @@ class SupervisedEnv(gymnasium.Wrapper):
             self.interventions += 1
         self.collisions += bool(info["collision"])
         self._state = info
-        info = {**info, "agent_action": agent, "applied_action": d.action, "intervened": d.intervened,
+        info = {**info, "agent_action": agent, "applied_action": (d.action, d.speed) if self.supervisor.racing
+                else d.action, "intervened": d.intervened,
                 "emergency": d.emergency, "reason": d.reason}
         return obs, float(reward), bool(terminated), bool(truncated), info
 
@@ -94,9 +103,17 @@ def make_supervised_env(map: str | Path | Track | None = None, kernel: str | Pat
                         **env_kwargs) -> SupervisedEnv:
     """`SupervisedEnv(F1TenthEnv(map, ...))` under the kernel file `kernel`, or the map's
     default kernel at `speed`, built and cached on first use as `viable train` does
-    (kernels/cache.py).  The registered `viable/F1TenthSupervised-v0`."""
-    env = F1TenthEnv(map, speed=speed, **env_kwargs)
-    supervisor = supervisor_for(env.track, kernel, speed=speed, cache=cache)
+    (kernels/cache.py).  A racing kernel (`viable kernel build --race`) makes the action
+    (steering, speed) over its speed range.  The registered `viable/F1TenthSupervised-v0`."""
+    if not 0 < speed <= MAX_SPEED:
+        raise InputError("speed", f"must be in (0, {MAX_SPEED:g}] m/s, got {speed!r}")
+    track = map if isinstance(map, Track) else TrackSource(map, env_kwargs.pop("centerline", None),
+                                                           env_kwargs.pop("raceline", None)).load()
+    supervisor = supervisor_for(track, kernel, speed=speed, cache=cache)
+    if supervisor.racing:       # the kernel's speed range is the agent's second action
+        env = F1TenthEnv(track, speed=supervisor.speed, speeds=supervisor.speed_range, **env_kwargs)
+        return SupervisedEnv(env, supervisor, reward=reward)
+    env = F1TenthEnv(track, speed=speed, **env_kwargs)
     if abs(supervisor.speed - speed) > 1e-9:
         raise InputError(kernel, f"the kernel was built for {supervisor.speed:g} m/s, the car drives at "
                                  f"{speed:g} m/s; give speed={supervisor.speed:g} or another kernel")

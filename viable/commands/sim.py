@@ -5,6 +5,7 @@ pose, a slow steering servo)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 from shared.vehicle_model import MAX_SPEED
 from vehicle.sim.car import MAX_POSE_LATENCY, MAX_STEER_DELAY
@@ -20,13 +21,15 @@ def build_parser() -> argparse.ArgumentParser:
     from vehicle.drivers import DRIVERS
     p.add_argument("--policy", choices=DRIVERS, default="pure-pursuit",
                    help="the driver (default: pure-pursuit); raceline: pure pursuit on the map's raceline at its "
-                        "speed profile (not under a fixed-speed --supervisor)")
+                        "speed profile (under a racing --supervisor only)")
     p.add_argument("--steps", type=positive_int, default=3000, metavar="N", help="agent steps at 10 Hz (default: 3000)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed for noise and random drivers (default: 0)")
     p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
                    help=f"constant speed target, m/s, at most {MAX_SPEED:g} (default: 2.0)")
     p.add_argument("--supervisor", metavar="M.kernel", default=None,
-                   help="check every action against this kernel (built for the same map) and replace unsafe ones")
+                   help="check every action against this kernel (built for the same map) and replace unsafe ones; "
+                        "a racing kernel (kernel build --race) governs the speed too: the agents drive its speed "
+                        "range and --speed is not used")
     p.add_argument("--start-in-kernel", action="store_true",
                    help="start each episode at a random pose of the kernel (needs --supervisor)")
     faults = p.add_argument_group("faults of a real car")
@@ -59,10 +62,7 @@ def run(args) -> int:
     config = SimConfig(speed=args.speed, pose_noise=args.pose_noise, heading_noise=args.heading_noise,
                        lidar_noise=args.lidar_noise, friction_scale=args.friction_scale,
                        pose_latency=args.pose_latency, steer_delay=args.steer_delay)
-    supervisor, start = None, None
-    if args.supervisor is not None and args.policy == "raceline":
-        raise InputError("--policy raceline", "drives the raceline's speed profile; a fixed-speed --supervisor "
-                                              "cannot govern it")
+    supervisor, start, speeds = None, None, None
     if args.supervisor is not None:
         import numpy as np
 
@@ -70,16 +70,22 @@ def run(args) -> int:
         from vehicle.supervisor import Supervisor
 
         kernel = load_kernel(args.supervisor, track=track)
-        if abs(kernel.params.speed - args.speed) > 1e-9:
+        if not kernel.params.racing and args.policy == "raceline":
+            raise InputError("--policy raceline", "drives the raceline's speed profile; a fixed-speed --supervisor "
+                                                  "cannot govern it (build one with `viable kernel build --race`)")
+        if not kernel.params.racing and abs(kernel.params.speed - args.speed) > 1e-9:
             raise InputError(args.supervisor, f"built for {kernel.params.speed} m/s, but --speed is {args.speed}")
         supervisor = Supervisor(kernel, track, kernel_file=args.supervisor)
+        if supervisor.racing:           # the agents drive the kernel's speeds, the car starts at its lowest
+            speeds = supervisor.speed_range
+            config = dataclasses.replace(config, speed=speeds[0])
         if args.start_in_kernel:
             rng = np.random.default_rng(args.seed)
             start = lambda: {"pose": kernel.random_pose(rng)}          # noqa: E731
     elif args.start_in_kernel:
         raise InputError("--start-in-kernel", "needs --supervisor (the kernel to start in)")
     car = SimCar(track, config)
-    driver = make_driver(args.policy, track, seed=args.seed)
+    driver = make_driver(args.policy, track, seed=args.seed, speeds=speeds)
     with progress(args.steps, "sim", enabled=True) as bar:
         result = drive(car, driver, args.steps, seed=args.seed, on_step=lambda _: bar.update(),
                        supervisor=supervisor, start=start)
@@ -94,6 +100,8 @@ def run(args) -> int:
         lap = f", mean lap {result['mean_lap_time_s']} s" if result["laps"] else ""
         print(f"{result['map']}: {args.policy}, {result['steps']} steps, {result['collisions']} collisions, "
               f"{result['laps']} laps{lap}, {result['progress_m']} m, mean speed {result['mean_speed_mps']} m/s")
+        if result["stalls"]:
+            print(f"stalls: {result['stalls']} (the car held stopped for 5 s was put back)")
         if supervisor is not None:
             print(f"supervisor: {result['interventions']} interventions ({result['interventions_per_lap']} per lap), "
                   f"{result['emergencies']} emergencies, agent's own action {100 * result['agent_action_fraction']:.1f} %"

@@ -1,0 +1,135 @@
+"""The supervisor under a racing kernel governs speed as well as steering: a safe
+(steering, speed) passes untouched, an unsafe one is replaced by a checked one, the
+prediction sweeps the footprint at every physics step, and agents meant to break it
+drive the ring at speed without a crash.  A fixed-speed kernel's supervisor is unchanged
+(tests/test_supervisor.py) and ignores an action's speed."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from kernels import KernelParams, build_kernel, save_kernel
+from shared.builtin_track import builtin_track, export_builtin
+from shared.collision import collides_at, map_frame
+from shared.track import Track
+from shared.vehicle_model import SPEED, X, VehicleParams, hold, hold_until_contact, initial_state
+from vehicle.drivers import make_driver
+from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.drive import drive
+from vehicle.supervisor import Supervisor
+from tests.conftest import ring_track
+
+# small and quick: two levels on a coarse grid (the default racing kernel has five, 17 modes)
+SMALL = KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=(2.0, 3.5))
+
+
+@pytest.fixture(scope="module")
+def ring_race():
+    """A ring whose raceline is its centerline at 3 m/s, and its small racing kernel."""
+    ring = ring_track(3.0, 1.6)
+    track = Track("ring-race", ring.free, ring.resolution, ring.origin, ring.centerline, ring.widths,
+                  raceline=ring.centerline, raceline_speed=np.full(len(ring.centerline), 3.0))
+    return track, build_kernel(track, SMALL)
+
+
+def _on_line(track, speed):
+    """(pose, speed, steering) on the ring's centerline, heading along it, steering its curve."""
+    (x0, y0), (x1, y1) = track.centerline[0], track.centerline[1]
+    steer = math.atan(VehicleParams().wheelbase / 2.3)
+    return (float(x0), float(y0), math.atan2(y1 - y0, x1 - x0)), speed, steer
+
+
+def test_a_safe_steering_and_speed_pass_untouched(ring_race):
+    track, kernel = ring_race
+    sup = Supervisor(kernel, track)
+    assert sup.racing and sup.speed_range == (2.0, 3.5)
+    pose, speed, steer = _on_line(track, 3.0)
+    d = sup.check(pose, speed, steer, (steer, 3.0))
+    assert (d.reason, d.action, d.speed, d.intervened) == ("safe", steer, 3.0, False)
+
+
+def test_an_unsafe_speed_is_replaced_by_a_checked_one(ring_race):
+    """Above the top level is never safe: the decision is the fallback's or a mode's, at
+    a speed the kernel holds; a non-finite action is never let through."""
+    track, kernel = ring_race
+    sup = Supervisor(kernel, track)
+    pose, speed, steer = _on_line(track, 3.0)
+    for action in ((steer, 9.0), (math.nan, 3.0), (steer, math.inf)):
+        sup.reset()
+        d = sup.check(pose, speed, steer, action)
+        assert d.intervened and not d.emergency and d.reason in ("pure-pursuit", "mode")
+        assert math.isfinite(d.action) and 0.0 <= d.speed <= 3.5
+        assert sup.accepts(pose, speed, steer, (d.action, d.speed))       # what it applies, it accepts
+    assert list(sup.accepts(pose, speed, steer, [(steer, 3.0), (steer, 9.0), (math.nan, 3.0)])) == \
+        [True, False, False]
+
+
+def test_a_fixed_speed_supervisor_ignores_the_actions_speed(ring):
+    kernel = build_kernel(ring, KernelParams(cells_per_m=20, headings=32, modes=5))
+    sup = Supervisor(kernel, ring)
+    pose = tuple(float(v) for v in ring.start_pose())
+    plain = sup.check(pose, 2.0, 0.0, 0.1)
+    sup.reset()
+    governed = sup.check(pose, 2.0, 0.0, (0.1, 9.0))
+    assert not sup.racing and governed == plain and governed.speed == 2.0
+
+
+def test_the_prediction_sweeps_the_footprint_every_physics_step():
+    """A one-cell wall 8 cm ahead of a car at 8 m/s: the footprint is clear where a 0.1 s
+    hold ends (0.8 m on, past the wall), so only a test at every physics step sees it."""
+    res = 0.05
+    free = np.ones((40, 80), dtype=bool)
+    free[:, 30] = False                                     # the wall, x = 1.5-1.55 m
+    track = Track("wall", free, res, (0.0, 0.0, 0.0), np.array([[0.2, 1.0], [3.8, 1.0], [3.8, 1.5]]),
+                  np.full((3, 2), 0.5))
+    p, frame = VehicleParams().array(), map_frame(track, 0.29, 0.155)
+    start = initial_state(1.42 - 0.29, 1.0, 0.0, speed=8.0)       # the front at 1.42 m
+    plain = start.copy()
+    hold(plain, 0.0, 8.0, p, 0.01, 10, 0)
+    assert plain[X] > 1.55 + 0.29 and not collides_at(track.distance, res, frame, plain[X], 1.0, 0.0)
+    swept = start.copy()
+    assert not hold_until_contact(swept, 0.0, 8.0, p, 0.01, 10, 0, track.distance, res, frame)
+    assert swept[X] < 1.55 and swept[SPEED] > 7.0
+
+
+@pytest.mark.parametrize("agent", ["random", "bang-bang", "full-speed"])
+def test_agents_meant_to_break_it_never_crash_at_speed(ring_race, agent):
+    """Uniform steering and speed, full lock at top speed, top speed and random steering:
+    on the nominal car no collision and no emergency, and the car does drive faster than
+    the lowest level."""
+    track, kernel = ring_race
+    sup = Supervisor(kernel, track)
+    car = SimCar(track, SimConfig(speed=2.0))
+    result = drive(car, make_driver(agent, track, seed=3, speeds=sup.speed_range), 1500, seed=3, supervisor=sup)
+    assert result["collisions"] == 0 and result["emergencies"] == 0, result
+    assert result["mean_speed_mps"] > 2.2 and result["laps"] >= 2
+
+
+def _viable(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_viable_sim_under_a_racing_kernel(tmp_path):
+    """`viable sim --supervisor K` with a racing kernel: the agents drive its speed range,
+    the raceline agent its profile, and the JSON reports the mean speed."""
+    track = builtin_track()
+    kernel = tmp_path / "race.kernel"
+    save_kernel(build_kernel(track, SMALL), kernel)
+    race = tmp_path / "race.csv"
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(track.centerline, axis=0).T))])
+    np.savetxt(race, np.column_stack([s, track.centerline, np.zeros((len(s), 2)), np.full(len(s), 3.0)]),
+               delimiter=",")
+    yaml_path = export_builtin(tmp_path / "map")
+    for policy in ("full-speed", "raceline"):
+        run = _viable("sim", "--map", str(yaml_path), "--raceline", str(race), "--supervisor", str(kernel),
+                      "--policy", policy, "--steps", "600", "--json")
+        assert run.returncode == 0, run.stderr
+        result = json.loads(run.stdout)
+        assert result["collisions"] == 0 and result["emergencies"] == 0, result
+        assert 2.0 < result["mean_speed_mps"] <= 3.5 and result["stalls"] == 0
