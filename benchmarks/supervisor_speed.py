@@ -25,6 +25,7 @@ from kernels import KernelParams, build_kernel
 from tracks import MAPS_DIR, PAPER_MAPS, benchmark_tracks
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
+from vehicle.sim.drive import STALL_SPEED, STALL_STEPS
 from vehicle.supervisor import Supervisor
 
 FAULTY = {"pose_noise": 0.02, "friction_scale": 0.9}
@@ -37,7 +38,7 @@ def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int
     driver = make_driver(agent, track, seed=seed, speeds=speeds)
     obs, info = car.reset(seed=seed)
     supervisor.reset()
-    times, reasons = [], Counter()
+    times, reasons, still = [], Counter(), 0
     for _ in range(steps):
         action = driver.act(obs, info)
         if speeds is not None:
@@ -47,9 +48,11 @@ def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int
         times.append((time.perf_counter_ns() - start) / 1000)
         reasons[decision.reason] += 1
         obs, _, terminated, _, info = car.step(decision.action, speed=decision.speed if speeds else None)
-        if terminated:
+        still = still + 1 if info["speed"] < STALL_SPEED else 0
+        if terminated or still >= STALL_STEPS:       # a crash, or a stall (as vehicle/sim/drive.py counts it)
             obs, info = car.reset()
             supervisor.reset()
+            still = 0
     return times, reasons
 
 

@@ -37,6 +37,7 @@ microseconds when the agent's action is safe.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,11 +173,11 @@ def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods,
     """`_safe_under` by the model, and, racing, by the model with less grip (`p_low`) as
     well: an action is safe only if it is safe on both tyres (the state after the first
     period, in `first`, is the model's)."""
-    if sweep and not _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
-                                 sweep, np.empty_like(first), max_slip):
+    if not _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
+                       max_slip):
         return False
-    return _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
-                       max_slip)
+    return not sweep or _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
+                                    sweep, np.empty_like(first), max_slip)
 
 
 @numba.njit(cache=True)
@@ -387,6 +388,7 @@ class Supervisor:
         self._frame = map_frame(track, vehicle.length / 2, vehicle.width / 2)
         self._dist = track.distance
         self.racing = kernel.params.racing
+        self._fixed_speed = float(kernel.params.speed_levels()[0])
         levels = kernel.params.speed_levels()
         empty = np.zeros(0)
         if not self.racing:        # today's supervisor, exactly: one speed, the centerline, no sweep
@@ -434,13 +436,13 @@ class Supervisor:
         (a bare steering angle holds the car's speed).  A non-finite steering angle is 0
         (a broken agent is just unsafe, never a crash of the loop); under a racing kernel a
         non-finite action is never let through."""
-        if np.ndim(action) == 0:
-            steer, target = float(action), float(speed)
+        if isinstance(action, (float, int)) or np.ndim(action) == 0:
+            steer, target = float(action), speed
         else:
             steer, target = (float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)[:2])
         if not self.racing:
-            return (steer if np.isfinite(steer) else 0.0), self.speed, True
-        ok = bool(np.isfinite(steer) and np.isfinite(target))
+            return (steer if math.isfinite(steer) else 0.0), self._fixed_speed, True
+        ok = math.isfinite(steer) and math.isfinite(target)
         return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
 
     def check(self, pose: tuple[float, float, float], speed: float, steering: float, action) -> Decision:
