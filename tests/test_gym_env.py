@@ -276,5 +276,8 @@ def test_a_racing_kernel_makes_the_action_steering_and_speed(track, tmp_path):
     for _ in range(10):
         info = bare.step(np.array([0.0, 3.5], np.float32))[4]
     assert info["speed"] > 3.0
+    for _ in range(3):                      # a stop below the space (a supervisor's braking) is driven
+        braking = bare.step(np.array([0.0, 0.0], np.float32))[4]
+    assert braking["speed"] < 1.5
     with pytest.raises(InputError, match="speeds"):
         gymnasium.make(BARE, map=track, speeds=(3.0, 2.0))

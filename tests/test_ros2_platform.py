@@ -5,6 +5,7 @@ router session on a unix socket); the platform is a client of it, as the actor i
 the bridge on the car.
 """
 
+import contextlib
 import time
 
 import numpy as np
@@ -42,22 +43,29 @@ def sessions(tmp_path):
         bridge.close()
 
 
-@pytest.fixture
-def rig(sessions, track):
-    """(fake car, platform, pure-pursuit loop), driving."""
+@contextlib.contextmanager
+def driving(sessions, track, speed: float):
+    """(fake car, platform, pure-pursuit loop at `speed`), driving; all closed after."""
     bridge, actor = sessions
     car = FakeCar(bridge, track).start()
     platform = Ros2Platform(actor)
     loop = None
     try:
         assert platform.wait_ready(2.0)
-        loop = PursuitLoop(platform, track, speed=2.0).start()
+        loop = PursuitLoop(platform, track, speed=speed).start()
         yield car, platform, loop
     finally:
         if loop is not None:
             loop.stop()
         platform.close()
         car.close()
+
+
+@pytest.fixture
+def rig(sessions, track):
+    """(fake car, platform, pure-pursuit loop), driving at 2 m/s."""
+    with driving(sessions, track, 2.0) as parts:
+        yield parts
 
 
 def wait_for(predicate, timeout):
@@ -163,13 +171,7 @@ def test_a_stale_sensor_stops_the_car_within_200_ms_and_it_resumes(rig, sensor, 
 
 @realtime_bars
 def test_at_8_m_s_a_pose_50_ms_old_stops_the_car_on_its_last_steering(sessions, track, bars):
-    bridge, actor = sessions
-    car = FakeCar(bridge, track).start()
-    platform = Ros2Platform(actor)
-    loop = None
-    try:
-        assert platform.wait_ready(2.0)
-        loop = PursuitLoop(platform, track, speed=8.0).start()       # down the 17 m main straight
+    with driving(sessions, track, 8.0) as (car, platform, _):     # down the 17 m main straight
         assert wait_for(lambda: platform.sensors().speed >= 7.5, 5.0), platform.sensors().speed
         car.publish_pose = False
         paused = time.monotonic()
@@ -198,11 +200,6 @@ def test_at_8_m_s_a_pose_50_ms_old_stops_the_car_on_its_last_steering(sessions, 
         assert len(after) >= 10                                      # repeated while braking
         assert all(speed == 0.0 and steer == steering for steer, speed in after)
         assert car.car.state[STEER] == pytest.approx(steering, abs=1e-3)  # the wheels held it
-    finally:
-        if loop is not None:
-            loop.stop()
-        platform.close()
-        car.close()
 
 
 def test_a_stop_holds_the_last_published_steering_whatever_the_loop_asks(sessions, track):

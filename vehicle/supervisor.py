@@ -67,8 +67,6 @@ class SupervisorConfig:
     race_lead: float = 0.3            # s: the speed target is the profile this far ahead
     race_grip: float = 0.9            # racing: an action must also be safe by the model with this share of its
                                       # friction (a car on a slipperier floor than the model's)
-    race_join_m: float = 0.25         # m: farther than this from the raceline, the fallback joins it at no more
-    race_join_speed: float = 0.0      # than this speed (m/s; 0: at the profile's)
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -202,17 +200,15 @@ def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, perio
 def _fallback(x, y, yaw, speed, route, hint, p):
     """The fallback driver's (steering, speed target, hint): pure pursuit on the route's
     path, its lookahead `lookahead + gain x speed`, at the route's profile `lead` s ahead
-    (or its fixed speed when the profile is empty); farther than `join_m` from the path,
-    at no more than `join_speed` (a car pushed off the raceline joins it gently, as the
-    raceline driver does from the start line)."""
-    path, arc, profile, lookahead, gain, lead, fixed_speed, join_m, join_speed = route
+    (or its fixed speed when the profile is empty)."""
+    path, arc, profile, lookahead, gain, lead, fixed_speed = route
     steer, hint = pure_pursuit(x, y, yaw, path, arc, hint, lookahead + gain * speed, p[3] + p[4], p[9])
     if profile.shape[0] == 0:
         return steer, fixed_speed, hint
-    s, _, d2 = project(x, y, path, arc, hint, PROJECT_WINDOW)
+    s = project(x, y, path, arc, hint, PROJECT_WINDOW)[0]
     ahead = (s + lead * max(speed, 1.0)) % arc[path.shape[0]]
     i = min(np.searchsorted(arc, ahead, side="right") - 1, profile.shape[0] - 1)
-    return steer, (profile[i] if d2 <= join_m * join_m or join_speed <= 0 else min(profile[i], join_speed)), hint
+    return steer, profile[i], hint
 
 
 @numba.njit(cache=True)
@@ -388,13 +384,13 @@ class Supervisor:
         self._frame = map_frame(track, vehicle.length / 2, vehicle.width / 2)
         self._dist = track.distance
         self.racing = kernel.params.racing
-        self._fixed_speed = float(kernel.params.speed_levels()[0])
         levels = kernel.params.speed_levels()
-        empty = np.zeros(0)
+        self._lowest_speed = float(levels[0])
+        # the fallback's route: pure pursuit on the centerline at the lowest (or only) speed,
+        # or, racing on a map with a raceline, on the raceline at its profile
+        self._route = (track.centerline, track.arc, np.zeros(0), config.lookahead, 0.0, 0.0, self._lowest_speed)
         if not self.racing:        # today's supervisor, exactly: one speed, the centerline, no sweep
-            self._speeds, self._steer_per_speed, self._brake = levels, 0.0, float(levels[0])
-            self._route = (track.centerline, track.arc, empty, config.lookahead, 0.0, 0.0, float(levels[0]), 0.0,
-                           0.0)
+            self._speeds, self._steer_per_speed, self._brake = levels, 0.0, self._lowest_speed
         else:
             self._speeds = np.concatenate([[0.0], levels])
             self._brake = 0.0
@@ -404,17 +400,14 @@ class Supervisor:
             if race is not None:
                 path, arc, profile = race
                 self._route = (path, arc, np.minimum(profile, levels[-1]), config.race_lookahead, config.race_gain,
-                               config.race_lead, 0.0, config.race_join_m, config.race_join_speed)
-            else:
-                self._route = (track.centerline, track.arc, empty, config.lookahead, 0.0, 0.0, float(levels[0]), 0.0,
-                               0.0)
+                               config.race_lead, 0.0)
         self.reset()
 
     @property
     def speed(self) -> float:
         """The speed the kernel was built for (the car's constant speed target); a racing
         kernel's lowest level."""
-        return float(self.kernel.params.speed_levels()[0])
+        return self._lowest_speed
 
     @property
     def speed_range(self) -> tuple[float, float]:
@@ -441,7 +434,7 @@ class Supervisor:
         else:
             steer, target = (float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)[:2])
         if not self.racing:
-            return (steer if math.isfinite(steer) else 0.0), self._fixed_speed, True
+            return (steer if math.isfinite(steer) else 0.0), self._lowest_speed, True
         ok = math.isfinite(steer) and math.isfinite(target)
         return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
 

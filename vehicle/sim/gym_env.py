@@ -107,13 +107,15 @@ class F1TenthEnv(gymnasium.Env):
         return out
 
     def speed_of(self, action) -> float | None:
-        """The speed target of a racing action (its second entry, clipped to `speeds`; NaN:
-        the lowest), or None: the fixed speed."""
+        """The speed target of a racing action (its second entry, at most the top of
+        `speeds`; NaN: the lowest), or None: the fixed speed.  Below the space's low end,
+        down to 0, passes: that is a stop, what a supervisor's hardest braking commands
+        through this step."""
         if self.speeds is None:
             return None
         speed = float(np.asarray(action, dtype=np.float64).reshape(-1)[1])
         lo, hi = self.speeds
-        return min(hi, max(lo, speed)) if speed == speed else lo
+        return min(hi, max(0.0, speed)) if speed == speed else lo
 
     def render(self):
         if self.render_mode != "rgb_array":
