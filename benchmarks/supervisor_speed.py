@@ -22,6 +22,7 @@ from collections import Counter
 import numpy as np
 
 from kernels import KernelParams, build_kernel
+from race_safety import CONDITIONS as RACE_CONDITIONS
 from tracks import MAPS_DIR, PAPER_MAPS, benchmark_tracks
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
@@ -29,7 +30,7 @@ from vehicle.sim.drive import STALL_SPEED, STALL_STEPS
 from vehicle.supervisor import Supervisor
 
 FAULTY = {"pose_noise": 0.02, "friction_scale": 0.9}
-RACE_FAULTY = {**FAULTY, "pose_latency": 0.025, "steer_delay": 2}
+RACE_FAULTY = RACE_CONDITIONS["faulty"]         # the racing safety run's faulty car
 
 
 def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int) -> tuple[list[float], Counter]:

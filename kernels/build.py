@@ -34,7 +34,7 @@ def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: V
     if n_cells == 0:
         raise InputError(track.name, "no track cell: the free space is narrower than a cell")
     stage("transitions")
-    spacing = params.top_speed * params.period / params.checks
+    spacing = params.check_spacing
     if params.racing and spacing >= vehicle.length:
         raise InputError(track.name, f"checked points {spacing:.2f} m apart at {params.top_speed:g} m/s, not closer "
                                      f"than the car's {vehicle.length:g} m length: a transition could jump a "

@@ -165,6 +165,12 @@ class Kernel:
         """Index within a heading of a (speed level, steering state) pair, or -1 (not a state)."""
         return int(self.substates[speed_level, steering_state])
 
+    def plane(self, heading_bin: int, speed_level: int, steering_state: int) -> int:
+        """The plane (index of a (heading, state) slice of cells) of a heading bin, speed
+        level and steering state, or -1 when the pair is not a state."""
+        q = self.substate(speed_level, steering_state)
+        return heading_bin * self.per_heading + q if q >= 0 else -1
+
     @property
     def n_states(self) -> int:
         return self.n_cells * self.planes

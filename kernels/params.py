@@ -166,9 +166,6 @@ class KernelParams:
         """Modes in the transition table: speed choice x steering target."""
         return self.speed_modes * self.modes
 
-    def mode_test_order(self) -> np.ndarray:
-        return mode_test_order(self.modes, self.speed_modes)
-
     def mode_angles(self) -> np.ndarray:
         """The modes' steering angles (rad), ascending."""
         if self.modes == 1:

@@ -20,12 +20,12 @@ SAFE = (30, 120, 210)
 
 
 def heading_slice(kernel: Kernel, heading: float, steering: float = 0.0) -> tuple[np.ndarray, int, int]:
-    """bool (rows, cols) of the cells safe at world `heading`, and the heading bin and
-    steering state used."""
+    """bool (rows, cols) of the cells safe at world `heading` (a racing kernel: at its
+    lowest speed level), and the heading bin and steering state used."""
     p = kernel.params
     h = heading_index(heading - kernel.map.origin[2], p.headings)
     s = steering_state(steering, p) if p.steering else 0
-    return _plane(kernel, h * p.steering_states + s, kernel.track_mask()), h, s
+    return _plane(kernel, kernel.plane(h, 0, s), kernel.track_mask()), h, s
 
 
 def _plane(kernel: Kernel, plane: int, track: np.ndarray) -> np.ndarray:
@@ -122,7 +122,7 @@ def log_rrd(kernel: Kernel, path: str, steering: float = 0.0, max_points: int = 
     p = kernel.params
     track = kernel.track_mask()
     s = steering_state(steering, p) if p.steering else 0
-    slices = [_plane(kernel, h * p.steering_states + s, track) for h in range(p.headings)]
+    slices = [_plane(kernel, kernel.plane(h, 0, s), track) for h in range(p.headings)]   # racing: the lowest level
     total = int(sum(int(safe.sum()) for safe in slices))
     stride = max(1, math.ceil(math.sqrt(total / max_points)))
     grid = np.zeros_like(track)
@@ -210,8 +210,10 @@ def envelope_png(kernel: Kernel, path: str) -> dict:
     top.set_ylabel("speed (m/s)")
     top.grid(alpha=0.3)
     top.legend(loc="lower right", fontsize=8)
-    inside = f"; raceline inside the kernel: {100 * coverage['inside']:.1f} % of {coverage['points']} points, " \
-             f"envelope at or above its profile on {100 * reaches:.1f} % of the centerline" if coverage["points"] else ""
+    inside = ""
+    if coverage["points"]:
+        inside = (f"; raceline inside the kernel: {100 * coverage['inside']:.1f} % of {coverage['points']} points, "
+                  f"envelope at or above its profile on {100 * reaches:.1f} % of the centerline")
     top.set_title(f"{kernel.map.name}: speed envelope, levels {', '.join(f'{v:g}' for v in p.speed_levels())} m/s, "
                   f"{p.cells_per_m} cells/m, {p.headings} headings, {p.modes} modes{inside}", fontsize=9)
     ox, oy, _ = track.origin

@@ -41,10 +41,9 @@ import numpy as np
 from numba import prange
 
 from kernels.params import KernelParams, heading_index, speed_level_index, steering_state_index
-from shared.vehicle_model import (INTEGRATORS, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, rollout,
+from shared.vehicle_model import (GRAVITY, INTEGRATORS, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, rollout,
                                   steady_state)
 
-_G = 9.81
 # The margin is measured one transition deep and scaled by this: sampled two and three
 # transitions deep, checked points stray at most 1.38 times as far (tests check 1.5).
 TRANSIENT_DEPTH = 1.5
@@ -82,7 +81,7 @@ def cornering(params: KernelParams, vehicle: VehicleParams = VehicleParams()) ->
     """float [speed level, steering state]: the lateral acceleration (m/s^2) of steady
     cornering at each (speed, steering), by the shared model."""
     p = vehicle.array()
-    return np.array([[abs(v * steady_state(0.0, 0.0, 0.0, v, a, p)[5]) for a in params.mode_angles()]
+    return np.array([[abs(v * steady_state(0.0, 0.0, 0.0, v, a, p)[YAW_RATE]) for a in params.mode_angles()]
                      for v in params.speed_levels()])
 
 
@@ -93,7 +92,7 @@ def substate_map(params: KernelParams, vehicle: VehicleParams = VehicleParams())
     every steering state: [[0, 1, ..., S - 1]]."""
     if not params.racing:
         return np.arange(params.steering_states, dtype=np.int64)[None, :]
-    held = cornering(params, vehicle) <= params.grip * vehicle.mu * _G
+    held = cornering(params, vehicle) <= params.grip * vehicle.mu * GRAVITY
     out = np.full(held.shape, -1, dtype=np.int64)
     out[held] = np.arange(int(held.sum()))
     return out
@@ -112,8 +111,8 @@ def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParam
     commands = np.full((Q, M), np.nan)
     # the friction circle: a mode that changes speed leaves less grip for cornering
     lateral = cornering(params, vehicle) if params.racing else np.zeros(qmap.shape)
-    grip = params.grip * vehicle.mu * _G if params.racing else np.inf
-    friction = vehicle.mu * _G if params.racing else np.inf
+    grip = params.grip * vehicle.mu * GRAVITY if params.racing else np.inf
+    friction = vehicle.mu * GRAVITY if params.racing else np.inf
     _speed_commands(angles, params.steering, levels, qmap, vehicle.sv_max * params.period + 1e-9, lateral, grip,
                     friction, params.period, *model, commands)
     at = params.check_steps() - 1

@@ -68,7 +68,7 @@ class Track:
         self.widths = np.ascontiguousarray(self.widths, dtype=np.float64)
         if self.centerline.ndim != 2 or self.centerline.shape[0] < 3 or self.centerline.shape[1] != 2:
             raise InputError(self.name, "the reference path needs at least 3 (x, y) points")
-        keep, self.segment_lengths, self.arc = closed_polyline(self.centerline)
+        keep, self.arc = closed_polyline(self.centerline)
         self.centerline = np.ascontiguousarray(self.centerline[keep])
         self.widths = np.ascontiguousarray(self.widths[keep])
         self.length = float(self.arc[-1])
@@ -83,7 +83,7 @@ class Track:
         profile (M,) m/s), repeated points dropped; None without a raceline."""
         if self.raceline is None or self.raceline_speed is None:
             return None
-        keep, _, arc = closed_polyline(self.raceline)
+        keep, arc = closed_polyline(self.raceline)
         return (np.ascontiguousarray(self.raceline[keep], dtype=np.float64), arc,
                 np.ascontiguousarray(self.raceline_speed[keep], dtype=np.float64))
 
@@ -159,8 +159,8 @@ class Track:
         return math.atan2(b[1] - a[1], b[0] - a[0])
 
 
-def closed_polyline(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(the points to keep, their segments' lengths, arc lengths) of a closed polyline: a
+def closed_polyline(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the points to keep, arc lengths) of a closed polyline: a
     point repeating the next one (e.g. a closing point equal to the first) carries no
     direction and is dropped; arc[i] is the length up to kept point i, arc[-1] the loop's."""
     with np.errstate(over="ignore", invalid="ignore"):     # absurd coordinates: a length the caller refuses
@@ -168,8 +168,7 @@ def closed_polyline(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         keep = np.hypot(seg[:, 0], seg[:, 1]) > 1e-9
         kept = points[keep]
         seg = np.diff(np.vstack([kept, kept[:1]]), axis=0)
-        lengths = np.hypot(seg[:, 0], seg[:, 1])
-        return keep, lengths, np.concatenate([[0.0], np.cumsum(lengths)])
+        return keep, np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
 
 
 PROJECT_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)

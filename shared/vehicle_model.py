@@ -81,7 +81,8 @@ class VehicleParams:
 # indices into VehicleParams.array()
 (_MU, _CSF, _CSR, _LF, _LR, _H, _M, _I, _SMIN, _SMAX, _SVMIN, _SVMAX,
  _VSW, _AMAX, _VMIN, _VMAX, _VKIN) = range(17)
-_G = 9.81
+GRAVITY = 9.81   # m/s^2
+_G = GRAVITY
 
 
 @numba.njit(cache=True)

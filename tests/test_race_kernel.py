@@ -304,3 +304,17 @@ def test_default_racing_kernel_on_the_paper_maps(name):
     assert raceline_coverage(kernel, track)["inside"] > 0.8
     x, y, yaw = track.start_pose()
     assert kernel.contains(x, y, yaw, 0.0, 2.0)
+
+
+def test_a_racing_kernels_heading_slice_is_its_lowest_levels_plane():
+    """`kernel show` slices (--png of a heading, --rrd) read the plane of the lowest speed
+    level: heading x (speed, steering) pairs, not heading x steering states."""
+    from kernels.show import heading_slice
+
+    kernel = build_kernel(ring_track(3.0, 1.6), SMALL)
+    assert kernel.per_heading > kernel.params.steering_states
+    dense = _dense(kernel)
+    for heading, steering in ((0.3, 0.0), (2.0, 0.2)):
+        safe, h, s = heading_slice(kernel, heading, steering)
+        assert (safe == dense[h * kernel.per_heading + kernel.substate(0, s)]).all()
+        assert safe.any()

@@ -16,7 +16,7 @@ import numpy as np
 from shared.errors import InputError
 from shared.track import Track
 from shared.vehicle_model import VehicleParams
-from vehicle.pure_pursuit import PurePursuit
+from vehicle.pure_pursuit import RACE_GAIN, RACE_LEAD, RACE_LOOKAHEAD, PurePursuit, profile_speed
 
 
 class Driver:
@@ -98,8 +98,8 @@ class RacelineDriver(PurePursuitDriver):
     `settle_speed` until it is within `settle_m` of it and heads along it (within
     `settle_rad`): pure pursuit overshoots at racing speed."""
 
-    def __init__(self, track: Track, lookahead: float = 0.5, gain: float = 0.15, lead: float = 0.3,
-                 settle_m: float = 0.1, settle_rad: float = 0.1, settle_speed: float = 3.0):
+    def __init__(self, track: Track, lookahead: float = RACE_LOOKAHEAD, gain: float = RACE_GAIN,
+                 lead: float = RACE_LEAD, settle_m: float = 0.1, settle_rad: float = 0.1, settle_speed: float = 3.0):
         if track.raceline_path is None:
             raise InputError(track.name, "has no raceline to drive (a <map>_raceline.csv beside it, or --raceline)")
         path, arc, self.profile = track.raceline_path
@@ -115,12 +115,9 @@ class RacelineDriver(PurePursuitDriver):
         return self.pp.steer(*info["pose"], speed=info["speed"])
 
     def speed(self, info) -> float:
-        arc = self.pp.arc
         x, y, yaw = info["pose"]
         s, off, heading = self.pp.locate(x, y)
-        ahead = (s + self.lead * max(info["speed"], 1.0)) % arc[-1]
-        i = min(int(np.searchsorted(arc, ahead, side="right")) - 1, len(self.profile) - 1)
-        speed = float(self.profile[i])
+        speed = float(profile_speed(self.pp.arc, self.profile, s, float(info["speed"]), self.lead))
         self.joined = self.joined or (off <= self.settle_m and
                                       abs(math.remainder(yaw - heading, math.tau)) <= self.settle_rad)
         return speed if self.joined else min(speed, self.settle_speed)

@@ -10,6 +10,9 @@ import numpy as np
 from shared.track import PROJECT_WINDOW, Track, project
 
 LOOKAHEAD = 1.5   # m
+# on a raceline at racing speed: lookahead RACE_LOOKAHEAD + RACE_GAIN x speed, and the speed
+# target the profile RACE_LEAD s ahead (vehicle/drivers.py, the supervisor's fallback)
+RACE_LOOKAHEAD, RACE_GAIN, RACE_LEAD = 0.5, 0.15, 0.3
 
 
 @numba.njit(cache=True)
@@ -39,6 +42,14 @@ def pure_pursuit(x, y, yaw, path, arc, hint, lookahead, wheelbase, max_steer):
     alpha = math.atan2(dy, dx) - yaw
     steer = math.atan(2.0 * wheelbase * math.sin(alpha) / dist)
     return min(max_steer, max(-max_steer, steer)), i
+
+
+@numba.njit(cache=True)
+def profile_speed(arc, profile, s, speed, lead):
+    """The speed profile's value `lead` s ahead of arc length `s` at `speed` (at least
+    1 m/s ahead), round the lap: what a raceline follower brakes for before a corner."""
+    ahead = (s + lead * max(speed, 1.0)) % arc[arc.shape[0] - 1]
+    return profile[min(np.searchsorted(arc, ahead, side="right") - 1, profile.shape[0] - 1)]
 
 
 class PurePursuit:

@@ -51,7 +51,7 @@ from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE,
                                   VehicleParams, hold, hold_until_contact, steady_state)
-from vehicle.pure_pursuit import LOOKAHEAD, pure_pursuit
+from vehicle.pure_pursuit import LOOKAHEAD, RACE_GAIN, RACE_LEAD, RACE_LOOKAHEAD, profile_speed, pure_pursuit
 
 @dataclass(frozen=True)
 class SupervisorConfig:
@@ -62,9 +62,9 @@ class SupervisorConfig:
     lookahead: float = LOOKAHEAD      # m: the pure-pursuit fallback's on the centerline
     recovery_periods: int = 10        # how far (in periods) an emergency looks for a way back
     # racing: the raceline fallback (the raceline driver's, vehicle/drivers.py)
-    race_lookahead: float = 0.5       # m, plus race_gain s of speed
-    race_gain: float = 0.15
-    race_lead: float = 0.3            # s: the speed target is the profile this far ahead
+    race_lookahead: float = RACE_LOOKAHEAD   # m, plus race_gain s of speed
+    race_gain: float = RACE_GAIN
+    race_lead: float = RACE_LEAD             # s: the speed target is the profile this far ahead
     race_grip: float = 0.9            # racing: an action must also be safe by the model with this share of its
                                       # friction (a car on a slipperier floor than the model's)
 
@@ -206,9 +206,7 @@ def _fallback(x, y, yaw, speed, route, hint, p):
     if profile.shape[0] == 0:
         return steer, fixed_speed, hint
     s = project(x, y, path, arc, hint, PROJECT_WINDOW)[0]
-    ahead = (s + lead * max(speed, 1.0)) % arc[path.shape[0]]
-    i = min(np.searchsorted(arc, ahead, side="right") - 1, profile.shape[0] - 1)
-    return steer, profile[i], hint
+    return steer, profile_speed(arc, profile, s, speed, lead), hint
 
 
 @numba.njit(cache=True)

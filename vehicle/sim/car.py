@@ -20,7 +20,7 @@ from shared.observation import beam_indices, observe
 from shared.track import LapCounter, Track
 from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, VehicleParams,
                                   advance_until_contact, initial_state)
-from shared.collision import footprint_collides, map_frame
+from shared.collision import collides_at, map_frame
 from vehicle.sim.lidar import Lidar, step_grid
 
 
@@ -91,8 +91,7 @@ class SimCar:
         self._integrator = INTEGRATORS[config.integrator]
         self._dist = track.distance
         self.grid = step_grid(track.free)
-        self._half_len, self._half_wid = vehicle.length / 2, vehicle.width / 2
-        self._frame = map_frame(track, self._half_len, self._half_wid)
+        self._frame = map_frame(track, vehicle.length / 2, vehicle.width / 2)
         self._trace = np.empty((config.substeps, STATE_SIZE))
         self.laps = LapCounter(track.length)
         self.rng = np.random.default_rng()
@@ -169,9 +168,7 @@ class SimCar:
         return r
 
     def _collides(self) -> bool:
-        mx, my, myaw = self.map_pose()
-        return bool(footprint_collides(self._dist, self.track.resolution, mx, my, myaw,
-                                       self._half_len, self._half_wid))
+        return bool(collides_at(self._dist, self.track.resolution, self._frame, *self.true_pose()))
 
     def _sense(self) -> np.ndarray:
         mx, my, myaw = self.map_pose()
