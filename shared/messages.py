@@ -143,7 +143,7 @@ def _unpack(payload: Any, limit: int, kind: str, fields: Iterable[str], optional
     expected = {"schema", "kind", *fields}
     allowed = expected | set(optional)
     if not expected <= set(msg) <= allowed:
-        missing, extra = sorted(expected - set(msg)), sorted(set(msg) - allowed)
+        missing, extra = sorted(expected - set(msg)), sorted(set(msg) - allowed, key=repr)   # keys of any type
         raise MessageError("field", f"{kind}: missing {missing}, unexpected {extra}")
     return msg
 

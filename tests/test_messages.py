@@ -276,3 +276,12 @@ def test_truncated_or_flipped_payloads_are_refused_not_crashed(which, cut, flip)
     for payload in (good[:i], good[:i] + bytes([good[i] ^ flip]) + good[i + 1:]):
         for decoder in DECODERS:
             _only_refuses(decoder, payload)
+
+
+def test_unexpected_keys_of_mixed_types_are_refused_with_a_reason():
+    """A map whose extra keys are of several types (a str and a bytes key, as fuzzing
+    made) is refused as a `field` error naming them, not a TypeError from sorting them."""
+    payload = msgpack.packb({"schema": m.SCHEMA_VERSION, "kind": "x", "a": 1, "zz": 2, b"yy": 3}, use_bin_type=True)
+    with pytest.raises(MessageError) as e:
+        m._unpack(payload, 1 << 20, "x", ["a"])
+    assert e.value.reason == "field" and "zz" in e.value.detail and "yy" in e.value.detail
