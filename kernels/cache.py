@@ -32,18 +32,23 @@ def _track_digest(track: Track) -> str:
 
 
 def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,
-               cache: str | Path | None = None, on_stage=None):
+               cache: str | Path | None = None, on_stage=None, race: bool = False):
     """Load `kernel_path` (checked against the track), or the cached kernel for this map
-    and speed, building and caching it on first use; a built kernel with no safe start
-    state is refused (InputError naming --speed), not cached."""
+    and speed (`race`: the default racing kernel), building and caching it on first use; a
+    built kernel with no safe start state is refused (InputError naming --speed), not
+    cached.  With `race`, a kernel file must be a racing one."""
     from kernels.build import build_kernel
     from kernels.file import load_kernel, save_kernel
     from kernels.params import KernelParams
     from kernels.check import check_start
 
     if kernel_path is not None:
-        return load_kernel(kernel_path, track)
-    params = KernelParams(speed=speed)
+        kernel = load_kernel(kernel_path, track)
+        if race and not kernel.params.racing:
+            raise InputError(kernel_path, "a fixed-speed kernel; racing needs a racing one (viable kernel build "
+                                          "--race)")
+        return kernel
+    params = KernelParams.race() if race else KernelParams(speed=speed)
     key = hashlib.sha256(json.dumps({"params": params.to_dict(), "model": MODEL_REVISION},
                                     sort_keys=True, default=str).encode()).hexdigest()[:12]
     folder = Path(cache) if cache is not None else cache_dir()

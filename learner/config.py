@@ -18,6 +18,8 @@ from vehicle.actor import ActorConfig
 # What the conventional baseline changes in the actor: no supervisor labels, the
 # progress reward and +1 a lap (docs/design.md §4).
 BASELINE_ACTOR = {"counterfactuals": 0, "progress_reward": True, "lap_reward": 1.0}
+# and a racing one: no labels; the racing recipe's progress reward already values time
+BASELINE_RACING_ACTOR = {"counterfactuals": 0}
 
 
 @dataclass(frozen=True)
@@ -41,9 +43,15 @@ class TrainConfig:
                     td3: dict | None = None, **run) -> "TrainConfig":
         """The recipe's actor and TD3 settings with `actor` / `td3` changes over them (the
         baseline's actor changes first), and the run's own fields."""
-        a = ActorConfig.from_recipe(recipe, **{**(BASELINE_ACTOR if baseline else {}), **(actor or {})})
         t = TD3Config.from_recipe(recipe, **(td3 or {}))
+        base = (BASELINE_RACING_ACTOR if t.action_dim > 1 else BASELINE_ACTOR) if baseline else {}
+        a = ActorConfig.from_recipe(recipe, **{**base, **(actor or {})})
         return cls(recipe=recipe, baseline=baseline, actor=a, td3=t, **run)
+
+    @property
+    def racing(self) -> bool:
+        """The policy picks speed as well as steering (under a racing kernel)."""
+        return self.td3.action_dim > 1
 
     def actor_for(self, track: Track, car: int = 0) -> ActorConfig:
         """Car `car`'s actor settings on `track` (each car explores with its own seed)."""
@@ -65,6 +73,8 @@ class TrainConfig:
             return out
 
         mine, theirs = leaves(self.to_dict()), leaves(other)
+        # a setting added since `other` was written holds its default there
+        theirs = {**{k: v for k, v in leaves(TrainConfig().to_dict()).items() if k not in theirs}, **theirs}
         skip = {"steps", "eval_laps", "td3.seed"}          # td3.seed follows seed
         return [f"{k}: {theirs.get(k)!r}, not {mine.get(k)!r}" for k in sorted(set(mine) | set(theirs), key=_top_first)
                 if k not in skip and mine.get(k) != theirs.get(k)]

@@ -151,9 +151,10 @@ def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url
     write_json(stats, {**recorder.stats.as_dict(), "rejected": rejected})
 
 
-def actor_process(track: TrackSource, kernel: str | None, actor_cfg, node_cfg, sim_seed: int, run_dir: str,
+def actor_process(track: TrackSource, kernel: str | None, actor_cfg, speeds, node_cfg, sim_seed: int, run_dir: str,
                   endpoint: str, car: str, only_endpoint: bool, status) -> None:
-    """One simulated car's actor node (a spawned process; it imports no torch)."""
+    """One simulated car's actor node (a spawned process; it imports no torch); `speeds`
+    (low, high): a racing car, under the map's racing kernel."""
     stop = _stop_on_signals()
     from shared.keys import CarKeys
     from shared.zenoh_session import make_config, session
@@ -164,9 +165,9 @@ def actor_process(track: TrackSource, kernel: str | None, actor_cfg, node_cfg, s
     from vehicle.supervisor import supervisor_for
 
     t = track.load()
-    supervisor = supervisor_for(t, kernel, speed=actor_cfg.speed)
+    supervisor = supervisor_for(t, kernel, speed=actor_cfg.speed, race=speeds is not None)
     platform = SimPlatform(SimCar(t, SimConfig(speed=actor_cfg.speed)), seed=sim_seed)
-    actor = Actor(untrained_policy(), supervisor, None, actor_cfg)
+    actor = Actor(untrained_policy(speeds), supervisor, None, actor_cfg)
 
     config = make_config("peer", connect=[endpoint], gossip=not only_endpoint)
     if only_endpoint:
@@ -207,7 +208,7 @@ class LocalRun:
         if self.resuming:
             _check_same_run(self.run_dir, cfg.train)
         if cfg.kernel is None:                  # build once, cached, before the cars start
-            kernel_for(self.track, speed=cfg.train.actor.speed, on_stage=on_stage)
+            kernel_for(self.track, speed=cfg.train.actor.speed, on_stage=on_stage, race=cfg.train.racing)
         actor = cfg.train.actor
         if cfg.flow_window is None:
             cfg = replace(cfg, flow_window=default_flow_window("sim", cfg.speedup, cfg.actors,
@@ -236,7 +237,8 @@ class LocalRun:
         car = self.cars[i]
         node = replace(self._node, spool_dir=str(self.run_dir / "spool" / car))
         cfg = self.cfg
-        return self._start(car, actor_process, (cfg.track, cfg.kernel, cfg.train.actor_for(self.track, i), node,
+        return self._start(car, actor_process, (cfg.track, cfg.kernel, cfg.train.actor_for(self.track, i),
+                                                cfg.train.td3.action_range.speeds, node,
                                                 cfg.train.seed + 1000 * i, str(self.run_dir), endpoint or self.endpoint,
                                                 car, endpoint is not None))
 

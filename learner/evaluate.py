@@ -28,12 +28,13 @@ from vehicle.pure_pursuit import PurePursuit
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.platform import SimPlatform
 
-Driver = Callable[[Sensors], float]
+Driver = Callable[[Sensors], "float | np.ndarray"]     # steering (rad), or (steering, speed)
 
 
 def policy_driver(policy: NumpyPolicy) -> Driver:
-    """The deterministic policy on the LiDAR observation (no exploration noise)."""
-    return lambda sensors: policy.act(sensors.observation())
+    """The deterministic policy on its observation (no exploration noise); a racing
+    policy drives its own speed."""
+    return lambda sensors: policy.act(policy.observation(sensors))
 
 
 def pure_pursuit_driver(track: Track) -> Driver:
@@ -47,6 +48,7 @@ class LapRecord:
     time_s: float | None
     path: np.ndarray            # (n, 2) true positions at 10 Hz, from the lap's start
     steering: np.ndarray        # commands driven during the lap
+    speed: np.ndarray           # m/s after each step of the lap
     interventions: int
     end: str                    # "lap", "collision" or "timeout"
 
@@ -87,20 +89,25 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
 
     def new_lap():
         pose = platform.car.true_pose()
-        return [pose[:2]], [], 0
+        return [pose[:2]], [], 0, []
 
-    path, steering, interventions = new_lap()
+    path, steering, interventions, speeds = new_lap()
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()
     while len(records) < laps:
         sensors = platform.sensors()
-        action = float(driver(sensors))
+        wanted = driver(sensors)
+        racing = np.ndim(wanted) > 0
+        action, speed = (float(wanted[0]), float(wanted[1])) if racing else (float(wanted), config.speed)
         if supervisor is not None:
-            d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=action)
+            d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                 action=wanted if racing else action)
             action = float(d.action)
+            speed = float(d.speed) if racing else speed
             interventions += bool(d.intervened)
-        platform.drive(action, config.speed)
+        platform.drive(action, speed)
         info = platform.sensors().info
+        speeds.append(info["speed"])
         total_steps += 1
         path.append(info["true_pose"][:2])
         steering.append(action)
@@ -115,7 +122,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
             continue
         done = end == "lap"
         rec = LapRecord(done, info["lap_time_s"] if done else None, np.asarray(path), np.asarray(steering),
-                        interventions, end)
+                        np.asarray(speeds), interventions, end)
         records.append(rec)
         total_interventions += interventions
         if on_lap is not None:
@@ -124,7 +131,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
             platform.reset()
             if supervisor is not None and hasattr(supervisor, "reset"):
                 supervisor.reset()
-        path, steering, interventions = new_lap()
+        path, steering, interventions, speeds = new_lap()
 
     done = [r for r in records if r.completed]
     all_steer = np.concatenate([r.steering for r in records])
@@ -145,6 +152,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
         "distance_m": round(distance, 2),
         "steps": total_steps,
         "speed_m_s": config.speed,
+        "mean_speed_m_s": round(float(np.concatenate([r.speed for r in records]).mean()), 3),
         "centerline_m": round(track.length, 3),
         "lap_times_s": [round(r.time_s, 2) for r in done],
     }

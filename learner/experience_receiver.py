@@ -157,7 +157,8 @@ class _Stream:
 class ExperienceReceiver:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys,
                  sink: Callable[[ExperienceBatch], None] | None = None, *,
-                 obs_dim: int | None = 20, ack: str = "stored", state: dict | None = None,
+                 obs_dim: int | None = 20, action_dim: int | None = 1, ack: str = "stored",
+                 state: dict | None = None,
                  cars: Iterable[str] | None = None, max_streams: int = 1024,
                  queue_size: int = RECEIVER_QUEUE_BATCHES,
                  pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
@@ -168,7 +169,7 @@ class ExperienceReceiver:
         self._inbox: collections.deque | None = collections.deque() if sink is None else None
         self.session, self.fleet = session, fleet
         self.sink = sink if sink is not None else self._inbox.append
-        self.obs_dim, self.ack_mode = obs_dim, "manual" if sink is None else ack
+        self.obs_dim, self.action_dim, self.ack_mode = obs_dim, action_dim, "manual" if sink is None else ack
         self.only_cars = set(cars) if cars is not None else None
         self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
         self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
@@ -328,7 +329,7 @@ class ExperienceReceiver:
             return
         key_car = self.fleet.car_of(key_or_car)
         try:
-            batch = decode_experience(payload, self.obs_dim)
+            batch = decode_experience(payload, self.obs_dim, self.action_dim)
             if batch.car != key_car:
                 raise MessageError("car", f"batch of {batch.car!r} on the key of {key_car!r}")
             st = self._stream(batch.car, batch.stream)
@@ -412,7 +413,7 @@ class ExperienceReceiver:
                 if reply.ok is None:
                     continue
                 try:
-                    msg = decode_replay_reply(reply.ok.payload.to_bytes(), self.obs_dim)
+                    msg = decode_replay_reply(reply.ok.payload.to_bytes(), self.obs_dim, self.action_dim)
                     if msg.car != car:
                         raise MessageError("car", f"replay of {msg.car!r} for {car!r}")
                     if isinstance(msg, ReplayStatus):

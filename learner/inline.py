@@ -28,6 +28,8 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from learner.config import TrainConfig
 from learner.evaluate import evaluate_run
 from learner.td3 import TD3, load_checkpoint, save_checkpoint
@@ -47,7 +49,7 @@ LOG_EVERY = 20          # steps per row of log.csv (the paper's training curves)
 CAR, STREAM = "car0", "0" * 16      # the in-process car and its one stream of seqs
 
 STEP_COLUMNS = ("step", "x", "y", "agent_steering", "applied_steering", "intervened", "emergency", "crashed",
-                "reward", "terminal", "lap", "policy_version", "updates")
+                "reward", "terminal", "lap", "policy_version", "updates", "agent_speed", "speed")
 LOG_COLUMNS = ("step", "reward", "interventions", "crashes", "laps", "episodes", "updates", "policy_version",
                "critic_loss", "actor_loss", "wall_s")
 
@@ -121,10 +123,12 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         if s.intervened:
             last_intervention = step
         x, y, _ = sensors.pose
-        log.step((step, f"{x:.3f}", f"{y:.3f}", f"{s.agent_action:.4f}", f"{s.steering:.4f}",
+        agent = np.atleast_1d(s.agent_action)
+        log.step((step, f"{x:.3f}", f"{y:.3f}", f"{agent[0]:.4f}", f"{s.steering:.4f}",
                   int(s.intervened), int(s.emergency), int(s.crashed),
                   "" if tr is None else f"{tr.reward:.5f}", "" if tr is None else int(tr.terminal),
-                  "" if tr is None else int(tr.lap), actor.policy_version, trainer.updates))
+                  "" if tr is None else int(tr.lap), actor.policy_version, trainer.updates,
+                  f"{agent[1]:.3f}" if len(agent) > 1 else "", f"{s.speed:.3f}"))
         if out is not None and cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
             (out / "policies").mkdir(exist_ok=True)
             _save_policies(out / "policies", f"step_{step + 1:06d}", trainer.agent, trainer.version)

@@ -91,7 +91,8 @@ class LearnerNode:
         if ckpt is not None:
             log.info("resumed from %s: version %d, %d transitions", self.resumed_from, self.trainer.version,
                      len(self.trainer.replay))
-        self.receiver = ExperienceReceiver(session, fleet, obs_dim=config.td3.obs_size, state=receiver_state)
+        self.receiver = ExperienceReceiver(session, fleet, obs_dim=config.td3.obs_size,
+                                           action_dim=config.td3.action_dim, state=receiver_state)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
         stored = self.trainer.stats.stored
         self._unacked = (receiver_state, stored) if receiver_state is not None else None

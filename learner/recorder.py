@@ -15,12 +15,14 @@ Entities, in map pixels (x right, y down, the occupancy image's own frame: no tr
     map/cars/<car>/pose                        arrow at the car's pose, every step
     map/cars/<car>/scan                        LiDAR hits in the world frame, every `scan_every` steps
     map/cars/<car>/trail                       the last `trail` positions (static: latest only)
-    map/history/<car>/path                     where the car drove (segments over time)
+    map/history/<car>/path                     where the car drove (segments over time; a racing car's
+                                               coloured by its speed, blue 0 to red SPEED_SCALE m/s)
     map/history/<car>/interventions            one point per intervention, where it happened
     map/history/<car>/emergencies              one point per emergency stop
     plots/steering/<car>/{agent,applied}       rad
     plots/{reward_per_20,interventions_per_20}/<car>
     plots/{policy_version,policy_lag,speed}/<car>
+    plots/speed/<car>/{agent,applied}          a racing car's speed asked for and commanded (m/s)
     learner/{critic_loss,actor_loss,q,updates_per_s,buffer_size,policy_version}
 
 Timelines: `step` (a car's control step; learner rows at the newest step any car has
@@ -61,6 +63,7 @@ log = logging.getLogger("viable.recorder")
 
 APPLICATION = "viable"
 APPLIED_COLOUR = [245, 130, 48]
+SPEED_SCALE = 8.0           # m/s at the red end of a racing car's path colour
 INTERVENTION_COLOUR = [230, 25, 75]
 EMERGENCY_COLOUR = [145, 30, 180]
 SCAN_COLOUR = [255, 80, 80]
@@ -68,6 +71,16 @@ CAR_COLOURS = [[0, 130, 200], [60, 180, 75], [255, 200, 25], [240, 50, 230],
                [70, 200, 200], [170, 110, 40], [128, 128, 0], [0, 0, 128]]
 LEARNER_SERIES = ("critic_loss", "actor_loss", "q", "updates_per_s", "buffer_size", "policy_version")
 DEFAULT_PORT = 9876
+
+
+def speed_colours(speeds: np.ndarray) -> np.ndarray:
+    """RGB per speed: blue at 0, through green and yellow, to red at SPEED_SCALE and above."""
+    t = np.clip(np.asarray(speeds, np.float64) / SPEED_SCALE, 0.0, 1.0)
+    stops = np.array([[49, 54, 149], [69, 180, 100], [250, 210, 40], [215, 48, 39]], np.float64)
+    at = t * (len(stops) - 1)
+    i = np.minimum(at.astype(int), len(stops) - 2)
+    f = (at - i)[:, None]
+    return ((1 - f) * stops[i] + f * stops[i + 1]).astype(np.uint8)
 
 
 @dataclass
@@ -287,6 +300,9 @@ class Recorder:
         yield f"plots/steering/{car}/agent", rr.SeriesLines(colors=[c], names=[f"{car} agent"])
         yield f"plots/steering/{car}/applied", rr.SeriesLines(colors=[APPLIED_COLOUR if state.index == 0 else light],
                                                                names=[f"{car} applied"])
+        yield f"plots/speed/{car}/agent", rr.SeriesLines(colors=[c], names=[f"{car} agent"])
+        yield f"plots/speed/{car}/applied", rr.SeriesLines(colors=[APPLIED_COLOUR if state.index == 0 else light],
+                                                            names=[f"{car} applied"])
         for series in ("reward_per_20", "interventions_per_20", "policy_version", "policy_lag", "speed"):
             yield f"plots/{series}/{car}", rr.SeriesLines(colors=[c], names=[car])
 
@@ -331,7 +347,13 @@ class Recorder:
         state.trail_dirty = True
         segment = p if state.last_position is None else np.vstack([state.last_position[None], p])
         state.last_position = p[-1]
-        if len(segment) > 1:
+        racing = msgs[-1].speed_agent is not None
+        if len(segment) > 1 and racing:             # one piece per step, coloured by its speed
+            pieces = [segment[i:i + 2] for i in range(len(segment) - 1)]
+            speeds = np.array([t.speed for t in msgs])[-len(pieces):]
+            out.columns(f"map/history/{car}/path", index(slice(-1, None)),
+                        rr.LineStrips2D.columns(strips=pieces, colors=speed_colours(speeds)).partition([len(pieces)]))
+        elif len(segment) > 1:
             out.columns(f"map/history/{car}/path", index(slice(-1, None)),
                         rr.LineStrips2D.columns(strips=[segment]))
 
@@ -356,6 +378,10 @@ class Recorder:
         out.columns(f"plots/steering/{car}/agent", index(), rr.Scalars.columns(scalars=agent))
         out.columns(f"plots/steering/{car}/applied", index(), rr.Scalars.columns(scalars=applied))
         out.columns(f"plots/speed/{car}", index(), rr.Scalars.columns(scalars=[t.speed for t in msgs]))
+        if racing:
+            for which in ("agent", "applied"):
+                out.columns(f"plots/speed/{car}/{which}", index(),
+                            rr.Scalars.columns(scalars=[getattr(t, f"speed_{which}") or 0.0 for t in msgs]))
         out.columns(f"plots/policy_version/{car}", index(),
                     rr.Scalars.columns(scalars=[float(t.policy_version) for t in msgs]))
         # behind the learner's newest, or 0 when a car runs newer weights than it has reported

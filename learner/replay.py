@@ -12,6 +12,8 @@ from collections import deque
 
 import numpy as np
 
+from shared.policy import ActionRange
+
 
 class ReplayBuffer:
     """Ring buffer of (obs, action, reward, next_obs, terminal, steps); oldest rows are overwritten."""
@@ -102,8 +104,8 @@ class ReplayBuffer:
 
 
 class ReplayAdder:
-    """One car's transitions into a replay buffer, the steering action divided by the
-    action scale (the learner works in [-1, 1]).
+    """One car's transitions into a replay buffer, each action in the learner's units
+    ([-1, 1] per dimension, `ActionRange.to_unit`).
 
     With n_step > 1, consecutive transitions are folded into n-step ones (reward =
     discounted sum, next_obs n steps on, steps = n), so a terminal -1 reaches the states
@@ -116,23 +118,25 @@ class ReplayAdder:
     sent over Zenoh give the same rows.
     """
 
-    def __init__(self, replay: ReplayBuffer, action_scale: float, n_step: int = 1, gamma: float = 0.99):
+    def __init__(self, replay: ReplayBuffer, actions: ActionRange, n_step: int = 1, gamma: float = 0.99):
         if n_step < 1:
             raise ValueError("n_step must be >= 1")
-        self.replay, self.action_scale, self.n_step, self.gamma = replay, action_scale, n_step, gamma
+        if actions.dim != replay.action_size:
+            raise ValueError(f"{actions.dim} action dimensions, the replay buffer holds {replay.action_size}")
+        self.replay, self.actions, self.n_step, self.gamma = replay, actions, n_step, gamma
         self._window: deque = deque()
         self._last: tuple[str, int] | None = None       # (stream, seq) of the last row
 
     def __call__(self, t) -> None:
         """One transition (`shared.messages.Transition`), in the car's order."""
-        self.add(np.asarray(t.obs, np.float32), np.float32(t.action), np.float32(t.reward),
+        self.add(np.asarray(t.obs, np.float32), np.asarray(t.action, np.float32), np.float32(t.reward),
                  np.asarray(t.next_obs, np.float32), bool(t.terminal), counterfactual=bool(t.counterfactual),
                  first=bool(t.first))
 
     def add_batch(self, b) -> None:
         """A batch of one car (`shared.messages.ExperienceBatch`), its seqs in order."""
         for i in range(b.n):
-            self.add(b.obs[i], b.action[i, 0], b.reward[i], b.next_obs[i], bool(b.terminal[i]),
+            self.add(b.obs[i], b.action[i], b.reward[i], b.next_obs[i], bool(b.terminal[i]),
                      counterfactual=bool(b.counterfactual[i]), first=bool(b.first[i]), at=(b.stream, b.seq + i))
 
     def add(self, obs, action, reward, next_obs, terminal: bool, *, counterfactual: bool = False,
@@ -142,7 +146,7 @@ class ReplayAdder:
             if self._last is not None and at != (self._last[0], self._last[1] + 1):
                 first = True
             self._last = at
-        row = (obs, float(action) / self.action_scale, float(reward), next_obs, terminal)
+        row = (obs, self.actions.to_unit(action), float(reward), next_obs, terminal)
         if self.n_step == 1 or counterfactual:
             self.replay.add(*row)
             return
@@ -169,13 +173,14 @@ class ReplayAdder:
 
     # ------------------------------------------------------------ checkpoint
     def state_dict(self) -> dict:
-        return {"window": [[np.asarray(o).tolist(), a, r, np.asarray(n).tolist(), bool(t)]
+        return {"window": [[np.asarray(o).tolist(), np.asarray(a).tolist(), r, np.asarray(n).tolist(), bool(t)]
                            for o, a, r, n, t in self._window],
                 "last": list(self._last) if self._last is not None else None}
 
     def load_state_dict(self, state: dict | list) -> None:
         """`state_dict()`'s (or, from older checkpoints, a bare list of window rows)."""
         rows, last = (state, None) if isinstance(state, list) else (state["window"], state.get("last"))
-        self._window = deque((np.asarray(o, np.float32), float(a), float(r), np.asarray(n, np.float32), bool(t))
+        self._window = deque((np.asarray(o, np.float32), np.atleast_1d(np.asarray(a, np.float64)), float(r),
+                              np.asarray(n, np.float32), bool(t))
                              for o, a, r, n, t in rows)
         self._last = (str(last[0]), int(last[1])) if last is not None else None

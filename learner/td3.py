@@ -28,7 +28,7 @@ import torch
 from learner.nets import Adam, BatchedMLP
 from learner.replay import ReplayBuffer
 from shared.atomic import replace_atomic, write_atomic
-from shared.policy import PolicyWeights, layer_names, mlp_architecture
+from shared.policy import ActionRange, PolicyWeights, layer_names, mlp_architecture
 from shared.recipes import recipe
 
 
@@ -40,6 +40,8 @@ class TD3Config:
     obs_size: int = 20
     hidden: tuple[int, ...] = (100, 100)
     action_scale: float = 0.4           # rad at tanh = 1
+    speeds: tuple[float, ...] = ()      # racing: (low, high) m/s, a second action (the speed target) and
+                                        # obs_size 22 (the beams, speed and steering)
     learning_rate: float = 1e-3         # Adam, actor and critics
     batch_size: int = 100
     gamma: float = 0.99
@@ -67,6 +69,14 @@ class TD3Config:
     seed: int = 0
     threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
 
+    @property
+    def action_dim(self) -> int:
+        return 2 if self.speeds else 1
+
+    @property
+    def action_range(self) -> ActionRange:
+        return ActionRange(self.action_scale, tuple(self.speeds) if self.speeds else None)
+
     @classmethod
     def from_recipe(cls, name: str, **changes) -> "TD3Config":
         """The learner's half of a recipe (shared/recipes.py); `changes` win over it."""
@@ -78,6 +88,7 @@ class TD3Config:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["hidden"] = list(self.hidden)
+        d["speeds"] = list(self.speeds)
         return d
 
     @classmethod
@@ -91,12 +102,12 @@ class TD3Config:
             raise ValueError(f"unknown TD3 config fields {sorted(set(d) - set(names)) if isinstance(d, dict) else d!r}")
         for name, value in d.items():
             want = names[name].type
-            ok = (isinstance(value, list) if name == "hidden" else
+            ok = (isinstance(value, list) if name in ("hidden", "speeds") else
                   type(value) is int if want == "int" else
                   type(value) in (int, float) if want == "float" else True)
             if not ok:
                 raise ValueError(f"TD3 config field {name} = {value!r} has the wrong type")
-        return cls(**{**d, "hidden": tuple(d.get("hidden", cls.hidden))})
+        return cls(**{**d, "hidden": tuple(d.get("hidden", cls.hidden)), "speeds": tuple(d.get("speeds", ()))})
 
 
 _RETIRED = {"exploration_noise"}       # fields older checkpoints hold: the actor's now (ActorConfig)
@@ -123,12 +134,16 @@ class TD3:
             torch.set_num_threads(cfg.threads)      # deliberate: see the module docstring
         if not 2 <= cfg.critic_subset <= cfg.n_critics:
             raise ValueError("need 2 <= critic_subset <= n_critics")
+        if cfg.speeds and not (len(cfg.speeds) == 2 and 0 <= cfg.speeds[0] < cfg.speeds[1]):
+            raise ValueError(f"speeds must be (low, high) m/s with 0 <= low < high, got {cfg.speeds!r}")
         init = torch.Generator().manual_seed(cfg.seed)
-        self.actor = BatchedMLP([cfg.obs_size, *cfg.hidden, 1], 1, "tanh", init)
-        self.critic = BatchedMLP([cfg.obs_size + 1, *cfg.hidden, 1], cfg.n_critics, "linear", init)
+        d = cfg.action_dim
+        self.actor = BatchedMLP([cfg.obs_size, *cfg.hidden, d], 1, "tanh", init)
+        self.critic = BatchedMLP([cfg.obs_size + d, *cfg.hidden, 1], cfg.n_critics, "linear", init)
         self.actor_target, self.critic_target = self.actor.clone(), self.critic.clone()
         self.actor_average = self.actor.clone() if cfg.policy_average > 0 else None
-        self._greedy_grid = torch.linspace(-1.0, 1.0, cfg.greedy_grid)     # the greedy pull's actions
+        axis = torch.linspace(-1.0, 1.0, cfg.greedy_grid)                  # the greedy pull's actions:
+        self._greedy_grid = torch.cartesian_prod(*[axis] * d).reshape(-1, d)   # (grid^d, d)
         self.actor_opt = Adam(self.actor.params, cfg.learning_rate)
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
@@ -139,7 +154,7 @@ class TD3:
 
     # ----------------------------------------------------------------- learning
     def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
-        """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, 1) in [-1, 1];
+        """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, action_dim) in [-1, 1];
         reward, terminal (B, 1); steps (B, 1) between obs and next_obs (n-step returns), or
         None for 1."""
         cfg, batch = self.config, obs.shape[0]
@@ -175,7 +190,7 @@ class TD3:
             q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
             d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
                                            inputs=True)
-            d_action = d_input[:, :, -1:].sum(dim=0, keepdim=True)
+            d_action = d_input[:, :, -cfg.action_dim:].sum(dim=0, keepdim=True)
             if cfg.greedy_weight > 0:
                 d_action[0] += self._greedy_grad(obs, new_action)
             if smooth:
@@ -197,18 +212,20 @@ class TD3:
         """dLoss/d(action) of greedy_weight x (pi(s) - a*(s))^2, mean over the batch, where
         a*(s) is the grid action nearest to pi(s) whose value (the critics' minimum) is
         within greedy_gap of the grid's best; 0 on the rows where pi(s) itself is.
-        Gradient ascent on Q only looks near the actor's action; with one action
-        dimension a grid sees all of them, and where the critic is sure the actor is
+        Gradient ascent on Q only looks near the actor's action; with one or two action
+        dimensions a grid sees all of them, and where the critic is sure the actor is
         wrong (a wall ahead that needs a sharp turn) this pulls it as far as it must go,
-        however smooth the rest of its loss wants it, and no farther."""
+        however smooth the rest of its loss wants it, and no farther.  (Nearest: by the
+        largest coordinate difference.)"""
         cfg, batch, grid = self.config, obs.shape[0], self._greedy_grid
-        g = cfg.greedy_grid + 1                       # the grid, then the actor's own action
+        n, d = grid.shape
         own = action.detach()
-        acts = torch.cat([grid.expand(batch, -1), own], dim=1).reshape(-1, 1)
-        q = self.critic(torch.cat([obs.repeat_interleave(g, dim=0), acts], dim=1)).amin(dim=0).view(batch, g)
+        acts = torch.cat([grid.expand(batch, n, d), own.unsqueeze(1)], dim=1).reshape(-1, d)
+        q = self.critic(torch.cat([obs.repeat_interleave(n + 1, dim=0), acts], dim=1)).amin(dim=0).view(batch, n + 1)
         good_enough = q[:, :-1].max(dim=1, keepdim=True).values - cfg.greedy_gap
-        far = (grid - own).abs().masked_fill_(q[:, :-1] < good_enough, float("inf"))
-        target = grid[far.argmin(dim=1, keepdim=True)]
+        gap = (grid.unsqueeze(0) - own.unsqueeze(1)).abs().amax(dim=2)
+        far = gap.masked_fill_(q[:, :-1] < good_enough, float("inf"))
+        target = grid[far.argmin(dim=1)]
         wrong = q[:, -1:] < good_enough
         return (own - target).mul_(wrong).mul_(2.0 * cfg.greedy_weight / batch)
 
@@ -246,16 +263,19 @@ class TD3:
                             rows[:, c["terminal"]], rows[:, c["steps"]] if self.multi_step else None)
 
     # ------------------------------------------------------------------ export
-    def act(self, obs: np.ndarray) -> float:
-        """The deterministic action in rad (for tests and comparison with the numpy policy)."""
+    def act(self, obs: np.ndarray):
+        """The deterministic action on the car (for tests and comparison with the numpy policy)."""
         a = self.actor(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1))
-        return float(a[0, 0, 0]) * self.config.action_scale
+        if self.config.action_dim == 1:
+            return float(a[0, 0, 0]) * self.config.action_scale
+        return self.config.action_range.to_car(a[0, 0].numpy())
 
     def policy_weights(self, version: int, average: bool = False) -> PolicyWeights:
         """The actor as the car runs it: float32 arrays named by `layer_names`, weights
         in nn.Linear's (out, in) layout.  average: the averaged actor, where kept (the
         trained policy to deploy; exploration drives the current one)."""
-        arch = mlp_architecture(self.config.obs_size, self.config.hidden, self.config.action_scale)
+        cfg = self.config
+        arch = mlp_architecture(cfg.obs_size, cfg.hidden, cfg.action_scale, tuple(cfg.speeds) if cfg.speeds else None)
         names = iter(name for name, _ in layer_names(arch))
         net = self.actor_average if average and self.actor_average is not None else self.actor
         arrays = {}
@@ -396,7 +416,7 @@ def _restore(state: dict) -> Checkpoint:
     r = state["replay"]
     capacity, obs_size, action_size = (int(r[k]) for k in ("capacity", "obs_size", "action_size"))
     rows = r["rows"]
-    if not (1 <= capacity <= MAX_BUFFER and obs_size == cfg.obs_size and action_size == 1
+    if not (1 <= capacity <= MAX_BUFFER and obs_size == cfg.obs_size and action_size == cfg.action_dim
             and isinstance(rows, torch.Tensor) and rows.dtype == torch.float32 and rows.ndim == 2
             and rows.shape[0] <= capacity and rows.shape[1] == 2 * obs_size + action_size + 3):
         raise ValueError("replay buffer of the wrong size or shape")

@@ -43,7 +43,7 @@ class Trainer:
         self._owed = 0.0
         if checkpoint is None:
             self.agent = TD3(config)
-            self.replay = ReplayBuffer(config.buffer_size, config.obs_size)
+            self.replay = ReplayBuffer(config.buffer_size, config.obs_size, config.action_dim)
             return
         self.agent, self.replay = checkpoint.agent, checkpoint.replay
         self.config = checkpoint.agent.config
@@ -103,5 +103,5 @@ class Trainer:
         a = self.adders.get(car)
         if a is None:
             cfg = self.config
-            a = self.adders[car] = ReplayAdder(self.replay, cfg.action_scale, cfg.n_step, cfg.gamma)
+            a = self.adders[car] = ReplayAdder(self.replay, cfg.action_range, cfg.n_step, cfg.gamma)
         return a

@@ -1,6 +1,10 @@
 """The wire messages (docs/design.md §5, docs/wire.md): msgpack maps with validating decoders.
 
-Every message is a msgpack map with `schema` (SCHEMA_VERSION) and `kind`.  Arrays
+Every message is a msgpack map with `schema` and `kind`.  Schema 1 (SCHEMA_VERSION) is
+the steering-only contract; a racing policy (steering and speed) and its experience
+(two action dimensions) go as schema 2 (RACING_SCHEMA), so a peer older than racing
+refuses them in one line ("schema"), while a steering car and learner still talk to
+older peers.  Arrays
 travel as packed little-endian bytes (float32, int64, uint8), never as lists, so a
 batch of transitions costs tens of microseconds to encode or decode.
 
@@ -30,6 +34,8 @@ from shared.keys import is_valid_name
 from shared.policy import PolicyWeights, layer_names
 
 SCHEMA_VERSION = 1
+RACING_SCHEMA = 2
+_SCHEMAS = (SCHEMA_VERSION, RACING_SCHEMA)
 
 # Size limits, checked before a payload is unpacked.
 MAX_EXPERIENCE_BYTES = 4 << 20        # a 1024-transition batch of 20-beam observations is ~190 KB
@@ -136,8 +142,8 @@ def _unpack(payload: Any, limit: int, kind: str, fields: Iterable[str], optional
     if type(msg) is not dict:
         raise MessageError("malformed", f"top level is {type(msg).__name__}, expected a map")
     schema = msg.get("schema")
-    if type(schema) is not int or schema != SCHEMA_VERSION:
-        raise MessageError("schema", f"schema version {schema!r}, expected {SCHEMA_VERSION}")
+    if type(schema) is not int or schema not in _SCHEMAS:
+        raise MessageError("schema", f"schema version {schema!r}, expected one of {list(_SCHEMAS)}")
     if msg.get("kind") != kind:
         raise MessageError("kind", f"kind {msg.get('kind')!r}, expected {kind!r}")
     expected = {"schema", "kind", *fields}
@@ -325,7 +331,7 @@ def encode_experience(b: ExperienceBatch) -> bytes:
     obs_dim = b.obs.shape[1] if b.obs.ndim == 2 else 0
     action_dim = b.action.shape[1] if b.action.ndim == 2 else 1
     return _pack({
-        "schema": SCHEMA_VERSION, "kind": "experience", "car": b.car, "stream": b.stream, "seq": int(b.seq),
+        "schema": SCHEMA_VERSION if action_dim == 1 else RACING_SCHEMA, "kind": "experience", "car": b.car, "stream": b.stream, "seq": int(b.seq),
         "n": n,
         "obs_dim": int(obs_dim), "action_dim": int(action_dim),
         "policy_version": np.ascontiguousarray(b.policy_version, I64).tobytes(),
@@ -342,13 +348,14 @@ def encode_experience(b: ExperienceBatch) -> bytes:
     })
 
 
-def decode_experience(payload: bytes, obs_dim: int | None = None) -> ExperienceBatch:
-    """Validate and decode an experience batch; `obs_dim`, if given, must match."""
+def decode_experience(payload: bytes, obs_dim: int | None = None, action_dim: int | None = None) -> ExperienceBatch:
+    """Validate and decode an experience batch; `obs_dim` and `action_dim`, if given,
+    must match (a steering learner refuses a racing car's batches, and the reverse)."""
     m = _unpack(payload, MAX_EXPERIENCE_BYTES, "experience", _EXPERIENCE_FIELDS, optional=("first",))
-    return _experience_from_map(m, obs_dim)
+    return _experience_from_map(m, obs_dim, action_dim)
 
 
-def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
+def _experience_from_map(m: dict, obs_dim: int | None, action_dim: int | None) -> ExperienceBatch:
     car = _car(m)
     seq = _int(m, "seq", 0)
     n = _int(m, "n", 1, MAX_BATCH)
@@ -356,6 +363,12 @@ def _experience_from_map(m: dict, obs_dim: int | None) -> ExperienceBatch:
     a = _int(m, "action_dim", 1, MAX_ACTION_DIM)
     if obs_dim is not None and d != obs_dim:
         raise MessageError("shape", f"obs_dim {d}, expected {obs_dim}")
+    if (a == 1) != (m["schema"] == SCHEMA_VERSION):
+        raise MessageError("schema", f"schema {m['schema']} with action_dim {a} (schema 1 is steering-only, "
+                                     f"{RACING_SCHEMA} steering and speed)")
+    if action_dim is not None and a != action_dim:
+        raise MessageError("shape", f"action_dim {a}, expected {action_dim} (a "
+                                    f"{'racing' if a > 1 else 'steering'} car's experience)")
     versions = _array(m, "policy_version", I64, n)
     if (versions < 0).any():
         raise MessageError("range", "policy_version must be >= 0")
@@ -434,7 +447,8 @@ def decode_replay_status(payload: bytes) -> ReplayStatus:
     return s
 
 
-def decode_replay_reply(payload: bytes, obs_dim: int | None = None) -> ExperienceBatch | ReplayStatus:
+def decode_replay_reply(payload: bytes, obs_dim: int | None = None,
+                        action_dim: int | None = None) -> ExperienceBatch | ReplayStatus:
     """A reply to `experience/replay`: a batch, or the closing status."""
     if len(payload) <= MAX_REPLAY_STATUS_BYTES:
         try:
@@ -442,7 +456,7 @@ def decode_replay_reply(payload: bytes, obs_dim: int | None = None) -> Experienc
         except MessageError as e:
             if e.reason != "kind":
                 raise
-    return decode_experience(payload, obs_dim)
+    return decode_experience(payload, obs_dim, action_dim)
 
 
 # ---------------------------------------------------------------------------------------
@@ -471,7 +485,8 @@ def normalised(weights: PolicyWeights) -> PolicyWeights:
 def encode_policy(weights: PolicyWeights, published_at: float = 0.0) -> bytes:
     w = normalised(weights)
     return _pack({
-        "schema": SCHEMA_VERSION, "kind": "policy", "version": w.version, "architecture": w.architecture,
+        "schema": SCHEMA_VERSION if "speeds" not in w.architecture else RACING_SCHEMA, "kind": "policy",
+        "version": w.version, "architecture": w.architecture,
         "arrays": {k: {"shape": list(a.shape), "data": a.tobytes()} for k, a in w.arrays.items()},
         "sha256": w.digest(), "published_at": float(published_at),
     })
@@ -479,8 +494,9 @@ def encode_policy(weights: PolicyWeights, published_at: float = 0.0) -> bytes:
 
 def _architecture(m: dict) -> dict:
     arch = m["architecture"]
-    if type(arch) is not dict or set(arch) != {"kind", "layers", "activation", "output", "scale"}:
-        raise MessageError("field", "architecture must have kind, layers, activation, output, scale")
+    keys = {"kind", "layers", "activation", "output", "scale"} | ({"speeds"} if m["schema"] == RACING_SCHEMA else set())
+    if type(arch) is not dict or set(arch) != keys:
+        raise MessageError("field", f"architecture must have {', '.join(sorted(keys))} (schema {m['schema']})")
     if (arch["kind"], arch["activation"], arch["output"]) != ("mlp", "relu", "tanh"):
         raise MessageError("range", f"unsupported architecture {arch['kind']!r}/{arch['activation']!r}/"
                                     f"{arch['output']!r}")
@@ -491,6 +507,13 @@ def _architecture(m: dict) -> dict:
     scale = arch["scale"]
     if type(scale) is not float or not math.isfinite(scale) or scale <= 0:
         raise MessageError("range", f"architecture scale {scale!r} must be a positive finite float")
+    speeds = arch.get("speeds")
+    if speeds is not None and not (type(speeds) is list and len(speeds) == 2
+                                   and all(type(v) is float and math.isfinite(v) for v in speeds)
+                                   and 0 <= speeds[0] < speeds[1]):
+        raise MessageError("range", f"architecture speeds {speeds!r} must be [low, high] m/s, 0 <= low < high")
+    if layers[-1] != (1 if speeds is None else 2):
+        raise MessageError("shape", f"{layers[-1]} outputs for a {'racing' if speeds else 'steering'} policy")
     return arch
 
 
@@ -548,6 +571,8 @@ class Telemetry:
     scan: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # ranges (m), maybe decimated
     scan_angle_min: float = 0.0
     scan_angle_increment: float = 0.0   # between the beams sent
+    speed_agent: float | None = None    # a racing car (schema 2): the speed the policy asked for (m/s) ...
+    speed_applied: float | None = None  # ... and the one commanded
 
 
 _TELEMETRY_FIELDS = ("car", "step", "time", "pose", "speed", "steer_agent", "steer_applied", "intervened",
@@ -556,8 +581,10 @@ _TELEMETRY_FIELDS = ("car", "step", "time", "pose", "speed", "steer_agent", "ste
 
 
 def encode_telemetry(t: Telemetry) -> bytes:
+    racing = t.speed_agent is not None
+    extra = {"speed_agent": float(t.speed_agent), "speed_applied": float(t.speed_applied)} if racing else {}
     return _pack({
-        "schema": SCHEMA_VERSION, "kind": "telemetry", "car": t.car, "step": int(t.step), "time": float(t.time),
+        **extra, "schema": RACING_SCHEMA if racing else SCHEMA_VERSION, "kind": "telemetry", "car": t.car, "step": int(t.step), "time": float(t.time),
         "pose": [float(v) for v in t.pose], "speed": float(t.speed), "steer_agent": float(t.steer_agent),
         "steer_applied": float(t.steer_applied), "intervened": bool(t.intervened),
         "policy_version": int(t.policy_version), "reward": float(t.reward), "laps": int(t.laps),
@@ -568,7 +595,12 @@ def encode_telemetry(t: Telemetry) -> bytes:
 
 
 def decode_telemetry(payload: bytes) -> Telemetry:
-    m = _unpack(payload, MAX_TELEMETRY_BYTES, "telemetry", _TELEMETRY_FIELDS)
+    racing = ("speed_agent", "speed_applied")
+    m = _unpack(payload, MAX_TELEMETRY_BYTES, "telemetry", _TELEMETRY_FIELDS, optional=racing)
+    present = [k in m for k in racing]
+    if any(present) != all(present) or all(present) != (m["schema"] == RACING_SCHEMA):
+        raise MessageError("field", f"telemetry: schema {m['schema']} with {sorted(k for k in racing if k in m)} "
+                                    f"(schema 2 carries speed_agent and speed_applied, schema 1 neither)")
     pose = m["pose"]
     if type(pose) is not list or len(pose) != 3:
         raise MessageError("shape", "pose must be [x, y, yaw]")
@@ -583,7 +615,8 @@ def decode_telemetry(payload: bytes) -> Telemetry:
                      _float(m, "steer_agent"), _float(m, "steer_applied"), _bool(m, "intervened"),
                      _int(m, "policy_version", 0), _float(m, "reward"), _int(m, "laps", 0),
                      _bool(m, "collision"), _text(m, "emergency"), scan, _float(m, "scan_angle_min"),
-                     _float(m, "scan_angle_increment"))
+                     _float(m, "scan_angle_increment"),
+                     *((_float(m, "speed_agent"), _float(m, "speed_applied")) if "speed_agent" in m else ()))
 
 
 # ---------------------------------------------------------------------------------------

@@ -3,6 +3,10 @@
 The learner trains in torch and exports `PolicyWeights` (named float32 arrays plus the
 architecture); the car evaluates them with numpy alone.  Architecture (docs/design.md §4):
 20 -> 100 -> 100 -> 1, ReLU hidden layers, tanh output scaled to ±0.4 rad.
+
+A *racing* policy (architecture `speeds`: [low, high] m/s) picks steering and speed:
+22 inputs (the 20 beams, then the car's speed and steering angle, `racing_observation`)
+and two tanh outputs, the second mapped onto [low, high] (`ActionRange`).
 """
 
 from __future__ import annotations
@@ -13,14 +17,67 @@ from dataclasses import dataclass, field
 import numpy as np
 
 OBS_SIZE = 20
+RACE_OBS_SIZE = OBS_SIZE + 2        # and the car's speed and steering angle
 HIDDEN = (100, 100)
 ACTION_SCALE = 0.4   # rad
 
 
+@dataclass(frozen=True)
+class ActionRange:
+    """What a policy's tanh outputs u in [-1, 1] mean on the car: steering u0 x `scale`
+    rad, and for a racing policy a speed target u1 mapped linearly onto `speeds`.  A
+    steering policy's action on the car is a float (rad), a racing one's an array
+    (steering rad, speed m/s)."""
+
+    scale: float = ACTION_SCALE
+    speeds: tuple[float, float] | None = None
+
+    @property
+    def dim(self) -> int:
+        return 1 if self.speeds is None else 2
+
+    def to_car(self, u):
+        u = np.asarray(u).reshape(-1)
+        if self.speeds is None:
+            return float(self.scale * u[0])      # (in u's precision, as the car always has)
+        lo, hi = self.speeds
+        return np.array([self.scale * float(u[0]), lo + (hi - lo) * (float(u[1]) + 1.0) / 2.0])
+
+    def to_unit(self, action) -> np.ndarray:
+        """The inverse of `to_car`: (dim,) float64."""
+        a = np.asarray(action, np.float64).reshape(-1)
+        u = np.empty(self.dim)
+        u[0] = a[0] / self.scale
+        if self.speeds is not None:
+            lo, hi = self.speeds
+            u[1] = 2.0 * (a[1] - lo) / (hi - lo) - 1.0
+        return u
+
+
+def racing_observation(beams: np.ndarray, speed: float, steering: float, top_speed: float,
+                       scale: float = ACTION_SCALE) -> np.ndarray:
+    """A racing policy's input: the beams, then speed / top speed and steering / scale."""
+    return np.concatenate([beams, np.array([speed / top_speed, steering / scale], np.float32)]).astype(np.float32)
+
+
 def mlp_architecture(obs_size: int = OBS_SIZE, hidden: tuple[int, ...] = HIDDEN,
-                     action_scale: float = ACTION_SCALE) -> dict:
-    return {"kind": "mlp", "layers": [obs_size, *hidden, 1], "activation": "relu",
+                     action_scale: float = ACTION_SCALE, speeds: tuple[float, float] | None = None) -> dict:
+    arch = {"kind": "mlp", "layers": [obs_size, *hidden, 1 if speeds is None else 2], "activation": "relu",
             "output": "tanh", "scale": float(action_scale)}
+    if speeds is not None:
+        arch["speeds"] = [float(speeds[0]), float(speeds[1])]
+    return arch
+
+
+def policy_kind(weights: "PolicyWeights") -> str:
+    """"racing" (steering and speed within its speeds) or "steering"."""
+    speeds = weights.architecture.get("speeds")
+    return "steering" if speeds is None else f"racing ({speeds[0]:g}-{speeds[1]:g} m/s)"
+
+
+def action_range(architecture: dict) -> ActionRange:
+    speeds = architecture.get("speeds")
+    return ActionRange(float(architecture["scale"]), None if speeds is None else (float(speeds[0]), float(speeds[1])))
 
 
 def layer_names(architecture: dict) -> list[tuple[str, tuple[int, int]]]:
@@ -57,6 +114,15 @@ class PolicyWeights:
         scale = arch.get("scale")
         if not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0):
             raise ValueError(f"architecture scale {scale!r}, expected a positive number")
+        speeds = arch.get("speeds")
+        if speeds is not None and not (isinstance(speeds, list) and len(speeds) == 2
+                                       and all(isinstance(v, (int, float)) and np.isfinite(v) for v in speeds)
+                                       and 0 <= speeds[0] < speeds[1]):
+            raise ValueError(f"architecture speeds {speeds!r}, expected [low, high] m/s, 0 <= low < high")
+        outputs = 1 if speeds is None else 2
+        if arch["layers"][-1] != outputs:
+            raise ValueError(f"{arch['layers'][-1]} outputs, expected {outputs} for a "
+                             f"{'racing' if speeds is not None else 'steering'} policy")
         expected = dict(layer_names(arch))
         if set(self.arrays) != set(expected):
             raise ValueError(f"arrays {sorted(self.arrays)} do not match the architecture {sorted(expected)}")
@@ -71,24 +137,39 @@ class PolicyWeights:
 
 
 class NumpyPolicy:
-    """Deterministic action (rad) from an observation, numpy only."""
+    """Deterministic action from an observation, numpy only: steering (rad), or for a
+    racing policy (steering rad, speed m/s)."""
 
     def __init__(self, weights: PolicyWeights):
         weights.validate()
+        self.weights = weights
         self.version = weights.version
-        self.scale = float(weights.architecture["scale"])
+        self.obs_size = int(weights.architecture["layers"][0])
+        self.range = action_range(weights.architecture)
+        self.scale = self.range.scale
         names = layer_names(weights.architecture)
         self._layers = [(np.asarray(weights.arrays[w], np.float32), np.asarray(weights.arrays[b], np.float32))
                         for (w, _), (b, _) in zip(names[0::2], names[1::2])]
 
-    def act(self, obs: np.ndarray) -> float:
+    @property
+    def racing(self) -> bool:
+        return self.range.speeds is not None
+
+    def observation(self, sensors) -> np.ndarray:
+        """What this policy takes from the car's sensors (`vehicle.platform.Sensors`)."""
+        beams = sensors.observation()
+        if not self.racing:
+            return beams
+        return racing_observation(beams, sensors.speed, sensors.steering, self.range.speeds[1], self.scale)
+
+    def act(self, obs: np.ndarray):
         h = np.asarray(obs, dtype=np.float32)
         last = len(self._layers) - 1
         for i, (w, b) in enumerate(self._layers):
             h = w @ h + b
             if i < last:
                 np.maximum(h, 0.0, out=h)
-        return float(self.scale * np.tanh(h[0]))
+        return self.range.to_car(np.tanh(h))
 
 
 # ---------------------------------------------------------------------- files

@@ -29,7 +29,13 @@ RECIPES: dict[str, Recipe] = {
         td3={"updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001, "smooth_spatial": 3.0,
              "greedy_weight": 1.0}),
     "paper": Recipe("the paper's settings"),
+    "race": Recipe(
+        "steering and speed under a racing kernel, progress as the reward, the supervisor's rejections as labels",
+        actor={"progress_per_m": 1.25, "counterfactuals": 32, "counterfactual_spread": 0.25},
+        td3={"speeds": (2.0, 8.0), "obs_size": 22, "updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001,
+             "smooth_spatial": 3.0, "greedy_weight": 1.0, "greedy_grid": 9}),
 }
+RACING = "race"         # the recipe whose policy picks speed too (a racing kernel's supervisor)
 
 DEFAULT = "fast"
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from learner.replay import ReplayAdder, ReplayBuffer
+from shared.policy import ActionRange
 from fakes import Decision, constant_policy
 from vehicle.actor import Actor, ActorConfig
 from vehicle.platform import Sensors
@@ -57,7 +58,7 @@ def drive(actor, platform, steps):
 def test_intervention_stores_the_agents_rejected_action_and_the_car_drives_on(ring):
     replay = ReplayBuffer(100, 20)
     stored = []
-    adder = ReplayAdder(replay, 0.4)
+    adder = ReplayAdder(replay, ActionRange(0.4))
     actor = Actor(constant_policy(0.2), ScriptedSupervisor({3}, fallback=-0.3),
                   lambda t: (stored.append(t), adder(t)), ActorConfig(exploration_noise=0.0))
     platform = SimPlatform(SimCar(ring), seed=0)

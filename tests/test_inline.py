@@ -119,3 +119,14 @@ def test_a_stopped_run_saves_what_it_learned_and_resumes_to_the_end(ring, tmp_pa
     assert second["laps"] >= first["laps"] and second["interventions"] >= first["interventions"]
     with pytest.raises(InputError, match="finished run of 200 steps"):
         train_inline(ring, cfg, LookaheadSupervisor(ring), tmp_path / "run")
+
+
+def test_a_run_written_before_a_setting_existed_resumes_with_that_setting_at_its_default():
+    from learner.config import TrainConfig
+
+    cfg = TrainConfig.from_recipe("fast", steps=10)
+    older = cfg.to_dict()
+    del older["actor"]["progress_floor_m"], older["td3"]["speeds"]
+    assert cfg.same_run(older) == []
+    older["actor"]["label_margin"] = 0.5
+    assert cfg.same_run(older) == ["actor.label_margin: 0.5, not 0.1"]

@@ -9,7 +9,7 @@ import pytest
 
 from shared.track import Track
 from shared.collision import footprint_collides
-from vehicle.sim.lidar import Lidar, step_grid
+from shared.lidar import Lidar, step_grid
 
 RES = 0.05
 

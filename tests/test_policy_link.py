@@ -89,3 +89,24 @@ def test_newest_version_wins_when_publishing_faster_than_the_link(tmp_path):
             assert s1.take().version == 30 and s2.take().version == 30
             assert pub.published + pub.superseded == 30
             assert not s1.rejected.as_dict() and not s2.rejected.as_dict()
+
+
+def test_a_steering_car_refuses_a_racing_policy_and_a_racing_car_takes_one(tmp_path):
+    from vehicle.actor_node import untrained_policy
+
+    steering, racing = NumpyPolicy(make_weights(0)), NumpyPolicy(untrained_policy((2.0, 8.0)))
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with PolicySubscriber(actor_s, CAR, like=steering) as plain, \
+                PolicySubscriber(actor_s, FLEET.car("car2"), like=racing) as fast:
+            pub = learner_s.declare_publisher(CAR.policy, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub2 = learner_s.declare_publisher(FLEET.car("car2").policy, congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_until(lambda: pub.matching_status.matching and pub2.matching_status.matching, what="the subscribers")
+            race = untrained_policy((2.0, 8.0))
+            race = type(race)(3, race.architecture, race.arrays)
+            pub.put(encode_policy(race))                     # a racing policy for a steering car
+            pub2.put(encode_policy(race))
+            wait_until(lambda: plain.received == 1 and fast.received == 1, what="both messages")
+            assert plain.rejected.as_dict() == {"shape": 1} and plain.take() is None
+            assert fast.rejected.as_dict() == {} and fast.take().racing
+            pub.undeclare()
+            pub2.undeclare()

@@ -213,3 +213,22 @@ def test_closing_a_stuck_recorder_process_takes_its_timeout_not_more(tmp_path):
     took = time.perf_counter() - start
     assert not rec.alive
     assert took < 4.0, f"close took {took:.1f} s"
+
+
+def test_a_racing_car_gets_its_speeds_plotted_and_its_path_coloured_by_speed(tmp_path):
+    from dataclasses import replace
+
+    from learner.recorder import SPEED_SCALE, speed_colours
+
+    path = tmp_path / "race.rrd"
+    with Recorder(builtin_track(), rrd_path=path, tick_s=0.02) as rec:
+        for step in range(30):
+            t = replace(telemetry("car0", step), speed=2.0 + 0.2 * step, speed_agent=3.0 + 0.2 * step,
+                        speed_applied=2.5 + 0.2 * step)
+            rec.log_telemetry(t, learner_version=1)
+    assert rec.stats.as_dict()["errors"] == 0
+    assert temporal_rows(path, "/plots/speed/car0/agent") == 30
+    assert temporal_rows(path, "/plots/speed/car0/applied") == 30
+    assert temporal_rows(path, "/map/history/car0/path") >= 1
+    slow, fast = speed_colours(np.array([0.0, SPEED_SCALE]))
+    assert slow[2] > slow[0] and fast[0] > fast[2], "blue when slow, red at speed"

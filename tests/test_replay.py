@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from learner.replay import ReplayBuffer
+from shared.policy import ActionRange
 
 
 def _batch(start, n, obs=3):
@@ -62,7 +63,7 @@ def test_n_step_adder_folds_rewards_and_flushes_at_the_episode_end():
     from learner.replay import ReplayAdder
 
     rb = ReplayBuffer(100, 3)
-    add = ReplayAdder(rb, action_scale=0.4, n_step=3, gamma=0.5)
+    add = ReplayAdder(rb, ActionRange(0.4), n_step=3, gamma=0.5)
     for i in range(4):
         add(_tr(i))
     add(_tr(99, reward=-1.0, terminal=True, counterfactual=True))    # a label goes straight in
@@ -82,7 +83,7 @@ def test_one_step_adder_stores_each_transition_once():
     from learner.replay import ReplayAdder
 
     rb = ReplayBuffer(100, 3)
-    add = ReplayAdder(rb, action_scale=0.4)
+    add = ReplayAdder(rb, ActionRange(0.4))
     for i in range(3):
         add(_tr(i, terminal=i == 1, reward=-1.0 if i == 1 else 0.0))
     np.testing.assert_array_equal(rb.column("obs")[:, 0], [0, 1, 2])

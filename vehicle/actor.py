@@ -1,6 +1,10 @@
 """The actor: what runs on the car each 10 Hz step (numpy only, no learner imports).
 
-    sensors -> observation -> policy + exploration noise -> supervisor -> steering
+    sensors -> observation -> policy + exploration noise -> supervisor -> steering (, speed)
+
+A steering policy's action is a steering angle and the car holds `speed`; a racing
+policy's (shared/policy.py) is (steering, speed target), checked by a racing supervisor
+that governs both.
 
 `Actor.step(sensors)` also closes the previous step's transition, now that its outcome
 is known, and hands it to an *adder* (the actor loop's seam, vehicle/actor_loop.py):
@@ -16,6 +20,8 @@ Rewards (docs/design.md §4):
   starts.  Optionally +lap_reward per lap.
 - conventional (the baseline, no supervisor): progress / track length per step,
   +1 per lap, -1 and terminal on a crash, after which the platform is reset.
+- racing (`progress_per_m` > 0, either mode): + progress x progress_per_m per step, so a
+  faster safe line is worth more; interventions and crashes as above.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from shared.messages import Transition as WireTransition
 from shared.policy import NumpyPolicy, PolicyWeights
 from shared.recipes import recipe
 from vehicle.platform import Sensors
+from vehicle.predicted_labels import PredictedTransitions
 
 
 @dataclass(frozen=True)
@@ -46,11 +53,16 @@ class Transition(WireTransition):
 class ActorConfig:
     speed: float = 2.0                  # m/s commanded
     exploration_noise: float = 0.1      # Gaussian std, in units of the action range
+    speed_noise: float | None = None    # racing: the speed's own (None: exploration_noise)
     random_steps: int = 0               # uniform random actions for the first steps (TD3 warm-up)
     intervention_reward: float = -1.0
     crash_reward: float = -1.0
     lap_reward: float = 0.0             # supervised default; the baseline uses +1
     progress_reward: bool = False       # the baseline: + progress / track length per step
+    progress_per_m: float = 0.0         # > 0 (racing): + this x (progress - progress_floor_m) per step
+    progress_floor_m: float = 0.0       # racing: the progress per step that is worth nothing (the slowest
+                                        # speed's: then surviving slowly is worth no more than an intervention
+                                        # costs, and only speed has value)
     track_length: float = 0.0           # needed when progress_reward is on
     counterfactuals: int = 0            # extra candidate actions the supervisor checks per step
     counterfactual_spread: float = 0.0  # > 0: half the candidates ~ N(agent's action, spread x range)
@@ -60,6 +72,11 @@ class ActorConfig:
     label_heading_noise: float = 0.0    # > 0 (rad): each label is asked with the car's heading off by
                                         # N(0, this), so a label near the edge is sometimes -1
     margin_reward: float = -1.0         # the label of an accepted candidate that fails a margin
+    label_speed_margin: float = 0.0     # racing, with label_margin: also a margin (m/s) to a faster speed
+    supervisor_transitions: bool = False  # after an intervention also store the supervisor's action with the
+                                          # driven outcome (reward, next observation), beside the agent's -1
+    predicted_labels: bool = False      # racing: each accepted candidate becomes a transition to the state the
+                                        # supervisor's model predicts (vehicle/predicted_labels.py)
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
@@ -79,21 +96,23 @@ class ActorStep:
     """What one call of `Actor.step` decided."""
 
     steering: float                     # command this to the platform
-    agent_action: float                 # what the policy (plus noise) wanted
+    agent_action: float | np.ndarray    # what the policy (plus noise) wanted (racing: steering, speed)
     intervened: bool
     emergency: bool
     transition: Transition | None       # the previous step's, closed by these sensors
     crashed: bool = False               # the sensors report a collision: reset the platform, then call
                                         # step again (nothing to drive from a crashed state)
+    speed: float = 0.0                  # and this speed (m/s): the config's, or the racing decision's
 
 
 @dataclass
 class _Pending:
     obs: np.ndarray
-    action: float
+    action: float | np.ndarray
     applied: float
     intervened: bool
     progress: float
+    applied_action: float | np.ndarray      # what was driven, as an action (racing: steering, speed)
     policy_version: int
     first: bool                     # the first step of an episode
 
@@ -121,10 +140,17 @@ class Actor:
         self.supervisor, self.adder, self.config = supervisor, adder, config
         if config.progress_reward and config.track_length <= 0:
             raise ValueError("progress_reward needs the track length")
+        if supervisor is not None and bool(getattr(supervisor, "racing", False)) != self.policy.racing:
+            raise ValueError("a racing policy (steering and speed) needs a racing kernel's supervisor, and a "
+                             "steering policy a fixed-speed one")
+        if self.policy.racing and config.safe_labels:
+            raise ValueError("safe labels (value 0) are for a steering policy; a racing one's accepted actions "
+                             "are worth their progress, so only rejected ones are labelled")
         self.rng = np.random.default_rng(config.seed)
         self.stats = ActorStats()
         self._next_policy: NumpyPolicy | None = None
         self._pending: _Pending | None = None
+        self._predictor = None          # the predicted labels' (made on first use)
 
     # ----------------------------------------------------------------- policy
     def set_policy(self, policy: NumpyPolicy | PolicyWeights) -> None:
@@ -143,20 +169,26 @@ class Actor:
             self._next_policy = None
             self.policy = nxt
             self.stats.policy_swaps += 1
-        obs = sensors.observation()
+        obs = self.policy.observation(sensors)
         info = sensors.info
         crashed = bool(info.get("collision", False))
         transition = self._close(obs, info, crashed)
         if crashed:
             self.stats.crashes += 1
             self._pending = None
-            return ActorStep(0.0, 0.0, False, False, transition, crashed=True)
+            return ActorStep(0.0, 0.0, False, False, transition, crashed=True, speed=self.config.speed)
 
         action = self._choose(obs)
-        applied, intervened, emergency = action, False, False
+        if self.policy.racing:
+            applied, speed = float(action[0]), float(action[1])
+        else:
+            applied, speed = action, self.config.speed
+        intervened = emergency = False
         if self.supervisor is not None:
             d = self._check(sensors, action)
             applied, intervened, emergency = float(d.action), bool(d.intervened), bool(d.emergency)
+            if self.policy.racing:
+                speed = float(d.speed)
             if intervened:
                 self.stats.interventions += 1
                 self.stats.reasons[d.reason] = self.stats.reasons.get(d.reason, 0) + 1
@@ -166,9 +198,10 @@ class Actor:
         first = self._pending is None
         self.stats.episodes += first
         self._pending = _Pending(obs, action, applied, intervened, float(info.get("progress_m", 0.0)),
+                                 np.array([applied, speed]) if self.policy.racing else applied,
                                  self.policy.version, first)
         self.stats.steps += 1
-        return ActorStep(applied, action, intervened, emergency, transition)
+        return ActorStep(applied, action, intervened, emergency, transition, speed=speed)
 
     def end_episode(self) -> None:
         """Forget the open step (the platform held or reset the car): the next transition
@@ -184,18 +217,21 @@ class Actor:
         critic where the safe actions end, from states the car actually visited; those
         drawn near the agent's own action tell it when that action is only just safe,
         which pushes the policy to the middle of the safe interval."""
-        cfg, scale = self.config, self.policy.scale
+        cfg = self.config
         k = cfg.counterfactuals
-        near = k // 2 if cfg.counterfactual_spread > 0 else 0
-        candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
-                                     self.rng.uniform(-scale, scale, k - near)])
-        candidates = np.clip(candidates, -scale, scale)
+        candidates = self._candidates(action, k)
         # each label asks as if the heading were a little off (heading noise), or as it is
         offsets = self.rng.normal(0.0, cfg.label_heading_noise, k) if cfg.label_heading_noise > 0 else np.zeros(k)
-        rejected = ~self._accepts(sensors, candidates, offsets)
+        predicted = self.policy.racing and cfg.predicted_labels
+        if predicted:
+            ok, states = self.supervisor.predict(sensors.pose, sensors.speed, sensors.steering, candidates, offsets)
+            rejected = ~ok
+        else:
+            rejected = ~self._accepts(sensors, candidates, offsets)
         reward = np.where(rejected, cfg.intervention_reward, 0.0)
         free = ~rejected
-        if cfg.safe_labels and cfg.label_margin > 0:     # (only accepted labels are refined)
+        racing = self.policy.racing
+        if (cfg.safe_labels or racing) and cfg.label_margin > 0:     # (only accepted labels are refined)
             edge = np.flatnonzero(free)[self._near_edge(sensors, candidates[free], offsets[free])]
             reward[edge], free[edge] = cfg.margin_reward, False
         if cfg.safe_labels and cfg.progress_labels > 0 and free.any():
@@ -204,16 +240,49 @@ class Actor:
             if not cfg.progress_above_pursuit:
                 gain = np.minimum(gain, 0.0)
             reward[free] = cfg.progress_labels * gain / (cfg.speed * cfg.progress_horizon)
-        keep = rejected if not cfg.safe_labels else np.ones_like(rejected)
+        # racing: the rejected and the margin labels (the others' value is their progress, unknown here)
+        keep = np.ones_like(rejected) if cfg.safe_labels else rejected | (reward < 0)
         self.stats.counterfactuals += int(keep.sum())
         if self.adder is not None:
             for a, r, bad in zip(candidates[keep], reward[keep], rejected[keep]):
-                self.adder(Transition(obs, float(a), float(r), obs, True, bool(bad), False,
+                self.adder(Transition(obs, a if racing else float(a), float(r), obs, True, bool(bad), False,
                                       self.policy.version, counterfactual=True, applied=float("nan")))
+        if predicted and free.any():
+            self._predicted(sensors, obs, candidates[free], states[free])
 
-    def _check(self, sensors: Sensors, action: float):
+    def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray) -> None:
+        """Accepted racing candidates as transitions to their predicted next states."""
+        cfg = self.config
+        if self._predictor is None:
+            self._predictor = PredictedTransitions(self.supervisor.track)
+        r = self.policy.range
+        nxt = self._predictor.observations(states, r.speeds[1], r.scale)
+        reward = (self._predictor.progress(sensors.pose, states) - cfg.progress_floor_m) * cfg.progress_per_m
+        self.stats.counterfactuals += len(actions)
+        if self.adder is not None:
+            for a, rw, o in zip(actions, reward, nxt):
+                self.adder(Transition(obs, a, float(rw), o, False, False, False, self.policy.version,
+                                      counterfactual=True, applied=float("nan")))
+
+    def _candidates(self, action, k: int) -> np.ndarray:
+        """k actions to ask the supervisor about: half near the agent's (with a spread),
+        the rest uniform over the range; a racing policy's are (steering, speed) rows,
+        drawn in units of each action's range."""
+        cfg = self.config
+        near = k // 2 if cfg.counterfactual_spread > 0 else 0
+        if self.policy.racing:
+            r = self.policy.range
+            u = np.concatenate([r.to_unit(action) + self.rng.normal(0.0, cfg.counterfactual_spread, (near, 2)),
+                                self.rng.uniform(-1.0, 1.0, (k - near, 2))])
+            return np.array([r.to_car(row) for row in np.clip(u, -1.0, 1.0)])
+        scale = self.policy.scale
+        candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
+                                     self.rng.uniform(-scale, scale, k - near)])
+        return np.clip(candidates, -scale, scale)
+
+    def _check(self, sensors: Sensors, action):
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                     action=float(action))
+                                     action=action if self.policy.racing else float(action))
 
     def _accepts(self, sensors: Sensors, actions: np.ndarray, yaw_offsets: np.ndarray) -> np.ndarray:
         """Asked, never driven: the supervisor's state stays the driven action's."""
@@ -225,14 +294,33 @@ class Actor:
         only just; labelling it `margin_reward` asks the critic for a margin in action
         space, so the policy keeps that far from the edge of the safe interval however
         smooth it is.  (The range's own ends are no edge: a shift past them is clipped
-        back.)"""
-        m, scale = self.config.label_margin, self.policy.scale
-        shifted = np.clip(np.concatenate([actions - m, actions + m]), -scale, scale)
-        ok = self._accepts(sensors, shifted, np.concatenate([yaw_offsets, yaw_offsets]))
-        return ~(ok[:len(actions)] & ok[len(actions):])
+        back.)  A racing action is shifted in steering either way, and by
+        `label_speed_margin` to a faster speed."""
+        cfg, n, scale = self.config, len(actions), self.policy.scale
+        if self.policy.racing:
+            hi = self.policy.range.speeds[1]
+            shifts = [(-cfg.label_margin, 0.0), (cfg.label_margin, 0.0), (0.0, cfg.label_speed_margin)]
+            shifted = np.concatenate([actions + d for d in shifts])
+            shifted[:, 0] = np.clip(shifted[:, 0], -scale, scale)
+            shifted[:, 1] = np.minimum(shifted[:, 1], hi)
+        else:
+            shifts = [-cfg.label_margin, cfg.label_margin]
+            shifted = np.clip(np.concatenate([actions + d for d in shifts]), -scale, scale)
+        ok = self._accepts(sensors, shifted, np.tile(yaw_offsets, len(shifts))).reshape(len(shifts), n)
+        return ~ok.all(axis=0)
 
-    def _choose(self, obs: np.ndarray) -> float:
+    def _choose(self, obs: np.ndarray):
         cfg, scale = self.config, self.policy.scale
+        if self.policy.racing:          # noise in units of each action's range
+            r = self.policy.range
+            if self.stats.steps < cfg.random_steps:
+                return r.to_car(self.rng.uniform(-1.0, 1.0, 2))
+            u = r.to_unit(self.policy.act(obs))
+            noise = np.array([cfg.exploration_noise,
+                              cfg.exploration_noise if cfg.speed_noise is None else cfg.speed_noise])
+            if noise.any():
+                u += self.rng.normal(0.0, noise)
+            return r.to_car(np.clip(u, -1.0, 1.0))
         if self.stats.steps < cfg.random_steps:
             return float(self.rng.uniform(-scale, scale))
         a = self.policy.act(obs)
@@ -246,20 +334,28 @@ class Actor:
         if p is None:
             return None
         lap = bool(info.get("lap_completed", False))
-        reward, terminal = 0.0, False
-        if p.intervened:
-            reward, terminal = cfg.intervention_reward, True
+        driven, done = 0.0, crashed                  # the outcome of what was driven
         if crashed:
-            reward, terminal = cfg.crash_reward, True
-        elif cfg.progress_reward:
-            reward += (float(info.get("progress_m", p.progress)) - p.progress) / cfg.track_length
+            driven = cfg.crash_reward
+        elif cfg.progress_reward or cfg.progress_per_m > 0:
+            gain = float(info.get("progress_m", p.progress)) - p.progress
+            driven = gain / cfg.track_length if cfg.progress_reward else (gain - cfg.progress_floor_m) * cfg.progress_per_m
         if lap:
-            reward += cfg.lap_reward
+            driven += cfg.lap_reward
             self.stats.laps += 1
+        # the agent's own action: after an intervention, -1 and the end of the episode
+        reward, terminal = (cfg.intervention_reward + (cfg.lap_reward if lap else 0.0), True) \
+            if p.intervened and not crashed else (driven, done)
         tr = Transition(p.obs, p.action, reward, obs, terminal, p.intervened, lap, p.policy_version,
                         first=p.first, applied=p.applied)
         self._pending = None if terminal else self._pending
         self.stats.transitions += 1
         if self.adder is not None:
             self.adder(tr)
+            if p.intervened and cfg.supervisor_transitions:
+                # what the supervisor drove instead, and its outcome: experience of an action the agent did
+                # not pick (so a label, outside the n-step windows), of a state where its own was unsafe
+                self.adder(Transition(p.obs, p.applied_action, driven, obs, done, False, lap, p.policy_version,
+                                      counterfactual=True, applied=p.applied))
+                self.stats.counterfactuals += 1
         return tr

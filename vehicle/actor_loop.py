@@ -81,7 +81,6 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
     paced = config.period_s > 0
     periods, overruns = [], 0                         # ms between control steps; deadlines missed
     flow_waits, flow_wait_s = 0, 0.0                  # pauses for the learner (flow control) and their time
-    speed = actor.config.speed
     clean_laps = lap_interventions = step = 0
     held, holds = 0, {}                               # iterations the platform held the car, by reason
     steering = 0.0                                    # the last steering commanded
@@ -114,7 +113,7 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
                 sensors = platform.sensors()
                 s = replace(actor.step(sensors), transition=s.transition, crashed=True)
             steering = s.steering
-            platform.drive(steering, speed)
+            platform.drive(steering, s.speed)
             if s.transition is not None and s.transition.lap:     # the lap the actor just counted
                 clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
                 lap_interventions = 0
@@ -160,10 +159,11 @@ def _warm_up(platform, actor: Actor) -> None:
     """Call what the loop calls once before the clock starts (numba loads compiled code
     on first use); the supervisor forgets the call."""
     sensors = platform.sensors()
-    actor.policy.act(sensors.observation())
+    actor.policy.act(actor.policy.observation(sensors))
     sup = actor.supervisor
     if sup is not None:
-        sup.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering, action=0.0)
+        sup.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                  action=(0.0, sensors.speed) if actor.policy.racing else 0.0)
         if hasattr(sup, "reset"):
             sup.reset()
 

@@ -62,7 +62,7 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
     `sender` (default: `experience_sender` for `config`) is the one a caller keeps to
     watch its queues; run_node starts and closes it."""
     sender = sender if sender is not None else experience_sender(session, keys, config)
-    policies = PolicySubscriber(session, keys, current=None)
+    policies = PolicySubscriber(session, keys, current=None, like=actor.policy)
     telemetry = TelemetryPublisher(session, keys, scan_decimation=config.scan_decimation)
     sender.start()
     telemetry.start()
@@ -114,19 +114,30 @@ def _telemetry(car: str, step: int, tick: float, sensors, s: ActorStep | None, a
     applied = float(s.steering) if s is not None else float(sensors.steering)
     emergency = hold or ("emergency" if s is not None and s.emergency else "")
     return Telemetry(car=car, step=step, time=tick, pose=tuple(map(float, sensors.pose)),
-                     speed=float(sensors.speed), steer_agent=float(s.agent_action) if s is not None else applied,
+                     speed=float(sensors.speed), steer_agent=float(np.atleast_1d(s.agent_action)[0]) if s is not None else applied,
                      steer_applied=applied, intervened=bool(s is not None and s.intervened),
                      policy_version=int(actor.policy_version),
                      reward=float(tr.reward) if tr is not None else 0.0, laps=int(actor.stats.laps),
                      collision=bool(sensors.info.get("collision", False)), emergency=emergency,
                      scan=np.asarray(sensors.ranges, np.float32), scan_angle_min=float(sensors.angle_min),
-                     scan_angle_increment=float(sensors.angle_increment))
+                     scan_angle_increment=float(sensors.angle_increment),
+                     **_racing_speeds(s, actor))
 
 
-def untrained_policy() -> PolicyWeights:
+def _racing_speeds(s: ActorStep | None, actor: Actor) -> dict:
+    """A racing car's speeds, asked for and commanded (0 while held), for the telemetry."""
+    if not actor.policy.racing:
+        return {}
+    if s is None:
+        return {"speed_agent": 0.0, "speed_applied": 0.0}
+    return {"speed_agent": float(s.agent_action[1]), "speed_applied": float(s.speed)}
+
+
+def untrained_policy(speeds: tuple[float, float] | None = None) -> PolicyWeights:
     """Version 0, until the learner's first weights arrive: all zeros, so it steers
-    straight (plus exploration) and the supervisor does the rest."""
-    from shared.policy import layer_names, mlp_architecture
+    straight (plus exploration) and the supervisor does the rest; with `speeds`, a racing
+    policy (steering and speed, the middle of the range)."""
+    from shared.policy import RACE_OBS_SIZE, OBS_SIZE, layer_names, mlp_architecture
 
-    arch = mlp_architecture()
+    arch = mlp_architecture(OBS_SIZE if speeds is None else RACE_OBS_SIZE, speeds=speeds)
     return PolicyWeights(0, arch, {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)})

@@ -33,7 +33,7 @@ import zenoh
 
 from shared.keys import CarKeys
 from shared.messages import MessageError, Rejections, VersionGate, decode_policy
-from shared.policy import NumpyPolicy, PolicyWeights
+from shared.policy import NumpyPolicy, PolicyWeights, policy_kind
 
 log = logging.getLogger("viable.policy")
 
@@ -49,8 +49,10 @@ class ReceivedPolicy:
 
 class PolicySubscriber:
     def __init__(self, session: zenoh.Session, keys: CarKeys, *, current: PolicyWeights | None = None,
-                 history: int = 1000):
-        self.session, self.keys = session, keys
+                 like: NumpyPolicy | None = None, history: int = 1000):
+        """`like`: accept only policies that take and give what this one does (the same
+        observation size and actions: a steering car refuses a racing policy)."""
+        self.session, self.keys, self.like = session, keys, like
         self.gate = VersionGate(current.version if current is not None else -1)
         self.rejected = Rejections("policy")
         self.received = 0
@@ -68,6 +70,7 @@ class PolicySubscriber:
             try:
                 msg = decode_policy(payload, self.gate)
                 policy = NumpyPolicy(msg.weights)
+                self._check_like(msg.weights)
                 self.gate.accept(msg.weights.version)
             except MessageError as e:
                 self.rejected.count(e, self.keys.policy)
@@ -79,6 +82,15 @@ class PolicySubscriber:
                 self.receive_latency_ms.append(1000.0 * (now - msg.published_at))
             self._newest = ReceivedPolicy(policy, msg.weights, msg.published_at, now, pushed)
         return True
+
+    def _check_like(self, weights: PolicyWeights) -> None:
+        like = self.like
+        if like is None:
+            return
+        got, want = weights.architecture["layers"][0], like.obs_size
+        if policy_kind(weights) != policy_kind(like.weights) or got != want:
+            raise MessageError("shape", f"a {policy_kind(weights)} policy of {got} inputs; this car drives a "
+                                        f"{policy_kind(like.weights)} one of {want}")
 
     def fetch_latest(self, timeout: float = 2.0) -> bool:
         """Ask the learner's `policy/latest`; True if newer valid weights came back.

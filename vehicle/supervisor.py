@@ -300,12 +300,13 @@ def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
 
 @numba.njit(cache=True)
 def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, speed_targets,
-             yaw_offsets, dt, n, periods, integrator, sweep):
+             yaw_offsets, dt, n, periods, integrator, sweep, firsts):
     """Per action: would `_decide` let it through from this state, the heading off by its
-    `yaw_offsets` entry?  The decision's first branch alone."""
+    `yaw_offsets` entry?  The decision's first branch alone.  `firsts[i]` is left holding
+    the model's state one period after action i, where it was let through."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
-    first = np.empty(STATE_SIZE)
     for i in range(actions.shape[0]):
+        first = firsts[i]
         h = yaw + yaw_offsets[i]
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
             continue
@@ -466,6 +467,14 @@ class Supervisor:
         about the supervisor changes: the next `check` starts from the prediction of the
         action that was driven, not from these.  One compiled call for all of them, and
         cheaper than `check` for a rejected action (no fallback is sought)."""
+        ok, _ = self.predict(pose, speed, steering, actions, yaw_offsets)
+        return ok
+
+    def predict(self, pose: tuple[float, float, float], speed: float, steering: float, actions, yaw_offsets=None):
+        """`accepts`, and for each action the model's state (x, y, steering, speed, yaw,
+        yaw rate, slip: `shared.vehicle_model`'s order) one period after it, where it
+        was let through (rows of the others are undefined): what the actor's predicted
+        labels continue from."""
         x, y, yaw = (float(v) for v in pose)
         actions = np.asarray(actions, np.float64)
         one = actions.ndim == (1 if self.racing else 0)
@@ -477,11 +486,12 @@ class Supervisor:
             targets = np.full(len(steers), self.speed)
         offsets = np.zeros(len(steers)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
         cfg = self.config
+        firsts = np.empty((len(steers), STATE_SIZE))
         out = _accepts(self.kernel.lut, self._dist, self.track.resolution, self._frame, self._p, self._p_low, x, y,
                        yaw,
                        float(speed), float(steering), *self._last_start, steers, targets, offsets, cfg.physics_dt,
-                       self._n, self._periods, self._integrator, self.racing)
-        return bool(out[0]) if one else out
+                       self._n, self._periods, self._integrator, self.racing, firsts)
+        return (bool(out[0]), firsts[0]) if one else (out, firsts)
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
                       seconds: float, heading_margin: float = 0.0) -> np.ndarray:
@@ -504,10 +514,11 @@ class Supervisor:
 
 
 def supervisor_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,
-                   cache: str | Path | None = None, on_stage=None) -> Supervisor:
+                   cache: str | Path | None = None, on_stage=None, race: bool = False) -> Supervisor:
     """The supervisor for `track`: under the kernel file `kernel_path` (checked against
-    the track), or the map's kernel at `speed`, built and cached on first use."""
+    the track), or the map's kernel at `speed` (`race`: its default racing kernel), built
+    and cached on first use."""
     from kernels.cache import kernel_for
 
-    return Supervisor(kernel_for(track, kernel_path, speed, cache, on_stage=on_stage), track,
+    return Supervisor(kernel_for(track, kernel_path, speed, cache, on_stage=on_stage, race=race), track,
                       kernel_file=kernel_path)

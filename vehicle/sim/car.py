@@ -21,7 +21,7 @@ from shared.track import LapCounter, Track
 from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, VehicleParams,
                                   advance_until_contact, initial_state)
 from shared.collision import collides_at, map_frame
-from vehicle.sim.lidar import Lidar, step_grid
+from shared.lidar import Lidar, step_grid
 
 
 # The fault knobs' ranges: a localiser a second late, or a servo a second behind, is

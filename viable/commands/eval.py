@@ -23,32 +23,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="OUT.png", default=None,
                    help="draw the driven paths over the track into this PNG (with a legend)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the simulator's noise (default: 0)")
-    p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
-                   help=f"constant speed, m/s, at most {MAX_SPEED:g} (default: 2.0)")
+    p.add_argument("--speed", type=speed_arg, default=None, metavar="M/S",
+                   help=f"constant speed, m/s, at most {MAX_SPEED:g} (default: 2.0); a racing policy drives its own")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
 
 def run(args) -> int:
     from learner.evaluate import evaluate, plot_paths, policy_driver, pure_pursuit_driver
+    from shared.errors import InputError
     from shared.policy import NumpyPolicy, load_policy
 
     if args.plot:
         writable_file(args.plot, "--plot")
     source = track_source(args)
     track = load_map(source)
+    racing = False
     if args.policy == "pure-pursuit":
         driver = pure_pursuit_driver(track)
     else:
-        driver = policy_driver(NumpyPolicy(load_policy(args.policy)))
+        policy = NumpyPolicy(load_policy(args.policy))
+        racing = policy.racing
+        if racing and args.speed is not None:
+            raise InputError("--speed", f"{args.policy} is a racing policy: it drives its own speed; leave --speed out")
+        driver = policy_driver(policy)
+    speed = args.speed if args.speed is not None else 2.0
     supervisor = None
     if args.supervisor is not None:
         from vehicle.supervisor import supervisor_for
 
-        supervisor = supervisor_for(track, args.supervisor or None, speed=args.speed)
+        supervisor = supervisor_for(track, args.supervisor or None, speed=speed, race=racing)
+        if supervisor.racing != racing:
+            raise InputError(args.supervisor, f"a {'racing' if supervisor.racing else 'fixed-speed'} kernel, for a "
+                                              f"{'racing' if racing else 'steering'} driver")
     with progress(args.laps, "eval") as bar:
         bar.unit = "lap"
-        ev = evaluate(track, driver, laps=args.laps, supervisor=supervisor, speed=args.speed, seed=args.seed,
+        ev = evaluate(track, driver, laps=args.laps, supervisor=supervisor, speed=speed, seed=args.seed,
                       on_lap=lambda rec: bar.update())
     result = {"policy": args.policy, "map": map_name(source), **{k: v for k, v in ev.summary.items() if k != "map"}}
     if args.plot:

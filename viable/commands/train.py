@@ -16,12 +16,12 @@ import signal
 import sys
 import threading
 
-from shared.recipes import RECIPES, describe
+from shared.recipes import RACING, RECIPES, describe
 from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json,
                                     non_negative_float, non_negative_int, positive_float, positive_int, speed_arg,
                                     track_source, writable_dir)
 
-DISTRIBUTED_STEPS, INLINE_STEPS, BASELINE_STEPS = 6000, 3000, 40000
+DISTRIBUTED_STEPS, INLINE_STEPS, BASELINE_STEPS, RACE_STEPS = 6000, 3000, 40000, 10000
 DISTRIBUTED_ONLY = {"actors": "--actors", "speedup": "--speedup", "flow_window": "--flow-window",
                     "clean_laps": "--clean-laps", "record": "--no-recording", "rerun_connect": "--rerun-connect"}
 
@@ -40,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the whole run (default: 0)")
     p.add_argument("--baseline", action="store_true",
                    help="conventional TD3: no supervisor, progress reward, crash -> reset to the start (--inline only)")
+    p.add_argument("--race", action="store_true",
+                   help=f"learn speed as well as steering, under the map's racing kernel (or --kernel K, a racing "
+                        f"one): the {RACING} recipe, its speed range the kernel's (--inline default: "
+                        f"{RACE_STEPS} steps)")
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
     p.add_argument("--recipe", choices=tuple(RECIPES), default=None,
@@ -53,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="critics in the ensemble (default: 2, TD3's twins; more: REDQ-style)")
     p.add_argument("--random-steps", type=non_negative_int, default=None, metavar="N",
                    help="uniform random actions for the first N steps (default: 0)")
-    p.add_argument("--speed", type=speed_arg, default=2.0, help="constant speed, m/s (default: 2.0)")
+    p.add_argument("--speed", type=speed_arg, default=None, help="constant speed, m/s (default: 2.0; not with --race)")
     p.add_argument("--eval-laps", type=non_negative_int, default=None, metavar="N",
                    help="then drive the policy N laps without the supervisor (0: skip; default: 20, --inline 0)")
     p.add_argument("--out", metavar="RUN_DIR", default=None,
@@ -93,12 +97,20 @@ def train_config(args):
         for flag, value in (("--kernel", args.kernel), ("--counterfactuals", args.counterfactuals or None)):
             if value is not None:
                 raise InputError(flag, "the baseline trains without the supervisor; leave it out with --baseline")
-    recipe = args.recipe or ("paper" if args.baseline else "fast")
+    if args.race and args.recipe not in (None, RACING):
+        raise InputError("--recipe", f"--race trains the {RACING} recipe's policy (steering and speed); leave "
+                                     f"--recipe out, or drop --race")
+    race = args.race or args.recipe == RACING
+    if race and args.speed is not None:
+        raise InputError("--speed", "a racing policy picks its own speed within the racing kernel's range; leave "
+                                    "--speed out with --race")
+    recipe = args.recipe or (RACING if race else "paper" if args.baseline else "fast")
     actor = {k: v for k, v in (("speed", args.speed), ("counterfactuals", args.counterfactuals),
                                 ("random_steps", args.random_steps)) if v is not None}
     td3 = {k: v for k, v in (("updates_per_step", args.updates_per_step), ("n_step", args.n_step),
                              ("n_critics", args.critics)) if v is not None}
-    steps = args.steps or (DISTRIBUTED_STEPS if not args.inline else BASELINE_STEPS if args.baseline else INLINE_STEPS)
+    steps = args.steps or (DISTRIBUTED_STEPS if not args.inline else BASELINE_STEPS if args.baseline and not race
+                           else RACE_STEPS if race else INLINE_STEPS)
     eval_laps = args.eval_laps if args.eval_laps is not None else (0 if args.inline else 20)
     return TrainConfig.from_recipe(recipe, baseline=args.baseline, actor=actor, td3=td3, steps=steps,
                                    seed=args.seed, eval_laps=eval_laps)
@@ -120,7 +132,8 @@ def run(args) -> int:
         raise InputError("--baseline", "the baseline crashes by design; it trains only with --inline")
     source = track_source(args)
     config = train_config(args)
-    mode = "baseline" if config.baseline else "supervised" if args.inline else "distributed"
+    mode = ("baseline" if config.baseline else "supervised" if args.inline else "distributed") + \
+        ("-race" if config.racing else "")
     name = Path(source.map).stem if source.map else "builtin"
     out = Path(args.out) if args.out else Path("runs") / f"{name}-{mode}-s{args.seed}"
     writable_dir(out, "--out")
@@ -158,17 +171,21 @@ def _stop_on_signals():
 
 
 def _inline(args, config, track, out, stop) -> dict:
+    from dataclasses import replace
+
     from learner.inline import resume_point, train_inline
 
-    at = resume_point(out, config)
-    if at is not None:
-        _stage(f"resuming the run in {out} at step {at} of {config.steps}")
     supervisor = None
     if not config.baseline:
         from vehicle.supervisor import supervisor_for
 
         _stage("checking the kernel" if args.kernel else "loading the map's kernel (built and cached on first use)")
-        supervisor = supervisor_for(track, args.kernel, speed=config.actor.speed, on_stage=_stage)
+        supervisor = supervisor_for(track, args.kernel, speed=config.actor.speed, on_stage=_stage, race=config.racing)
+        if config.racing and tuple(config.td3.speeds) != supervisor.speed_range:      # the kernel's range
+            config = replace(config, td3=config.td3.replace(speeds=supervisor.speed_range))
+    at = resume_point(out, config)
+    if at is not None:
+        _stage(f"resuming the run in {out} at step {at} of {config.steps}")
     _stage("starting (a first run compiles the simulator and the supervisor: about 30 s)")
     with Status(f"train {'baseline' if config.baseline else 'supervised'}", total=config.steps) as status, \
             _EvalProgress(config.eval_laps, status, stop) as on_lap:

@@ -1,0 +1,297 @@
+"""Learning to race: a racing policy picks steering and speed; the actor, replay, TD3,
+the policy file, the wire and the commands carry both; an intervention still stores the
+agent's rejected (steering, speed) with -1 and ends the episode, and otherwise the reward
+is progress along the track."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kernels import KernelParams, build_kernel
+from learner.config import TrainConfig
+from learner.inline import train_inline
+from learner.replay import ReplayAdder, ReplayBuffer
+from learner.td3 import TD3, TD3Config
+from shared.messages import MessageError, decode_experience, decode_policy, encode_experience, encode_policy
+from shared.messages import ExperienceBatch
+from shared.policy import (RACE_OBS_SIZE, ActionRange, NumpyPolicy, PolicyWeights, layer_names, load_policy,
+                           mlp_architecture, save_policy)
+from shared.track import Track
+from tests.conftest import ring_track
+from vehicle.actor import Actor, ActorConfig
+from vehicle.actor_node import untrained_policy
+from vehicle.sim import SimCar
+from vehicle.sim.platform import SimPlatform
+from vehicle.supervisor import Supervisor
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEEDS = (2.0, 3.5)
+SMALL = KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=SPEEDS)
+
+
+@pytest.fixture(scope="module")
+def ring_race():
+    ring = ring_track(3.0, 1.6)
+    track = Track("ring-race", ring.free, ring.resolution, ring.origin, ring.centerline, ring.widths,
+                  raceline=ring.centerline, raceline_speed=np.full(len(ring.centerline), 3.0))
+    return track, build_kernel(track, SMALL)
+
+
+def _racing_td3(**changes) -> TD3:
+    return TD3(TD3Config(obs_size=RACE_OBS_SIZE, speeds=SPEEDS, **changes))
+
+
+def test_a_racing_policy_maps_its_two_outputs_onto_steering_and_the_speed_range():
+    r = ActionRange(0.4, SPEEDS)
+    np.testing.assert_allclose(r.to_car([1.0, -1.0]), [0.4, 2.0])
+    np.testing.assert_allclose(r.to_car([-0.5, 1.0]), [-0.2, 3.5])
+    np.testing.assert_allclose(r.to_unit(r.to_car([0.3, 0.2])), [0.3, 0.2])
+    agent = _racing_td3(greedy_weight=1.0, greedy_grid=5)
+    obs = np.random.default_rng(0).uniform(0, 1, RACE_OBS_SIZE).astype(np.float32)
+    policy = NumpyPolicy(agent.policy_weights(3))
+    assert policy.racing and policy.obs_size == RACE_OBS_SIZE
+    np.testing.assert_allclose(policy.act(obs), agent.act(obs), rtol=1e-5, atol=1e-6)
+    lo, hi = SPEEDS
+    assert -0.4 <= policy.act(obs)[0] <= 0.4 and lo <= policy.act(obs)[1] <= hi
+
+
+def test_td3_trains_on_two_action_columns():
+    agent = _racing_td3(batch_size=8, greedy_weight=1.0, greedy_grid=5, smooth_spatial=1.0)
+    rng = np.random.default_rng(0)
+    b = 8
+    obs, nxt = (rng.uniform(0, 1, (b, RACE_OBS_SIZE)).astype(np.float32) for _ in range(2))
+    import torch
+    before = agent.actor.params.clone()
+    for _ in range(4):
+        agent.update(torch.from_numpy(obs), torch.from_numpy(rng.uniform(-1, 1, (b, 2)).astype(np.float32)),
+                     torch.zeros(b, 1), torch.from_numpy(nxt), torch.zeros(b, 1))
+    assert not torch.equal(before, agent.actor.params) and torch.isfinite(agent.actor.params).all()
+
+
+def test_a_racing_policy_file_round_trips_and_says_its_speeds(tmp_path):
+    w = _racing_td3().policy_weights(5)
+    save_policy(tmp_path / "p.npz", w)
+    back = load_policy(tmp_path / "p.npz")
+    assert back.architecture["speeds"] == list(SPEEDS) and back.digest() == w.digest()
+    bad = PolicyWeights(1, {**w.architecture, "layers": [RACE_OBS_SIZE, 100, 100, 1]},
+                        {n: np.zeros(s, np.float32) for n, s in
+                         layer_names({**w.architecture, "layers": [RACE_OBS_SIZE, 100, 100, 1]})})
+    with pytest.raises(ValueError, match="expected 2 for a racing policy"):
+        bad.validate()
+
+
+def test_racing_messages_go_as_schema_2_and_a_steering_learner_refuses_racing_experience():
+    w = _racing_td3().policy_weights(2)
+    payload = encode_policy(w)
+    assert decode_policy(payload).weights.architecture["speeds"] == list(SPEEDS)
+    import msgpack
+    m = msgpack.unpackb(payload)
+    assert m["schema"] == 2
+    m["schema"] = 1                                 # a racing architecture under the steering schema
+    with pytest.raises(MessageError) as e:
+        decode_policy(msgpack.packb(m, use_bin_type=True))
+    assert e.value.reason == "field"
+    n = 3
+    batch = ExperienceBatch("car0", "0" * 16, 0, np.zeros(n, np.int64), np.zeros((n, RACE_OBS_SIZE), np.float32),
+                            np.zeros((n, 2), np.float32), np.zeros(n, np.float32),
+                            np.zeros((n, RACE_OBS_SIZE), np.float32), np.zeros(n, bool), np.zeros(n, bool),
+                            np.zeros(n, bool), np.zeros(n, bool))
+    data = encode_experience(batch)
+    assert msgpack.unpackb(data)["schema"] == 2
+    assert decode_experience(data, RACE_OBS_SIZE, 2).action.shape == (n, 2)
+    with pytest.raises(MessageError) as e:
+        decode_experience(data, RACE_OBS_SIZE, 1)
+    assert e.value.reason == "shape" and "racing" in e.value.detail
+
+
+@dataclass(frozen=True)
+class _Decision:
+    action: float
+    intervened: bool
+    emergency: bool
+    reason: str
+    speed: float
+
+
+class _RacingSupervisor:
+    """Rejects the agent's action at the given steps, driving (-0.1 rad, 2 m/s) instead."""
+
+    racing = True
+
+    def __init__(self, reject: set[int]):
+        self.reject, self.calls = reject, 0
+
+    def check(self, pose, speed, steering, action):
+        self.calls += 1
+        if self.calls - 1 in self.reject:
+            return _Decision(-0.1, True, False, "mode", 2.0)
+        return _Decision(float(action[0]), False, False, "safe", float(action[1]))
+
+    def accepts(self, pose, speed, steering, actions, yaw_offsets=None):
+        return np.asarray(actions)[:, 1] < 3.0          # slow candidates only
+
+
+def _constant_racing_policy(steer: float, speed: float) -> PolicyWeights:
+    arch = mlp_architecture(RACE_OBS_SIZE, speeds=SPEEDS)
+    arrays = {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)}
+    arrays["l2.bias"][:] = np.arctanh(ActionRange(0.4, SPEEDS).to_unit([steer, speed]))
+    return PolicyWeights(0, arch, arrays)
+
+
+def test_an_intervention_stores_the_agents_rejected_steering_and_speed_and_progress_is_the_reward(ring):
+    stored = []
+    replay = ReplayBuffer(100, RACE_OBS_SIZE, 2)
+    adder = ReplayAdder(replay, ActionRange(0.4, SPEEDS))
+    actor = Actor(_constant_racing_policy(0.05, 3.0), _RacingSupervisor({3}),
+                  lambda t: (stored.append(t), adder(t)),
+                  ActorConfig(exploration_noise=0.0, progress_per_m=1.25, counterfactuals=4))
+    platform = SimPlatform(SimCar(ring), seed=0)
+    steps = []
+    for _ in range(6):
+        s = actor.step(platform.sensors())
+        platform.drive(s.steering, s.speed)
+        steps.append(s)
+    assert steps[3].intervened and (steps[3].steering, steps[3].speed) == (-0.1, 2.0)    # the supervisor's, driven
+    assert (steps[2].steering, steps[2].speed) == pytest.approx((0.05, 3.0))
+    driven = [t for t in stored if not t.counterfactual]
+    tr = driven[3]
+    assert tr.intervened and tr.terminal and tr.reward == -1.0
+    np.testing.assert_allclose(tr.action, [0.05, 3.0], rtol=1e-5)        # the agent's rejected action
+    for t in driven[:3]:
+        assert not t.terminal and t.reward > 0.05, "progress along the track is the reward"
+    labels = [t for t in stored if t.counterfactual]
+    assert labels and all(t.terminal and t.reward == -1.0 and t.action[1] >= 3.0 for t in labels), \
+        "only the rejected candidates are labelled"
+    assert replay.column("action").shape[1] == 2 and np.abs(replay.column("action")).max() <= 1.0
+
+
+def test_the_supervisors_action_is_stored_too_with_its_driven_outcome(ring):
+    """supervisor_transitions: beside the agent's -1, what the supervisor drove in its place
+    and what came of it (progress, the next observation, not terminal): at the states where
+    the agent is wrong, the critic sees an action that is right."""
+    stored = []
+    actor = Actor(_constant_racing_policy(0.05, 3.0), _RacingSupervisor({2}), stored.append,
+                  ActorConfig(exploration_noise=0.0, progress_per_m=1.25, supervisor_transitions=True))
+    platform = SimPlatform(SimCar(ring), seed=0)
+    for _ in range(5):
+        s = actor.step(platform.sensors())
+        platform.drive(s.steering, s.speed)
+    agent, shown = stored[2], stored[3]
+    assert agent.intervened and agent.terminal and agent.reward == -1.0 and not agent.counterfactual
+    assert shown.counterfactual and not shown.terminal and not shown.intervened
+    np.testing.assert_allclose(shown.action, [-0.1, 2.0])
+    assert shown.reward > 0.0
+    np.testing.assert_array_equal(shown.obs, agent.obs)
+    np.testing.assert_array_equal(shown.next_obs, agent.next_obs)
+    assert [t.counterfactual for t in stored] == [False, False, False, True, False]
+
+
+def test_racing_margin_labels_mark_accepted_actions_a_little_faster_than_allowed(ring):
+    """label_margin with label_speed_margin: an accepted candidate whose speed plus the margin
+    is rejected is labelled -1 too (the supervisor here accepts below 3 m/s)."""
+    stored = []
+    actor = Actor(_constant_racing_policy(0.0, 2.5), _RacingSupervisor(set()), stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=64, label_margin=0.05, label_speed_margin=0.5,
+                              seed=1))
+    platform = SimPlatform(SimCar(ring), seed=0)
+    actor.step(platform.sensors())
+    labels = np.array([t.action for t in stored if t.counterfactual])
+    assert (labels[:, 1] >= 2.5 - 1e-9).all(), "only those within the margin of 3 m/s, or above it"
+    assert ((labels[:, 1] < 3.0) & (labels[:, 1] >= 2.5)).any(), "some accepted ones are margin labels"
+
+
+def test_predicted_labels_continue_accepted_candidates_to_the_state_the_model_predicts(ring_race):
+    """An accepted candidate becomes a transition to the supervisor model's state one
+    period on: its next observation is the one the car would see there (the same beams
+    as the simulated car's, noise aside), its reward the progress it makes."""
+    from vehicle.sim import SimConfig
+
+    track, kernel = ring_race
+    sup = Supervisor(kernel, track)
+    stored = []
+    actor = Actor(_constant_racing_policy(0.0, 2.5), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=16, progress_per_m=1.25, predicted_labels=True,
+                              seed=0))
+    car = SimCar(track, SimConfig(lidar_noise=0.0))
+    platform = SimPlatform(car, seed=0)
+    s = actor.step(platform.sensors())
+    predicted = [t for t in stored if t.counterfactual and not t.terminal]
+    assert predicted and all(t.reward > 0 for t in predicted)
+    # the first candidate driven for real from the same state gives the predicted observation
+    t = predicted[0]
+    before = car.state.copy()
+    platform.drive(float(t.action[0]), float(t.action[1]))
+    real = NumpyPolicy(_constant_racing_policy(0.0, 2.5)).observation(platform.sensors())
+    np.testing.assert_allclose(t.next_obs[-2:], real[-2:], atol=1e-3)       # speed and steering
+    np.testing.assert_allclose(t.next_obs[:-2], real[:-2], atol=0.02)       # beams (0.2 m)
+    assert not np.allclose(before, car.state)
+
+
+def test_a_steering_policy_is_refused_under_a_racing_supervisor():
+    from fakes import constant_policy
+    with pytest.raises(ValueError, match="racing"):
+        Actor(constant_policy(0.0), _RacingSupervisor(set()))
+    with pytest.raises(ValueError, match="safe labels"):
+        Actor(untrained_policy(SPEEDS), _RacingSupervisor(set()), config=ActorConfig(safe_labels=True))
+
+
+def test_inline_racing_training_drives_faster_than_the_lowest_level_without_a_crash(ring_race, tmp_path):
+    track, kernel = ring_race
+    cfg = TrainConfig.from_recipe("race", steps=400, seed=0, td3={"speeds": SPEEDS, "learning_starts": 100,
+                                                                  "greedy_grid": 5})
+    s = train_inline(track, cfg, Supervisor(kernel, track), tmp_path / "run")
+    assert s["crashes"] == 0 and s["emergencies"] == 0 and s["steps"] == 400
+    policy = NumpyPolicy(load_policy(tmp_path / "run"))
+    assert policy.racing and policy.range.speeds == SPEEDS
+    rows = np.genfromtxt(tmp_path / "run" / "steps.csv", delimiter=",", names=True)
+    assert rows["speed"].max() > SPEEDS[0] + 0.5, "the agent's speed is driven"
+    assert rows["agent_speed"].min() >= SPEEDS[0] and rows["agent_speed"].max() <= SPEEDS[1]
+
+
+def _viable(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT)
+
+
+@pytest.mark.parametrize("flags, named", [(["--race", "--speed", "3"], "--speed"),
+                                          (["--race", "--recipe", "fast"], "--recipe")])
+def test_train_race_refuses_what_it_cannot_honour(flags, named):
+    r = _viable("train", "--sim", "--inline", *flags, timeout=60)
+    assert r.returncode == 2 and named in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_eval_drives_a_racing_policy_at_its_own_speed_and_refuses_a_speed(ring_race, tmp_path):
+    from learner.evaluate import evaluate, policy_driver
+
+    track, kernel = ring_race
+    policy = NumpyPolicy(_constant_racing_policy(0.0, 3.0))
+    ev = evaluate(track, policy_driver(policy), laps=1, supervisor=Supervisor(kernel, track))
+    assert ev.summary["mean_speed_m_s"] > 2.5 and ev.summary["collisions"] == 0
+    save_policy(tmp_path / "p.npz", _constant_racing_policy(0.0, 3.0))
+    r = _viable("eval", "--policy", str(tmp_path / "p.npz"), "--laps", "1", "--speed", "2", timeout=60)
+    assert r.returncode == 2 and "--speed" in r.stderr and "racing policy" in r.stderr, r.stderr
+
+
+def test_a_racing_cars_telemetry_carries_both_speeds_as_schema_2():
+    import msgpack
+
+    from shared.messages import Telemetry, decode_telemetry, encode_telemetry
+
+    t = Telemetry("car0", 3, 1.0, (0.0, 1.0, 0.2), 4.0, 0.1, 0.05, True, 7, speed_agent=6.5, speed_applied=5.0)
+    data = encode_telemetry(t)
+    assert msgpack.unpackb(data)["schema"] == 2
+    back = decode_telemetry(data)
+    assert (back.speed_agent, back.speed_applied) == (6.5, 5.0)
+    plain = decode_telemetry(encode_telemetry(Telemetry("car0", 3, 1.0, (0.0, 1.0, 0.2), 2.0, 0.1, 0.05, False, 7)))
+    assert plain.speed_agent is None and msgpack.unpackb(encode_telemetry(plain))["schema"] == 1
+    m = msgpack.unpackb(data)
+    m["schema"] = 1
+    with pytest.raises(MessageError):
+        decode_telemetry(msgpack.packb(m, use_bin_type=True))
