@@ -30,10 +30,13 @@ RECIPES: dict[str, Recipe] = {
              "greedy_weight": 1.0}),
     "paper": Recipe("the paper's settings"),
     "race": Recipe(
-        "steering and speed under a racing kernel, progress as the reward, the supervisor's rejections as labels",
-        actor={"progress_per_m": 1.25, "counterfactuals": 32, "counterfactual_spread": 0.25},
+        "steering and speed under a racing kernel: progress above the lowest level's as the reward, the "
+        "supervisor's rejections as labels, its own action after an intervention, and predicted transitions "
+        "for the candidates it accepts",
+        actor={"progress_per_m": 1.25, "progress_floor_m": 0.2, "counterfactuals": 32, "counterfactual_spread": 0.25,
+               "supervisor_transitions": True, "predicted_labels": True},
         td3={"speeds": (2.0, 8.0), "obs_size": 22, "updates_per_step": 4.0, "n_step": 10, "policy_average": 0.001,
-             "smooth_spatial": 3.0, "greedy_weight": 1.0, "greedy_grid": 9}),
+             "smooth_spatial": 3.0}),
 }
 RACING = "race"         # the recipe whose policy picks speed too (a racing kernel's supervisor)
 

@@ -110,3 +110,12 @@ def test_ctrl_c_saves_an_inline_run_and_the_same_command_resumes_it(tmp_path):
     assert f"at step {stopped['steps']}" in again.stderr
     s = json.loads(again.stdout)
     assert s["steps"] == 400 and s["resumed_at_step"] == stopped["steps"] and not s["interrupted"]
+
+
+def test_race_trains_the_race_recipe_and_its_baseline_races_too():
+    race, baseline = _config("--inline", "--race"), _config("--inline", "--race", "--baseline")
+    assert (race.recipe, race.steps, race.racing, race.td3.speeds) == ("race", 10000, True, (2.0, 8.0))
+    assert race.actor.predicted_labels and race.actor.progress_per_m > 0
+    assert (baseline.recipe, baseline.baseline, baseline.racing, baseline.actor.counterfactuals) == \
+        ("race", True, True, 0)
+    assert _config("--inline", "--recipe", "race").racing, "the race recipe alone races too"

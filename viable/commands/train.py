@@ -42,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="conventional TD3: no supervisor, progress reward, crash -> reset to the start (--inline only)")
     p.add_argument("--race", action="store_true",
                    help=f"learn speed as well as steering, under the map's racing kernel (or --kernel K, a racing "
-                        f"one): the {RACING} recipe, its speed range the kernel's (--inline default: "
-                        f"{RACE_STEPS} steps)")
+                        f"one): the {RACING} recipe, its speed range the kernel's (default: {RACE_STEPS} steps, "
+                        f"no stop at --clean-laps)")
     p.add_argument("--kernel", metavar="M.kernel", default=None,
                    help="viability kernel for the supervisor (default: build one for the map, cached)")
     p.add_argument("--recipe", choices=tuple(RECIPES), default=None,
@@ -109,8 +109,8 @@ def train_config(args):
                                 ("random_steps", args.random_steps)) if v is not None}
     td3 = {k: v for k, v in (("updates_per_step", args.updates_per_step), ("n_step", args.n_step),
                              ("n_critics", args.critics)) if v is not None}
-    steps = args.steps or (DISTRIBUTED_STEPS if not args.inline else BASELINE_STEPS if args.baseline and not race
-                           else RACE_STEPS if race else INLINE_STEPS)
+    steps = args.steps or (RACE_STEPS if race and not args.baseline else DISTRIBUTED_STEPS if not args.inline
+                           else BASELINE_STEPS if args.baseline else INLINE_STEPS)
     eval_laps = args.eval_laps if args.eval_laps is not None else (0 if args.inline else 20)
     return TrainConfig.from_recipe(recipe, baseline=args.baseline, actor=actor, td3=td3, steps=steps,
                                    seed=args.seed, eval_laps=eval_laps)
@@ -224,7 +224,9 @@ def _distributed(args, config, source, out) -> dict:
 
     d = DistributedConfig()
     cfg = DistributedConfig(train=config, track=source, kernel=args.kernel,
-                            clean_laps=d.clean_laps if args.clean_laps is None else args.clean_laps,
+                            # racing runs its steps: clean laps come long before fast ones
+                            clean_laps=(0 if config.racing else d.clean_laps) if args.clean_laps is None
+                            else args.clean_laps,
                             actors=args.actors or d.actors, speedup=args.speedup or d.speedup,
                             record=d.record if args.record is None else args.record,
                             rerun_connect=args.rerun_connect, flow_window=args.flow_window)  # None: sized for the cars
