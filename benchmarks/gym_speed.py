@@ -81,6 +81,8 @@ def env_driven(env) -> Driven:
 class PassThrough:
     """A supervisor that accepts every action and costs nothing: the wrapper's own cost."""
 
+    racing = False
+
     def reset(self) -> None:
         pass
 

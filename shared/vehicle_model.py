@@ -87,7 +87,11 @@ GRAVITY = 9.81   # m/s^2
 _G = GRAVITY
 
 
-@numba.njit(cache=True)
+# The parts of a physics step are inlined ("always") into the two loops that every rollout
+# steps through, `held` and `held_until_contact`: calls between them were a quarter of a step.
+
+
+@numba.njit(cache=True, inline="always")
 def steering_rate(target, current, p, dt):
     """Steering rate that reaches `target` without overshoot, within the rate limit.
 
@@ -98,7 +102,7 @@ def steering_rate(target, current, p, dt):
     return min(p[_SVMAX], max(p[_SVMIN], (target - current) / dt))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def acceleration(target, current, p):
     """The gym's proportional speed controller."""
     diff = target - current
@@ -109,7 +113,7 @@ def acceleration(target, current, p):
     return kp * diff
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _constrain(state, sv, acc, p):
     """The gym's steering and acceleration constraints."""
     steer, v = state[STEER], state[SPEED]
@@ -126,7 +130,7 @@ def _constrain(state, sv, acc, p):
     return sv, min(limit, max(-limit, acc))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def lateral_grip(acc, mu):
     """The part of the friction circle left for cornering while accelerating at `acc`: each
     axle's lateral force is at most mu * its load * this."""
@@ -134,13 +138,13 @@ def lateral_grip(acc, mu):
     return math.sqrt(max(0.0, 1.0 - used * used))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def yaw_rate_limit(v, p):
     """The fastest the car turns at speed v: lateral acceleration v * yaw rate = mu g."""
     return p[_MU] * _G / max(abs(v), 1e-9)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _slip_angles(state, p):
     """Front and rear tyre slip angles of the dynamic model."""
     steer, v, r, beta = state[STEER], state[SPEED], state[YAW_RATE], state[SLIP]
@@ -162,7 +166,7 @@ def grip_used(state, acc, p):
     return demand / grip if grip > 0.0 else (math.inf if demand > 0.0 else 0.0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _rates(state, sv, acc, p, saturate):
     """`derivatives` as a 7-tuple; with `saturate` False, the gym's linear tyres
     everywhere (the affine model `steady_state` solves).  State and parameters may be
@@ -203,7 +207,7 @@ def _rates(state, sv, acc, p, saturate):
         force_r = mu / lwb * rear * min(limit_r, max(-limit_r, slip_rear))
         d_r = m / inertia * (lf * force_f - lr * force_r)
         d_beta = (force_f + force_r) / v - r
-    if saturate and abs(r) >= yaw_rate_limit(v, p) and d_r * r > 0.0:
+    if saturate and d_r * r > 0.0 and abs(r) >= yaw_rate_limit(v, p):
         # with both axles at their limit the yaw moment vanishes at any yaw rate, so a yaw
         # rate overshot at turn-in would stay and spin the car; it is held at the path's
         d_r = 0.0
@@ -243,14 +247,14 @@ def store(out, s):
         out[i] = s[i]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _plus(s, h, k):
     """s + h * k, per component."""
     return (s[0] + h * k[0], s[1] + h * k[1], s[2] + h * k[2], s[3] + h * k[3], s[4] + h * k[4],
             s[5] + h * k[5], s[6] + h * k[6])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _rk4_sum(k1, k2, k3, k4):
     return (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0], k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1],
             k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2], k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3],
@@ -258,7 +262,7 @@ def _rk4_sum(k1, k2, k3, k4):
             k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _step(s, steer_target, speed_target, q, dt, integrator):
     """One physics step of the tuple state `s` (parameters `q` from `param_tuple`): the
     controllers, then RK4 or Euler with their inputs held; returns the next state."""
@@ -279,40 +283,6 @@ def _step(s, steer_target, speed_target, q, dt, integrator):
     if abs(r) > limit and abs(s[SPEED]) >= q[_VKIN]:
         r = math.copysign(limit, r)
     return s[X], s[Y], steer, s[SPEED], s[YAW], r, s[SLIP]
-
-
-@numba.njit(cache=True)
-def physics_step(state, steer_target, speed_target, p, dt, integrator):
-    """One physics step in place: controllers, then RK4 or Euler with inputs held."""
-    store(state, _step(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, integrator))
-
-
-@numba.njit(cache=True)
-def advance(state, steer_targets, speed_target, p, dt, integrator):
-    """Run len(steer_targets) physics steps in place (one target per step, so a
-    steering delay is just a shifted target sequence)."""
-    s, q = state_tuple(state), param_tuple(p)
-    for i in range(steer_targets.shape[0]):
-        s = _step(s, steer_targets[i], speed_target, q, dt, integrator)
-    store(state, s)
-
-
-@numba.njit(cache=True)
-def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator, dist, res, frame, trace):
-    """`advance`, testing the footprint against the walls after every physics step; stops
-    at the first step whose footprint touches a wall and returns its index (-1: none did),
-    so a crash is seen where it happens, however far the car moves per agent step.
-    `trace[i]` is the state after step i, for the steps run; `dist`, `res` and `frame`
-    are `collides_at`'s."""
-    s, q = state_tuple(state), param_tuple(p)
-    for i in range(steer_targets.shape[0]):
-        s = _step(s, steer_targets[i], speed_target, q, dt, integrator)
-        store(trace[i], s)
-        if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
-            store(state, s)
-            return i
-    store(state, s)
-    return -1
 
 
 @numba.njit(cache=True)
@@ -338,6 +308,40 @@ def held_until_contact(s, steer_target, speed_target, q, dt, n_steps, integrator
 
 
 @numba.njit(cache=True)
+def physics_step(state, steer_target, speed_target, p, dt, integrator):
+    """One physics step in place: controllers, then RK4 or Euler with inputs held."""
+    store(state, held(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, 1, integrator))
+
+
+@numba.njit(cache=True)
+def advance(state, steer_targets, speed_target, p, dt, integrator):
+    """Run len(steer_targets) physics steps in place (one target per step, so a
+    steering delay is just a shifted target sequence)."""
+    s, q = state_tuple(state), param_tuple(p)
+    for i in range(steer_targets.shape[0]):
+        s = held(s, steer_targets[i], speed_target, q, dt, 1, integrator)
+    store(state, s)
+
+
+@numba.njit(cache=True)
+def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator, dist, res, frame, trace):
+    """`advance`, testing the footprint against the walls after every physics step; stops
+    at the first step whose footprint touches a wall and returns its index (-1: none did),
+    so a crash is seen where it happens, however far the car moves per agent step.
+    `trace[i]` is the state after step i, for the steps run; `dist`, `res` and `frame`
+    are `collides_at`'s."""
+    s, q = state_tuple(state), param_tuple(p)
+    for i in range(steer_targets.shape[0]):
+        s, clear = held_until_contact(s, steer_targets[i], speed_target, q, dt, 1, integrator, dist, res, frame)
+        store(trace[i], s)
+        if not clear:
+            store(state, s)
+            return i
+    store(state, s)
+    return -1
+
+
+@numba.njit(cache=True)
 def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """`held` in place on an array state."""
     store(state, held(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, n_steps, integrator))
@@ -360,7 +364,7 @@ def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     s, q = state_tuple(state), param_tuple(p)
     out = np.empty((n_steps, STATE_SIZE))
     for i in range(n_steps):
-        s = _step(s, steer_target, speed_target, q, dt, integrator)
+        s = held(s, steer_target, speed_target, q, dt, 1, integrator)
         store(out[i], s)
     return out
 
@@ -391,6 +395,7 @@ def steady(x, y, yaw, speed, steer, p):
     rate mu g / v with any slip angle beyond both axles' limits: the one where the nearer
     axle just reaches its limit is taken, which is where a cornering car settles.
     """
+    x, y, yaw, speed, steer = float(x), float(y), float(yaw), float(speed), float(steer)    # one tuple type
     limit = p[_MU] * _G
     if abs(speed) < p[_VKIN]:
         r = speed / (p[_LF] + p[_LR]) * math.tan(steer)
