@@ -173,11 +173,28 @@ def _rates(state, sv, acc, p, saturate):
     tuples: the physics loops keep them in registers, with no array to count references
     to."""
     sv, acc = _constrain(state, sv, acc, p)
+    return _rates_within(state, sv, acc, lateral_grip(acc, p[_MU]) if saturate else math.inf, p, saturate)
+
+
+@numba.njit(cache=True, inline="always")
+def _stage(state, sv, acc, q, last_acc, last_grip):
+    """One RK4 stage's `_rates` with friction, and the limited acceleration and the grip
+    it leaves: a stage whose limited acceleration is the last stage's (every stage below
+    v_switch) takes its grip, the same function of the same number, without the division
+    and square root (a fifth of a step)."""
+    sv, acc = _constrain(state, sv, acc, q)
+    grip = last_grip if acc == last_acc else lateral_grip(acc, q[_MU])
+    return _rates_within(state, sv, acc, grip, q, True), acc, grip
+
+
+@numba.njit(cache=True, inline="always")
+def _rates_within(state, sv, acc, grip, p, saturate):
+    """`_rates` for a steering rate and acceleration already within the car's limits,
+    `grip` what the acceleration leaves of the friction circle (inf: linear tyres)."""
     steer, v, yaw, r, beta = state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
     lf, lr = p[_LF], p[_LR]
     lwb = lf + lr
     mu = p[_MU]
-    grip = lateral_grip(acc, mu) if saturate else math.inf
     if abs(v) < p[_VKIN]:
         d_yaw = v / lwb * math.tan(steer)
         d_r = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
@@ -268,13 +285,13 @@ def _step(s, steer_target, speed_target, q, dt, integrator):
     controllers, then RK4 or Euler with their inputs held; returns the next state."""
     sv = steering_rate(steer_target, s[STEER], q, dt)
     acc = acceleration(speed_target, s[SPEED], q)
-    k1 = _rates(s, sv, acc, q, True)
+    k1, a, g = _stage(s, sv, acc, q, math.nan, math.nan)
     if integrator == EULER:
         s = _plus(s, dt, k1)
     else:
-        k2 = _rates(_plus(s, 0.5 * dt, k1), sv, acc, q, True)
-        k3 = _rates(_plus(s, 0.5 * dt, k2), sv, acc, q, True)
-        k4 = _rates(_plus(s, dt, k3), sv, acc, q, True)
+        k2, a, g = _stage(_plus(s, 0.5 * dt, k1), sv, acc, q, a, g)
+        k3, a, g = _stage(_plus(s, 0.5 * dt, k2), sv, acc, q, a, g)
+        k4, a, g = _stage(_plus(s, dt, k3), sv, acc, q, a, g)
         s = _plus(s, dt / 6.0, _rk4_sum(k1, k2, k3, k4))
     # integration can step a hair past the limits; the car's steering and grip cannot
     steer = min(q[_SMAX], max(q[_SMIN], s[STEER]))
