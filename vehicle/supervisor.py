@@ -103,10 +103,10 @@ def _decision(action: float, code: int, speed: float) -> Decision:
 
 
 @numba.njit(cache=True)
-def _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried):
+def _start_state(q, x, y, yaw, speed, steer, yaw_rate, slip, carried):
     """The model state (a tuple) a decision starts from: steady cornering, or the yaw rate
-    and slip the last decision predicted."""
-    state = steady(x, y, yaw, speed, steer, p)
+    and slip the last decision predicted (`q`: `param_tuple`'s parameters)."""
+    state = steady(x, y, yaw, speed, steer, q)
     if carried:
         return state[X], state[Y], state[STEER], state[SPEED], state[YAW], yaw_rate, slip
     return state
