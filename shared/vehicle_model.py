@@ -88,7 +88,8 @@ _G = GRAVITY
 
 
 # The parts of a physics step are inlined ("always") into the two loops that every rollout
-# steps through, `held` and `held_until_contact`: calls between them were a quarter of a step.
+# steps through, `held` and `held_until_contact`: calls between them were over a quarter of
+# a step.
 
 
 @numba.njit(cache=True, inline="always")
@@ -266,13 +267,14 @@ def store(out, s):
 
 @numba.njit(cache=True, inline="always")
 def _plus(s, h, k):
-    """s + h * k, per component."""
+    """s + h * k, per component (the arithmetic, and its order, of an array loop)."""
     return (s[0] + h * k[0], s[1] + h * k[1], s[2] + h * k[2], s[3] + h * k[3], s[4] + h * k[4],
             s[5] + h * k[5], s[6] + h * k[6])
 
 
 @numba.njit(cache=True, inline="always")
 def _rk4_sum(k1, k2, k3, k4):
+    """k1 + 2 k2 + 2 k3 + k4, per component, summed left to right."""
     return (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0], k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1],
             k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2], k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3],
             k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4], k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5],

@@ -417,6 +417,11 @@ class Supervisor:
         self._decide = None
         self.reset()
 
+    def __getstate__(self) -> dict:
+        """A pickled copy finds its own compiled overload: the one found here is this
+        process's."""
+        return {**self.__dict__, "_decide": None}
+
     @property
     def speed(self) -> float:
         """The speed the kernel was built for (the car's constant speed target); a racing
