@@ -26,7 +26,7 @@ Rewards (docs/design.md §4):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -202,6 +202,25 @@ class Actor:
                                  self.policy.version, first)
         self.stats.steps += 1
         return ActorStep(applied, action, intervened, emergency, transition, speed=speed)
+
+    def warm_up(self, sensors: Sensors) -> None:
+        """Run once what a step runs, the supervisor's labels included, and forget it: the
+        supervisor, the exploration noise and the counts are as they were, nothing is added."""
+        obs = self.policy.observation(sensors)
+        action = self.policy.act(obs)
+        sup = self.supervisor
+        if sup is None:
+            return
+        self._check(sensors, action)
+        if self.config.counterfactuals:
+            rng, stats, adder = self.rng.bit_generator.state, replace(self.stats), self.adder
+            self.adder = None
+            try:
+                self._counterfactuals(sensors, obs, action)
+            finally:
+                self.rng.bit_generator.state, self.stats, self.adder = rng, stats, adder
+        if hasattr(sup, "reset"):
+            sup.reset()
 
     def end_episode(self) -> None:
         """Forget the open step (the platform held or reset the car): the next transition

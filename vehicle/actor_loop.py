@@ -157,15 +157,8 @@ def _period_summary(periods: list, overruns: int) -> dict:
 
 def _warm_up(platform, actor: Actor) -> None:
     """Call what the loop calls once before the clock starts (numba loads compiled code
-    on first use); the supervisor forgets the call."""
-    sensors = platform.sensors()
-    actor.policy.act(actor.policy.observation(sensors))
-    sup = actor.supervisor
-    if sup is not None:
-        sup.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                  action=(0.0, sensors.speed) if actor.policy.racing else 0.0)
-        if hasattr(sup, "reset"):
-            sup.reset()
+    on first use, and compiles it where nothing is cached yet: seconds)."""
+    actor.warm_up(platform.sensors())
 
 
 def _wait_for_learner(in_flight: Callable[[], int], window: int, stop: threading.Event) -> float:

@@ -49,8 +49,8 @@ from kernels.kernel import Kernel, MapInfo, contains
 from shared.collision import collides_at, map_frame
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
-from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, held,
-                                  held_until_contact, param_tuple, steady)
+from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE,
+                                  VehicleParams, held, held_until_contact, param_tuple, steady)
 from vehicle.pure_pursuit import LOOKAHEAD, RACE_GAIN, RACE_LEAD, RACE_LOOKAHEAD, profile_speed, pure_pursuit
 
 @dataclass(frozen=True)
