@@ -21,7 +21,6 @@ from dataclasses import asdict, dataclass, fields
 
 import numba
 import numpy as np
-from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from shared.collision import collides_at
 
@@ -82,17 +81,11 @@ class VehicleParams:
 # indices into VehicleParams.array()
 (_MU, _CSF, _CSR, _LF, _LR, _H, _M, _I, _SMIN, _SMAX, _SVMIN, _SVMAX,
  _VSW, _AMAX, _VMIN, _VMAX, _VKIN) = range(17)
-_N_MODEL_PARAMS = 17     # the physics reads these; length and width are the footprint's
 GRAVITY = 9.81   # m/s^2
 _G = GRAVITY
 
 
-# The parts of a physics step are inlined ("always") into the two loops that every rollout
-# steps through, `held` and `held_until_contact`: calls between them were over a quarter of
-# a step.
-
-
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def steering_rate(target, current, p, dt):
     """Steering rate that reaches `target` without overshoot, within the rate limit.
 
@@ -103,7 +96,7 @@ def steering_rate(target, current, p, dt):
     return min(p[_SVMAX], max(p[_SVMIN], (target - current) / dt))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def acceleration(target, current, p):
     """The gym's proportional speed controller."""
     diff = target - current
@@ -114,7 +107,7 @@ def acceleration(target, current, p):
     return kp * diff
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _constrain(state, sv, acc, p):
     """The gym's steering and acceleration constraints."""
     steer, v = state[STEER], state[SPEED]
@@ -131,7 +124,7 @@ def _constrain(state, sv, acc, p):
     return sv, min(limit, max(-limit, acc))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def lateral_grip(acc, mu):
     """The part of the friction circle left for cornering while accelerating at `acc`: each
     axle's lateral force is at most mu * its load * this."""
@@ -139,13 +132,13 @@ def lateral_grip(acc, mu):
     return math.sqrt(max(0.0, 1.0 - used * used))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def yaw_rate_limit(v, p):
     """The fastest the car turns at speed v: lateral acceleration v * yaw rate = mu g."""
     return p[_MU] * _G / max(abs(v), 1e-9)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _slip_angles(state, p):
     """Front and rear tyre slip angles of the dynamic model."""
     steer, v, r, beta = state[STEER], state[SPEED], state[YAW_RATE], state[SLIP]
@@ -167,75 +160,55 @@ def grip_used(state, acc, p):
     return demand / grip if grip > 0.0 else (math.inf if demand > 0.0 else 0.0)
 
 
-@numba.njit(cache=True, inline="always")
-def _rates(state, sv, acc, p, saturate):
-    """`derivatives` as a 7-tuple; with `saturate` False, the gym's linear tyres
-    everywhere (the affine model `steady_state` solves).  State and parameters may be
-    tuples: the physics loops keep them in registers, with no array to count references
-    to."""
+@numba.njit(cache=True)
+def _derivatives(state, sv, acc, p, out, saturate):
+    """`derivatives`; with `saturate` False, the gym's linear tyres everywhere (the
+    affine model `steady_state` solves)."""
     sv, acc = _constrain(state, sv, acc, p)
-    return _rates_within(state, sv, acc, lateral_grip(acc, p[_MU]) if saturate else math.inf, p, saturate)
-
-
-@numba.njit(cache=True, inline="always")
-def _stage(state, sv, acc, q, last_acc, last_grip):
-    """One RK4 stage's `_rates` with friction, and the limited acceleration and the grip
-    it leaves: a stage whose limited acceleration is the last stage's (every stage below
-    v_switch) takes its grip, the same function of the same number, without the division
-    and square root (a fifth of a step)."""
-    sv, acc = _constrain(state, sv, acc, q)
-    grip = last_grip if acc == last_acc else lateral_grip(acc, q[_MU])
-    return _rates_within(state, sv, acc, grip, q, True), acc, grip
-
-
-@numba.njit(cache=True, inline="always")
-def _rates_within(state, sv, acc, grip, p, saturate):
-    """`_rates` for a steering rate and acceleration already within the car's limits,
-    `grip` what the acceleration leaves of the friction circle (inf: linear tyres)."""
     steer, v, yaw, r, beta = state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
     lf, lr = p[_LF], p[_LR]
     lwb = lf + lr
     mu = p[_MU]
+    grip = lateral_grip(acc, mu) if saturate else math.inf
+    out[STEER] = sv
+    out[SPEED] = acc
     if abs(v) < p[_VKIN]:
-        d_yaw = v / lwb * math.tan(steer)
-        d_r = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
-        if abs(v * d_yaw) > mu * _G * grip:       # past the grip: turn at mu g, no tighter
-            d_yaw = math.copysign(mu * _G * grip / abs(v), d_yaw)
-            d_r = 0.0
-        return v * math.cos(yaw), v * math.sin(yaw), sv, acc, d_yaw, d_r, 0.0
+        out[X] = v * math.cos(yaw)
+        out[Y] = v * math.sin(yaw)
+        out[YAW] = v / lwb * math.tan(steer)
+        out[YAW_RATE] = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
+        out[SLIP] = 0.0
+        if abs(v * out[YAW]) > mu * _G * grip:       # past the grip: turn at mu g, no tighter
+            out[YAW] = math.copysign(mu * _G * grip / abs(v), out[YAW])
+            out[YAW_RATE] = 0.0
+        return
     csf, csr, h, m, inertia = p[_CSF], p[_CSR], p[_H], p[_M], p[_I]
     front = csf * (_G * lr - acc * h)
     rear = csr * (_G * lf + acc * h)
-    d_x = v * math.cos(beta + yaw)
-    d_y = v * math.sin(beta + yaw)
+    out[X] = v * math.cos(beta + yaw)
+    out[Y] = v * math.sin(beta + yaw)
+    out[YAW] = r
     slip_front, slip_rear = _slip_angles(state, p)
     if abs(csf * slip_front) <= grip and abs(csr * slip_rear) <= grip:
         # linear tyres: the gym's expressions as they were, so below the limit nothing changes
-        d_r = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
-               + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
-               + mu * m / (inertia * lwb) * lf * front * steer)
-        d_beta = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
-                  - mu / (v * lwb) * (rear + front) * beta
-                  + mu / (v * lwb) * front * steer)
+        out[YAW_RATE] = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
+                         + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
+                         + mu * m / (inertia * lwb) * lf * front * steer)
+        out[SLIP] = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
+                     - mu / (v * lwb) * (rear + front) * beta
+                     + mu / (v * lwb) * front * steer)
     else:
         # saturated: an axle's lateral force per unit mass, mu / lwb * (C_S * load term) * slip,
         # stops where C_S * |slip| = grip, i.e. at mu * its load * grip; so |a_y| <= mu g grip
         limit_f, limit_r = grip / csf, grip / csr
         force_f = mu / lwb * front * min(limit_f, max(-limit_f, slip_front))
         force_r = mu / lwb * rear * min(limit_r, max(-limit_r, slip_rear))
-        d_r = m / inertia * (lf * force_f - lr * force_r)
-        d_beta = (force_f + force_r) / v - r
-    if saturate and d_r * r > 0.0 and abs(r) >= yaw_rate_limit(v, p):
+        out[YAW_RATE] = m / inertia * (lf * force_f - lr * force_r)
+        out[SLIP] = (force_f + force_r) / v - r
+    if saturate and abs(r) >= yaw_rate_limit(v, p) and out[YAW_RATE] * r > 0.0:
         # with both axles at their limit the yaw moment vanishes at any yaw rate, so a yaw
         # rate overshot at turn-in would stay and spin the car; it is held at the path's
-        d_r = 0.0
-    return d_x, d_y, sv, acc, r, d_r, d_beta
-
-
-@numba.njit(cache=True)
-def _derivatives(state, sv, acc, p, out, saturate):
-    """`_rates` into the array `out`."""
-    store(out, _rates(state, sv, acc, p, saturate))
+        out[YAW_RATE] = 0.0
 
 
 @numba.njit(cache=True)
@@ -246,100 +219,47 @@ def derivatives(state, sv, acc, p, out):
 
 
 @numba.njit(cache=True)
-def state_tuple(state):
-    """An array state as the tuple `held` steps: a tuple is a value in registers, where a
-    loop over arrays pays reference counting on every call and a copy per branch."""
-    return to_fixed_tuple(state, STATE_SIZE)
-
-
-@numba.njit(cache=True)
-def param_tuple(p):
-    """`VehicleParams.array()` as the tuple `held` takes (the entries the model reads)."""
-    return to_fixed_tuple(p, _N_MODEL_PARAMS)
-
-
-@numba.njit(cache=True)
-def store(out, s):
-    """A tuple state into the array `out`."""
-    for i in range(STATE_SIZE):
-        out[i] = s[i]
-
-
-@numba.njit(cache=True, inline="always")
-def _plus(s, h, k):
-    """s + h * k, per component (the arithmetic, and its order, of an array loop)."""
-    return (s[0] + h * k[0], s[1] + h * k[1], s[2] + h * k[2], s[3] + h * k[3], s[4] + h * k[4],
-            s[5] + h * k[5], s[6] + h * k[6])
-
-
-@numba.njit(cache=True, inline="always")
-def _rk4_sum(k1, k2, k3, k4):
-    """k1 + 2 k2 + 2 k3 + k4, per component, summed left to right."""
-    return (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0], k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1],
-            k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2], k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3],
-            k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4], k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5],
-            k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
-
-
-@numba.njit(cache=True, inline="always")
-def _step(s, steer_target, speed_target, q, dt, integrator):
-    """One physics step of the tuple state `s` (parameters `q` from `param_tuple`): the
-    controllers, then RK4 or Euler with their inputs held; returns the next state."""
-    sv = steering_rate(steer_target, s[STEER], q, dt)
-    acc = acceleration(speed_target, s[SPEED], q)
-    k1, a, g = _stage(s, sv, acc, q, math.nan, math.nan)
+def _step(state, steer_target, speed_target, p, dt, integrator, k):
+    """One physics step in place, with k (5, 7) as scratch (so a loop allocates nothing)."""
+    sv = steering_rate(steer_target, state[STEER], p, dt)
+    acc = acceleration(speed_target, state[SPEED], p)
+    k1, k2, k3, k4, tmp = k[0], k[1], k[2], k[3], k[4]
+    derivatives(state, sv, acc, p, k1)
     if integrator == EULER:
-        s = _plus(s, dt, k1)
+        for i in range(STATE_SIZE):
+            state[i] += dt * k1[i]
     else:
-        k2, a, g = _stage(_plus(s, 0.5 * dt, k1), sv, acc, q, a, g)
-        k3, a, g = _stage(_plus(s, 0.5 * dt, k2), sv, acc, q, a, g)
-        k4, a, g = _stage(_plus(s, dt, k3), sv, acc, q, a, g)
-        s = _plus(s, dt / 6.0, _rk4_sum(k1, k2, k3, k4))
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + 0.5 * dt * k1[i]
+        derivatives(tmp, sv, acc, p, k2)
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + 0.5 * dt * k2[i]
+        derivatives(tmp, sv, acc, p, k3)
+        for i in range(STATE_SIZE):
+            tmp[i] = state[i] + dt * k3[i]
+        derivatives(tmp, sv, acc, p, k4)
+        for i in range(STATE_SIZE):
+            state[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     # integration can step a hair past the limits; the car's steering and grip cannot
-    steer = min(q[_SMAX], max(q[_SMIN], s[STEER]))
-    r = s[YAW_RATE]
-    limit = yaw_rate_limit(s[SPEED], q)
-    if abs(r) > limit and abs(s[SPEED]) >= q[_VKIN]:
-        r = math.copysign(limit, r)
-    return s[X], s[Y], steer, s[SPEED], s[YAW], r, s[SLIP]
-
-
-@numba.njit(cache=True)
-def held(s, steer_target, speed_target, q, dt, n_steps, integrator):
-    """The tuple state `s` after n_steps physics steps with one steering target
-    (parameters `q` from `param_tuple`): the supervisor's prediction of an action held
-    for a period."""
-    for _ in range(n_steps):
-        s = _step(s, steer_target, speed_target, q, dt, integrator)
-    return s
-
-
-@numba.njit(cache=True)
-def held_until_contact(s, steer_target, speed_target, q, dt, n_steps, integrator, dist, res, frame):
-    """`held`, testing the footprint after every physics step (`collides_at`'s `dist`,
-    `res`, `frame`): (the state at the first step that touches a wall, False), or (the
-    state after all n_steps, True).  At 8 m/s a car moves 0.8 m in a 0.1 s period."""
-    for _ in range(n_steps):
-        s = _step(s, steer_target, speed_target, q, dt, integrator)
-        if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
-            return s, False
-    return s, True
+    state[STEER] = min(p[_SMAX], max(p[_SMIN], state[STEER]))
+    limit = yaw_rate_limit(state[SPEED], p)
+    if abs(state[YAW_RATE]) > limit and abs(state[SPEED]) >= p[_VKIN]:
+        state[YAW_RATE] = math.copysign(limit, state[YAW_RATE])
 
 
 @numba.njit(cache=True)
 def physics_step(state, steer_target, speed_target, p, dt, integrator):
     """One physics step in place: controllers, then RK4 or Euler with inputs held."""
-    store(state, held(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, 1, integrator))
+    _step(state, steer_target, speed_target, p, dt, integrator, np.empty((5, STATE_SIZE)))
 
 
 @numba.njit(cache=True)
 def advance(state, steer_targets, speed_target, p, dt, integrator):
     """Run len(steer_targets) physics steps in place (one target per step, so a
     steering delay is just a shifted target sequence)."""
-    s, q = state_tuple(state), param_tuple(p)
+    k = np.empty((5, STATE_SIZE))
     for i in range(steer_targets.shape[0]):
-        s = held(s, steer_targets[i], speed_target, q, dt, 1, integrator)
-    store(state, s)
+        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
 
 
 @numba.njit(cache=True)
@@ -349,42 +269,47 @@ def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator,
     so a crash is seen where it happens, however far the car moves per agent step.
     `trace[i]` is the state after step i, for the steps run; `dist`, `res` and `frame`
     are `collides_at`'s."""
-    s, q = state_tuple(state), param_tuple(p)
+    k = np.empty((5, STATE_SIZE))
     for i in range(steer_targets.shape[0]):
-        s, clear = held_until_contact(s, steer_targets[i], speed_target, q, dt, 1, integrator, dist, res, frame)
-        store(trace[i], s)
-        if not clear:
-            store(state, s)
+        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
+        trace[i] = state
+        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
             return i
-    store(state, s)
     return -1
 
 
 @numba.njit(cache=True)
 def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
-    """`held` in place on an array state."""
-    store(state, held(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, n_steps, integrator))
+    """Run n_steps physics steps in place with one steering target (the supervisor's
+    prediction of an action held for a period)."""
+    k = np.empty((5, STATE_SIZE))
+    for _ in range(n_steps):
+        _step(state, steer_target, speed_target, p, dt, integrator, k)
 
 
 @numba.njit(cache=True)
 def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integrator, dist, res, frame):
-    """`held_until_contact` in place on an array state (left at the step that touched a
-    wall); True when all n_steps are clear."""
-    s, clear = held_until_contact(state_tuple(state), steer_target, speed_target, param_tuple(p), dt, n_steps,
-                                  integrator, dist, res, frame)
-    store(state, s)
-    return clear
+    """`hold`, testing the footprint after every physics step (`collides_at`'s `dist`,
+    `res`, `frame`): False at the first step that touches a wall (the state left there),
+    True when all n_steps are clear.  At 8 m/s a car moves 0.8 m in a 0.1 s period."""
+    k = np.empty((5, STATE_SIZE))
+    for _ in range(n_steps):
+        _step(state, steer_target, speed_target, p, dt, integrator, k)
+        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
+            return False
+    return True
 
 
 @numba.njit(cache=True)
 def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """States after each of n_steps physics steps with a constant target: (n_steps, 7).
     `state` is not modified."""
-    s, q = state_tuple(state), param_tuple(p)
+    s = state.copy()
+    k = np.empty((5, STATE_SIZE))
     out = np.empty((n_steps, STATE_SIZE))
     for i in range(n_steps):
-        s = held(s, steer_target, speed_target, q, dt, 1, integrator)
-        store(out[i], s)
+        _step(s, steer_target, speed_target, p, dt, integrator, k)
+        out[i] = s
     return out
 
 
@@ -396,16 +321,8 @@ def initial_state(x: float, y: float, yaw: float, speed: float = 0.0, steer: flo
 
 @numba.njit(cache=True)
 def steady_state(x, y, yaw, speed, steer, p):
-    """`steady` as an array."""
-    state = np.empty(STATE_SIZE)
-    store(state, steady(x, y, yaw, speed, steer, p))
-    return state
-
-
-@numba.njit(cache=True)
-def steady(x, y, yaw, speed, steer, p):
-    """The full state (a tuple) of a car cornering steadily at `steer`: yaw rate and slip
-    angle are the ones the model settles to (they settle within ~0.05 s at 2 m/s).
+    """The full state of a car cornering steadily at `steer`: yaw rate and slip angle are the
+    ones the model settles to (they settle within ~0.05 s at 2 m/s).
 
     A localiser reports pose, speed and steering but not yaw rate or slip; the kernel's
     transitions and the supervisor's prediction both start from this state, so they agree.
@@ -414,28 +331,35 @@ def steady(x, y, yaw, speed, steer, p):
     rate mu g / v with any slip angle beyond both axles' limits: the one where the nearer
     axle just reaches its limit is taken, which is where a cornering car settles.
     """
-    x, y, yaw, speed, steer = float(x), float(y), float(yaw), float(speed), float(steer)    # one tuple type
+    state = np.zeros(STATE_SIZE)
+    state[X], state[Y], state[YAW], state[SPEED], state[STEER] = x, y, yaw, speed, steer
     limit = p[_MU] * _G
     if abs(speed) < p[_VKIN]:
-        r = speed / (p[_LF] + p[_LR]) * math.tan(steer)
-        if abs(speed * r) > limit:
-            r = math.copysign(limit / abs(speed), r)
-        return x, y, steer, speed, yaw, r, 0.0
+        state[YAW_RATE] = speed / (p[_LF] + p[_LR]) * math.tan(steer)
+        if abs(speed * state[YAW_RATE]) > limit:
+            state[YAW_RATE] = math.copysign(limit / abs(speed), state[YAW_RATE])
+        return state
     # yaw-rate and slip derivatives are affine in (yaw rate, slip): solve d/dt = 0
-    d0 = _rates((x, y, steer, speed, yaw, 0.0, 0.0), 0.0, 0.0, p, False)
-    dr = _rates((x, y, steer, speed, yaw, 1.0, 0.0), 0.0, 0.0, p, False)
-    db = _rates((x, y, steer, speed, yaw, 0.0, 1.0), 0.0, 0.0, p, False)
+    d0 = np.empty(STATE_SIZE)
+    dr = np.empty(STATE_SIZE)
+    db = np.empty(STATE_SIZE)
+    _derivatives(state, 0.0, 0.0, p, d0, False)
+    state[YAW_RATE] = 1.0
+    _derivatives(state, 0.0, 0.0, p, dr, False)
+    state[YAW_RATE], state[SLIP] = 0.0, 1.0
+    _derivatives(state, 0.0, 0.0, p, db, False)
     a11, a12 = dr[YAW_RATE] - d0[YAW_RATE], db[YAW_RATE] - d0[YAW_RATE]
     a21, a22 = dr[SLIP] - d0[SLIP], db[SLIP] - d0[SLIP]
     det = a11 * a22 - a12 * a21
-    r = (-d0[YAW_RATE] * a22 + d0[SLIP] * a12) / det
-    beta = (-d0[SLIP] * a11 + d0[YAW_RATE] * a21) / det
-    if abs(speed * r) > limit:
+    state[YAW_RATE] = (-d0[YAW_RATE] * a22 + d0[SLIP] * a12) / det
+    state[SLIP] = (-d0[SLIP] * a11 + d0[YAW_RATE] * a21) / det
+    if abs(speed * state[YAW_RATE]) > limit:
         # at the limit (the linear solution asks both axles for the same share of grip)
-        side = math.copysign(1.0, speed * r)
+        side = math.copysign(1.0, speed * state[YAW_RATE])
         r = side * limit / speed
         lf, lr = p[_LF], p[_LR]
         front_edge = steer - lf * r / speed - side / p[_CSF]     # slip at which each axle reaches it
         rear_edge = lr * r / speed - side / p[_CSR]
-        beta = min(front_edge, rear_edge) if side > 0 else max(front_edge, rear_edge)
-    return x, y, steer, speed, yaw, r, beta
+        state[YAW_RATE] = r
+        state[SLIP] = min(front_edge, rear_edge) if side > 0 else max(front_edge, rear_edge)
+    return state

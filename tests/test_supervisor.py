@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import pickle
 import subprocess
 import sys
 import time
@@ -52,16 +51,6 @@ def test_a_safe_action_passes(ring):
     steer = math.atan(sup.vehicle.wheelbase / 2.3)                # the ring's own curvature
     d = sup.check(pose, 2.0, steer, steer)
     assert (d.action, d.intervened, d.emergency, d.reason) == (steer, False, False, "safe")
-
-
-def test_a_pickled_supervisor_decides_as_the_original(ring):
-    """`check` keeps the compiled decision it found; a pickled copy finds its own."""
-    track, kernel = ring
-    sup = Supervisor(kernel, track)
-    pose = _on_ring(0.0, 2.3)
-    sup.check(pose, 2.0, 0.0, 0.1)
-    twin = pickle.loads(pickle.dumps(sup))
-    assert twin.check(pose, 2.0, 0.1, -0.3) == sup.check(pose, 2.0, 0.1, -0.3)
 
 
 def test_an_unsafe_action_gets_pure_pursuit(ring):

@@ -50,7 +50,7 @@ from shared.collision import collides_at, map_frame
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE,
-                                  VehicleParams, held, held_until_contact, param_tuple, steady)
+                                  VehicleParams, hold, hold_until_contact, steady_state)
 from vehicle.pure_pursuit import LOOKAHEAD, RACE_GAIN, RACE_LEAD, RACE_LOOKAHEAD, profile_speed, pure_pursuit
 
 @dataclass(frozen=True)
@@ -93,22 +93,13 @@ REASONS = ("safe", "pure-pursuit", "mode", "emergency", "no-safe-mode")
 _SAFE, _PURE_PURSUIT, _MODE, _EMERGENCY, _NO_SAFE_MODE = range(5)
 
 
-def _decision(action: float, code: int, speed: float) -> Decision:
-    """`Decision(...)` for a reason code, filled without the frozen dataclass's per-field
-    `object.__setattr__` (a tenth of a fixed-speed check)."""
-    d = object.__new__(Decision)
-    d.__dict__.update(action=action, intervened=code != _SAFE, emergency=code >= _EMERGENCY, reason=REASONS[code],
-                      speed=speed)
-    return d
-
-
 @numba.njit(cache=True)
-def _start_state(q, x, y, yaw, speed, steer, yaw_rate, slip, carried):
-    """The model state (a tuple) a decision starts from: steady cornering, or the yaw rate
-    and slip the last decision predicted (`q`: `param_tuple`'s parameters)."""
-    state = steady(x, y, yaw, speed, steer, q)
+def _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried):
+    """The model state a decision starts from: steady cornering, or the yaw rate and slip
+    the last decision predicted."""
+    state = steady_state(x, y, yaw, speed, steer, p)
     if carried:
-        return state[X], state[Y], state[STEER], state[SPEED], state[YAW], yaw_rate, slip
+        state[YAW_RATE], state[SLIP] = yaw_rate, slip
     return state
 
 
@@ -124,7 +115,7 @@ _MAX_SLIP = 0.2
 
 
 @numba.njit(cache=True)
-def _in_kernel(lut, dist, res, frame, s, target, q, dt, n, integrator, sweep):
+def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
     """Is the car in state `s` safe by the kernel?  A kernel state at its speed (looked up
     at the level at or above it); or, for a racing kernel's car between two levels, one
     whose braking to the level below, steering `target`, is clear of walls and ends a
@@ -141,60 +132,63 @@ def _in_kernel(lut, dist, res, frame, s, target, q, dt, n, integrator, sweep):
             below = i
     if below < 0 or below == levels.shape[0] - 1:
         return False           # under the lowest level (looked up there already), or above the top
-    t, clear = held_until_contact(s, target, levels[below] - _UNDERSHOOT, q, dt, 2 * n, integrator, dist, res, frame)
-    return clear and contains(lut, t[X], t[Y], t[YAW], t[STEER], t[SPEED])
+    t = s.copy()
+    if not hold_until_contact(t, target, levels[below] - _UNDERSHOOT, p, dt, 2 * n, integrator, dist, res, frame):
+        return False
+    return contains(lut, t[X], t[Y], t[YAW], t[STEER], t[SPEED])
 
 
 @numba.njit(cache=True)
-def _safe_under(lut, dist, res, frame, state, target, speed, q, dt, n, periods, integrator, sweep, max_slip=np.inf):
+def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep,
+                first, max_slip=np.inf):
     """Holding (steering `target`, `speed`) for `periods` periods, is the car safe: in the
     kernel after each period (fixed-speed), or, with `sweep` (racing), clear of walls at
     every physics step, its slip angle at most `max_slip` at the end of each period, and
     in the kernel at the end (a racing kernel promises the ends of its 0.2 s periods, not
-    the states between)?  Returns (safe, the state after the first period)."""
-    s = first = state
+    the states between)?  The state after the first period is left in `first`."""
+    first[:] = state
+    s = first
     for k in range(periods):
+        if k == 1:
+            s = first.copy()
         if sweep:
-            s, clear = held_until_contact(s, target, speed, q, dt, n, integrator, dist, res, frame)
-            if k == 0:
-                first = s
-            if not clear or abs(s[SLIP]) > max_slip:
-                return False, first
-            if k == periods - 1 and not _in_kernel(lut, dist, res, frame, s, target, q, dt, n, integrator, sweep):
-                return False, first
+            if not hold_until_contact(s, target, speed, p, dt, n, integrator, dist, res, frame):
+                return False
+            if abs(s[SLIP]) > max_slip:
+                return False
+            if k == periods - 1 and not _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
+                return False
         else:
-            s = held(s, target, speed, q, dt, n, integrator)
-            if k == 0:
-                first = s
+            hold(s, target, speed, p, dt, n, integrator)
             if not contains(lut, s[X], s[Y], s[YAW], s[STEER], s[SPEED]):
-                return False, first
-    return True, first
+                return False
+    return True
 
 
 @numba.njit(cache=True)
-def _safe(lut, dist, res, frame, state, target, speed, q, q_low, dt, n, periods, integrator, sweep, max_slip=np.inf):
-    """`_safe_under` by the model, and, racing, by the model with less grip (`q_low`) as
-    well: an action is safe only if it is safe on both tyres.  Returns (safe, the model's
-    state after the first period)."""
-    ok, first = _safe_under(lut, dist, res, frame, state, target, speed, q, dt, n, periods, integrator, sweep, max_slip)
-    if ok and sweep:
-        ok = _safe_under(lut, dist, res, frame, state, target, speed, q_low, dt, n, periods, integrator, sweep,
-                         max_slip)[0]
-    return ok, first
+def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+          max_slip=np.inf):
+    """`_safe_under` by the model, and, racing, by the model with less grip (`p_low`) as
+    well: an action is safe only if it is safe on both tyres (the state after the first
+    period, in `first`, is the model's)."""
+    if not _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
+                       max_slip):
+        return False
+    return not sweep or _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
+                                    sweep, np.empty_like(first), max_slip)
 
 
 @numba.njit(cache=True)
-def _recovery_score(lut, dist, res, frame, state, target, speed, q, dt, n, periods, integrator, sweep):
+def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep):
     """Lower is better: the period at which holding (`target`, `speed`) gets back into the
     kernel, or past `periods` less the periods it stays clear of walls."""
-    s = state
+    s = state.copy()
     for k in range(periods):
         if sweep:
-            s, clear = held_until_contact(s, target, speed, q, dt, n, integrator, dist, res, frame)
-            if not clear:
+            if not hold_until_contact(s, target, speed, p, dt, n, integrator, dist, res, frame):
                 return 2 * periods - k
         else:
-            s = held(s, target, speed, q, dt, n, integrator)
+            hold(s, target, speed, p, dt, n, integrator)
         if contains(lut, s[X], s[Y], s[YAW], s[STEER], s[SPEED]):
             return k
         if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
@@ -216,26 +210,24 @@ def _fallback(x, y, yaw, speed, route, hint, p):
 
 
 @numba.njit(cache=True)
-def _choose(lut, dist, res, frame, route, hint, q, q_low, modes, speeds, steer_per_speed, brake, state, action,
-            speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods):
+def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, action,
+            speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first):
     """(applied steering, speed target, reason code, the fallback's new hint, whether the
-    action was checked for all `periods`, the state one period after the applied action)
-    for the car in `state`.  `speeds` are the speed targets a mode may take (the fixed
-    speed alone, or 0 and the racing levels); `steer_per_speed` weighs a speed difference
-    against a steering one when ordering modes by nearness to the fallback; `brake` is the
-    emergency's speed target; `plan` the last decision's (steering, speed, periods of its
-    check still ahead)."""
+    action was checked for all `periods`) for the car in `state`; `first` is left holding
+    the state one period after the applied action.  `speeds` are the speed targets a mode
+    may take (the fixed speed alone, or 0 and the racing levels); `steer_per_speed` weighs
+    a speed difference against a steering one when ordering modes by nearness to the
+    fallback; `brake` is the emergency's speed target; `plan` the last decision's
+    (steering, speed, periods of its check still ahead)."""
     x, y, yaw, steer = state[X], state[Y], state[YAW], state[STEER]
     # fixed-speed: only from a kernel state; racing: any action whose whole prediction is
     # checked, since between the ends of its periods the car is not expected to be in it
     # (whether it is, is asked only to name an emergency)
     may = sweep or contains(lut, x, y, yaw, steer, state[SPEED])
-    if may and agent_ok:
-        ok, first = _safe(lut, dist, res, frame, state, action, speed_target, q, q_low, dt, n, periods, integrator,
-                          sweep, _MAX_SLIP)
-        if ok:
-            return action, speed_target, _SAFE, hint, True, first
-    pp, pp_speed, hint = _fallback(x, y, yaw, state[SPEED], route, hint, q)
+    if may and agent_ok and _safe(lut, dist, res, frame, state, action, speed_target, p, p_low, dt, n, periods,
+                                  integrator, sweep, first, _MAX_SLIP):
+        return action, speed_target, _SAFE, hint, True
+    pp, pp_speed, hint = _fallback(x, y, yaw, state[SPEED], route, hint, p)
     # racing: the fallback and the modes change speed by at most a level per decision, as
     # the kernel's modes do (a target far above the car's speed is full throttle in a turn)
     lo_v, hi_v = 0.0, np.inf
@@ -246,10 +238,10 @@ def _choose(lut, dist, res, frame, route, hint, q, q_low, modes, speeds, steer_p
                 cur = j
         lo_v, hi_v = speeds[max(cur - 1, 1)], speeds[min(cur + 1, speeds.shape[0] - 1)]
         pp_speed = min(pp_speed, hi_v)
+    if may and _safe(lut, dist, res, frame, state, pp, pp_speed, p, p_low, dt, n, periods, integrator, sweep,
+                     first):
+        return pp, pp_speed, _PURE_PURSUIT, hint, True
     if may:
-        ok, first = _safe(lut, dist, res, frame, state, pp, pp_speed, q, q_low, dt, n, periods, integrator, sweep)
-        if ok:
-            return pp, pp_speed, _PURE_PURSUIT, hint, True, first
         m = modes.shape[0]
         cost = np.empty(m * speeds.shape[0])
         for j in range(speeds.shape[0]):
@@ -263,48 +255,46 @@ def _choose(lut, dist, res, frame, route, hint, q, q_low, modes, speeds, steer_p
             if not np.isfinite(cost[k]):
                 break
             target, v = modes[k % m], speeds[k // m]
-            ok, first = _safe(lut, dist, res, frame, state, target, v, q, q_low, dt, n, periods, integrator, sweep)
-            if ok:
-                return target, v, _MODE, hint, True, first
+            if _safe(lut, dist, res, frame, state, target, v, p, p_low, dt, n, periods, integrator, sweep,
+                     first):
+                return target, v, _MODE, hint, True
         # racing: the last decision's action for what is left of its checked periods, to
         # the kernel state its check ended in (where the kernel promises a mode)
-        if sweep and plan[2] > 0:
-            ok, first = _safe(lut, dist, res, frame, state, plan[0], plan[1], q, q_low, dt, n, int(plan[2]),
-                              integrator, sweep)
-            if ok:
-                return plan[0], plan[1], _MODE, hint, False, first
+        if sweep and plan[2] > 0 and _safe(lut, dist, res, frame, state, plan[0], plan[1], p, p_low, dt, n,
+                                           int(plan[2]), integrator, sweep, first):
+            return plan[0], plan[1], _MODE, hint, False
     # emergency: the best way back, braking as hard as a racing car can (a car stopped
     # outside the kernel may also move on at the lowest level)
     best, best_v = pp, brake
-    best_score = _recovery_score(lut, dist, res, frame, state, pp, brake, q, dt, n, recovery_periods, integrator,
+    best_score = _recovery_score(lut, dist, res, frame, state, pp, brake, p, dt, n, recovery_periods, integrator,
                                  sweep)
     creep = 2 if sweep and state[SPEED] < speeds[1] else 1
     for c in range(creep):
         v = brake if c == 0 else speeds[1]
         for j in np.argsort(np.abs(modes - pp), kind="mergesort"):
-            score = _recovery_score(lut, dist, res, frame, state, modes[j], v, q, dt, n, recovery_periods,
+            score = _recovery_score(lut, dist, res, frame, state, modes[j], v, p, dt, n, recovery_periods,
                                     integrator, sweep)
             if score < best_score:
                 best, best_v, best_score = modes[j], v, score
-    first = held(state, best, best_v, q, dt, n, integrator)
-    inside = _in_kernel(lut, dist, res, frame, state, steer, q, dt, n, integrator, sweep) if sweep else may
-    return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False, first
+    first[:] = state
+    hold(first, best, best_v, p, dt, n, integrator)
+    inside = _in_kernel(lut, dist, res, frame, state, steer, p, dt, n, integrator, sweep) if sweep else may
+    return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
 
 
 @numba.njit(cache=True)
-def _decide(lut, dist, res, frame, route, p, p_low, modes, speeds, steer_per_speed, brake, dt, n, periods, integrator,
-            sweep, recovery_periods, hint, x, y, yaw, speed, steer, yaw_rate, slip, carried, action, speed_target,
-            agent_ok, plan):
+def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, x, y, yaw, speed,
+            steer, yaw_rate, slip, carried, action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep,
+            recovery_periods):
     """One whole decision: the model state now, the choice, and the yaw rate and slip the
     model expects one period later (for the next decision).  Returns (applied steering,
-    speed target, reason code, hint, checked for all periods, yaw rate, slip).  The
-    arguments that stay the same from call to call come first (`Supervisor._static`)."""
-    q = param_tuple(p)
-    state = _start_state(q, x, y, yaw, speed, steer, yaw_rate, slip, carried)
+    speed target, reason code, hint, checked for all periods, yaw rate, slip)."""
+    state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
-    applied, v, code, hint, full, first = _choose(lut, dist, res, frame, route, hint, q, param_tuple(p_low), modes,
-                                                  speeds, steer_per_speed, brake, state, action, speed_target,
-                                                  agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods)
+    first = np.empty_like(state)
+    applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
+                                           steer_per_speed, brake, state, action, speed_target, agent_ok, plan, dt,
+                                           n, periods, integrator, sweep, recovery_periods, first)
     return applied, v, code, hint, full, first[YAW_RATE], first[SLIP]
 
 
@@ -314,38 +304,33 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
     """Per action: would `_decide` let it through from this state, the heading off by its
     `yaw_offsets` entry?  The decision's first branch alone.  `firsts[i]` is left holding
     the model's state one period after action i, where it was let through."""
-    q, q_low = param_tuple(p), param_tuple(p_low)
     out = np.zeros(actions.shape[0], dtype=np.bool_)
     for i in range(actions.shape[0]):
+        first = firsts[i]
         h = yaw + yaw_offsets[i]
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
             continue
-        state = _start_state(q, x, y, h, speed, steer, yaw_rate, slip, carried)
+        state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
         if sweep or contains(lut, x, y, h, steer, speed):
-            ok, first = _safe(lut, dist, res, frame, state, actions[i], speed_targets[i], q, q_low, dt, n, periods,
-                              integrator, sweep, _MAX_SLIP)
-            out[i] = ok
-            if ok:
-                for j in range(STATE_SIZE):
-                    firsts[i, j] = first[j]
+            out[i] = _safe(lut, dist, res, frame, state, actions[i], speed_targets[i], p, p_low, dt, n, periods,
+                           integrator, sweep, first, _MAX_SLIP)
     return out
 
 
 @numba.njit(cache=True)
-def _progress(lut, path, arc, hint, p, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, speed_target, dt,
-              n, integrator, lookahead, periods, heading_margin):
+def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods,
+              heading_margin):
     """Per action: centerline progress (m) after holding it one period, then following
     pure pursuit for `periods` more, the rollout cut short where the car leaves the
     kernel or would leave it were its heading `heading_margin` off; less the same for pure
     pursuit's own action."""
-    q = param_tuple(p)
-    state = _start_state(q, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     length = arc[path.shape[0]]
     s0, hint, _ = project(state[X], state[Y], path, arc, hint, PROJECT_WINDOW)
     pp, _ = pure_pursuit(state[X], state[Y], state[YAW], path, arc, hint, lookahead, p[3] + p[4], p[9])
     out = np.empty(actions.shape[0] + 1)
     for i in range(actions.shape[0] + 1):
-        s = held(state, actions[i] if i < actions.shape[0] else pp, speed_target, q, dt, n, integrator)
+        s = state.copy()
+        hold(s, actions[i] if i < actions.shape[0] else pp, speed_target, p, dt, n, integrator)
         h = hint
         for _ in range(periods):
             if not (contains(lut, s[X], s[Y], s[YAW], s[STEER])
@@ -353,7 +338,7 @@ def _progress(lut, path, arc, hint, p, x, y, yaw, speed, steer, yaw_rate, slip, 
                     and contains(lut, s[X], s[Y], s[YAW] + heading_margin, s[STEER])):
                 break
             u, h = pure_pursuit(s[X], s[Y], s[YAW], path, arc, h, lookahead, p[3] + p[4], p[9])
-            s = held(s, u, speed_target, q, dt, n, integrator)
+            hold(s, u, speed_target, p, dt, n, integrator)
         ds = project(s[X], s[Y], path, arc, h, PROJECT_WINDOW)[0] - s0
         out[i] = (ds + length / 2) % length - length / 2       # across the start line either way
     return out[:-1] - out[-1]
@@ -415,17 +400,7 @@ class Supervisor:
                 path, arc, profile = race
                 self._route = (path, arc, np.minimum(profile, levels[-1]), config.race_lookahead, config.race_gain,
                                config.race_lead, 0.0)
-        # `_decide`'s arguments that stay the same from check to check
-        self._static = (kernel.lut, self._dist, track.resolution, self._frame, self._route, self._p, self._p_low,
-                        self._modes, self._speeds, self._steer_per_speed, self._brake, config.physics_dt, self._n,
-                        self._periods, self._integrator, self.racing, config.recovery_periods)
-        self._decide = None
         self.reset()
-
-    def __getstate__(self) -> dict:
-        """A pickled copy finds its own compiled overload: the one found here is this
-        process's."""
-        return {**self.__dict__, "_decide": None}
 
     @property
     def speed(self) -> float:
@@ -453,12 +428,7 @@ class Supervisor:
         (a bare steering angle holds the car's speed).  A non-finite steering angle is 0
         (a broken agent is just unsafe, never a crash of the loop); under a racing kernel a
         non-finite action is never let through."""
-        if isinstance(action, (float, int)):
-            steer, target = float(action), speed
-        elif type(action) is tuple and len(action) == 2 and isinstance(action[0], (float, int)) \
-                and isinstance(action[1], (float, int)):         # (steering, speed): no array needed
-            steer, target = float(action[0]), float(action[1])
-        elif np.ndim(action) == 0:
+        if isinstance(action, (float, int)) or np.ndim(action) == 0:
             steer, target = float(action), speed
         else:
             steer, target = (float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)[:2])
@@ -468,27 +438,25 @@ class Supervisor:
         return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
 
     def check(self, pose: tuple[float, float, float], speed: float, steering: float, action) -> Decision:
-        x, y, yaw = pose
-        speed = float(speed)
-        steer, target, ok = self._targets(action, speed)
+        x, y, yaw = (float(v) for v in pose)
+        steer, target, ok = self._targets(action, float(speed))
         # A localiser reports pose, speed and steering but not yaw rate or slip: those come
         # from the last decision's prediction (exact when the car is the model), or, after a
         # reset, the values of steady cornering.
+        cfg = self.config
         self._last_start = self._carried
-        args = (*self._static, self.hint, float(x), float(y), float(yaw), speed, float(steering), *self._carried, steer,
-                target, ok, self._plan)
-        if self._decide is None:
-            # the compiled overload for these argument types, called from now on without the
-            # dispatcher's per-call typing of ~30 arguments (a third of a fixed-speed check):
-            # each argument keeps its type from check to check (floats, bools and ints as
-            # converted here, the rest fixed above)
-            self._decide = _decide.compile(tuple(numba.typeof(a) for a in args))
-        applied, v, code, self.hint, full, r, b = self._decide(*args)
+        applied, v, code, self.hint, full, r, b = _decide(
+            self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,
+            self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake, x, y, yaw, float(speed),
+            float(steering),
+            *self._carried, steer, target, ok, self._plan, cfg.physics_dt, self._n, self._periods, self._integrator,
+            self.racing, cfg.recovery_periods)
         self._carried = (r, b, True)
         # what is left of the applied action's check after this period (racing: the fallback
         # of the next decision)
-        self._plan = (applied, v, self._periods - 1 if full else max(self._plan[2] - 1, 0))
-        return _decision(applied, code, v)
+        self._plan = (float(applied), float(v), self._periods - 1 if full else max(int(self._plan[2]) - 1, 0))
+        return Decision(action=float(applied), intervened=code != _SAFE, emergency=code >= _EMERGENCY,
+                        reason=REASONS[code], speed=float(v))
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):
@@ -538,11 +506,11 @@ class Supervisor:
             raise ValueError("progress_gain steers at one speed; a racing kernel's labels are not built yet")
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
+        state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)
         periods = max(0, int(round(seconds / cfg.horizon)) - 1)
-        return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, x, y, yaw,
-                         float(speed), float(steering), *self._last_start, np.asarray(actions, np.float64),
-                         self.speed, cfg.physics_dt, self._n, self._integrator, cfg.lookahead, periods,
-                         float(heading_margin))
+        return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
+                         np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
+                         cfg.lookahead, periods, float(heading_margin))
 
 
 def supervisor_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,

@@ -58,7 +58,6 @@ class SupervisedEnv(gymnasium.Wrapper):
         self._low = float(np.asarray(env.action_space.low).reshape(-1)[0])
         self._high = float(np.asarray(env.action_space.high).reshape(-1)[0])
         self._state: dict | None = None          # the last info: where the car is now
-        self._racing = supervisor.racing
         self.interventions = self.collisions = 0
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -76,24 +75,25 @@ class SupervisedEnv(gymnasium.Wrapper):
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
         agent = steering_of(action, self._low, self._high)
-        if self._racing:                    # (steering, speed): the supervisor governs both
+        if self.supervisor.racing:          # (steering, speed): the supervisor governs both
             agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
-        d = self.supervisor.check(s["pose"], s["speed"], s["steering"], agent)
-        applied = (d.action, d.speed) if self._racing else d.action
-        obs, reward, terminated, truncated, info = self.env.step(np.array(applied, ndmin=1))
+        d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent)
+        applied = np.array([d.action, d.speed] if self.supervisor.racing else [d.action])
+        obs, reward, terminated, truncated, info = self.env.step(applied)
         if self.reward_mode == "supervised":
             reward = 0.0
         elif self.reward_mode == "racing":
             reward = info["progress_m"] - s["progress_m"]
         if info["collision"]:                    # (the supervisor's model is not the car: rare, not never)
             reward = -1.0
-            self.collisions += 1
         if d.intervened:
             reward, terminated = self.intervention_reward, True
             self.interventions += 1
+        self.collisions += bool(info["collision"])
         self._state = info
-        info = {**info, "agent_action": agent, "applied_action": applied, "intervened": d.intervened,
+        info = {**info, "agent_action": agent, "applied_action": (d.action, d.speed) if self.supervisor.racing
+                else d.action, "intervened": d.intervened,
                 "emergency": d.emergency, "reason": d.reason}
         return obs, float(reward), bool(terminated), bool(truncated), info
 
