@@ -37,11 +37,13 @@ class ActionRange:
         return 1 if self.speeds is None else 2
 
     def to_car(self, u):
-        u = np.asarray(u).reshape(-1)
+        """One action (steering float, or a (steering, speed) array); a racing policy's
+        rows of u give rows of actions."""
         if self.speeds is None:
-            return float(self.scale * u[0])      # (in u's precision, as the car always has)
+            return float(self.scale * np.asarray(u).reshape(-1)[0])      # (in u's precision, as the car always has)
         lo, hi = self.speeds
-        return np.array([self.scale * float(u[0]), lo + (hi - lo) * (float(u[1]) + 1.0) / 2.0])
+        u = np.asarray(u, np.float64)
+        return np.stack([self.scale * u[..., 0], lo + (hi - lo) * (u[..., 1] + 1.0) / 2.0], axis=-1)
 
     def to_unit(self, action) -> np.ndarray:
         """The inverse of `to_car`: (dim,) float64."""

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kernels.params import KernelParams
 from shared.track import Track
 
 MAPS_DIR = Path(__file__).resolve().parents[2] / "shared" / "maps"
@@ -35,6 +36,17 @@ def ring_track(outer: float = 6.0, inner: float = 4.2, resolution: float = 0.05)
     center = np.column_stack([radius * np.cos(a - np.pi / 2), radius * np.sin(a - np.pi / 2)])
     widths = np.full((len(a), 2), 0.5 * (outer - inner))
     return Track("ring", free, resolution, (-half, -half, 0.0), center, widths)
+
+
+# small and quick: two levels on a coarse grid (the default racing kernel has five, 17 modes)
+SMALL_RACE = KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=(2.0, 3.5))
+
+
+def race_ring() -> Track:
+    """A small ring whose raceline is its centerline at 3 m/s (racing supervisor tests)."""
+    ring = ring_track(3.0, 1.6)
+    return Track("ring-race", ring.free, ring.resolution, ring.origin, ring.centerline, ring.widths,
+                 raceline=ring.centerline, raceline_speed=np.full(len(ring.centerline), 3.0))
 
 
 # A scenario test decorated with this runs twice over: `bars` False in the default suite,

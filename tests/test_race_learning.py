@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kernels import KernelParams, build_kernel
+from kernels import build_kernel
 from learner.config import TrainConfig
 from learner.inline import train_inline
 from learner.replay import ReplayAdder, ReplayBuffer
@@ -24,7 +24,7 @@ from shared.messages import ExperienceBatch
 from shared.policy import (RACE_OBS_SIZE, ActionRange, NumpyPolicy, PolicyWeights, layer_names, load_policy,
                            mlp_architecture, save_policy)
 from shared.track import Track
-from tests.conftest import ring_track
+from tests.conftest import SMALL_RACE, race_ring
 from vehicle.actor import Actor, ActorConfig
 from vehicle.actor_node import untrained_policy
 from vehicle.sim import SimCar
@@ -33,14 +33,13 @@ from vehicle.supervisor import Supervisor
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDS = (2.0, 3.5)
-SMALL = KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=SPEEDS)
+SMALL = SMALL_RACE
 
 
 @pytest.fixture(scope="module")
 def ring_race():
-    ring = ring_track(3.0, 1.6)
-    track = Track("ring-race", ring.free, ring.resolution, ring.origin, ring.centerline, ring.widths,
-                  raceline=ring.centerline, raceline_speed=np.full(len(ring.centerline), 3.0))
+    """The racing ring and its small racing kernel."""
+    track = race_ring()
     return track, build_kernel(track, SMALL)
 
 

@@ -23,18 +23,15 @@ from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
 from vehicle.supervisor import Supervisor
-from tests.conftest import ring_track
+from tests.conftest import SMALL_RACE, race_ring
 
-# small and quick: two levels on a coarse grid (the default racing kernel has five, 17 modes)
-SMALL = KernelParams.race(cells_per_m=20, headings=32, modes=5, speeds=(2.0, 3.5))
+SMALL = SMALL_RACE
 
 
 @pytest.fixture(scope="module")
 def ring_race():
-    """A ring whose raceline is its centerline at 3 m/s, and its small racing kernel."""
-    ring = ring_track(3.0, 1.6)
-    track = Track("ring-race", ring.free, ring.resolution, ring.origin, ring.centerline, ring.widths,
-                  raceline=ring.centerline, raceline_speed=np.full(len(ring.centerline), 3.0))
+    """The racing ring and its small racing kernel."""
+    track = race_ring()
     return track, build_kernel(track, SMALL)
 
 

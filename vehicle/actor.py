@@ -150,7 +150,8 @@ class Actor:
         self.stats = ActorStats()
         self._next_policy: NumpyPolicy | None = None
         self._pending: _Pending | None = None
-        self._predictor = None          # the predicted labels' (made on first use)
+        self._predictor = (PredictedTransitions(supervisor.track)
+                           if supervisor is not None and self.policy.racing and config.predicted_labels else None)
 
     # ----------------------------------------------------------------- policy
     def set_policy(self, policy: NumpyPolicy | PolicyWeights) -> None:
@@ -272,8 +273,6 @@ class Actor:
     def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray) -> None:
         """Accepted racing candidates as transitions to their predicted next states."""
         cfg = self.config
-        if self._predictor is None:
-            self._predictor = PredictedTransitions(self.supervisor.track)
         r = self.policy.range
         nxt = self._predictor.observations(states, r.speeds[1], r.scale)
         reward = (self._predictor.progress(sensors.pose, states) - cfg.progress_floor_m) * cfg.progress_per_m
@@ -293,7 +292,7 @@ class Actor:
             r = self.policy.range
             u = np.concatenate([r.to_unit(action) + self.rng.normal(0.0, cfg.counterfactual_spread, (near, 2)),
                                 self.rng.uniform(-1.0, 1.0, (k - near, 2))])
-            return np.array([r.to_car(row) for row in np.clip(u, -1.0, 1.0)])
+            return r.to_car(np.clip(u, -1.0, 1.0))
         scale = self.policy.scale
         candidates = np.concatenate([action + self.rng.normal(0.0, cfg.counterfactual_spread * scale, near),
                                      self.rng.uniform(-scale, scale, k - near)])
