@@ -2,20 +2,17 @@
 
     run_actor(platform, actor, adder, policies, LoopConfig(period_s=0.1), stop)
 
-The car, the simulated cars of `viable train --sim` and `viable train --sim --inline`
-all run it; they differ only behind its seams (docs/design.md §3):
-- `adder(transition)`, never blocking: the experience sender over Zenoh, the learner's
-  store in one process;
-- `policies.take()`, never blocking: the policy subscriber, or `LatestPolicy`;
-and in the pacing: `period_s` 0.1 s on the car, less for a faster simulator, 0 for none
-(the in-process learner's updates then interleave deterministically, in `on_step`).
+The car and both `viable train --sim` modes run it, differing only behind its seams
+(docs/design.md §3): `adder(transition)` (the Zenoh experience sender, or the learner's
+store in one process) and `policies.take()` (the policy subscriber, or `LatestPolicy`),
+neither blocking; and in the pacing: 0.1 s on the car, 0 for none (the in-process
+learner's updates then interleave deterministically, in `on_step`).
 
-While the platform holds the car (`sensors().info["stop"]`: the watchdog saw a stale
-scan or pose, a jump, an overrun) the actor does not act: speed 0, the episode ends,
-nothing is recorded.  A crashed car (the baseline's) is put back by `reset`.  A
-simulated car faster than real time may be flow-controlled (`flow_window` > 0 and an
-`in_flight` count): after a step it pauses while more than the window of its
-transitions are not yet stored at the learner; a real car's clock never waits (0).
+While the platform holds the car (`sensors().info["stop"]`: a stale scan or pose, a
+jump, an overrun) the actor does not act: speed 0, the episode ends, nothing is
+recorded.  A simulated car faster than real time may pause after a step while more
+than `flow_window` of its transitions are not yet stored at the learner; a real car's
+clock never waits.
 """
 
 from __future__ import annotations
@@ -77,7 +74,7 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
     returns the run's figures.  `reset` puts a crashed car back (the simulator)."""
     stop = stop if stop is not None else threading.Event()
     actor.adder = adder
-    _warm_up(platform, actor)
+    actor.warm_up(platform.sensors())                 # numba's first calls load (or compile) code: before the clock
     paced = config.period_s > 0
     periods, overruns = [], 0                         # ms between control steps; deadlines missed
     flow_waits, flow_wait_s = 0, 0.0                  # pauses for the learner (flow control) and their time
@@ -149,16 +146,15 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
             "flow_waits": flow_waits, "flow_wait_s": round(flow_wait_s, 3)}
 
 
+def percentiles(values, empty=None) -> dict:
+    """p50 and p99 of `values`, rounded to 0.01 (each `empty` when there are none)."""
+    if len(values) == 0:
+        return {"p50": empty, "p99": empty}
+    return {f"p{q}": round(float(np.percentile(values, q)), 2) for q in (50, 99)}
+
+
 def _period_summary(periods: list, overruns: int) -> dict:
-    p = np.asarray(periods) if periods else np.zeros(1)
-    return {"p50": round(float(np.percentile(p, 50)), 2), "p99": round(float(np.percentile(p, 99)), 2),
-            "max": round(float(p.max()), 2), "overruns": overruns}
-
-
-def _warm_up(platform, actor: Actor) -> None:
-    """Call what the loop calls once before the clock starts (numba loads compiled code
-    on first use, and compiles it where nothing is cached yet: seconds)."""
-    actor.warm_up(platform.sensors())
+    return percentiles(periods, 0.0) | {"max": round(max(periods, default=0.0), 2), "overruns": overruns}
 
 
 def _wait_for_learner(in_flight: Callable[[], int], window: int, stop: threading.Event) -> float:

@@ -26,7 +26,7 @@ from shared.keys import CarKeys
 from shared.messages import Telemetry
 from shared.policy import PolicyWeights
 from vehicle.actor import Actor, ActorStep
-from vehicle.actor_loop import LoopConfig, OnStep, run_actor
+from vehicle.actor_loop import LoopConfig, OnStep, percentiles, run_actor
 from vehicle.experience_sender import ExperienceSender
 from vehicle.platform import Sensors
 from vehicle.policy_subscriber import PolicySubscriber
@@ -78,7 +78,7 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
             park()
         result["unacked_at_exit"] = _drain(sender, config.drain_timeout_s)
         latency = list(policies.in_use_latency_ms)
-        return result | {"weight_latency_ms": _percentiles(latency), "weight_latency_ms_all": latency,
+        return result | {"weight_latency_ms": percentiles(latency), "weight_latency_ms_all": latency,
                          "experience": sender.stats(), "policy": policies.stats(),
                          "telemetry": telemetry.stats()}
     finally:
@@ -100,37 +100,24 @@ def _drain(sender: ExperienceSender, timeout: float) -> int:
         time.sleep(0.05)
 
 
-def _percentiles(values: list) -> dict:
-    if not values:
-        return {"p50": None, "p99": None}
-    return {"p50": round(float(np.percentile(values, 50)), 2), "p99": round(float(np.percentile(values, 99)), 2)}
-
-
 def _telemetry(car: str, step: int, tick: float, sensors, s: ActorStep | None, actor: Actor,
                hold: str = "") -> Telemetry:
     """The step as viewers see it; `s` is None while the platform holds the car (`hold`
-    says why, in the record's `emergency`)."""
-    tr = s.transition if s is not None else None
+    says why, in the record's `emergency`; a racing car's speeds are then 0)."""
     applied = float(s.steering) if s is not None else float(sensors.steering)
-    emergency = hold or ("emergency" if s is not None and s.emergency else "")
-    return Telemetry(car=car, step=step, time=tick, pose=tuple(map(float, sensors.pose)),
-                     speed=float(sensors.speed), steer_agent=float(np.atleast_1d(s.agent_action)[0]) if s is not None else applied,
+    speeds = {}
+    if actor.policy.racing:         # asked for and commanded
+        speeds = ({"speed_agent": 0.0, "speed_applied": 0.0} if s is None else
+                  {"speed_agent": float(s.agent_action[1]), "speed_applied": float(s.speed)})
+    return Telemetry(car=car, step=step, time=tick, pose=tuple(map(float, sensors.pose)), speed=float(sensors.speed),
+                     steer_agent=float(np.atleast_1d(s.agent_action)[0]) if s is not None else applied,
                      steer_applied=applied, intervened=bool(s is not None and s.intervened),
                      policy_version=int(actor.policy_version),
-                     reward=float(tr.reward) if tr is not None else 0.0, laps=int(actor.stats.laps),
-                     collision=bool(sensors.info.get("collision", False)), emergency=emergency,
+                     reward=float(s.transition.reward) if s is not None and s.transition is not None else 0.0,
+                     laps=int(actor.stats.laps), collision=bool(sensors.info.get("collision", False)),
+                     emergency=hold or ("emergency" if s is not None and s.emergency else ""),
                      scan=np.asarray(sensors.ranges, np.float32), scan_angle_min=float(sensors.angle_min),
-                     scan_angle_increment=float(sensors.angle_increment),
-                     **_racing_speeds(s, actor))
-
-
-def _racing_speeds(s: ActorStep | None, actor: Actor) -> dict:
-    """A racing car's speeds, asked for and commanded (0 while held), for the telemetry."""
-    if not actor.policy.racing:
-        return {}
-    if s is None:
-        return {"speed_agent": 0.0, "speed_applied": 0.0}
-    return {"speed_agent": float(s.agent_action[1]), "speed_applied": float(s.speed)}
+                     scan_angle_increment=float(sensors.angle_increment), **speeds)
 
 
 def untrained_policy(speeds: tuple[float, float] | None = None) -> PolicyWeights:
