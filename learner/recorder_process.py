@@ -1,19 +1,11 @@
 """A `Recorder` in a process of its own, fed by the process that has the data.
 
-    recorder = RecorderProcess(track, rrd_path="RUN_DIR/recording.rrd")    # raises InputError as Recorder does
-    recorder.log_telemetry(telemetry, learner_version)   # from any thread: a bounded queue put, never blocks
-    recorder.log_learner(stored, row)
-    recorder.close()                                      # the child logs the rest, closes its sinks, exits
-
-The learner node decodes the cars' telemetry anyway (for the policy lag and the push
-timing).  Logging it to rerun in the same process made training about 20 % slower,
-although the recorder's thread used under 1 % of a core: it competes with training for
-the GIL.  So `viable learner` hands each record to a spawned child over a
-multiprocessing queue (the pickling happens on the queue's feeder thread, and only
-costs microseconds) and the child does the rerun work.  The queue is bounded: when the
-child falls behind, records are dropped and counted (`stats.dropped`), and the learner
-never waits.  `viable train --sim` and `viable view` need none of this: they subscribe
-to the telemetry over Zenoh from a process of their own.
+`viable learner` decodes the cars' telemetry anyway; logging it to rerun in its own
+process made training about 20 % slower (the recorder's thread competes with training
+for the GIL; docs/recording.md, Measured).  So each record goes to a spawned child over
+a bounded multiprocessing queue (pickled on the queue's feeder thread, in microseconds):
+when the child falls behind, records are dropped and counted (`stats.dropped`), and the
+learner never waits.
 """
 
 from __future__ import annotations
@@ -21,6 +13,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import queue as queue_module
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -54,21 +47,19 @@ class RecorderProcess:
         self.stats = RecorderProcessStats()
         self._queue = ctx.Queue(maxsize=queue_size)
         self._lock = threading.Lock()       # sent/dropped from several callers' threads
-        parent, child = ctx.Pipe(duplex=False)
-        self._results = parent
+        self._results, child = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_child, args=(track, recorder_kwargs, self._queue, child),
                                  name="viable-recorder", daemon=True)
         self._proc.start()
         child.close()
-        if not parent.poll(start_timeout_s):
+        if not self._results.poll(start_timeout_s):
             self._proc.kill()
             raise RuntimeError(f"the recorder process did not start within {start_timeout_s:.0f} s")
-        status, detail = parent.recv()
-        if status == "input-error":
-            self._proc.join(5)
-            raise InputError(*detail)
+        status, detail = self._results.recv()
         if status != "ready":
             self._proc.join(5)
+            if status == "input-error":
+                raise InputError(*detail)
             raise RuntimeError(f"the recorder process failed to start: {detail}")
         self.url = detail               # Recorder.url (where --serve listens), or None
 
@@ -81,14 +72,12 @@ class RecorderProcess:
     def _put(self, item) -> None:
         try:
             self._queue.put_nowait(item)
-            ok = True
         except queue_module.Full:
-            ok = False
-        with self._lock:
-            if ok:
-                self.stats.sent += 1
-            else:
+            with self._lock:
                 self.stats.dropped += 1
+        else:
+            with self._lock:
+                self.stats.sent += 1
 
     @property
     def pid(self) -> int | None:
@@ -102,33 +91,24 @@ class RecorderProcess:
     def close(self, timeout: float = 15.0) -> None:
         """Let the child log what it was sent and close its sinks (at most `timeout` in
         all; after that it is killed, and the file keeps what was written)."""
-        if not self._proc.is_alive() and self._proc.exitcode is not None:
-            self._finish()
-            return
-        deadline = time.monotonic() + timeout
-
-        def left() -> float:
-            return max(0.0, deadline - time.monotonic())
-
-        try:
-            self._queue.put(_STOP, timeout=timeout)
-        except queue_module.Full:
-            log.warning("recorder process: not taking records; stopping it")
-        if self._results.poll(left()):
+        if self._proc.is_alive() or self._proc.exitcode is None:     # not exited yet
+            deadline = time.monotonic() + timeout
             try:
-                status, detail = self._results.recv()
-                if status == "closed":
-                    self.stats.child = detail
-            except (EOFError, OSError):
-                pass
-        self._proc.join(max(left(), 1.0))       # it has said it closed: a moment to exit
-        if self._proc.is_alive():
-            log.warning("recorder process: did not exit; killing it")
-            self._proc.kill()
-            self._proc.join(5)
-        self._finish()
-
-    def _finish(self) -> None:
+                self._queue.put(_STOP, timeout=timeout)
+            except queue_module.Full:
+                log.warning("recorder process: not taking records; stopping it")
+            if self._results.poll(max(0.0, deadline - time.monotonic())):
+                try:
+                    status, detail = self._results.recv()
+                    if status == "closed":
+                        self.stats.child = detail
+                except (EOFError, OSError):
+                    pass
+            self._proc.join(max(deadline - time.monotonic(), 1.0))      # it has said it closed: a moment to exit
+            if self._proc.is_alive():
+                log.warning("recorder process: did not exit; killing it")
+                self._proc.kill()
+                self._proc.join(5)
         self._queue.close()
         self._queue.cancel_join_thread()    # never hang at exit on records nobody will read
         self._results.close()
@@ -142,8 +122,6 @@ class RecorderProcess:
 
 def _child(track: Track, kwargs: dict, items, results) -> None:
     """The spawned recorder: log what arrives until told to stop."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C reaches the whole group: the parent decides
     from learner.recorder import Recorder
 
