@@ -90,14 +90,17 @@ class _Car:
 class Recorder:
     """Log a run to rerun.  Sinks, any combination: an .rrd file (`rrd_path`), a viewer
     to connect to (`connect_url`, e.g. rerun+http://laptop:9876/proxy), a gRPC server
-    that late viewers connect to (`serve`; `self.url` says where)."""
+    that late viewers connect to (`serve`; `self.url` says where).  `envelope`: a racing
+    kernel's speed envelope (m/s per centerline point, `kernels.envelope.speed_envelope`),
+    drawn on the centerline in the speed colours of the cars' paths."""
 
     trail, scan_every, scan_stride = 200, 2, 2      # positions kept; a scan every 2nd step, every 2nd beam sent
 
     def __init__(self, track: Track, *, rrd_path: str | None = None, connect_url: str | None = None,
                  serve: bool = False, serve_port: int | None = None, tick_s: float = 0.1, batch_s: float = 1.0,
-                 learner_batch_s: float = 5.0, trail_every_s: float = 0.5):
+                 learner_batch_s: float = 5.0, trail_every_s: float = 0.5, envelope: np.ndarray | None = None):
         self.track = track
+        self.envelope = envelope
         self.tick_s, self.trail_every_s = tick_s, trail_every_s
         self.batch_s, self.learner_batch_s = batch_s, learner_batch_s
         self._held: dict[str, tuple[float, list]] = {}      # car (or "" for the learner) -> (since, items not sent)
@@ -230,8 +233,13 @@ class Recorder:
         rec.log("map/occupancy", rr.EncodedImage(contents=png.getvalue(), media_type="image/png", draw_order=-10),
                 static=True)
         loop = np.vstack([self.track.centerline, self.track.centerline[:1]])
-        rec.log("map/centerline", rr.LineStrips2D([self.pixels(loop[:, 0], loop[:, 1])], colors=[[150, 150, 150]],
-                                                  radii=0.5, draw_order=-5), static=True)
+        at = self.pixels(loop[:, 0], loop[:, 1])
+        rec.log("map/centerline", rr.LineStrips2D([at], colors=[[150, 150, 150]], radii=0.5, draw_order=-5),
+                static=True)
+        if self.envelope is not None:       # each centerline segment in the colour of the speed held safe there
+            rec.log("map/speed_envelope", rr.LineStrips2D(np.stack([at[:-1], at[1:]], axis=1), radii=1.2,
+                                                          colors=speed_colours(self.envelope), draw_order=-4),
+                    static=True)
         for car, state in list(self._cars.items()):
             for path, archetype in self._car_styles(car, state):
                 rec.log(path, archetype, static=True)

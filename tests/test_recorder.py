@@ -108,6 +108,23 @@ def test_unreachable_viewer_does_not_stall_the_caller(tmp_path):
     assert temporal_rows(tmp_path / "r.rrd", "/map/cars/car0/pose") == 200
 
 
+def test_a_racing_run_draws_the_kernel_speed_envelope_on_the_centerline(tmp_path):
+    track = builtin_track()
+    envelope = np.linspace(0.0, 8.0, len(track.centerline))
+    with Recorder(track, rrd_path=tmp_path / "r.rrd", envelope=envelope) as rec:
+        rec.log_telemetry(telemetry("car0", 1))
+    chunks = [c for c in RrdReader(str(tmp_path / "r.rrd")).stream() if c.entity_path == "/map/speed_envelope"]
+    assert len(chunks) == 1 and chunks[0].is_static
+    batch = chunks[0].to_record_batch()
+    strips, colours = (batch.column(f"LineStrips2D:{c}")[0].as_py() for c in ("strips", "colors"))
+    assert len(strips) == len(colours) == len(track.centerline), "a segment per centerline point"
+    rgb = [(c >> 24, (c >> 16) & 255, (c >> 8) & 255) for c in (colours[0], colours[-1])]
+    assert rgb == [(49, 54, 149), (215, 48, 39)], "0 m/s blue, 8 m/s red: the cars' path colours"
+    with Recorder(track, rrd_path=tmp_path / "plain.rrd") as rec:       # a steering run: no envelope
+        rec.log_telemetry(telemetry("car0", 1))
+    assert "/map/speed_envelope" not in read(tmp_path / "plain.rrd")[0]
+
+
 def test_a_malformed_frame_is_counted_not_fatal(tmp_path):
     with Recorder(builtin_track(), rrd_path=tmp_path / "r.rrd") as rec:
         rec.log_telemetry(Telemetry("car0", 1, 0.0, (float("nan"),), 1.0, 0.0, 0.0, False, 0))   # no pose
