@@ -1,55 +1,38 @@
 """The learner's experience link: every car's batches in, each transition stored once.
 
-    receiver = ExperienceReceiver(session, FleetKeys("lab"), sink=replay.add_batch)
-    receiver.start()
-    ...
-    receiver.close()
+It subscribes to `<root>/<fleet>/*/experience` and keeps, per car and stream (the id of
+the car's spool), which seqs are stored: seqs already stored are cut from a batch, so
+re-sends and replays are harmless.  What it lacks it pulls from the car's
+`experience/replay` queryable (the actor's spool): on a gap, when a car's actor appears
+(a restart of either side), and every `sync_every_s` for a car that sent nothing new (a
+lost last batch).  Seqs the spool no longer has are given up and counted in `skipped`,
+never waited for.
 
-It subscribes to `<root>/<fleet>/*/experience` and keeps, per car and stream (the id
-of the car's spool), which seqs are stored: everything below `next`, plus ranges above
-it that arrived out of order.  A batch's seqs that are already stored are cut away
-(re-sends and replays are harmless); the rest go to `sink` (the replay buffer), from
-one worker thread, in arrival order.  A car whose spool was wiped starts a new stream
-at seq 0, which is new data, not a repeat.
+The batches go to a `sink` on the worker thread (tests, benchmarks), or with no sink
+(the learner node) wait in an inbox that the owner's thread, which alone touches replay,
+empties with `drain(store)`.  Its acks are manual: `checkpoint_state(store)` returns the
+seq state matching what was stored, and `acknowledge(state)` follows once checkpoints
+hold it, so a learner killed between checkpoints can pull back what it lost.  Each car
+also hears, at most every `ack_every_s`, how far its experience is stored (with an
+inbox: drained, not queued): what a flow-controlled simulated car paces itself by.  The
+contract is in docs/wire.md.
 
-It pulls what it lacks from the car's `experience/replay` queryable (the actor's spool):
-  * on a gap (a batch starts above `next`): the missing range;
-  * when a car's actor appears (its liveliness token), e.g. after a restart of either side;
-  * every `sync_every_s` for a car that sent nothing new since, which finds a lost last batch.
-The reply ends with a ReplayStatus; seqs it covers that the spool no longer has (the
-spool was full, or a previous learner acknowledged them and was lost without a
-checkpoint) are given up and counted in `skipped`, never waited for forever; so are the
-known gaps of a stream the car has left behind.
-
-Two ways to take the batches:
-- a `sink` called on the worker thread (tests, benchmarks, a plain store): acks go out
-  after storing (`ack="stored"`), or when the caller says so (`ack="manual"`);
-- no sink (the learner node): the fresh batches wait in an inbox that the owner's
-  thread, which alone touches replay, empties with `drain(store)`.  Acks are manual:
-  `checkpoint_state(store)` drains and returns the seq state that matches exactly what
-  was stored, to save beside replay; `acknowledge(state)` once the checkpoints hold it,
-  so that a learner killed between checkpoints can still pull back what it lost from
-  the actors' spools.
-Either way each car also hears, at most every `ack_every_s` while its stream advances,
-how far its experience is stored (the ack's `stored`; the durable `seq` unchanged):
-what a flow-controlled simulated car paces itself by.  With an inbox that is how far
-`drain` has stored it, not how far it was queued.
-
-Zenoh callbacks only enqueue; decoding, the exactly-once bookkeeping, acks and pulls
-happen on the worker thread.  This module is torch-free.
+Zenoh callbacks only enqueue; decoding, bookkeeping, acks and pulls happen on the
+worker thread.  This module is torch-free.
 """
 
 from __future__ import annotations
 
 import bisect
 import collections
+import contextlib
 import logging
 import math
 import queue
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from typing import Callable
 
 import zenoh
 
@@ -73,25 +56,11 @@ class CarSeqs:
 
     def fresh(self, start: int, end: int) -> list[tuple[int, int]]:
         """The parts of [start, end) not stored yet."""
-        parts = []
-        cursor = max(start, self.next)
-        i = bisect.bisect_right([r[1] for r in self.above], cursor)     # first range ending after cursor
-        while cursor < end:
-            if i < len(self.above) and self.above[i][0] <= cursor:
-                cursor = self.above[i][1]                   # inside a stored range: skip it
-                i += 1
-                continue
-            stop = min(end, self.above[i][0]) if i < len(self.above) else end
-            parts.append((cursor, stop))
-            cursor = stop
-        return parts
+        return [(max(a, start), b) for a, b in self.missing(end) if b > start]
 
     def mark(self, a: int, b: int) -> None:
         """Record [a, b) (not stored before) as stored."""
-        if a == self.next:
-            self.next = b
-        else:
-            bisect.insort(self.above, [a, b])
+        bisect.insort(self.above, [a, b])
         merged = []
         for r in self.above:
             if merged and merged[-1][1] >= r[0]:
@@ -155,25 +124,22 @@ class _Stream:
 
 
 class ExperienceReceiver:
+    MAX_STREAMS = 1024
+    PULL_TIMEOUT_S, REPLAY_LIMIT = 2.0, 256     # a pull's wait for its replies; batches asked for a round
+
     def __init__(self, session: zenoh.Session, fleet: FleetKeys,
                  sink: Callable[[ExperienceBatch], None] | None = None, *,
-                 obs_dim: int | None = 20, action_dim: int | None = 1, ack: str = "stored",
-                 state: dict | None = None,
-                 cars: Iterable[str] | None = None, max_streams: int = 1024,
-                 queue_size: int = RECEIVER_QUEUE_BATCHES,
-                 pull_timeout_s: float = 2.0, sync_every_s: float = 5.0, replay_limit: int = 256,
-                 ack_every_s: float = 0.1):
-        """`sink` None: an inbox for `drain`, and manual acks (see the module docstring)."""
+                 obs_dim: int | None = 20, action_dim: int | None = 1, ack: str = "stored", state: dict | None = None,
+                 queue_size: int = RECEIVER_QUEUE_BATCHES, sync_every_s: float = 5.0, ack_every_s: float = 0.1):
+        """With a sink, acks follow what it stored (`ack="stored"`) or only `acknowledge`
+        (`ack="manual"`); with none, an inbox for `drain` and manual acks."""
         if ack not in ("stored", "manual"):
             raise ValueError(f"ack must be 'stored' or 'manual', got {ack!r}")
         self._inbox: collections.deque | None = collections.deque() if sink is None else None
         self.session, self.fleet = session, fleet
         self.sink = sink if sink is not None else self._inbox.append
         self.obs_dim, self.action_dim, self.ack_mode = obs_dim, action_dim, "manual" if sink is None else ack
-        self.only_cars = set(cars) if cars is not None else None
-        self.max_streams, self.pull_timeout_s = max_streams, pull_timeout_s
-        self.sync_every_s, self.replay_limit = sync_every_s, replay_limit
-        self.ack_every_s = ack_every_s
+        self.sync_every_s, self.ack_every_s = sync_every_s, ack_every_s
         # with an inbox: how far the owner's `drain` has stored each stream
         self._confirmed: dict[tuple[str, str], int] | None = {} if sink is None else None
         self._progress_due = 0.0                    # no progress ack is due before this (monotonic) ...
@@ -186,14 +152,11 @@ class ExperienceReceiver:
         if state:
             self.import_state(state)
         self.rejected = Rejections("experience")
-        self.queue_drops = 0
-        self.batches_received = 0
-        self.sink_errors = 0
+        self.queue_drops = self.batches_received = self.sink_errors = 0
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="experience-receiver", daemon=True)
-        self._sub = None
-        self._alive = None
+        self._sub = self._alive = None
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -208,10 +171,8 @@ class ExperienceReceiver:
     def close(self, timeout: float = 5.0) -> None:
         for entity in (self._alive, self._sub):
             if entity is not None:
-                try:
+                with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
-                except zenoh.ZError:
-                    pass
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
@@ -238,18 +199,8 @@ class ExperienceReceiver:
 
     # -- checkpoint support -------------------------------------------------------------
 
-    def export_state(self) -> dict:
-        """{car: {"current": stream, "streams": {stream: {"next", "above", "stored",
-        "skipped", "closed"}}}} (with an inbox, `checkpoint_state` pairs it with what was stored)."""
-        with self._lock:
-            out: dict = {}
-            for (car, stream), st in self.streams.items():
-                entry = out.setdefault(car, {"current": self.current.get(car, ""), "streams": {}})
-                entry["streams"][stream] = {**st.seqs.export(), "closed": st.closed}
-            return out
-
     def import_state(self, state: dict) -> None:
-        """Restore `export_state()`; ValueError if it is malformed."""
+        """Restore a `checkpoint_state()`; ValueError if it is malformed."""
         if not isinstance(state, dict):
             raise ValueError("receiver state must be a map of car -> state")
         for car, entry in state.items():
@@ -282,11 +233,16 @@ class ExperienceReceiver:
 
     def checkpoint_state(self, store: Callable[[ExperienceBatch], None]) -> dict:
         """Drain everything into `store` and return the seq state that matches what it
-        now holds (to save beside replay; `acknowledge` it once a checkpoint has it).
-        The worker waits meanwhile, so no batch is half-way between the two."""
+        now holds, to save beside replay and `acknowledge` once a checkpoint has it:
+        {car: {"current": stream, "streams": {stream: {"next", "above", "stored", "skipped",
+        "closed"}}}}.  The worker waits meanwhile, so no batch is half-way between the two."""
         with self._lock:
             self.drain(store)
-            return self.export_state()
+            out: dict = {}
+            for (car, stream), st in self.streams.items():
+                entry = out.setdefault(car, {"current": self.current.get(car, ""), "streams": {}})
+                entry["streams"][stream] = {**st.seqs.export(), "closed": st.closed}
+            return out
 
     def _stored_seq(self, key: tuple[str, str], st: "_Stream") -> int:
         """How far the stream is stored, as the progress acks say."""
@@ -294,10 +250,9 @@ class ExperienceReceiver:
         confirmed = self._confirmed
         return stored if confirmed is None else min(stored, confirmed.get(key, -1))
 
-    def acknowledge(self, state: dict | None = None) -> None:
-        """Publish acks for `state` (default: what is stored now): the actors may then
-        delete those batches from their spools."""
-        state = self.export_state() if state is None else state
+    def acknowledge(self, state: dict) -> None:
+        """Publish acks for `state` (a `checkpoint_state`): the actors may then delete
+        those batches from their spools."""
         for car, entry in state.items():
             stream = entry.get("current")
             if stream in entry["streams"]:
@@ -323,9 +278,8 @@ class ExperienceReceiver:
     def _handle(self, what: str, key_or_car: str, payload: bytes | None) -> None:
         if what == "alive":
             car = key_or_car
-            if self._serves(car):
-                stream = self.current.get(car)
-                self._pull(car, stream, self._stream(car, stream).seqs.next if stream else 0)
+            stream = self.current.get(car)
+            self._pull(car, stream, self._stream(car, stream).seqs.next if stream else 0)
             return
         key_car = self.fleet.car_of(key_or_car)
         try:
@@ -344,16 +298,11 @@ class ExperienceReceiver:
         if gaps:
             self._pull(batch.car, batch.stream, gaps[0][0], gaps[-1][1] - 1)
 
-    def _serves(self, car: str) -> bool:
-        return self.only_cars is None or car in self.only_cars
-
     def _stream(self, car: str, stream: str) -> _Stream:
         st = self.streams.get((car, stream))
         if st is None:
-            if not self._serves(car):
-                raise MessageError("car", f"car {car!r} is not served")
-            if len(self.streams) >= self.max_streams:
-                raise MessageError("stream", f"more than {self.max_streams} streams")
+            if len(self.streams) >= self.MAX_STREAMS:
+                raise MessageError("stream", f"more than {self.MAX_STREAMS} streams")
             with self._lock:
                 st = self.streams[car, stream] = _Stream(CarSeqs())
         return st
@@ -400,15 +349,15 @@ class ExperienceReceiver:
         everything its spool holds) from the car's replay queryable, store it, and give
         up on seqs the spool no longer holds."""
         key = self.fleet.car(car).experience_replay
-        for _ in range(1000):                           # a bounded number of rounds of replay_limit
-            params = f"from={first};limit={self.replay_limit}" + (f";to={last}" if last is not None else "")
+        for _ in range(1000):                           # a bounded number of rounds of REPLAY_LIMIT
+            params = f"from={first};limit={self.REPLAY_LIMIT}" + (f";to={last}" if last is not None else "")
             if stream is not None:
                 params += f";stream={stream}"
                 st = self._stream(car, stream)
                 st.last_sync = time.monotonic()
                 st.pulls += 1
             status = None
-            for reply in self.session.get(f"{key}?{params}", timeout=self.pull_timeout_s,
+            for reply in self.session.get(f"{key}?{params}", timeout=self.PULL_TIMEOUT_S,
                                           consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     continue
@@ -442,14 +391,12 @@ class ExperienceReceiver:
         """The reply covered [first, upto): what is still missing there is not in the spool."""
         st = self._stream(car, stream)
         with self._lock:
-            for a, b in st.seqs.missing(upto):
-                a = max(a, first)
-                if a < b:
-                    st.seqs.mark(a, b)
-                    st.seqs.skipped += b - a
-                    self._stored_more(st)
-                    log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
-                                "(skipped, %d so far)", car, a, b - 1, st.seqs.skipped)
+            for a, b in st.seqs.fresh(first, upto):
+                st.seqs.mark(a, b)
+                st.seqs.skipped += b - a
+                self._stored_more(st)
+                log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "
+                            "(skipped, %d so far)", car, a, b - 1, st.seqs.skipped)
 
     def _sync_idle_cars(self) -> None:
         now = time.monotonic()
@@ -467,10 +414,8 @@ class ExperienceReceiver:
     def _ack_progress(self) -> None:
         """Tell each car whose stream advanced how far it is stored, at most every
         `ack_every_s`; durable too with ack="stored", else the durable seq stays the last
-        `acknowledge` sent.  The worker calls this after every message, so it scans the
-        streams only when one may be due: a stream with news not yet told waits out its
-        `ack_every_s`; one without waits for a store (`_stored_more`) or a new
-        confirmation (`drain`)."""
+        `acknowledge` sent.  Called after every message, so it scans the streams only when
+        one may be due: after `ack_every_s`, a store (`_stored_more`) or a `drain`."""
         now = time.monotonic()
         confirmed = self._confirmed
         if now < self._progress_due and confirmed is self._progress_confirmed:
@@ -518,14 +463,12 @@ class ExperienceReceiver:
             for (car, stream), st in self.streams.items():
                 c = cars.setdefault(car, {"stream": self.current.get(car), "streams": 0, "stored": 0,
                                           "skipped": 0, "duplicates": 0, "pulls": 0})
-                c["streams"] += 1
-                for k, v in (("stored", st.seqs.stored), ("skipped", st.seqs.skipped),
+                for k, v in (("streams", 1), ("stored", st.seqs.stored), ("skipped", st.seqs.skipped),
                              ("duplicates", st.duplicates), ("pulls", st.pulls)):
                     c[k] += v
                 if stream == self.current.get(car):
                     c.update(next=st.seqs.next, above=[list(r) for r in st.seqs.above], acked=st.acked)
         return {"batches_received": self.batches_received, "queue_drops": self.queue_drops,
-                "queued": self._queue.qsize(), "sink_errors": self.sink_errors,
-                "rejected": self.rejected.as_dict(), "cars": cars,
-                "stored": sum(c["stored"] for c in cars.values()),
+                "queued": self._queue.qsize(), "sink_errors": self.sink_errors, "rejected": self.rejected.as_dict(),
+                "cars": cars, "stored": sum(c["stored"] for c in cars.values()),
                 "skipped": sum(c["skipped"] for c in cars.values())}

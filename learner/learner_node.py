@@ -2,22 +2,16 @@
 
     ExperienceReceiver -> Trainer (per-car n-step adders, replay, TD3) -> PolicyPublisher
 
-One thread trains; the receiver's worker thread only queues validated batches for the
-training thread to drain (`receiver.drain(trainer.store)`), so the replay buffer has one
-owner.  The `Trainer` is the in-process loop's too, so updates follow the same
-update-to-data ratio (`updates_per_step` per stored driven transition), and new weights
-go out every `publish_every` updates.  Checkpoints (networks, optimisers, replay, each car's seq
-state and n-step window, the policy version) are written atomically on a timer and at
-the end, the one before kept beside the latest (checkpoint.prev.pt).  Acks follow a
-checkpoint and cover only what *both* files hold (the previous checkpoint's state), so
-a car deletes experience only once two checkpoints have it: a learner killed at any
-moment resumes without losing or repeating a transition, and one whose latest file
-turns out damaged falls back to the previous one and pulls the rest from the spools.
-Between those, every 0.1 s, each car hears how far its experience is in replay (an
-ack's `stored`, as far as `drain` stored it): what a flow-controlled simulated car
-paces itself by.
-A restarted learner numbers its policies above any version a car reports running, so
-the cars, which refuse older versions, take its weights at once.
+One thread trains and alone touches replay: it drains what the receiver's worker
+queued (`receiver.drain(trainer.store)`).  The `Trainer` is the in-process loop's too,
+so updates follow the same update-to-data ratio.  Checkpoints (networks, optimisers,
+replay, each car's seq state and n-step window, the policy version) are written
+atomically on a timer, when the data stops and at the end, the one before kept
+(checkpoint.prev.pt).  Acks cover only what *both* files hold, so a learner killed at
+any moment, or whose latest file is damaged, resumes without losing or repeating a
+transition: the cars' spools still hold the rest.  A restarted learner numbers its
+policies above any version a car reports running, so the cars, which refuse older
+versions, take its weights at once.
 """
 
 from __future__ import annotations
@@ -25,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -38,8 +32,7 @@ from learner.td3 import Checkpoint, TD3Config, load_checkpoint, previous_checkpo
 from learner.trainer import Trainer
 from shared.errors import InputError
 from shared.keys import FleetKeys
-from shared.messages import (ExperienceBatch, LearnerReport, Rejections, decode_telemetry,
-                             encode_learner_stats)
+from shared.messages import LearnerReport, Rejections, decode_telemetry, encode_learner_stats
 from shared.policy import POLICY_FILE, save_policy
 
 log = logging.getLogger("viable.learner")
@@ -50,18 +43,16 @@ CHECKPOINT = "checkpoint.pt"
 @dataclass(frozen=True)
 class LearnerNodeConfig:
     td3: TD3Config = field(default_factory=TD3Config)
-    publish_every: int = 0              # updates between published policies (0: 2 x updates_per_step)
     checkpoint_every_s: float = 30.0
     checkpoint_when_quiet_s: float = 1.0    # also checkpoint (and ack) once no experience came for this long
     stats_every_s: float = 1.0
     chunk: int = 8                      # updates between looks at the inbox
     flat_out: bool = False              # train continuously, ignoring the update-to-data ratio
-    align_publish: bool = True          # time weight pushes to land just before the car's control step
     export_average: bool = True         # the final policy.npz is the averaged actor, where one is kept
 
     @property
     def publish_interval(self) -> int:
-        return self.publish_every or max(1, int(round(2 * self.td3.updates_per_step)))
+        return max(1, int(round(2 * self.td3.updates_per_step)))      # updates between published policies
 
 
 @dataclass
@@ -75,7 +66,7 @@ class LearnerNode:
     """Build with an open session; `run(stop)` trains until the event is set."""
 
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, run_dir: str | Path,
-                 config: LearnerNodeConfig = LearnerNodeConfig(), *, resume: bool = True,
+                 config: LearnerNodeConfig = LearnerNodeConfig(), *,
                  recorder=None, on_stats: Callable[[dict], None] | None = None):
         self.session, self.fleet, self.config = session, fleet, config
         self.run_dir = Path(run_dir)
@@ -85,7 +76,7 @@ class LearnerNode:
         self.fleet_version = -1             # the newest policy version a car reported running
         self.resumed_from: str | None = None
         self.checkpoint_problems: list[str] = []
-        ckpt = self._resume(self.run_dir / CHECKPOINT) if resume else None
+        ckpt = self._resume(self.run_dir / CHECKPOINT)
         self.trainer = Trainer(config.td3, ckpt)
         receiver_state = ckpt.extra.get("receiver") if ckpt is not None else None
         if ckpt is not None:
@@ -94,8 +85,7 @@ class LearnerNode:
         self.receiver = ExperienceReceiver(session, fleet, obs_dim=config.td3.obs_size,
                                            action_dim=config.td3.action_dim, state=receiver_state)
         # What the latest checkpoint holds; acknowledged once the next checkpoint holds it too.
-        stored = self.trainer.stats.stored
-        self._unacked = (receiver_state, stored) if receiver_state is not None else None
+        self._unacked = (receiver_state, self.trainer.stats.stored) if receiver_state is not None else None
         self._acked_stored = 0
         self._last_data = time.monotonic()
         self.publisher = PolicyPublisher(session, fleet)
@@ -103,8 +93,8 @@ class LearnerNode:
         self.tick = TickClock()
         self._due_since: float | None = None
         self._telemetry_sub = session.declare_subscriber(fleet.all_telemetry, self._on_telemetry)
-        self._stats_pub = session.declare_publisher(fleet.learner_stats, congestion_control=zenoh.CongestionControl.DROP,
-                                                    priority=zenoh.Priority.DATA_LOW)
+        self._stats_pub = session.declare_publisher(fleet.learner_stats, priority=zenoh.Priority.DATA_LOW,
+                                                    congestion_control=zenoh.CongestionControl.DROP)
 
     @property
     def version(self) -> int:
@@ -129,11 +119,10 @@ class LearnerNode:
                 n = trainer.train(cfg.chunk if cfg.flat_out else trainer.updates_due(cfg.chunk))
                 if n == 0:
                     stop.wait(0.001)
-                elif self._due_since is None and \
-                        trainer.updates // cfg.publish_interval > before // cfg.publish_interval:
+                # due every publish_interval updates, or when a car runs weights we never sent: renumber
+                crossed = trainer.updates // cfg.publish_interval > before // cfg.publish_interval
+                if self._due_since is None and (crossed or self.fleet_version >= self.version):
                     self._due_since = time.time()
-                if self._due_since is None and self.fleet_version >= self.version:
-                    self._due_since = time.time()       # a car runs weights we never sent: renumber, resend
                 if self._due_since is not None and self._publish_now():
                     self._publish()
                 now = time.monotonic()
@@ -157,8 +146,7 @@ class LearnerNode:
             self._drain()
             self.checkpoint()
             self.export()
-            if self._telemetry_sub is not None:
-                self._telemetry_sub.undeclare()
+            self._telemetry_sub.undeclare()
             self._stats_pub.undeclare()
             self.receiver.close()
             self.publisher.close()
@@ -182,7 +170,7 @@ class LearnerNode:
         what the previous checkpoint held: it is now in both files.  A failed save is
         counted and acknowledges nothing; training goes on."""
         trainer = self.trainer
-        state = self.receiver.checkpoint_state(self._store)
+        state = self.receiver.checkpoint_state(trainer.store)
         try:
             save_checkpoint(self.run_dir / CHECKPOINT, trainer.agent, trainer.replay,
                             {**trainer.state(), "receiver": state}, keep_previous=True)
@@ -198,10 +186,9 @@ class LearnerNode:
 
     def _resume(self, path: Path) -> Checkpoint | None:
         """The newest checkpoint that loads: the latest, else the previous one (the cars'
-        spools hold everything after it).  A file that does not load is counted, logged
-        and moved aside (`.corrupt`), so the next save does not rotate it into the
-        fallback's place; with neither, training starts afresh and the receiver counts
-        what the spools no longer hold as skipped."""
+        spools hold everything after it).  One that does not load is counted, logged and
+        moved aside (`.corrupt`), so the next save does not rotate it into the fallback's
+        place; with neither, training starts afresh."""
         for candidate in (path, previous_checkpoint(path)):
             if not candidate.is_file():
                 continue
@@ -226,23 +213,17 @@ class LearnerNode:
     def _drain(self) -> None:
         """Store what the receiver has queued (not what arrives meanwhile: a fast fleet
         would keep this thread from training)."""
-        if self.receiver.drain(self._store):
+        if self.receiver.drain(self.trainer.store):
             self._last_data = time.monotonic()
-
-    def _store(self, batch: ExperienceBatch) -> None:
-        self.trainer.store(batch)
 
     def _publish_now(self) -> bool:
         """Push due weights when they would be in use soonest: a few ms before the car's
         next control step (what waits for a step is stale), or once they have waited a
         whole period, or at once when the car's timing is unknown."""
-        if not self.config.align_publish:
-            return True
         now = time.time()
         ahead = self.tick.until_next(now)
-        if ahead is None or now - self._due_since >= self.tick.period:
-            return True
-        return TickClock.LEAD_MIN <= ahead <= TickClock.LEAD_MAX
+        return (ahead is None or now - self._due_since >= self.tick.period
+                or TickClock.LEAD_MIN <= ahead <= TickClock.LEAD_MAX)
 
     def _publish(self) -> None:
         self._due_since = None
@@ -275,9 +256,8 @@ class LearnerNode:
         self.tick.observe(t.car, t.time)
         if self.fleet_version < t.policy_version < 1 << 62:     # e.g. a lost learner's last weights
             self.fleet_version = t.policy_version
-        if self.recorder is None:
-            return
-        self.recorder.log_telemetry(t, learner_version=self.version)
+        if self.recorder is not None:
+            self.recorder.log_telemetry(t, learner_version=self.version)
 
 
 class TickClock:

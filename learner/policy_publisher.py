@@ -1,21 +1,18 @@
 """The learner's policy link: publish new weights without stalling training, and answer
 late-starting actors.
 
-    pub = PolicyPublisher(session, FleetKeys("lab")).start()
-    pub.publish(td3.export_policy())      # returns at once
-    pub.close()
-
-`publish` only hands the weights to the publisher thread (newest wins: a version that
-is superseded before it went out is skipped, and counted).  That thread encodes them
+`publish` only hands the weights to the publisher thread (newest wins: a version
+superseded before it went out is skipped, and counted).  That thread encodes them
 (with the sha256 and the time `publish` was called) and puts them with a reliable,
 blocking publisher, so a slow link delays this thread only.  One put on
-`<root>/<fleet>/*/policy` reaches every car.  The queryable on
+`<root>/<fleet>/*/policy` reaches every car; the queryable on
 `<root>/<fleet>/*/policy/latest` answers with the newest encoded weights.  The learner's
 liveliness token `<root>/<fleet>/*/alive/learner` is declared while it runs.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -33,29 +30,22 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 
 
 class PolicyPublisher:
-    def __init__(self, session: zenoh.Session, fleet: FleetKeys, *, key: str | None = None):
-        """`key` overrides the fleet-wide `*/policy` (e.g. one car's `policy` key)."""
+    def __init__(self, session: zenoh.Session, fleet: FleetKeys):
         self.session, self.fleet = session, fleet
-        self.key = key or fleet.all_policy
         self._pending: tuple[PolicyWeights, float] | None = None
         self._latest: bytes | None = None               # the newest encoded weights (for the queryable)
         self.latest_version = -1
-        self.published = 0
-        self.superseded = 0
-        self.errors = 0
+        self.published = self.superseded = self.errors = 0
         self._lock = threading.Lock()                   # between the learner's thread and this one
-        self._wake = threading.Event()
-        self._stop = threading.Event()
+        self._wake, self._stop = threading.Event(), threading.Event()
         self._thread = threading.Thread(target=self._run, name="policy-publisher", daemon=True)
         self._pub = self._queryable = self._token = None
 
     def start(self) -> "PolicyPublisher":
-        self._pub = self.session.declare_publisher(self.key, encoding=MSGPACK,
-                                                   congestion_control=zenoh.CongestionControl.BLOCK,
-                                                   reliability=zenoh.Reliability.RELIABLE,
-                                                   priority=zenoh.Priority.DATA_HIGH)
-        self._queryable = self.session.declare_queryable(self.fleet.all_policy_latest, self._on_query,
-                                                         complete=True)
+        self._pub = self.session.declare_publisher(
+            self.fleet.all_policy, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE, priority=zenoh.Priority.DATA_HIGH)
+        self._queryable = self.session.declare_queryable(self.fleet.all_policy_latest, self._on_query, complete=True)
         self._token = announce(self.session, self.fleet.all_alive_learner)
         self._thread.start()
         return self
@@ -106,10 +96,8 @@ class PolicyPublisher:
             self._thread.join(timeout)
         for entity in (self._token, self._queryable, self._pub):
             if entity is not None:
-                try:
+                with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
-                except zenoh.ZError:
-                    pass
 
     def __enter__(self) -> "PolicyPublisher":
         return self.start()
