@@ -4,22 +4,22 @@ The processes are spawned (never forked: a forked Zenoh is unsafe) and talk over
 on this machine exactly as a car and a laptop would over WiFi: the learner listens on
 a loopback TCP port, each actor connects.  Each car runs the one actor loop in real
 time (10 Hz, or `speedup` times faster) until it has driven `clean_laps` laps in a row
-without an intervention, or `train.steps` steps; then the learner writes its final
-checkpoint and policy, and the policy is evaluated without the supervisor.  Cars faster
-than real time may be flow-controlled (`flow_window`): each then runs only as fast as
-the learner stores its experience.  RUN_DIR gets the policy, the checkpoint, the
-recording, each node's figures and summary.json.  A RUN_DIR that holds a checkpoint is
-resumed: the learner carries on from it, the cars start again from the start line, and
-this session's recording goes to a file of its own beside the earlier ones.
+without an intervention, or `train.steps` steps; the policy is then evaluated without
+the supervisor.  RUN_DIR gets the policy, the checkpoint, the recording, each node's
+figures and summary.json.  A RUN_DIR that holds a checkpoint is resumed: the learner
+carries on from it, the cars start again from the start line, and this session records
+to a file of its own.
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -45,9 +45,8 @@ class DistributedConfig:
     train: TrainConfig = field(default_factory=lambda: _train_config(steps=6000, eval_laps=20))
     track: TrackSource = field(default_factory=TrackSource)
     kernel: str | None = None           # kernel file (None: built for the map, cached)
-    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row; the run
-                                        # then exports the actor that drove them, not the averaged one (after
-                                        # as few as ~1,000 steps the average still leans on the first weights)
+    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row, and export
+                                        # the actor that drove them (so soon the average leans on the first weights)
     actors: int = 1
     speedup: float = 1.0                # 1: real time, 10 Hz
     record: bool = True                 # RUN_DIR/recording.rrd (then recording-2.rrd, ... for resumed sessions)
@@ -56,9 +55,8 @@ class DistributedConfig:
     spool_batches: int = 10_000         # each car's spool bound (batches)
     flat_out: bool = False              # the learner trains continuously (load test), not at the recipe's ratio
     flow_window: int | None = 0         # > 0: each car pauses while more transitions than this are not yet
-                                        # stored at the learner (LoopConfig.flow_window); 0: never;
-                                        # None: shared.flow.default_flow_window (sized for these cars
-                                        # and this recipe when speedup > 1, else 0)
+                                        # stored at the learner (LoopConfig.flow_window); 0: never; None: sized
+                                        # for these cars and recipe when speedup > 1, else 0 (default_flow_window)
 
     @classmethod
     def from_recipe(cls, recipe: str = "fast", *, steps: int = 6000, seed: int = 0, eval_laps: int = 20,
@@ -85,12 +83,6 @@ def recording_path(run_dir: str | Path) -> Path:
     return path
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _stop_on_signals() -> threading.Event:
     """This node's stop, set by SIGTERM (how the parent stops a node) or SIGINT (Ctrl-C
     reaches the whole process group).  No multiprocessing primitive is shared: one held
@@ -107,9 +99,6 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     the cars (nice 10), and it hands the GIL over often so its network threads are not
     held up behind training."""
     stop = _stop_on_signals()
-    import os
-    import sys
-
     os.nice(10)
     sys.setswitchinterval(0.0005)
     from learner.learner_node import LearnerNode, LearnerNodeConfig
@@ -129,9 +118,8 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
 
 def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url: str | None, run_dir: str,
                            endpoint: str, status) -> None:
-    """The rerun recorder (a spawned process, as `viable view` is): the cars' telemetry
-    and the learner's statistics from Zenoh to `rrd_path` and/or a viewer.  In its own
-    process it takes no GIL from the training thread."""
+    """The rerun recorder (a spawned process, as `viable view` is: it takes no GIL from
+    training): the cars' telemetry and the learner's statistics to `rrd_path` and/or a viewer."""
     stop = _stop_on_signals()
     from learner.recorder import FleetSubscription, Recorder
     from shared.keys import FleetKeys
@@ -205,22 +193,22 @@ class LocalRun:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.track = cfg.track.load()
         self.resuming = (self.run_dir / CHECKPOINT).is_file()
-        if self.resuming:
-            _check_same_run(self.run_dir, cfg.train)
+        self.previous_sessions = _earlier_sessions(self.run_dir, cfg.train) if self.resuming else []
         if cfg.kernel is None:                  # build once, cached, before the cars start
             kernel_for(self.track, speed=cfg.train.actor.speed, on_stage=on_stage, race=cfg.train.racing)
-        actor = cfg.train.actor
         if cfg.flow_window is None:
             cfg = replace(cfg, flow_window=default_flow_window("sim", cfg.speedup, cfg.actors,
-                                                               1 + actor.counterfactuals))
+                                                               1 + cfg.train.actor.counterfactuals))
         self.cfg = cfg
         self.recording = recording_path(self.run_dir) if cfg.record else None
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        with socket.socket() as sock:               # a free loopback port for the learner to listen on
+            sock.bind(("127.0.0.1", 0))
+            self.endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
         self.ctx = mp.get_context("spawn")
         self.cars = [f"car{i}" for i in range(cfg.actors)]
-        self._loop = LoopConfig(period_s=0.1 / cfg.speedup, steps=cfg.train.steps,
-                                stop_after_clean_laps=cfg.clean_laps, flow_window=cfg.flow_window)
-        self._node = ActorNodeConfig(loop=self._loop, spool_batches=cfg.spool_batches)
+        loop = LoopConfig(period_s=0.1 / cfg.speedup, steps=cfg.train.steps, stop_after_clean_laps=cfg.clean_laps,
+                          flow_window=cfg.flow_window)
+        self._node = ActorNodeConfig(loop=loop, spool_batches=cfg.spool_batches)
         self.procs: dict[str, tuple] = {}             # name -> (process, status queue)
 
     def start_learner(self):
@@ -299,12 +287,12 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     returns summary.json's object (`interrupted` when stopped early).  `on_status(who,
     row)` hears the nodes' status rows, ("run", {"stage": ...}) while it builds the
     kernel and starts them, and ("eval", LapRecord) for each lap of the evaluation."""
+    on_status = on_status or (lambda who, row: None)
+
     def stage(what: str) -> None:
-        if on_status is not None:
-            on_status("run", {"stage": what})
+        on_status("run", {"stage": what})
 
     run = LocalRun(cfg, run_dir, on_stage=stage)
-    previous_sessions = _earlier_sessions(run.run_dir) if run.resuming else []
     start = time.monotonic()
     timeline: dict = {}
     interrupted = False
@@ -313,7 +301,7 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
         for who, row in rows:
             if who in run.cars:
                 timeline.setdefault("drive", time.monotonic() - start)
-            if on_status is not None and who != "recorder":
+            if who != "recorder":
                 on_status(who, row)
         if not run.process("learner").is_alive():
             raise RuntimeError(f"the learner exited early (code {run.process('learner').exitcode})")
@@ -345,46 +333,36 @@ def train_distributed(cfg: DistributedConfig, run_dir: str | Path,
     if failed and not interrupted:
         raise RuntimeError(f"{', '.join(failed)} failed; see the log above")
     summary = _summarise(run, {k: round(v, 2) for k, v in timeline.items()}, interrupted)
-    summary["previous_sessions"] = previous_sessions
+    summary["previous_sessions"] = run.previous_sessions
     write_json(run.run_dir / SUMMARY, summary)
     if cfg.train.eval_laps and not interrupted and "learner_updates" in summary:
         from learner.evaluate import evaluate_run
 
-        summary["eval"] = evaluate_run(run.track, run.run_dir, cfg.train,
-                                       on_lap=lambda rec: on_status("eval", rec) if on_status else None)
+        summary["eval"] = evaluate_run(run.track, run.run_dir, cfg.train, on_lap=lambda rec: on_status("eval", rec))
         write_json(run.run_dir / SUMMARY, summary)
     return summary
 
 
-def _check_same_run(run_dir: Path, train: TrainConfig) -> None:
-    """A resumed run trains as it began: InputError naming what differs from the last
-    session's settings (summary.json's, where it got that far)."""
+def _earlier_sessions(run_dir: Path, train: TrainConfig) -> list[dict]:
+    """The sessions before this one (summary.json's, kept in the next), and clear the last
+    one's per-node files so this session's figures are its own.  A resumed run trains as
+    it began: an InputError names what differs from the last session's settings."""
     from shared.errors import InputError
 
     try:
-        before = json.loads((run_dir / SUMMARY).read_text())["config"]["train"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return
-    differ = train.same_run(before)
+        last = json.loads((run_dir / SUMMARY).read_text())
+    except (OSError, ValueError):
+        last = None
+    try:
+        differ = train.same_run(last["config"]["train"])
+    except (KeyError, TypeError):           # no summary, or one written before the session had its config
+        differ = []
     if differ:
         raise InputError(run_dir, f"holds a run with other settings ({', '.join(differ)}); give the same ones to "
                                   f"resume it, or another --out")
-
-
-def _earlier_sessions(run_dir: Path) -> list[dict]:
-    """The sessions before this one (summary.json's, kept in the next), and clear the
-    last one's per-node files so this session's figures are its own."""
-    before = run_dir / SUMMARY
-    sessions = []
-    if before.is_file():
-        try:
-            last = json.loads(before.read_text())
-            sessions = [*last.pop("previous_sessions", []), last]
-        except (OSError, ValueError):
-            pass
     for stale in [run_dir / "learner.json", *(run_dir / "actors").glob("*.json")]:
         stale.unlink(missing_ok=True)
-    return sessions
+    return [*last.pop("previous_sessions", []), last] if last is not None else []
 
 
 def _summarise(run: LocalRun, timeline: dict, interrupted: bool = False) -> dict:
@@ -400,36 +378,31 @@ def _summarise(run: LocalRun, timeline: dict, interrupted: bool = False) -> dict
     learner = json.loads(learner_file.read_text())
     periods = [a["control_period_ms"] for a in actors.values()]
     latency = np.concatenate([a["weight_latency_ms_all"] for a in actors.values()] or [np.zeros(0)])
+
+    def total(key: str) -> int:
+        return sum(a[key] for a in actors.values())
+
     return {
-        **head,
-        "actors": len(cars),
-        "speedup": cfg.speedup,
-        "steps": sum(a["steps"] for a in actors.values()),
-        "wall_s": timeline["done"],
+        **head, "actors": len(cars), "speedup": cfg.speedup, "steps": total("steps"), "wall_s": timeline["done"],
         "timeline_s": timeline,     # since the processes were started: first step, cars done, all done
-        "laps": sum(a["laps"] for a in actors.values()),
-        "interventions": sum(a["interventions"] for a in actors.values()),
-        "emergencies": sum(a["emergencies"] for a in actors.values()),
-        "collisions": sum(a["crashes"] for a in actors.values()),
+        "laps": total("laps"), "interventions": total("interventions"), "emergencies": total("emergencies"),
+        "collisions": total("crashes"),
         "control_period_ms": {"p50": float(np.median([p["p50"] for p in periods])),
                               "p99": max(p["p99"] for p in periods), "max": max(p["max"] for p in periods),
                               "overruns": sum(p["overruns"] for p in periods)},
         "weight_latency_ms": {"p50": round(float(np.percentile(latency, 50)), 2) if len(latency) else None,
                               "p99": round(float(np.percentile(latency, 99)), 2) if len(latency) else None},
-        "policy_lag": learner["policy_lag"],
-        "transitions_produced": sum(a["transitions_produced"] for a in actors.values()),
+        "policy_lag": learner["policy_lag"], "transitions_produced": total("transitions_produced"),
         "transitions_stored": learner["transitions_stored"],
         # what never reached the learner, counted at the cars (their spools' bound, their
         # full queues) and, as the gaps it could not fill, at the learner
         "transitions_lost": {"spool_full": sum(a["experience"]["spool_lost_transitions"] for a in actors.values()),
                              "unspooled": sum(a["experience"]["spool_unspooled"] for a in actors.values()),
                              "learner_skipped": learner.get("transitions_skipped", 0)},
-        "learner_updates": learner["learner_updates"],
-        "policy_version": learner["policy_version"],
+        "learner_updates": learner["learner_updates"], "policy_version": learner["policy_version"],
         "learner_resumed_from": learner.get("resumed_from"),
         "cars": {car: {k: a[k] for k in ("steps", "laps", "clean_laps", "interventions", "control_period_ms")}
                  for car, a in actors.items()},
-        "config": asdict(cfg),
-        "interrupted": interrupted,
+        "config": asdict(cfg), "interrupted": interrupted,
     }
 

@@ -1,8 +1,8 @@
 """The paper's evaluation: drive laps without the supervisor and measure them.
 
 The car starts at the start pose and drives `laps` consecutive laps; a collision (or a
-lap that takes longer than `timeout_factor` x the nominal lap time) fails that lap and
-puts the car back at the start.  Metrics (docs/design.md §4):
+lap that takes longer than 3 x the nominal lap time) fails that lap and puts the car
+back at the start.  Metrics (docs/design.md §4):
 
 - success_rate: laps completed without collision / laps attempted (0..1)
 - mean_lap_time_s over completed laps, and normalised_lap_time = it / (centerline length / speed)
@@ -75,90 +75,71 @@ def path_curvature(path: np.ndarray) -> np.ndarray:
 
 
 def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, speed: float = 2.0,
-             seed: int = 0, timeout_factor: float = 3.0, sim_config: SimConfig | None = None,
-             on_lap: Callable[[LapRecord], None] | None = None) -> Evaluation:
+             seed: int = 0, on_lap: Callable[[LapRecord], None] | None = None) -> Evaluation:
     """Drive `laps` laps with `driver` (optionally under `supervisor`) and measure them."""
     if laps <= 0:
         raise ValueError("laps must be > 0")
-    config = sim_config or SimConfig(speed=speed)
+    config = SimConfig(speed=speed)
     platform = SimPlatform(SimCar(track, config), seed=seed)
     nominal = track.length / config.speed
-    max_steps = int(math.ceil(timeout_factor * nominal / config.agent_dt))
+    max_steps = int(math.ceil(3.0 * nominal / config.agent_dt))
     records: list[LapRecord] = []
-    total_steps = total_interventions = 0
-
-    def new_lap():
-        pose = platform.car.true_pose()
-        return [pose[:2]], [], 0, []
-
-    path, steering, interventions, speeds = new_lap()
-    if supervisor is not None and hasattr(supervisor, "reset"):
-        supervisor.reset()
+    reset_supervisor = getattr(supervisor, "reset", lambda: None)
+    reset_supervisor()
     while len(records) < laps:
-        sensors = platform.sensors()
-        wanted = driver(sensors)
-        racing = np.ndim(wanted) > 0
-        action, speed = (float(wanted[0]), float(wanted[1])) if racing else (float(wanted), config.speed)
-        if supervisor is not None:
-            d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                 action=wanted if racing else action)
-            action = float(d.action)
-            speed = float(d.speed) if racing else speed
-            interventions += bool(d.intervened)
-        platform.drive(action, speed)
-        info = platform.sensors().info
-        speeds.append(info["speed"])
-        total_steps += 1
-        path.append(info["true_pose"][:2])
-        steering.append(action)
+        path, steering, interventions, speeds = [platform.car.true_pose()[:2]], [], 0, []
         end = None
-        if info["collision"]:
-            end = "collision"
-        elif info["lap_completed"]:
-            end = "lap"
-        elif len(steering) >= max_steps:
-            end = "timeout"
-        if end is None:
-            continue
+        while end is None:
+            sensors = platform.sensors()
+            wanted = driver(sensors)
+            racing = np.ndim(wanted) > 0
+            action, speed = (float(wanted[0]), float(wanted[1])) if racing else (float(wanted), config.speed)
+            if supervisor is not None:
+                d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
+                                     action=wanted if racing else action)
+                action = float(d.action)
+                speed = float(d.speed) if racing else speed
+                interventions += bool(d.intervened)
+            platform.drive(action, speed)
+            info = platform.sensors().info
+            speeds.append(info["speed"])
+            path.append(info["true_pose"][:2])
+            steering.append(action)
+            if info["collision"]:
+                end = "collision"
+            elif info["lap_completed"]:
+                end = "lap"
+            elif len(steering) >= max_steps:
+                end = "timeout"
         done = end == "lap"
         rec = LapRecord(done, info["lap_time_s"] if done else None, np.asarray(path), np.asarray(steering),
                         np.asarray(speeds), interventions, end)
         records.append(rec)
-        total_interventions += interventions
         if on_lap is not None:
             on_lap(rec)
         if not done:
             platform.reset()
-            if supervisor is not None and hasattr(supervisor, "reset"):
-                supervisor.reset()
-        path, steering, interventions, speeds = new_lap()
+            reset_supervisor()
 
     done = [r for r in records if r.completed]
-    all_steer = np.concatenate([r.steering for r in records])
-    distance = sum(float(np.hypot(*np.diff(r.path, axis=0).T).sum()) for r in records)
     mean_time = float(np.mean([r.time_s for r in done])) if done else None
     summary = {
-        "map": track.name,
-        "laps": len(records),
-        "laps_completed": len(done),
-        "collisions": sum(r.end == "collision" for r in records),
-        "timeouts": sum(r.end == "timeout" for r in records),
+        "map": track.name, "laps": len(records), "laps_completed": len(done),
+        "collisions": sum(r.end == "collision" for r in records), "timeouts": sum(r.end == "timeout" for r in records),
         "success_rate": len(done) / len(records),
         "mean_lap_time_s": round(mean_time, 3) if mean_time is not None else None,
         "normalised_lap_time": round(mean_time / nominal, 4) if mean_time is not None else None,
-        "mean_abs_steering_rad": round(float(np.abs(all_steer).mean()), 5),
+        "mean_abs_steering_rad": round(float(np.abs(np.concatenate([r.steering for r in records])).mean()), 5),
         "total_curvature": (round(float(np.mean([path_curvature(r.path).sum() for r in done])), 3)
                             if done else None),
-        "distance_m": round(distance, 2),
-        "steps": total_steps,
-        "speed_m_s": config.speed,
+        "distance_m": round(sum(float(np.hypot(*np.diff(r.path, axis=0).T).sum()) for r in records), 2),
+        "steps": sum(len(r.steering) for r in records), "speed_m_s": config.speed,
         "mean_speed_m_s": round(float(np.concatenate([r.speed for r in records]).mean()), 3),
-        "centerline_m": round(track.length, 3),
-        "lap_times_s": [round(r.time_s, 2) for r in done],
+        "centerline_m": round(track.length, 3), "lap_times_s": [round(r.time_s, 2) for r in done],
     }
     if supervisor is not None:
-        summary["interventions"] = total_interventions
-        summary["interventions_per_lap"] = round(total_interventions / len(records), 3)
+        summary["interventions"] = sum(r.interventions for r in records)
+        summary["interventions_per_lap"] = round(summary["interventions"] / len(records), 3)
     return Evaluation(summary, records)
 
 
@@ -209,11 +190,8 @@ def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | Non
         handles.append(Line2D([], [], ls="", marker="x", color="red", ms=9, mew=2,
                               label="collision or timeout (the lap restarts)"))
     ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.85)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_xlim(c[:, 0].min() - 2, c[:, 0].max() + 2)
-    ax.set_ylim(c[:, 1].min() - 2, c[:, 1].max() + 2)
+    ax.set(aspect="equal", xlabel="x (m)", ylabel="y (m)", xlim=(c[:, 0].min() - 2, c[:, 0].max() + 2),
+           ylim=(c[:, 1].min() - 2, c[:, 1].max() + 2))
     fig.tight_layout()
     try:
         write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))

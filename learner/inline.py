@@ -2,21 +2,17 @@
 
     train_inline(track, TrainConfig.from_recipe("fast", steps=3000), supervisor, "runs/m")
 
-The car's loop (`vehicle.actor_loop.run_actor`) drives the simulated car unpaced; its
-adder collects each step's transitions, and after the step they go to the `Trainer` as
-one batch (`InProcessLink`: what the experience sender would send), the trainer makes
-the updates they owe, and the new weights wait in a `LatestPolicy` for the next step.
-Everything is seeded (simulator noise, exploration, replay sampling, target noise), so a
-run repeats exactly; and it stores what the same loop over Zenoh would store, row for
-row (tested).
+The car's loop (`vehicle.actor_loop.run_actor`) drives the simulated car unpaced; after
+each step its transitions go to the `Trainer` as one batch (`InProcessLink`: what the
+experience sender would send), the trainer makes the updates they owe, and the new
+weights wait in a `LatestPolicy` for the next step.  Everything is seeded, so a run
+repeats exactly and stores what the same loop over Zenoh would, row for row.
 
-Two training modes:
-- supervised (default): the supervisor intervenes on unsafe actions, interventions
-  are the only (negative) reward, the car is never reset;
-- baseline (`baseline=True`): no supervisor, progress reward, crash -> reset.
-
-A run stopped early (`stop`: Ctrl-C, SIGTERM) saves what it learned; `train_inline` on
-the same RUN_DIR resumes it: the learner exactly as it was, the car from the start line.
+Supervised, interventions are the only (negative) reward and the car is never reset;
+the baseline (`baseline=True`) has no supervisor, a progress reward, and a reset after
+a crash.  A run stopped early (`stop`: Ctrl-C, SIGTERM) saves what it learned;
+`train_inline` on the same RUN_DIR resumes it: the learner exactly as it was, the car
+from the start line.
 """
 
 from __future__ import annotations
@@ -24,7 +20,7 @@ from __future__ import annotations
 import csv
 import threading
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
@@ -76,34 +72,36 @@ class InProcessLink:
         self.deliver(self.transport(batch) if self.transport is not None else batch)
 
 
-def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=None,
-                 out_dir: str | Path | None = None, on_step: Callable[[int, dict], None] | None = None,
-                 stop: threading.Event | None = None, on_lap: Callable | None = None,
+def train_inline(track: Track, config: TrainConfig, supervisor, out_dir: str | Path,
+                 on_step: Callable[[int, dict], None] | None = None, stop: threading.Event | None = None,
+                 on_lap: Callable | None = None,
                  transport: Callable[[ExperienceBatch], ExperienceBatch] | None = None) -> dict:
     """Train (or resume the run `out_dir` holds), then drive `config.eval_laps` laps
     without the supervisor (`on_lap` hears each); returns the summary, also written to
     out_dir/summary.json with the policy, checkpoint, steps.csv and log.csv.  `on_step`
     gets every LOG_EVERY-th step's log row; `stop` ends the run early, saved to resume."""
-    cfg = config
+    cfg, out = config, Path(out_dir)
     if not cfg.baseline and supervisor is None:
         raise ValueError("supervised training needs a supervisor (or baseline=True)")
-    out = Path(out_dir) if out_dir is not None else None
     ckpt = _resumable(out, cfg)
+    extra = ckpt.extra if ckpt is not None else {}
     trainer = Trainer(cfg.td3, ckpt)
-    done = int(ckpt.extra["step"]) if ckpt is not None else 0
+    done = int(extra.get("step", 0))
     actor = Actor(trainer.agent.policy_weights(trainer.version), None if cfg.baseline else supervisor, None,
                   cfg.actor_for(track))
     if ckpt is not None:
-        actor.stats = ActorStats(**ckpt.extra["actor_stats"])
-        actor.rng.bit_generator.state = ckpt.extra["actor_rng"]
+        actor.stats = ActorStats(**extra["actor_stats"])
+        actor.rng.bit_generator.state = extra["actor_rng"]
     platform = SimPlatform(SimCar(track, SimConfig(speed=cfg.actor.speed)), seed=cfg.seed + done)
     if supervisor is not None and hasattr(supervisor, "reset"):
         supervisor.reset()
-    link = InProcessLink(trainer.store, transport, seq=int(ckpt.extra.get("seq", 0)) if ckpt else 0)
+    link = InProcessLink(trainer.store, transport, seq=int(extra.get("seq", 0)))
     policies = LatestPolicy()
-    log = _RunLog(out, resume=ckpt is not None)
+    out.mkdir(parents=True, exist_ok=True)
+    steps_file, steps_csv = _csv_writer(out / "steps.csv", STEP_COLUMNS, resume=ckpt is not None)
+    log_file, log_csv = _csv_writer(out / "log.csv", LOG_COLUMNS, resume=ckpt is not None)
     window = {"reward": 0.0, "interventions": 0, "crashes": 0}
-    last_intervention = ckpt.extra.get("last_intervention", -1) if ckpt is not None else -1
+    last_intervention = extra.get("last_intervention", -1)
     start = time.perf_counter()
     update_time = 0.0
 
@@ -124,22 +122,22 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
             last_intervention = step
         x, y, _ = sensors.pose
         agent = np.atleast_1d(s.agent_action)
-        log.step((step, f"{x:.3f}", f"{y:.3f}", f"{agent[0]:.4f}", f"{s.steering:.4f}",
-                  int(s.intervened), int(s.emergency), int(s.crashed),
-                  "" if tr is None else f"{tr.reward:.5f}", "" if tr is None else int(tr.terminal),
-                  "" if tr is None else int(tr.lap), actor.policy_version, trainer.updates,
-                  f"{agent[1]:.3f}" if len(agent) > 1 else "", f"{s.speed:.3f}"))
-        if out is not None and cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
+        steps_csv.writerow((step, f"{x:.3f}", f"{y:.3f}", f"{agent[0]:.4f}", f"{s.steering:.4f}", int(s.intervened),
+                            int(s.emergency), int(s.crashed), "" if tr is None else f"{tr.reward:.5f}",
+                            "" if tr is None else int(tr.terminal), "" if tr is None else int(tr.lap),
+                            actor.policy_version, trainer.updates, f"{agent[1]:.3f}" if len(agent) > 1 else "",
+                            f"{s.speed:.3f}"))
+        if cfg.snapshot_every and (step + 1) % cfg.snapshot_every == 0:
             (out / "policies").mkdir(exist_ok=True)
             _save_policies(out / "policies", f"step_{step + 1:06d}", trainer.agent, trainer.version)
         if (step + 1) % LOG_EVERY == 0:
             losses = trainer.agent.last_losses
-            row = {"step": step + 1, "reward": round(window["reward"], 5),
-                   "interventions": window["interventions"], "crashes": window["crashes"],
-                   "laps": actor.stats.laps, "episodes": actor.stats.episodes, "updates": trainer.updates,
-                   "policy_version": actor.policy_version, "critic_loss": round(losses["critic"], 6),
-                   "actor_loss": round(losses["actor"], 6), "wall_s": round(time.perf_counter() - start, 3)}
-            log.row([row[c] for c in LOG_COLUMNS])
+            row = {"step": step + 1, "reward": round(window["reward"], 5), "interventions": window["interventions"],
+                   "crashes": window["crashes"], "laps": actor.stats.laps, "episodes": actor.stats.episodes,
+                   "updates": trainer.updates, "policy_version": actor.policy_version,
+                   "critic_loss": round(losses["critic"], 6), "actor_loss": round(losses["actor"], 6),
+                   "wall_s": round(time.perf_counter() - start, 3)}
+            log_csv.writerow([row[c] for c in LOG_COLUMNS])
             if on_step is not None:
                 on_step(step + 1, row)
             window.update(reward=0.0, interventions=0, crashes=0)
@@ -148,7 +146,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         result = run_actor(platform, actor, link.add, policies, LoopConfig(period_s=0.0, steps=cfg.steps - done),
                            stop, on_step=after_step, reset=platform.reset)
     finally:
-        log.close()
+        steps_file.close()
+        log_file.close()
     link.flush()                                # a step cut short by the stop
     wall = time.perf_counter() - start
     steps = done + result["steps"]
@@ -156,9 +155,8 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
     weights = trainer.agent.policy_weights(trainer.version + 1, average=True)
     st = actor.stats
     summary = {
-        "map": track.name, "run_dir": str(out) if out is not None else None,
-        "mode": "baseline" if cfg.baseline else "supervised", "recipe": cfg.recipe,
-        "seed": cfg.seed, "steps": steps, "resumed_at_step": done if ckpt is not None else None,
+        "map": track.name, "run_dir": str(out), "mode": "baseline" if cfg.baseline else "supervised",
+        "recipe": cfg.recipe, "seed": cfg.seed, "steps": steps, "resumed_at_step": done if ckpt is not None else None,
         "interrupted": not finished, "wall_s": round(wall, 3), "steps_per_s": round(result["steps"] / wall, 1),
         "learner_updates": trainer.updates,
         "updates_per_s": round(trainer.updates / update_time, 1) if update_time else None,
@@ -167,19 +165,17 @@ def train_inline(track: Track, config: TrainConfig = TrainConfig(), supervisor=N
         "counterfactual_labels": st.counterfactuals,
         "last_intervention_step": last_intervention if last_intervention >= 0 else None,
         "intervention_free_from_step": last_intervention + 1 if last_intervention < steps - 1 else None,
-        "policy_version": weights.version, "policy_sha256": weights.digest(),
-        "config": cfg.to_dict(),
+        "policy_version": weights.version, "policy_sha256": weights.digest(), "config": cfg.to_dict(),
     }
-    if out is not None:
-        _save_policies(out, POLICY_FILE.removesuffix(".npz"), trainer.agent, weights.version)
-        save_checkpoint(out / "checkpoint.pt", trainer.agent, trainer.replay,
-                        {**trainer.state(), "train_config": cfg.to_dict(), "step": steps, "seq": link.seq,
-                         "actor_stats": asdict(st), "actor_rng": actor.rng.bit_generator.state,
-                         "last_intervention": last_intervention, "map": track.name})
+    _save_policies(out, POLICY_FILE.removesuffix(".npz"), trainer.agent, weights.version)
+    save_checkpoint(out / "checkpoint.pt", trainer.agent, trainer.replay,
+                    {**trainer.state(), "train_config": cfg.to_dict(), "step": steps, "seq": link.seq,
+                     "actor_stats": asdict(st), "actor_rng": actor.rng.bit_generator.state,
+                     "last_intervention": last_intervention, "map": track.name})
+    write_json(out / "summary.json", summary)
+    if cfg.eval_laps and finished:              # (a stop now leaves the run's summary without it)
+        summary["eval"] = evaluate_run(track, out, cfg, on_lap)
         write_json(out / "summary.json", summary)
-        if cfg.eval_laps and finished:              # (a stop now leaves the run's summary without it)
-            summary["eval"] = evaluate_run(track, out, cfg, on_lap)
-            write_json(out / "summary.json", summary)
     return summary
 
 
@@ -190,11 +186,10 @@ def resume_point(out: str | Path, config: TrainConfig) -> int | None:
     return int(ckpt.extra["step"]) if ckpt is not None else None
 
 
-def _resumable(out: Path | None, cfg: TrainConfig):
-    """The checkpoint of an earlier session of this run in `out`, or None for a new run
-    (the errors: `resume_point`)."""
-    path = out / "checkpoint.pt" if out is not None else None
-    if path is None or not path.is_file():
+def _resumable(out: Path, cfg: TrainConfig):
+    """The checkpoint of this run's last session in `out` (None: a new run; the errors: `resume_point`'s)."""
+    path = out / "checkpoint.pt"
+    if not path.is_file():
         return None
     ckpt = load_checkpoint(path)
     before = ckpt.extra.get("train_config")
@@ -210,30 +205,15 @@ def _resumable(out: Path | None, cfg: TrainConfig):
     return ckpt
 
 
-class _RunLog:
-    """steps.csv (every step) and log.csv (every LOG_EVERY steps); a resumed run appends."""
-
-    def __init__(self, out: Path | None, resume: bool):
-        self._files = []
-        if out is None:
-            self.step = self.row = lambda row: None
-            return
-        out.mkdir(parents=True, exist_ok=True)
-        writers = []
-        for name, header in (("steps.csv", STEP_COLUMNS), ("log.csv", LOG_COLUMNS)):
-            path = out / name
-            append = resume and path.is_file()
-            f = open(path, "a" if append else "w", newline="")
-            self._files.append(f)
-            w = csv.writer(f)
-            if not append:
-                w.writerow(header)
-            writers.append(w)
-        self.step, self.row = writers[0].writerow, writers[1].writerow
-
-    def close(self) -> None:
-        for f in self._files:
-            f.close()
+def _csv_writer(path: Path, header: tuple, resume: bool):
+    """`path` opened for its csv rows, and a writer on it: a resumed run appends to the
+    file it left, anything else starts it with the header."""
+    append = resume and path.is_file()
+    f = open(path, "a" if append else "w", newline="")
+    writer = csv.writer(f)
+    if not append:
+        writer.writerow(header)
+    return f, writer
 
 
 def _save_policies(folder: Path, stem: str, agent: TD3, version: int) -> None:

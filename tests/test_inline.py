@@ -28,7 +28,7 @@ def test_supervised_run_writes_the_run_directory_and_repeats_exactly(ring, tmp_p
     a = train_inline(ring, cfg, LookaheadSupervisor(ring), tmp_path / "a")
     b = train_inline(ring, cfg, LookaheadSupervisor(ring), tmp_path / "b")
     c = train_inline(ring, TrainConfig(steps=300, seed=5, td3=FAST, actor=ActorConfig(random_steps=50)),
-                     LookaheadSupervisor(ring))
+                     LookaheadSupervisor(ring), tmp_path / "c")
 
     for name in ("policy.npz", "checkpoint.pt", "steps.csv", "log.csv", "summary.json"):
         assert (tmp_path / "a" / name).is_file(), name
