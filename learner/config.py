@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 from learner.td3 import TD3Config
+from shared.errors import InputError
 from shared.track import Track
 from vehicle.actor import ActorConfig
 
@@ -78,6 +79,13 @@ class TrainConfig:
         skip = {"steps", "eval_laps", "td3.seed"}          # td3.seed follows seed
         return [f"{k}: {theirs.get(k)!r}, not {mine.get(k)!r}" for k in sorted(set(mine) | set(theirs), key=_top_first)
                 if k not in skip and mine.get(k) != theirs.get(k)]
+
+    def resumes(self, other: dict, run_dir) -> None:
+        """An InputError naming `run_dir` unless `other` (the settings it holds) trains as this run."""
+        differ = self.same_run(other)
+        if differ:
+            raise InputError(run_dir, f"holds a run with other settings ({', '.join(differ)}); give the same ones "
+                                      f"to resume it, or another --out")
 
 
 def _top_first(key: str) -> tuple[bool, str]:

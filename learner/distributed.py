@@ -347,19 +347,15 @@ def _earlier_sessions(run_dir: Path, train: TrainConfig) -> list[dict]:
     """The sessions before this one (summary.json's, kept in the next), and clear the last
     one's per-node files so this session's figures are its own.  A resumed run trains as
     it began: an InputError names what differs from the last session's settings."""
-    from shared.errors import InputError
-
     try:
         last = json.loads((run_dir / SUMMARY).read_text())
     except (OSError, ValueError):
         last = None
-    try:
-        differ = train.same_run(last["config"]["train"])
-    except (KeyError, TypeError):           # no summary, or one written before the session had its config
-        differ = []
-    if differ:
-        raise InputError(run_dir, f"holds a run with other settings ({', '.join(differ)}); give the same ones to "
-                                  f"resume it, or another --out")
+    if not isinstance(last, dict):
+        last = None
+    config = last.get("config") if last is not None else None
+    if isinstance(config, dict) and isinstance(config.get("train"), dict):   # (not in a summary before sessions)
+        train.resumes(config["train"], run_dir)
     for stale in [run_dir / "learner.json", *(run_dir / "actors").glob("*.json")]:
         stale.unlink(missing_ok=True)
     return [*last.pop("previous_sessions", []), last] if last is not None else []

@@ -195,10 +195,7 @@ def _resumable(out: Path, cfg: TrainConfig):
     before = ckpt.extra.get("train_config")
     if "step" not in ckpt.extra or not isinstance(before, dict):
         raise InputError(path, "not a checkpoint of viable train --inline; give another --out")
-    differ = cfg.same_run(before)
-    if differ:
-        raise InputError(out, f"holds a run with other settings ({', '.join(differ)}); give the same ones "
-                              f"to resume it, or another --out")
+    cfg.resumes(before, out)
     if int(ckpt.extra["step"]) >= cfg.steps:
         raise InputError(out, f"holds a finished run of {ckpt.extra['step']} steps; give --steps above that to "
                               f"train on, or another --out")

@@ -37,48 +37,23 @@ class ReplayBuffer:
         return self.size
 
     def add(self, obs, action, reward, next_obs, terminal, steps: int = 1) -> None:
-        """Insert one transition."""
-        self.add_batch(np.asarray(obs, np.float32)[None], np.asarray(action, np.float32).reshape(1, -1),
-                       np.asarray([reward], np.float32), np.asarray(next_obs, np.float32)[None],
-                       np.asarray([terminal], np.float32), np.asarray([steps], np.float32))
-
-    def add_batch(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
-        """Insert n transitions: obs/next_obs (n, obs_size), action (n, action_size) or (n,),
-        reward, terminal and steps (n,); steps defaults to 1."""
-        obs = np.asarray(obs, np.float32)
-        n = obs.shape[0]
-        if n == 0:
-            return
-        if steps is None:
-            steps = np.ones(n, np.float32)
-        if n > self.capacity:           # only the newest `capacity` rows can survive
-            keep = slice(n - self.capacity, n)
-            self.added += n - self.capacity
-            obs, action, reward, next_obs, terminal, steps = (np.asarray(v)[keep] for v in
-                                                              (obs, action, reward, next_obs, terminal, steps))
-            n = self.capacity
-        rows = (self.next + np.arange(n)) % self.capacity
-        c = self.cols
-        self.data[rows, c["obs"]] = obs
-        self.data[rows, c["action"]] = np.asarray(action, np.float32).reshape(n, self.action_size)
-        self.data[rows, c["reward"]] = np.asarray(reward, np.float32).reshape(n, 1)
-        self.data[rows, c["next_obs"]] = np.asarray(next_obs, np.float32)
-        self.data[rows, c["terminal"]] = np.asarray(terminal, np.float32).reshape(n, 1)
-        self.data[rows, c["steps"]] = np.asarray(steps, np.float32).reshape(n, 1)
-        self.next = int((self.next + n) % self.capacity)
-        self.size = min(self.capacity, self.size + n)
-        self.added += n
+        """Insert one transition, over the oldest when the buffer is full."""
+        row, c = self.data[self.next], self.cols
+        row[c["obs"]] = obs
+        row[c["action"]] = np.asarray(action, np.float32).reshape(self.action_size)
+        row[c["reward"]] = reward
+        row[c["next_obs"]] = next_obs
+        row[c["terminal"]] = terminal
+        row[c["steps"]] = steps
+        self.next = (self.next + 1) % self.capacity
+        self.size = min(self.capacity, self.size + 1)
+        self.added += 1
 
     def sample_rows(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """(batch_size, width) float32 rows drawn uniformly with replacement."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         return self.data[rng.integers(0, self.size, size=batch_size)]
-
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """A batch as named column views of one array."""
-        rows = self.sample_rows(batch_size, rng)
-        return {name: rows[:, s] for name, s in self.cols.items()}
 
     def column(self, name: str) -> np.ndarray:
         """The stored values of one field, oldest first."""

@@ -68,8 +68,9 @@ def _filled_replay(n=1500, seed=0) -> ReplayBuffer:
     rng = np.random.default_rng(seed)
     rb = ReplayBuffer(10_000, 20)
     terminal = rng.random(n) < 0.05
-    rb.add_batch(rng.random((n, 20)), rng.uniform(-1, 1, (n, 1)), -terminal.astype(np.float32),
-                 rng.random((n, 20)), terminal)
+    for row in zip(rng.random((n, 20)), rng.uniform(-1, 1, (n, 1)), -terminal.astype(np.float32),
+                   rng.random((n, 20)), terminal):
+        rb.add(*row)
     return rb
 
 
@@ -122,7 +123,8 @@ def test_critic_learns_a_terminal_penalty():
     obs = rng.random((n, 20)).astype(np.float32)
     bad = obs[:, 0] > 0.5
     rb = ReplayBuffer(n, 20)
-    rb.add_batch(obs, rng.uniform(-1, 1, (n, 1)), -bad.astype(np.float32), obs, bad)
+    for row in zip(obs, rng.uniform(-1, 1, (n, 1)), -bad.astype(np.float32), obs, bad):
+        rb.add(*row)
     agent = TD3(TD3Config(seed=0))
     agent.update_from(rb, 600)
     q = agent.critic(torch.cat([torch.from_numpy(obs), torch.zeros(n, 1)], 1))[0, :, 0].numpy()
