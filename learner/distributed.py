@@ -117,15 +117,16 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
 
 
 def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url: str | None, run_dir: str,
-                           endpoint: str, status) -> None:
+                           endpoint: str, envelope, status) -> None:
     """The rerun recorder (a spawned process, as `viable view` is: it takes no GIL from
-    training): the cars' telemetry and the learner's statistics to `rrd_path` and/or a viewer."""
+    training): the cars' telemetry and the learner's statistics to `rrd_path` and/or a
+    viewer; a racing run's kernel speed envelope (`envelope`, or None) on the track."""
     stop = _stop_on_signals()
     from learner.recorder import FleetSubscription, Recorder
     from shared.keys import FleetKeys
     from shared.zenoh_session import make_config, session
 
-    recorder = Recorder(track.load(), rrd_path=rrd_path, connect_url=connect_url)
+    recorder = Recorder(track.load(), rrd_path=rrd_path, connect_url=connect_url, envelope=envelope)
     try:
         with session(make_config("peer", connect=[endpoint])) as s:
             feed = FleetSubscription(s, FleetKeys(FLEET), recorder)
@@ -186,16 +187,27 @@ class LocalRun:
 
     def __init__(self, cfg: DistributedConfig, run_dir: str | Path, on_stage: Callable[[str], None] | None = None):
         from kernels.cache import kernel_for
+        from kernels.envelope import speed_envelope
         from vehicle.actor_node import ActorNodeConfig
         from vehicle.actor_loop import LoopConfig
 
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.track = cfg.track.load()
+        # the kernel, built once and cached before the cars start; a racing one's range is the policy's
+        # speed range, and its speed envelope goes into the recording
+        self.envelope = None
+        if cfg.kernel is None or cfg.train.racing:
+            kernel = kernel_for(self.track, cfg.kernel, speed=cfg.train.actor.speed, on_stage=on_stage,
+                                race=cfg.train.racing)
+            if cfg.train.racing:
+                levels = kernel.params.speed_levels()
+                speeds = (float(levels[0]), float(levels[-1]))
+                if tuple(cfg.train.td3.speeds) != speeds:
+                    cfg = replace(cfg, train=replace(cfg.train, td3=cfg.train.td3.replace(speeds=speeds)))
+                self.envelope = speed_envelope(kernel, self.track) if cfg.record or cfg.rerun_connect else None
         self.resuming = (self.run_dir / CHECKPOINT).is_file()
         self.previous_sessions = _earlier_sessions(self.run_dir, cfg.train) if self.resuming else []
-        if cfg.kernel is None:                  # build once, cached, before the cars start
-            kernel_for(self.track, speed=cfg.train.actor.speed, on_stage=on_stage, race=cfg.train.racing)
         if cfg.flow_window is None:
             cfg = replace(cfg, flow_window=default_flow_window("sim", cfg.speedup, cfg.actors,
                                                                1 + cfg.train.actor.counterfactuals))
@@ -217,7 +229,8 @@ class LocalRun:
     def start_recorder(self):
         rrd = str(self.recording) if self.recording is not None else None
         return self._start("recorder", zenoh_recorder_process,
-                           (self.cfg.track, rrd, self.cfg.rerun_connect, str(self.run_dir), self.endpoint))
+                           (self.cfg.track, rrd, self.cfg.rerun_connect, str(self.run_dir), self.endpoint,
+                            self.envelope))
 
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),

@@ -10,6 +10,7 @@ back at the start.  Metrics (docs/design.md §4):
 - total_curvature: sum of |kappa| along the 10 Hz path of a completed lap (1/m), averaged
   over completed laps, kappa = heading change / distance between path points
 - distance_m: metres driven in all
+- speed_m_s: the fixed speed driven (None for a racing driver: mean_speed_m_s says its own)
 - with a supervisor: interventions_per_lap
 """
 
@@ -86,13 +87,14 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
     records: list[LapRecord] = []
     reset_supervisor = getattr(supervisor, "reset", lambda: None)
     reset_supervisor()
+    racing = False
     while len(records) < laps:
         path, steering, interventions, speeds = [platform.car.true_pose()[:2]], [], 0, []
         end = None
         while end is None:
             sensors = platform.sensors()
             wanted = driver(sensors)
-            racing = np.ndim(wanted) > 0
+            racing = np.ndim(wanted) > 0          # (steering, speed): a racing driver picks its own speed
             action, speed = (float(wanted[0]), float(wanted[1])) if racing else (float(wanted), config.speed)
             if supervisor is not None:
                 d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
@@ -133,7 +135,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
         "total_curvature": (round(float(np.mean([path_curvature(r.path).sum() for r in done])), 3)
                             if done else None),
         "distance_m": round(sum(float(np.hypot(*np.diff(r.path, axis=0).T).sum()) for r in records), 2),
-        "steps": sum(len(r.steering) for r in records), "speed_m_s": config.speed,
+        "steps": sum(len(r.steering) for r in records), "speed_m_s": None if racing else config.speed,
         "mean_speed_m_s": round(float(np.concatenate([r.speed for r in records]).mean()), 3),
         "centerline_m": round(track.length, 3), "lap_times_s": [round(r.time_s, 2) for r in done],
     }

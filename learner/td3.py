@@ -1,16 +1,11 @@
-"""TD3 (Fujimoto et al. 2018) for the steering policy, in one file, CleanRL-style.
+"""TD3 (Fujimoto et al. 2018) for the policy, in one file, CleanRL-style.
 
 Read top to bottom: the hyperparameters, then `TD3.update`, which is the whole
 algorithm.  Actions inside the learner are in units of the action range ([-1, 1],
-tanh); the car gets them multiplied by `action_scale` (0.4 rad), which the exported
-`PolicyWeights` carry, so `shared.policy.NumpyPolicy` reproduces the torch actor.
-
-The networks are tiny (20 -> 100 -> 100 -> 1), so an update costs per-call overhead,
-not arithmetic: `learner.nets` gives them hand-written backpropagation, the twin
-critics as one batched module, and Adam on one flat vector (why, and the numbers:
-docs/learning.md).  torch runs on one thread by default, the fastest for these sizes.
-More than two critics make a REDQ-style ensemble, for spending the learner's spare
-compute on a higher update-to-data ratio.
+tanh); the exported `PolicyWeights` carry the range (`shared.policy.ActionRange`), so
+`shared.policy.NumpyPolicy` reproduces the torch actor on the car.  The networks are
+`learner.nets`' (hand-written backpropagation, for networks this small); more than two
+critics make a REDQ-style ensemble, for a higher update-to-data ratio.
 """
 
 from __future__ import annotations
@@ -19,7 +14,7 @@ import hashlib
 import io
 import struct
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +78,7 @@ class TD3Config:
         return cls(**{**recipe(name).td3, **changes})
 
     def replace(self, **changes) -> "TD3Config":
-        return TD3Config(**{**asdict(self), **changes})
+        return replace(self, **changes)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -210,13 +205,11 @@ class TD3:
 
     def _greedy_grad(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """dLoss/d(action) of greedy_weight x (pi(s) - a*(s))^2, mean over the batch, where
-        a*(s) is the grid action nearest to pi(s) whose value (the critics' minimum) is
-        within greedy_gap of the grid's best; 0 on the rows where pi(s) itself is.
-        Gradient ascent on Q only looks near the actor's action; with one or two action
-        dimensions a grid sees all of them, and where the critic is sure the actor is
-        wrong (a wall ahead that needs a sharp turn) this pulls it as far as it must go,
-        however smooth the rest of its loss wants it, and no farther.  (Nearest: by the
-        largest coordinate difference.)"""
+        a*(s) is the grid action nearest to pi(s) (by the largest coordinate difference)
+        whose value (the critics' minimum) is within greedy_gap of the grid's best; 0 where
+        pi(s) itself is.  Gradient ascent on Q looks only near the actor's action; a grid
+        sees all of them, and pulls the actor as far as it must go (a wall ahead that
+        needs a sharp turn), however smooth the rest of its loss wants it."""
         cfg, batch, grid = self.config, obs.shape[0], self._greedy_grid
         n, d = grid.shape
         own = action.detach()

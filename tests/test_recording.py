@@ -24,6 +24,7 @@ from shared.builtin_track import builtin_track  # noqa: E402
 from shared.keys import CarKeys, FleetKeys  # noqa: E402
 from shared.messages import (LearnerReport, MessageError, decode_learner_stats, encode_learner_stats,  # noqa: E402
                              encode_telemetry)
+from conftest import SMALL_RACE  # noqa: E402
 from tests.test_recorder import telemetry, temporal_rows  # noqa: E402
 from tests.processes import terminate  # noqa: E402
 from tests.wire_util import endpoint, listen_config, wait_until  # noqa: E402
@@ -117,10 +118,18 @@ def test_kernel_show_rrd_logs_every_heading(tmp_path):
     assert sum(c.num_rows for c in slices) == 16 and all("heading_bin" in c.timeline_names for c in slices)
 
 
-def test_a_training_run_records_one_marker_per_intervention(tmp_path):
-    """The car starts once the learner and the recorder are up (before that its
-    telemetry has no one to reach), so every step it drives is in the recording."""
-    run = LocalRun(DistributedConfig.from_recipe(steps=200, speedup=4.0, clean_laps=0, eval_laps=0), tmp_path)
+def test_a_racing_training_run_records_one_marker_per_intervention_its_speeds_and_the_envelope(tmp_path):
+    """A distributed racing run (`viable train --sim --race`'s) under a small racing
+    kernel: the policy takes the kernel's speed range, and the recording has the car's
+    speeds and the kernel's speed envelope beside everything a steering run records.
+    The car starts once the learner and the recorder are up (before that its telemetry
+    has no one to reach), so every step it drives is in the recording."""
+    kernel = tmp_path / "race.kernel"
+    save_kernel(build_kernel(builtin_track(), SMALL_RACE), kernel)
+    run = LocalRun(DistributedConfig.from_recipe("race", steps=200, speedup=4.0, clean_laps=0, eval_laps=0,
+                                                 kernel=str(kernel)), tmp_path / "run")
+    assert run.cfg.train.td3.speeds == (2.0, 3.5), "the policy's speed range is the kernel's"
+    tmp_path = tmp_path / "run"
     try:
         run.start_learner()
         run.start_recorder()
@@ -145,7 +154,8 @@ def test_a_training_run_records_one_marker_per_intervention(tmp_path):
     for entity in ("/map/occupancy", "/map/centerline", "/map/cars/car0/pose", "/map/cars/car0/scan",
                    "/map/cars/car0/trail", "/map/history/car0/path", "/plots/steering/car0/agent",
                    "/plots/steering/car0/applied", "/plots/reward_per_20/car0", "/plots/policy_version/car0",
-                   "/plots/policy_lag/car0", "/learner/buffer_size", "/learner/updates_per_s", "/learner/q"):
+                   "/plots/policy_lag/car0", "/learner/buffer_size", "/learner/updates_per_s", "/learner/q",
+                   "/plots/speed/car0/agent", "/plots/speed/car0/applied", "/map/speed_envelope"):
         assert entity in entities, entity
     timelines = set().union(*(c.timeline_names for c in chunks if c.entity_path == "/map/cars/car0/pose"))
     assert {"step", "wall"} <= timelines
