@@ -375,6 +375,8 @@ def _earlier_sessions(run_dir: Path, train: TrainConfig) -> list[dict]:
 
 
 def _summarise(run: LocalRun, timeline: dict, interrupted: bool = False) -> dict:
+    from vehicle.actor_loop import percentiles
+
     cfg, run_dir, cars = run.cfg, run.run_dir, run.cars
     actors = {car: json.loads((run_dir / "actors" / f"{car}.json").read_text()) for car in cars
               if (run_dir / "actors" / f"{car}.json").is_file()}
@@ -399,8 +401,7 @@ def _summarise(run: LocalRun, timeline: dict, interrupted: bool = False) -> dict
         "control_period_ms": {"p50": float(np.median([p["p50"] for p in periods])),
                               "p99": max(p["p99"] for p in periods), "max": max(p["max"] for p in periods),
                               "overruns": sum(p["overruns"] for p in periods)},
-        "weight_latency_ms": {"p50": round(float(np.percentile(latency, 50)), 2) if len(latency) else None,
-                              "p99": round(float(np.percentile(latency, 99)), 2) if len(latency) else None},
+        "weight_latency_ms": percentiles(latency),
         "policy_lag": learner["policy_lag"], "transitions_produced": total("transitions_produced"),
         "transitions_stored": learner["transitions_stored"],
         # what never reached the learner, counted at the cars (their spools' bound, their
