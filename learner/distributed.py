@@ -112,8 +112,8 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
                            on_stats=lambda row: status.put(("learner", row)))
         status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
                                 "stored": node.trainer.stats.stored}))
-        summary = node.run(stop)
-    write_json(Path(run_dir) / "learner.json", summary)
+        # written before the session closes: a close that hangs (and is killed) loses no figure
+        write_json(Path(run_dir) / "learner.json", node.run(stop))
 
 
 def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url: str | None, run_dir: str,
@@ -176,8 +176,8 @@ def actor_process(track: TrackSource, kernel: str | None, actor_cfg, speeds, nod
 
         result = run_node(platform, actor, s, keys, node_cfg, stop, on_step=on_step, reset=platform.reset,
                           sender=sender)
-    (Path(run_dir) / "actors").mkdir(exist_ok=True)
-    write_json(Path(run_dir) / "actors" / f"{car}.json", result)
+        (Path(run_dir) / "actors").mkdir(exist_ok=True)
+        write_json(Path(run_dir) / "actors" / f"{car}.json", result)     # (before the session closes)
 
 
 # ------------------------------------------------------------------------ parent
