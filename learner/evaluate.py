@@ -10,7 +10,8 @@ back at the start.  Metrics (docs/design.md §4):
 - total_curvature: sum of |kappa| along the 10 Hz path of a completed lap (1/m), averaged
   over completed laps, kappa = heading change / distance between path points
 - distance_m: metres driven in all
-- speed_m_s: the fixed speed driven (None for a racing driver: mean_speed_m_s says its own)
+- speed_m_s: the fixed speed driven; for a racing driver, which picks its own, None (and
+  normalised_lap_time too): mean_speed_m_s says how fast it went
 - with a supervisor: interventions_per_lap
 """
 
@@ -130,7 +131,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
         "collisions": sum(r.end == "collision" for r in records), "timeouts": sum(r.end == "timeout" for r in records),
         "success_rate": len(done) / len(records),
         "mean_lap_time_s": round(mean_time, 3) if mean_time is not None else None,
-        "normalised_lap_time": round(mean_time / nominal, 4) if mean_time is not None else None,
+        "normalised_lap_time": round(mean_time / nominal, 4) if mean_time is not None and not racing else None,
         "mean_abs_steering_rad": round(float(np.abs(np.concatenate([r.steering for r in records])).mean()), 5),
         "total_curvature": (round(float(np.mean([path_curvature(r.path).sum() for r in done])), 3)
                             if done else None),

@@ -273,7 +273,8 @@ def test_eval_drives_a_racing_policy_at_its_own_speed_and_refuses_a_speed(ring_r
     policy = NumpyPolicy(_constant_racing_policy(0.0, 3.0))
     ev = evaluate(track, policy_driver(policy), laps=1, supervisor=Supervisor(kernel, track))
     assert ev.summary["mean_speed_m_s"] > 2.5 and ev.summary["collisions"] == 0
-    assert ev.summary["speed_m_s"] is None, "no fixed speed to report: the policy drives its own"
+    assert ev.summary["speed_m_s"] is None and ev.summary["normalised_lap_time"] is None, \
+        "no fixed speed to report or normalise by: the policy drives its own"
     save_policy(tmp_path / "p.npz", _constant_racing_policy(0.0, 3.0))
     r = _viable("eval", "--policy", str(tmp_path / "p.npz"), "--laps", "1", "--speed", "2", timeout=60)
     assert r.returncode == 2 and "--speed" in r.stderr and "racing policy" in r.stderr, r.stderr
