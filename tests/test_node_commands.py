@@ -64,6 +64,18 @@ def kernel_file(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def race_kernel_file(tmp_path_factory) -> Path:
+    """A small racing kernel of the built-in track, over the default racing range (2-8 m/s:
+    the learner's `--race` policies)."""
+    from kernels import KernelParams, build_kernel, save_kernel
+    from shared.builtin_track import builtin_track
+
+    path = tmp_path_factory.mktemp("kernel") / "builtin-race.kernel"
+    save_kernel(build_kernel(builtin_track(), KernelParams.race(cells_per_m=20, headings=32, modes=5)), path)
+    return path
+
+
 def stop_in_time(p: subprocess.Popen, within: float) -> tuple[dict, float]:
     """SIGTERM it; its JSON result (exit 0 asserted) and how long it took to exit."""
     t0 = time.monotonic()
@@ -114,13 +126,17 @@ def test_sigterm_stops_learner_and_actor_in_seconds_with_exit_0_and_the_learner_
     assert second["policy_version"] > first["policy_version"], "versions go on from the checkpoint"
 
 
-@pytest.mark.parametrize("speedup, steps", [
-    pytest.param(3, 300, id="3x"),
-    pytest.param(1, 900, id="real-time", marks=pytest.mark.slow),
+@pytest.mark.parametrize("speedup, steps, race", [
+    pytest.param(3, 300, False, id="3x"),
+    pytest.param(1, 900, False, id="real-time", marks=pytest.mark.slow),
+    pytest.param(3, 600, True, id="racing-3x", marks=pytest.mark.slow),
 ])
-def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, kernel_file, speedup, steps):
+def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, request, speedup, steps, race):
     """The real car's code path: CDR scans and poses through a stand-in bridge, the
-    supervisor on the localised pose, /drive back; the actor imports no torch."""
+    supervisor on the localised pose, /drive back; the actor imports no torch.  Racing:
+    the car and the learner with --race, /drive carrying the decided speed."""
+    kernel_file = request.getfixturevalue("race_kernel_file" if race else "kernel_file")
+    race_flag = ["--race"] if race else []
     endpoint = f"unixsock-stream/{tmp_path}/bridge.sock"
     car_cfg = write_config(tmp_path / "car.json5", "client", connect=[endpoint])
     laptop_cfg = write_config(tmp_path / "laptop.json5", "peer", connect=[endpoint], car=None)
@@ -129,9 +145,10 @@ def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, kernel_file, s
         fake = start(["fake-car", "--listen", endpoint, "--speedup", str(speedup), "--json"])
         procs.append(fake)
         learner = start(["learner", "--config", str(laptop_cfg), "--run-dir", str(tmp_path / "run"),
-                         "--no-recording", "--json"])
+                         "--no-recording", "--json", *race_flag])
         procs.append(learner)
         actor = start(["actor", "--platform", "ros2", "--config", str(car_cfg), "--kernel", str(kernel_file),
+                       *race_flag,
                        "--steps", str(steps), "--speedup", str(speedup), "--spool", str(tmp_path / "spool"),
                        "--drain", "15", "--json"], python=CAR_PYTHON)   # acks follow a checkpoint: slow under load
         procs.append(actor)
@@ -148,6 +165,8 @@ def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, kernel_file, s
     assert driven["unacked_at_exit"] == 0
     assert driven["policy_swaps"] > 0 and driven["policy_version"] > 0, "the learner's weights drove the car"
     assert driven["interventions"] < steps / 2, "it learned (more slowly when the learner gets less CPU)"
+    if race:
+        assert car["progress_m"] > steps * 0.1 * 2.0, "on average faster than the lowest level, 2 m/s"
     assert driven["ros2"]["rejected"] == {}
     # the watchdog holds the car on a stale scan: a few times on a quiet machine, more on a loaded one
     assert driven["held_steps"] <= steps // 10, driven["held_by_reason"]
@@ -167,6 +186,7 @@ def test_actor_on_the_fake_car_trains_with_no_collision(tmp_path, kernel_file, s
     (["learner", "--config", "missing.json5"], "missing.json5: no such file"),
     (["learner"], "--config"),
     (["learner", "--config", "deploy/loopback/laptop.json5", "--checkpoint-every", "0"], "--checkpoint-every"),
+    (["learner", "--config", "deploy/loopback/laptop.json5", "--race", "--recipe", "fast"], "--recipe"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, where):
     r = subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=60,
@@ -174,6 +194,35 @@ def test_bad_input_is_one_line_and_exit_2(args, where):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and where in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("flags, where", [
+    (["--race"], "--race"),                                 # a fixed-speed kernel
+    (["--race", "--speed", "3"], "--speed"),
+    (["--race", "--recipe", "fast"], "--recipe"),
+    ([], "--race"),                                         # a racing kernel, no --race
+])
+def test_the_actors_racing_flags_are_checked(kernel_file, race_kernel_file, flags, where):
+    kernel = race_kernel_file if where == "--race" and not flags else kernel_file
+    r = subprocess.run([sys.executable, "-m", "viable", "actor", "--platform", "ros2", "--config",
+                        "deploy/loopback/car.json5", "--kernel", str(kernel), *flags],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and where in lines[0], r.stderr
+
+
+def test_a_racing_car_drives_its_policy_under_the_racing_kernel(tmp_path, race_kernel_file):
+    """`viable actor --race` on the simulator with no learner: the untrained racing
+    policy (the middle of the range) under the racing supervisor, no collision."""
+    car_cfg = write_config(tmp_path / "car.json5", "peer", listen=[f"unixsock-stream/{tmp_path}/car.sock"])
+    r = subprocess.run([*CAR_PYTHON, "actor", "--platform", "sim", "--config", str(car_cfg), "--race",
+                        "--kernel", str(race_kernel_file), "--steps", "60", "--speedup", "4", "--drain", "0",
+                        "--spool", str(tmp_path / "spool"), "--json"], capture_output=True, text=True, timeout=120,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    driven = json.loads(r.stdout)
+    assert driven["steps"] == 60 and driven["crashes"] == 0 and driven["emergencies"] == 0
+    assert driven["transitions_produced"] > 60, "its racing labels too"
 
 
 def test_a_kernel_for_another_speed_is_refused(kernel_file):

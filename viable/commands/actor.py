@@ -26,7 +26,7 @@ import os
 import sys
 from pathlib import Path
 
-from shared.recipes import DEFAULT, RECIPES, describe
+from shared.recipes import DEFAULT, RACING, RECIPES, describe
 from shared.vehicle_model import MAX_SPEED
 from viable.commands.common import (Parser, Status, add_map_argument, emit_json, load_map, map_name, non_negative_float,
                                     non_negative_int, positive_float, speed_arg, track_source, writable_dir)
@@ -47,8 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after N control steps (default: 0 = until stopped)")
     p.add_argument("--clean-laps", type=non_negative_int, default=0, metavar="N",
                    help="stop after N laps in a row without an intervention (default: 0 = never)")
-    p.add_argument("--speed", type=speed_arg, default=2.0, metavar="M/S",
-                   help=f"speed, m/s: the kernel's, at most {MAX_SPEED:g} (default: 2.0)")
+    p.add_argument("--speed", type=speed_arg, default=None, metavar="M/S",
+                   help=f"speed, m/s: the kernel's, at most {MAX_SPEED:g} (default: 2.0; not with --race)")
+    p.add_argument("--race", action="store_true",
+                   help=f"the policy picks speed as well as steering, under a racing kernel (--kernel K; sim "
+                        f"default: the map's, built and cached): the {RACING} recipe; give the learner --race too")
     p.add_argument("--speedup", type=positive_float, default=1.0, metavar="X",
                    help="run the control loop X times faster: the simulator, or a `viable fake-car --speedup X`; "
                         "never a real car (default: 1 = 10 Hz)")
@@ -57,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "default with --speedup > 1: the learner's receiver queue less one step, 4063 with the fast "
                         "recipe, for a car alone; with C such cars, 4096/C - 33 keeps that queue from ever "
                         "overflowing; else 0)")
-    p.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT,
+    p.add_argument("--recipe", choices=tuple(RECIPES), default=None,
                    help=f"what the actor labels per step; give the learner the same one ({describe()})")
     p.add_argument("--seed", type=int, default=0, help="seed of the exploration noise (and the simulator)")
     p.add_argument("--spool", metavar="DIR", default=None,
@@ -82,6 +85,14 @@ def run(args) -> int:
     if args.platform == "ros2" and args.flow_window:
         raise InputError("--flow-window", "only a simulated car may wait for the learner; a car's (and the fake "
                                           "car's) clock does not stop")
+    if args.race and args.recipe not in (None, RACING):
+        raise InputError("--recipe", f"--race drives the {RACING} recipe's policy (steering and speed); leave "
+                                     f"--recipe out, or drop --race")
+    args.race = args.race or args.recipe == RACING
+    if args.race and args.speed is not None:
+        raise InputError("--speed", "a racing policy picks its own speed within the racing kernel's range; leave "
+                                    "--speed out with --race")
+    recipe = args.recipe or (RACING if args.race else DEFAULT)
     node_config = load_config(args.config)
     source = track_source(args)
     track = load_map(source)
@@ -89,8 +100,9 @@ def run(args) -> int:
     spool = writable_dir(args.spool or Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" / "viable"))
                          / "spool" / keys.fleet / keys.car, "--spool")
     supervisor = _supervisor(args, track)
-    actor = Actor(untrained_policy(), supervisor, None,
-                  ActorConfig.from_recipe(args.recipe, speed=args.speed, seed=args.seed, track_length=track.length))
+    args.speed = supervisor.speed               # racing: the lowest level, what the car starts at
+    actor = Actor(untrained_policy(supervisor.speed_range if args.race else None), supervisor, None,
+                  ActorConfig.from_recipe(recipe, speed=args.speed, seed=args.seed, track_length=track.length))
     window = args.flow_window
     if window is None:
         window = default_flow_window(args.platform, args.speedup, 1, 1 + actor.config.counterfactuals)
@@ -145,18 +157,23 @@ def _supervisor(args, track):
     from shared.errors import InputError
     from vehicle.supervisor import Supervisor
 
+    speed = 2.0 if args.speed is None else args.speed
     if args.kernel is None:
         if args.platform == "ros2":
             raise InputError("--kernel", "the car needs its map's kernel: viable kernel build --map M.yaml "
-                                         "-o M.kernel")
+                                         f"{'--race ' if args.race else ''}-o M.kernel")
         from vehicle.supervisor import supervisor_for     # builds on the laptop; imports no torch
 
-        return supervisor_for(track, None, speed=args.speed)
+        return supervisor_for(track, None, speed=speed, race=args.race)
     from kernels.file import load_kernel
 
     kernel = load_kernel(args.kernel, track)
-    if abs(kernel.params.speed - args.speed) > 1e-9:
-        raise InputError("--speed", f"{args.kernel} was built for {kernel.params.speed:g} m/s, not {args.speed:g}")
+    if kernel.params.racing != args.race:
+        raise InputError("--race", f"{args.kernel} is a racing kernel: give --race" if kernel.params.racing else
+                                   f"{args.kernel} holds one speed; --race needs a racing kernel "
+                                   f"(viable kernel build --race)")
+    if not args.race and abs(kernel.params.speed - speed) > 1e-9:
+        raise InputError("--speed", f"{args.kernel} was built for {kernel.params.speed:g} m/s, not {speed:g}")
     return Supervisor(kernel, track, kernel_file=args.kernel)
 
 

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from shared.recipes import DEFAULT, RECIPES, describe
+from shared.recipes import DEFAULT, RACING, RECIPES, describe
 from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json, load_map,
                                     map_name, positive_float, track_source, writable_dir)
 
@@ -32,8 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint.pt, policy.npz, recording.rrd and learner.json; resumed when it holds a "
                         "checkpoint (default: runs/<fleet>-learner)")
     add_map_argument(p, help="the track the recording draws the cars on (default: the built-in track)")
-    p.add_argument("--recipe", choices=tuple(RECIPES), default=DEFAULT,
+    p.add_argument("--recipe", choices=tuple(RECIPES), default=None,
                    help=f"TD3 settings; give the actor the same one ({describe()})")
+    p.add_argument("--race", action="store_true",
+                   help=f"train racing cars' policies (steering and speed, over the default racing kernel's "
+                        f"range): the {RACING} recipe; give the cars --race too")
     p.add_argument("--seed", type=int, default=0, help="seed of the networks and replay sampling (default: 0)")
     p.add_argument("--flat-out", action="store_true",
                    help="train continuously instead of at the recipe's updates per driven step (a load test)")
@@ -46,8 +49,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from shared.atomic import write_json
+    from shared.errors import InputError
     from shared.zenoh_session import load_config, session, shutdown_on_signals
 
+    if args.race and args.recipe not in (None, RACING):
+        raise InputError("--recipe", f"--race trains the {RACING} recipe's policy; leave --recipe out, or drop --race")
     node_config = load_config(args.config)
     source = track_source(args)
     track = load_map(source)
@@ -62,7 +68,7 @@ def run(args) -> int:
     from learner.distributed import recording_path
     from learner.td3 import TD3Config
 
-    td3 = TD3Config.from_recipe(args.recipe, seed=args.seed)
+    td3 = TD3Config.from_recipe(RACING if args.race else args.recipe or DEFAULT, seed=args.seed)
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
     recorder = None
     rrd = recording_path(run_dir) if args.record else None      # a resumed run's earlier recordings are kept
