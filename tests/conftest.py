@@ -55,6 +55,12 @@ def race_ring() -> Track:
 # (`python -m pytest -m realtime`, a step of its own in .ci/run, on a quiet machine).
 realtime_bars = pytest.mark.parametrize("bars", [pytest.param(False, id="behaviour"),
                                                  pytest.param(True, id="bars", marks=pytest.mark.realtime)])
+# The same for a scenario of half a minute or more (a 15 s pause, a kill and restart, a
+# cut link): its behaviour run is `slow` (`python -m pytest -m slow`), so the default
+# suite stays a few minutes; .ci/run still runs the scenario, once, with its bars.
+realtime_bars_long = pytest.mark.parametrize("bars", [
+    pytest.param(False, id="behaviour", marks=pytest.mark.slow),
+    pytest.param(True, id="bars", marks=pytest.mark.realtime)])
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import realtime_bars
+from conftest import realtime_bars, realtime_bars_long
 from learner.distributed import DistributedConfig, LocalRun
 from tests.processes import terminate
 
@@ -107,7 +107,7 @@ def test_learner_killed_and_restarted_loses_and_repeats_nothing(tmp_path, bars):
     assert learner["receiver"]["cars"]["car0"]["pulls"] >= 1, "the lost batches came from the car's spool"
 
 
-@realtime_bars
+@realtime_bars_long
 def test_learner_paused_for_15_s_loses_nothing_and_the_control_loop_does_not_notice(tmp_path, bars):
     run = LocalRun(_config(steps=260), tmp_path)            # real time: 10 Hz
     try:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import realtime_bars
+from conftest import realtime_bars_long
 from tests.fault_scenarios import FaultPlan, loss_counted, lossless, run_fault
 
 
@@ -31,7 +31,7 @@ def _assert_training_resumed(f: dict) -> None:
     assert f["resume_s"] is not None, "the car took newer weights after the fault ended"
 
 
-@realtime_bars
+@realtime_bars_long
 def test_link_cut_and_restored_loses_nothing(tmp_path, bars):
     f = run_fault(FaultPlan("link_cut", down_s=4.0), tmp_path)
     _assert_drove_safely(f, bars)
@@ -41,7 +41,7 @@ def test_link_cut_and_restored_loses_nothing(tmp_path, bars):
     assert lossless(f), f
 
 
-@realtime_bars
+@realtime_bars_long
 def test_actor_killed_and_restarted_continues_its_stream_and_loses_nothing_uncounted(tmp_path, bars):
     f = run_fault(FaultPlan("actor_killed", steps=200, down_s=2.0), tmp_path)
     _assert_drove_safely(f, bars)
