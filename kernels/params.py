@@ -151,6 +151,12 @@ class KernelParams:
         return float(self.speed_levels()[-1])
 
     @property
+    def speed_range(self) -> tuple[float, float]:
+        """The speeds the kernel holds safe (m/s): its lowest and top level."""
+        levels = self.speed_levels()
+        return float(levels[0]), float(levels[-1])
+
+    @property
     def check_spacing(self) -> float:
         """The farthest apart (m) checked points need be: the top speed's, `checks` per
         period (`kernels/lattice.py` reads no more of a slower transition's)."""

@@ -54,6 +54,13 @@ class TrainConfig:
         """The policy picks speed as well as steering (under a racing kernel)."""
         return self.td3.action_dim > 1
 
+    def over_speeds(self, speed_range: tuple[float, float]) -> "TrainConfig":
+        """This run under a kernel holding `speed_range` (m/s): a racing policy's speed range
+        is the kernel's (a steering run is unchanged)."""
+        if not self.racing or tuple(self.td3.speeds) == tuple(speed_range):
+            return self
+        return replace(self, td3=self.td3.replace(speeds=tuple(float(v) for v in speed_range)))
+
     def actor_for(self, track: Track, car: int = 0) -> ActorConfig:
         """Car `car`'s actor settings on `track` (each car explores with its own seed)."""
         return replace(self.actor, track_length=track.length, seed=self.seed + 2 + 1000 * car)

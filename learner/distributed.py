@@ -200,12 +200,9 @@ class LocalRun:
         if cfg.kernel is None or cfg.train.racing:
             kernel = kernel_for(self.track, cfg.kernel, speed=cfg.train.actor.speed, on_stage=on_stage,
                                 race=cfg.train.racing)
-            if cfg.train.racing:
-                levels = kernel.params.speed_levels()
-                speeds = (float(levels[0]), float(levels[-1]))
-                if tuple(cfg.train.td3.speeds) != speeds:
-                    cfg = replace(cfg, train=replace(cfg.train, td3=cfg.train.td3.replace(speeds=speeds)))
-                self.envelope = speed_envelope(kernel, self.track) if cfg.record or cfg.rerun_connect else None
+            cfg = replace(cfg, train=cfg.train.over_speeds(kernel.params.speed_range))
+            if cfg.train.racing and (cfg.record or cfg.rerun_connect):
+                self.envelope = speed_envelope(kernel, self.track)
         self.resuming = (self.run_dir / CHECKPOINT).is_file()
         self.previous_sessions = _earlier_sessions(self.run_dir, cfg.train) if self.resuming else []
         if cfg.flow_window is None:
@@ -364,9 +361,8 @@ def _earlier_sessions(run_dir: Path, train: TrainConfig) -> list[dict]:
         last = json.loads((run_dir / SUMMARY).read_text())
     except (OSError, ValueError):
         last = None
-    if not isinstance(last, dict):
-        last = None
-    config = last.get("config") if last is not None else None
+    last = last if isinstance(last, dict) else None
+    config = (last or {}).get("config")
     if isinstance(config, dict) and isinstance(config.get("train"), dict):   # (not in a summary before sessions)
         train.resumes(config["train"], run_dir)
     for stale in [run_dir / "learner.json", *(run_dir / "actors").glob("*.json")]:

@@ -141,7 +141,8 @@ class Recorder:
             self._streams.append(rec)
         if connect_url:
             self.stats.viewer = "connecting"
-            self._viewer = _ViewerLink(self, connect_url, give_up_s=30.0)
+            self._viewer = _ViewerLink(self.stats, self._new_stream, self._log_track, self._error, connect_url,
+                                       give_up_s=30.0)
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
 
@@ -436,8 +437,11 @@ class _ViewerLink:
     from its own thread, checks it can deliver every few seconds, and is given up (its
     buffer freed) after `give_up_s` of failing."""
 
-    def __init__(self, recorder: Recorder, url: str, give_up_s: float, probe_s: float = 2.0):
-        self.recorder, self.stats = recorder, recorder.stats
+    def __init__(self, stats: RecorderStats, new_stream: Callable[[], rr.RecordingStream],
+                 log_track: Callable[[rr.RecordingStream], None], on_error: Callable[[Exception], None], url: str,
+                 give_up_s: float, probe_s: float = 2.0):
+        """The recorder's stats, how it makes a stream and draws the track on one, and where errors go."""
+        self.stats, self._new_stream, self._log_track, self._on_error = stats, new_stream, log_track, on_error
         self.url, self.give_up_s, self.probe_s = url, give_up_s, probe_s
         self.stream: rr.RecordingStream | None = None
         self._done = threading.Event()
@@ -445,12 +449,12 @@ class _ViewerLink:
         self._thread.start()
 
     def _run(self) -> None:
-        rec = self.recorder._new_stream()
+        rec = self._new_stream()
         try:
             rec.set_sinks(rr.GrpcSink(self.url), default_blueprint=blueprint())   # may block ~5 s
-            self.recorder._log_track(rec)
+            self._log_track(rec)
         except Exception as e:              # noqa: BLE001
-            self.recorder._error(e)
+            self._on_error(e)
             self._give_up(rec, f"cannot stream to {self.url}: {e}")
             return
         self.stream = rec                   # stats.viewer stays "connecting" until a flush gets through

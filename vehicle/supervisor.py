@@ -411,8 +411,7 @@ class Supervisor:
     @property
     def speed_range(self) -> tuple[float, float]:
         """The speeds the kernel holds safe (m/s): its lowest and top level."""
-        levels = self.kernel.params.speed_levels()
-        return float(levels[0]), float(levels[-1])
+        return self.kernel.params.speed_range
 
     def reset(self) -> None:
         """Forget where the car was: the fallback's place on its path, and the yaw rate and

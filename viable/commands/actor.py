@@ -29,7 +29,7 @@ from pathlib import Path
 from shared.recipes import DEFAULT, RACING, RECIPES, describe
 from shared.vehicle_model import MAX_SPEED
 from viable.commands.common import (Parser, Status, add_map_argument, emit_json, load_map, map_name, non_negative_float,
-                                    non_negative_int, positive_float, speed_arg, track_source, writable_dir)
+                                    non_negative_int, positive_float, racing, speed_arg, track_source, writable_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,13 +85,7 @@ def run(args) -> int:
     if args.platform == "ros2" and args.flow_window:
         raise InputError("--flow-window", "only a simulated car may wait for the learner; a car's (and the fake "
                                           "car's) clock does not stop")
-    if args.race and args.recipe not in (None, RACING):
-        raise InputError("--recipe", f"--race drives the {RACING} recipe's policy (steering and speed); leave "
-                                     f"--recipe out, or drop --race")
-    args.race = args.race or args.recipe == RACING
-    if args.race and args.speed is not None:
-        raise InputError("--speed", "a racing policy picks its own speed within the racing kernel's range; leave "
-                                    "--speed out with --race")
+    args.race = racing(args)
     recipe = args.recipe or (RACING if args.race else DEFAULT)
     node_config = load_config(args.config)
     source = track_source(args)

@@ -51,6 +51,21 @@ def add_recording_arguments(parser: argparse.ArgumentParser, note: str = "") -> 
                         help=f"also stream to a rerun viewer, e.g. rerun+http://laptop:9876/proxy{note}")
 
 
+def racing(args: argparse.Namespace) -> bool:
+    """Whether `--race` (or `--recipe race`) asks for a racing policy; an InputError for
+    `--race` with another `--recipe`, or a racing policy with a `--speed` of its own."""
+    from shared.recipes import RACING
+
+    if args.race and args.recipe not in (None, RACING):
+        raise InputError("--recipe", f"--race is the {RACING} recipe's policy (steering and speed); leave "
+                                     f"--recipe out, or drop --race")
+    race = args.race or args.recipe == RACING
+    if race and getattr(args, "speed", None) is not None:
+        raise InputError("--speed", "a racing policy picks its own speed within the racing kernel's range; leave "
+                                    "--speed out with --race")
+    return race
+
+
 def load_map(source: TrackSource | str | None) -> Track:
     """The track of a TrackSource, or of a bare map path (None: the built-in track)."""
     return (source if isinstance(source, TrackSource) else TrackSource(source)).load()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from shared.recipes import DEFAULT, RACING, RECIPES, describe
 from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json, load_map,
-                                    map_name, positive_float, track_source, writable_dir)
+                                    map_name, positive_float, racing, track_source, writable_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,11 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args) -> int:
     from shared.atomic import write_json
-    from shared.errors import InputError
     from shared.zenoh_session import load_config, session, shutdown_on_signals
 
-    if args.race and args.recipe not in (None, RACING):
-        raise InputError("--recipe", f"--race trains the {RACING} recipe's policy; leave --recipe out, or drop --race")
+    race = racing(args)
     node_config = load_config(args.config)
     source = track_source(args)
     track = load_map(source)
@@ -68,7 +66,7 @@ def run(args) -> int:
     from learner.distributed import recording_path
     from learner.td3 import TD3Config
 
-    td3 = TD3Config.from_recipe(RACING if args.race else args.recipe or DEFAULT, seed=args.seed)
+    td3 = TD3Config.from_recipe(args.recipe or (RACING if race else DEFAULT), seed=args.seed)
     config = LearnerNodeConfig(td3=td3, checkpoint_every_s=args.checkpoint_every, flat_out=args.flat_out)
     recorder = None
     rrd = recording_path(run_dir) if args.record else None      # a resumed run's earlier recordings are kept

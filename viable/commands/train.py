@@ -18,8 +18,8 @@ import threading
 
 from shared.recipes import RACING, RECIPES, describe
 from viable.commands.common import (Parser, Status, add_map_argument, add_recording_arguments, emit_json,
-                                    non_negative_float, non_negative_int, positive_float, positive_int, speed_arg,
-                                    track_source, writable_dir)
+                                    non_negative_float, non_negative_int, positive_float, positive_int, racing,
+                                    speed_arg, track_source, writable_dir)
 
 DISTRIBUTED_STEPS, INLINE_STEPS, BASELINE_STEPS, RACE_STEPS = 6000, 3000, 40000, 10000
 DISTRIBUTED_ONLY = {"actors": "--actors", "speedup": "--speedup", "flow_window": "--flow-window",
@@ -97,13 +97,7 @@ def train_config(args):
         for flag, value in (("--kernel", args.kernel), ("--counterfactuals", args.counterfactuals or None)):
             if value is not None:
                 raise InputError(flag, "the baseline trains without the supervisor; leave it out with --baseline")
-    if args.race and args.recipe not in (None, RACING):
-        raise InputError("--recipe", f"--race trains the {RACING} recipe's policy (steering and speed); leave "
-                                     f"--recipe out, or drop --race")
-    race = args.race or args.recipe == RACING
-    if race and args.speed is not None:
-        raise InputError("--speed", "a racing policy picks its own speed within the racing kernel's range; leave "
-                                    "--speed out with --race")
+    race = racing(args)
     recipe = args.recipe or (RACING if race else "paper" if args.baseline else "fast")
     actor = {k: v for k, v in (("speed", args.speed), ("counterfactuals", args.counterfactuals),
                                 ("random_steps", args.random_steps)) if v is not None}
@@ -171,8 +165,6 @@ def _stop_on_signals():
 
 
 def _inline(args, config, track, out, stop) -> dict:
-    from dataclasses import replace
-
     from learner.inline import resume_point, train_inline
 
     supervisor = None
@@ -181,8 +173,7 @@ def _inline(args, config, track, out, stop) -> dict:
 
         _stage("checking the kernel" if args.kernel else "loading the map's kernel (built and cached on first use)")
         supervisor = supervisor_for(track, args.kernel, speed=config.actor.speed, on_stage=_stage, race=config.racing)
-        if config.racing and tuple(config.td3.speeds) != supervisor.speed_range:      # the kernel's range
-            config = replace(config, td3=config.td3.replace(speeds=supervisor.speed_range))
+        config = config.over_speeds(supervisor.speed_range)
     at = resume_point(out, config)
     if at is not None:
         _stage(f"resuming the run in {out} at step {at} of {config.steps}")
