@@ -122,8 +122,9 @@ def test_a_racing_training_run_records_one_marker_per_intervention_its_speeds_an
     """A distributed racing run (`viable train --sim --race`'s) under a small racing
     kernel: the policy takes the kernel's speed range, and the recording has the car's
     speeds and the kernel's speed envelope beside everything a steering run records.
-    The car starts once the learner and the recorder are up (before that its telemetry
-    has no one to reach), so every step it drives is in the recording."""
+    The car starts once the learner and the recorder are up, and drives once its telemetry
+    reaches the recorder (LocalRun's cars wait for it), so every step it drives is in the
+    recording."""
     kernel = tmp_path / "race.kernel"
     save_kernel(build_kernel(builtin_track(), SMALL_RACE), kernel)
     run = LocalRun(DistributedConfig.from_recipe("race", steps=200, speedup=4.0, clean_laps=0, eval_laps=0,
@@ -139,7 +140,6 @@ def test_a_racing_training_run_records_one_marker_per_intervention_its_speeds_an
             up |= {who for who, _ in run.poll(0.2)}
             assert run.process("learner").is_alive() and run.process("recorder").is_alive()
             assert time.monotonic() < deadline, f"only {up} started"
-        time.sleep(0.5)                                   # the recorder's subscription reaches the learner's router
         run.start_actor(0)
         while run.cars_running() and time.monotonic() < deadline + 60:
             run.poll(0.2)
