@@ -128,7 +128,8 @@ class Recorder:
                     s.bind(("0.0.0.0", port))
                 except OSError as e:
                     raise InputError("--port", f"port {port} is not free ({e.strerror or e})") from None
-            sinks.append(rr.GrpcServerSink(port=port, server_memory_limit="256MiB"))
+            server = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink     # (its name before 0.47)
+            sinks.append(server(port=port, server_memory_limit="256MiB"))
             self.url = f"rerun+http://127.0.0.1:{port}/proxy"
         if sinks:
             rec = self._new_stream()
