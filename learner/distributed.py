@@ -93,8 +93,13 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+# A car of a recorded run drives once its telemetry reaches the recorder, waiting at most
+# this long (s): a peer learns of the recorder's subscription only once gossip has linked
+# the two, a few tenths of a second after it connects, and would lose its first steps.
+RECORDER_WAIT_S = 30.0
+
+
 # ---------------------------------------------------------------------- processes
-RECORDER_WAIT_S = 30.0      # the longest a car of a recorded run waits for the recorder to hear it
 def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
     """The learner node (a spawned process).  On a shared machine it yields the CPU to
     the cars (nice 10), and it hands the GIL over often so its network threads are not
@@ -142,12 +147,9 @@ def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url
 
 
 def actor_process(track: TrackSource, kernel: str | None, actor_cfg, speeds, node_cfg, sim_seed: int, run_dir: str,
-                  endpoint: str, car: str, only_endpoint: bool, recorded: bool, status) -> None:
+                  endpoint: str, car: str, only_endpoint: bool, status) -> None:
     """One simulated car's actor node (a spawned process; it imports no torch); `speeds`
-    (low, high): a racing car, under the map's racing kernel.  In a `recorded` run the
-    car drives once its telemetry reaches the recorder (up to RECORDER_WAIT_S), so the
-    recording has every step: a peer learns of the recorder's subscription only once
-    gossip has linked the two, a few tenths of a second after it connects."""
+    (low, high): a racing car, under the map's racing kernel."""
     stop = _stop_on_signals()
     from shared.keys import CarKeys
     from shared.zenoh_session import make_config, session
@@ -170,12 +172,6 @@ def actor_process(track: TrackSource, kernel: str | None, actor_cfg, speeds, nod
         config.insert_json5("listen/endpoints", "[]")
     with session(config) as s:
         keys = CarKeys(FLEET, car)
-        if recorded:
-            probe = s.declare_publisher(keys.telemetry)
-            deadline = time.monotonic() + RECORDER_WAIT_S
-            while not probe.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
-                time.sleep(0.02)
-            probe.undeclare()
         sender = experience_sender(s, keys, node_cfg)      # kept here: its queues go into the status rows
 
         def on_step(step, _s, _sensors):
@@ -244,13 +240,14 @@ class LocalRun:
         connecting to the learner's endpoint, or only to `endpoint` (e.g. a relay between).
         Once a recorder has been started, the car waits for it to hear it."""
         car = self.cars[i]
-        node = replace(self._node, spool_dir=str(self.run_dir / "spool" / car))
-        cfg = self.cfg
         recorded = endpoint is None and "recorder" in self.procs
+        node = replace(self._node, spool_dir=str(self.run_dir / "spool" / car),
+                       listener_wait_s=RECORDER_WAIT_S if recorded else 0.0)
+        cfg = self.cfg
         return self._start(car, actor_process, (cfg.track, cfg.kernel, cfg.train.actor_for(self.track, i),
                                                 cfg.train.td3.action_range.speeds, node,
                                                 cfg.train.seed + 1000 * i, str(self.run_dir), endpoint or self.endpoint,
-                                                car, endpoint is not None, recorded))
+                                                car, endpoint is not None))
 
     def _start(self, name: str, target, args):
         status = self.ctx.Queue()

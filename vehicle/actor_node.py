@@ -44,6 +44,8 @@ class ActorNodeConfig:
     fetch_timeout_s: float = 2.0        # how long to ask for the learner's current policy at start
     drain_timeout_s: float = 15.0       # after driving, wait this long for the learner to ack everything
     scan_decimation: int = 4            # telemetry carries every n-th beam
+    listener_wait_s: float = 0.0        # before driving, wait up to this long for a telemetry subscriber (a
+                                        # recorded simulated run, so that its recording has every step)
 
 
 def experience_sender(session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig) -> ExperienceSender:
@@ -68,6 +70,9 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
     telemetry.start()
     try:
         policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
+        deadline = time.monotonic() + config.listener_wait_s
+        while not telemetry.listening and time.monotonic() < deadline and not stop.wait(0.02):
+            pass
 
         def observe(step: int, tick: float, sensors: Sensors, s: ActorStep | None, hold: str) -> None:
             telemetry.publish(_telemetry(keys.car, step, tick, sensors, s, actor, hold))

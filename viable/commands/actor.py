@@ -85,18 +85,18 @@ def run(args) -> int:
     if args.platform == "ros2" and args.flow_window:
         raise InputError("--flow-window", "only a simulated car may wait for the learner; a car's (and the fake "
                                           "car's) clock does not stop")
-    args.race = racing(args)
-    recipe = args.recipe or (RACING if args.race else DEFAULT)
+    race = racing(args)
+    recipe = args.recipe or (RACING if race else DEFAULT)
     node_config = load_config(args.config)
     source = track_source(args)
     track = load_map(source)
     keys = node_config.car_keys
     spool = writable_dir(args.spool or Path(os.environ.get("VIABLE_CACHE", Path.home() / ".cache" / "viable"))
                          / "spool" / keys.fleet / keys.car, "--spool")
-    supervisor = _supervisor(args, track)
-    args.speed = supervisor.speed               # racing: the lowest level, what the car starts at
-    actor = Actor(untrained_policy(supervisor.speed_range if args.race else None), supervisor, None,
-                  ActorConfig.from_recipe(recipe, speed=args.speed, seed=args.seed, track_length=track.length))
+    supervisor = _supervisor(args, track, race)
+    speed = supervisor.speed                    # the kernel's (racing: its lowest level, what the car starts at)
+    actor = Actor(untrained_policy(supervisor.speed_range if race else None), supervisor, None,
+                  ActorConfig.from_recipe(recipe, speed=speed, seed=args.seed, track_length=track.length))
     window = args.flow_window
     if window is None:
         window = default_flow_window(args.platform, args.speedup, 1, 1 + actor.config.counterfactuals)
@@ -106,7 +106,7 @@ def run(args) -> int:
     stop = shutdown_on_signals()
 
     with session(node_config) as s:
-        platform = _platform(args, s, node_config, track)
+        platform = _platform(args, s, node_config, track, speed)
         try:
             if args.platform == "ros2" and not _wait_ready(platform, args.wait_ready, stop):
                 print(f"viable actor: error: no scan and pose from the car within {args.wait_ready:g} s; "
@@ -145,7 +145,7 @@ def run(args) -> int:
     return 0
 
 
-def _supervisor(args, track):
+def _supervisor(args, track, race: bool):
     """The kernel file (checked against the map and the speed), or, for the simulator,
     one built for the map and cached."""
     from shared.errors import InputError
@@ -155,28 +155,28 @@ def _supervisor(args, track):
     if args.kernel is None:
         if args.platform == "ros2":
             raise InputError("--kernel", "the car needs its map's kernel: viable kernel build --map M.yaml "
-                                         f"{'--race ' if args.race else ''}-o M.kernel")
+                                         f"{'--race ' if race else ''}-o M.kernel")
         from vehicle.supervisor import supervisor_for     # builds on the laptop; imports no torch
 
-        return supervisor_for(track, None, speed=speed, race=args.race)
+        return supervisor_for(track, None, speed=speed, race=race)
     from kernels.file import load_kernel
 
     kernel = load_kernel(args.kernel, track)
-    if kernel.params.racing != args.race:
+    if kernel.params.racing != race:
         raise InputError("--race", f"{args.kernel} is a racing kernel: give --race" if kernel.params.racing else
                                    f"{args.kernel} holds one speed; --race needs a racing kernel "
                                    f"(viable kernel build --race)")
-    if not args.race and abs(kernel.params.speed - speed) > 1e-9:
+    if not race and abs(kernel.params.speed - speed) > 1e-9:
         raise InputError("--speed", f"{args.kernel} was built for {kernel.params.speed:g} m/s, not {speed:g}")
     return Supervisor(kernel, track, kernel_file=args.kernel)
 
 
-def _platform(args, session, node_config, track):
+def _platform(args, session, node_config, track, speed: float):
     if args.platform == "sim":
         from vehicle.sim import SimCar, SimConfig
         from vehicle.sim.platform import SimPlatform
 
-        return SimPlatform(SimCar(track, SimConfig(speed=args.speed)), seed=args.seed)
+        return SimPlatform(SimCar(track, SimConfig(speed=speed)), seed=args.seed)
     from vehicle.laps import LapCounting
     from vehicle.ros2 import Ros2Config, Ros2Platform
 
