@@ -37,7 +37,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.td3.seed != self.seed:
-            object.__setattr__(self, "td3", self.td3.replace(seed=self.seed))
+            object.__setattr__(self, "td3", replace(self.td3, seed=self.seed))
 
     @classmethod
     def from_recipe(cls, recipe: str = "fast", *, baseline: bool = False, actor: dict | None = None,
@@ -59,16 +59,14 @@ class TrainConfig:
         is the kernel's (a steering run is unchanged)."""
         if not self.racing or tuple(self.td3.speeds) == tuple(speed_range):
             return self
-        return replace(self, td3=self.td3.replace(speeds=tuple(float(v) for v in speed_range)))
+        return replace(self, td3=replace(self.td3, speeds=tuple(float(v) for v in speed_range)))
 
     def actor_for(self, track: Track, car: int = 0) -> ActorConfig:
         """Car `car`'s actor settings on `track` (each car explores with its own seed)."""
         return replace(self.actor, track_length=track.length, seed=self.seed + 2 + 1000 * car)
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["td3"] = self.td3.to_dict()
-        return d
+        return {**asdict(self), "td3": self.td3.to_dict()}
 
     def same_run(self, other: dict) -> list[str]:
         """The settings in which `other` (a `to_dict()`, e.g. from a checkpoint) differs from
@@ -80,11 +78,11 @@ class TrainConfig:
                 out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
             return out
 
-        mine, theirs = leaves(self.to_dict()), leaves(other)
         # a setting added since `other` was written holds its default there
-        theirs = {**{k: v for k, v in leaves(TrainConfig().to_dict()).items() if k not in theirs}, **theirs}
+        mine, theirs = leaves(self.to_dict()), {**leaves(TrainConfig().to_dict()), **leaves(other)}
         skip = {"steps", "eval_laps", "td3.seed"}          # td3.seed follows seed
-        return [f"{k}: {theirs.get(k)!r}, not {mine.get(k)!r}" for k in sorted(set(mine) | set(theirs), key=_top_first)
+        keys = sorted(set(mine) | set(theirs), key=lambda k: ("." in k, k))     # the run's own fields first
+        return [f"{k}: {theirs.get(k)!r}, not {mine.get(k)!r}" for k in keys
                 if k not in skip and mine.get(k) != theirs.get(k)]
 
     def resumes(self, other: dict, run_dir) -> None:
@@ -93,8 +91,3 @@ class TrainConfig:
         if differ:
             raise InputError(run_dir, f"holds a run with other settings ({', '.join(differ)}); give the same ones "
                                       f"to resume it, or another --out")
-
-
-def _top_first(key: str) -> tuple[bool, str]:
-    """The run's own fields (recipe, seed, ...) before the actor's and TD3's."""
-    return "." in key, key

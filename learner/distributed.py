@@ -13,6 +13,7 @@ to a file of its own.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -99,7 +100,6 @@ def _stop_on_signals() -> threading.Event:
 RECORDER_WAIT_S = 30.0
 
 
-# ---------------------------------------------------------------------- processes
 def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status) -> None:
     """The learner node (a spawned process).  On a shared machine it yields the CPU to
     the cars (nice 10), and it hands the GIL over often so its network threads are not
@@ -186,7 +186,6 @@ def actor_process(track: TrackSource, kernel: str | None, actor_cfg, speeds, nod
         write_json(Path(run_dir) / "actors" / f"{car}.json", result)     # (before the session closes)
 
 
-# ------------------------------------------------------------------------ parent
 class LocalRun:
     """The learner and the simulated cars as spawned processes on this machine, each
     with its own status queue; a node is stopped with SIGTERM."""
@@ -231,9 +230,8 @@ class LocalRun:
 
     def start_recorder(self):
         rrd = str(self.recording) if self.recording is not None else None
-        return self._start("recorder", zenoh_recorder_process,
-                           (self.cfg.track, rrd, self.cfg.rerun_connect, str(self.run_dir), self.endpoint,
-                            self.envelope))
+        return self._start("recorder", zenoh_recorder_process, (self.cfg.track, rrd, self.cfg.rerun_connect,
+                                                                str(self.run_dir), self.endpoint, self.envelope))
 
     def start_actor(self, i: int, endpoint: str | None = None):
         """Start car i (again, after it was stopped or killed: its spool is still there),
@@ -267,11 +265,9 @@ class LocalRun:
             for proc, q in self.procs.values():
                 if proc.exitcode is not None and proc.exitcode < 0:
                     continue            # killed: its queue may end in half a message
-                try:
+                with contextlib.suppress(queue.Empty, OSError, ValueError):
                     while True:
                         rows.append(q.get_nowait())
-                except (queue.Empty, OSError, ValueError):
-                    pass
             if rows or time.monotonic() >= deadline:
                 return rows
             time.sleep(0.02)

@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from shared.policy import NumpyPolicy
+from shared.policy import NumpyPolicy, load_policy
 from shared.track import Track
 from vehicle.platform import Sensors
 from vehicle.pure_pursuit import PurePursuit
@@ -63,8 +63,6 @@ class Evaluation:
 
 def path_curvature(path: np.ndarray) -> np.ndarray:
     """|kappa| at each interior point of a polyline: turn angle / mean adjacent segment length."""
-    if len(path) < 3:
-        return np.zeros(0)
     seg = np.diff(path, axis=0)
     ds = np.hypot(seg[:, 0], seg[:, 1])
     keep = ds > 1e-9
@@ -100,8 +98,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
             if supervisor is not None:
                 d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
                                      action=wanted if racing else action)
-                action = float(d.action)
-                speed = float(d.speed) if racing else speed
+                action, speed = float(d.action), float(d.speed) if racing else speed
                 interventions += bool(d.intervened)
             platform.drive(action, speed)
             info = platform.sensors().info
@@ -149,13 +146,11 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
 def evaluate_run(track: Track, run_dir, config, on_lap: Callable[[LapRecord], None] | None = None) -> dict:
     """A training run's policy (`run_dir`'s policy.npz) driven `config.eval_laps` laps
     (a TrainConfig's) without the supervisor, at the run's speed and seed: the summary."""
-    from shared.policy import load_policy
-
     return evaluate(track, policy_driver(NumpyPolicy(load_policy(run_dir))), laps=config.eval_laps,
                     speed=config.actor.speed, seed=config.seed, on_lap=on_lap).summary
 
 
-def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | None = None) -> None:
+def plot_paths(track: Track, evaluation: Evaluation, path: str) -> None:
     """The driven paths over the track (the paper's Fig. 10): walls dark, centerline
     dashed, each lap a line coloured from the first lap to the last, failed laps ending
     in a red cross; a legend says which is which."""
@@ -184,7 +179,7 @@ def plot_paths(track: Track, evaluation: Evaluation, path: str, title: str | Non
             ax.plot(rec.path[-1, 0], rec.path[-1, 1], "x", color="red", ms=9, mew=2)
     s = evaluation.summary
     laps = f"mean lap {s['mean_lap_time_s']} s" if s["laps_completed"] else "no lap completed"
-    ax.set_title(title or f"{track.name}: {s['laps_completed']}/{s['laps']} laps, {laps}")
+    ax.set_title(f"{track.name}: {s['laps_completed']}/{s['laps']} laps, {laps}")
     handles = [Patch(facecolor=walls(1 / 1.6), label="wall"), Line2D([], [], ls="--", color="0.6", label="centerline"),
                Line2D([], [], color=cmap(0.0), label="lap 1")]
     if n > 1:

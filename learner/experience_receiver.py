@@ -192,10 +192,9 @@ class ExperienceReceiver:
             self.queue_drops += 1
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            car = self.fleet.car_of(str(sample.key_expr))
-            if car is not None:
-                self._enqueue(("alive", car, None))
+        car = self.fleet.car_of(str(sample.key_expr))
+        if sample.kind == zenoh.SampleKind.PUT and car is not None:
+            self._enqueue(("alive", car, None))
 
     # -- checkpoint support -------------------------------------------------------------
 
@@ -317,9 +316,7 @@ class ExperienceReceiver:
                 st = self.streams[car, old]
                 st.closed = True
                 above = st.seqs.above[-1][1] if st.seqs.above else st.seqs.next
-                for a, b in st.seqs.missing(above):
-                    st.seqs.mark(a, b)
-                    st.seqs.skipped += b - a
+                st.seqs.skipped += sum(b - a for a, b in st.seqs.add(st.seqs.next, above))
                 log.warning("experience receiver: %s moved from stream %s to %s (%d seqs of the old one "
                             "skipped)", car, old, stream, st.seqs.skipped)
 
@@ -391,8 +388,7 @@ class ExperienceReceiver:
         """The reply covered [first, upto): what is still missing there is not in the spool."""
         st = self._stream(car, stream)
         with self._lock:
-            for a, b in st.seqs.fresh(first, upto):
-                st.seqs.mark(a, b)
+            for a, b in st.seqs.add(first, upto):
                 st.seqs.skipped += b - a
                 self._stored_more(st)
                 log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "

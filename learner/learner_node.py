@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import zenoh
 
 from learner.experience_receiver import ExperienceReceiver
@@ -104,14 +103,13 @@ class LearnerNode:
     def replay(self):
         return self.trainer.replay
 
-    # --------------------------------------------------------------------- run
     def run(self, stop: threading.Event) -> dict:
         cfg, trainer = self.config, self.trainer
         self.receiver.start()
         self.publisher.start()
         self._publish()                       # a late-starting actor gets the current policy at once
         last_ckpt = last_stats = self._last_data = time.monotonic()
-        rate_t, rate_n = last_stats, trainer.updates
+        rate_n = trainer.updates                # updates at last_stats
         try:
             while not stop.is_set():
                 self._drain()
@@ -139,9 +137,8 @@ class LearnerNode:
                     self.checkpoint()
                     last_ckpt = now
                 if now - last_stats >= cfg.stats_every_s:
-                    ups = (trainer.updates - rate_n) / (now - rate_t)
-                    rate_t, rate_n, last_stats = now, trainer.updates, now
-                    self._report(ups)
+                    self._report((trainer.updates - rate_n) / (now - last_stats))
+                    last_stats, rate_n = now, trainer.updates
         finally:
             self._drain()
             self.checkpoint()
@@ -154,17 +151,15 @@ class LearnerNode:
 
     def summary(self) -> dict:
         receiver, t, s = self.receiver.stats(), self.trainer.stats, self.stats
-        lag = np.asarray(t.lag) if t.lag else np.zeros(1)
         return {"transitions_stored": t.stored, "driven_transitions": t.driven,
                 "learner_updates": self.trainer.updates, "policies_published": s.published,
                 "checkpoints": s.checkpoints, "checkpoint_errors": s.checkpoint_errors,
-                "policy_lag": {"p50": float(np.percentile(lag, 50)), "max": int(lag.max())},
+                "policy_lag": {"p50": self.trainer.lag_p50(), "max": max(t.lag, default=0)},
                 "by_car": dict(t.by_car), "policy_version": self.version,
                 "transitions_skipped": receiver["skipped"],
                 "resumed_from": self.resumed_from, "checkpoint_problems": list(self.checkpoint_problems),
                 "receiver": receiver, "publisher": self.publisher.stats()}
 
-    # ----------------------------------------------------------- checkpointing
     def checkpoint(self) -> None:
         """Atomically save everything a restart needs (the previous file kept), then ack
         what the previous checkpoint held: it is now in both files.  A failed save is
@@ -205,11 +200,9 @@ class LearnerNode:
 
     def export(self) -> None:
         """The trained policy as the car runs it (policy.npz)."""
-        agent = self.trainer.agent
-        average = self.config.export_average and agent.actor_average is not None
-        save_policy(self.run_dir / POLICY_FILE, agent.policy_weights(self.version, average=average))
+        weights = self.trainer.agent.policy_weights(self.version, average=self.config.export_average)
+        save_policy(self.run_dir / POLICY_FILE, weights)
 
-    # --------------------------------------------------------------- internals
     def _drain(self) -> None:
         """Store what the receiver has queued (not what arrives meanwhile: a fast fleet
         would keep this thread from training)."""

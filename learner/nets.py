@@ -39,9 +39,8 @@ class BatchedMLP:
         shapes = []
         for n_in, n_out in zip(sizes[:-1], sizes[1:]):
             shapes += [(members, n_in, n_out), (members, 1, n_out)]
-        self.numel = sum(math.prod(s) for s in shapes)
-        self.params = torch.empty(self.numel)
-        self.grad = torch.zeros(self.numel)
+        self.params = torch.empty(sum(math.prod(s) for s in shapes))
+        self.grad = torch.zeros_like(self.params)
         self.weights, self.biases = self._views(self.params, shapes)
         self.grad_weights, self.grad_biases = self._views(self.grad, shapes)
         for w, b in zip(self.weights, self.biases):   # nn.Linear's default: U(-1/sqrt(n_in), ..)
@@ -53,22 +52,14 @@ class BatchedMLP:
 
     @staticmethod
     def _views(flat: torch.Tensor, shapes) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        views, at = [], 0
-        for s in shapes:
-            n = math.prod(s)
-            views.append(flat[at:at + n].view(s))
-            at += n
+        views = [part.view(s) for part, s in zip(flat.split([math.prod(s) for s in shapes]), shapes)]
         return views[0::2], views[1::2]
-
-    def copy_from(self, other: "BatchedMLP") -> "BatchedMLP":
-        self.params.copy_(other.params)
-        return self
 
     def clone(self) -> "BatchedMLP":
         twin = BatchedMLP(self.sizes, self.members, self.output)
-        return twin.copy_from(self)
+        twin.params.copy_(self.params)
+        return twin
 
-    # ---------------------------------------------------------------- forward
     def forward(self, x: torch.Tensor, members: int | None = None) -> torch.Tensor:
         """Evaluate the first `members` members (all by default), keeping what
         `backward` needs."""
@@ -91,16 +82,13 @@ class BatchedMLP:
 
     __call__ = forward
 
-    # --------------------------------------------------------------- backward
     def backward(self, d_out: torch.Tensor, weights: bool = True, inputs: bool = False) -> torch.Tensor | None:
         """Backpropagate dLoss/d(output) from the last `forward`.
 
         weights: write dLoss/d(params) into `self.grad` (members not evaluated get 0).
         inputs:  return dLoss/d(input), (members, batch, n_in).
         """
-        d = d_out
-        if self.output == "tanh":
-            d = d * (1.0 - self._out * self._out)
+        d = d_out * (1.0 - self._out * self._out) if self.output == "tanh" else d_out
         n = d.shape[0]
         part = n < self.members
         if weights and part:
@@ -125,11 +113,9 @@ class Adam:
     """Adam (Kingma & Ba 2015) on one flat parameter vector; the same arithmetic as
     `torch.optim.Adam` (bias-corrected, eps outside the square root)."""
 
-    def __init__(self, params: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8):
+    def __init__(self, params: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
         self.params, self.lr, self.betas, self.eps = params, lr, betas, eps
-        self.m = torch.zeros_like(params)
-        self.v = torch.zeros_like(params)
+        self.m, self.v = torch.zeros_like(params), torch.zeros_like(params)     # first and second moments
         self._denom = torch.empty_like(params)
         self.t = 0
 

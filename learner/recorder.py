@@ -99,8 +99,7 @@ class Recorder:
     def __init__(self, track: Track, *, rrd_path: str | None = None, connect_url: str | None = None,
                  serve: bool = False, serve_port: int | None = None, tick_s: float = 0.1, batch_s: float = 1.0,
                  learner_batch_s: float = 5.0, trail_every_s: float = 0.5, envelope: np.ndarray | None = None):
-        self.track = track
-        self.envelope = envelope
+        self.track, self.envelope = track, envelope
         self.tick_s, self.trail_every_s = tick_s, trail_every_s
         self.batch_s, self.learner_batch_s = batch_s, learner_batch_s
         self._held: dict[str, tuple[float, list]] = {}      # car (or "" for the learner) -> (since, items not sent)

@@ -10,6 +10,7 @@ learner never waits.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing as mp
 import queue as queue_module
@@ -98,12 +99,10 @@ class RecorderProcess:
             except queue_module.Full:
                 log.warning("recorder process: not taking records; stopping it")
             if self._results.poll(max(0.0, deadline - time.monotonic())):
-                try:
+                with contextlib.suppress(EOFError, OSError):
                     status, detail = self._results.recv()
                     if status == "closed":
                         self.stats.child = detail
-                except (EOFError, OSError):
-                    pass
             self._proc.join(max(deadline - time.monotonic(), 1.0))      # it has said it closed: a moment to exit
             if self._proc.is_alive():
                 log.warning("recorder process: did not exit; killing it")

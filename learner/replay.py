@@ -60,7 +60,6 @@ class ReplayBuffer:
         order = (self.next - self.size + np.arange(self.size)) % self.capacity
         return self.data[order, self.cols[name]]
 
-    # ------------------------------------------------------------ checkpoint
     def state_dict(self) -> dict:
         """Only the filled rows, oldest first, so a checkpoint is as small as the data."""
         order = (self.next - self.size + np.arange(self.size)) % self.capacity
@@ -146,7 +145,6 @@ class ReplayAdder:
         self.replay.add(first[0], first[1], reward, last[3], last[4], steps=len(w))
         w.popleft()
 
-    # ------------------------------------------------------------ checkpoint
     def state_dict(self) -> dict:
         return {"window": [[np.asarray(o).tolist(), np.asarray(a).tolist(), r, np.asarray(n).tolist(), bool(t)]
                            for o, a, r, n, t in self._window],
@@ -156,6 +154,5 @@ class ReplayAdder:
         """`state_dict()`'s (or, from older checkpoints, a bare list of window rows)."""
         rows, last = (state, None) if isinstance(state, list) else (state["window"], state.get("last"))
         self._window = deque((np.asarray(o, np.float32), np.atleast_1d(np.asarray(a, np.float64)), float(r),
-                              np.asarray(n, np.float32), bool(t))
-                             for o, a, r, n, t in rows)
+                              np.asarray(n, np.float32), bool(t)) for o, a, r, n, t in rows)
         self._last = (str(last[0]), int(last[1])) if last is not None else None

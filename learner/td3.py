@@ -14,7 +14,7 @@ import hashlib
 import io
 import struct
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,7 @@ import torch
 from learner.nets import Adam, BatchedMLP
 from learner.replay import ReplayBuffer
 from shared.atomic import replace_atomic, write_atomic
+from shared.errors import InputError
 from shared.policy import ActionRange, PolicyWeights, layer_names, mlp_architecture
 from shared.recipes import recipe
 
@@ -77,22 +78,15 @@ class TD3Config:
         """The learner's half of a recipe (shared/recipes.py); `changes` win over it."""
         return cls(**{**recipe(name).td3, **changes})
 
-    def replace(self, **changes) -> "TD3Config":
-        return replace(self, **changes)
-
     def to_dict(self) -> dict:
-        d = asdict(self)
-        d["hidden"] = list(self.hidden)
-        d["speeds"] = list(self.speeds)
-        return d
+        return {**asdict(self), "hidden": list(self.hidden), "speeds": list(self.speeds)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "TD3Config":
         """The inverse of `to_dict` (a missing field takes its default); an unknown field
         or a value of the wrong type is a ValueError."""
         names = {f.name: f for f in fields(cls)}
-        if isinstance(d, dict):
-            d = {k: v for k, v in d.items() if k not in _RETIRED}
+        d = {k: v for k, v in d.items() if k not in _RETIRED} if isinstance(d, dict) else d
         if not isinstance(d, dict) or not set(d) <= set(names):
             raise ValueError(f"unknown TD3 config fields {sorted(set(d) - set(names)) if isinstance(d, dict) else d!r}")
         for name, value in d.items():
@@ -123,6 +117,8 @@ def flush_denormals():
 class TD3:
     """Actor, twin critics, their targets and optimisers; `update_from(replay, n)` trains."""
 
+    NETWORKS = ("actor", "critic", "actor_target", "critic_target")     # each checkpointed as its flat parameters
+
     def __init__(self, config: TD3Config = TD3Config()):
         cfg = self.config = config
         if cfg.threads > 0:
@@ -143,11 +139,9 @@ class TD3:
         self.critic_opt = Adam(self.critic.params, cfg.learning_rate)
         self.generator = torch.Generator().manual_seed(cfg.seed + 1)   # target-policy noise
         self.rng = np.random.default_rng(cfg.seed)                    # replay sampling
-        self.multi_step = cfg.n_step > 1
         self.updates = 0
         self.last_losses = {"critic": float("nan"), "actor": float("nan"), "q": float("nan")}
 
-    # ----------------------------------------------------------------- learning
     def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
         """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, action_dim) in [-1, 1];
         reward, terminal (B, 1); steps (B, 1) between obs and next_obs (n-step returns), or
@@ -183,8 +177,7 @@ class TD3:
                 new_action = self.actor(obs)[0]
             members = 1 if cfg.n_critics == 2 else cfg.n_critics
             q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
-            d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False,
-                                           inputs=True)
+            d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False, inputs=True)
             d_action = d_input[:, :, -cfg.action_dim:].sum(dim=0, keepdim=True)
             if cfg.greedy_weight > 0:
                 d_action[0] += self._greedy_grad(obs, new_action)
@@ -200,8 +193,7 @@ class TD3:
                 self.actor_average.params.lerp_(self.actor.params, cfg.policy_average)
             if self.updates % (10 * cfg.policy_delay) == 0:      # for the logs; .item() costs
                 self.last_losses = {"critic": float(error.square().mean(dim=(1, 2)).sum()),
-                                    "actor": float(-q_pi.mean()),
-                                    "q": float(q.mean())}       # mean Q of the batch, over critics
+                                    "actor": float(-q_pi.mean()), "q": float(q.mean())}   # q: the batch's, over critics
 
     def _greedy_grad(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """dLoss/d(action) of greedy_weight x (pi(s) - a*(s))^2, mean over the batch, where
@@ -248,14 +240,13 @@ class TD3:
 
     def update_from(self, replay: ReplayBuffer, n: int) -> None:
         """n updates on batches sampled from the replay buffer."""
-        c = replay.cols
+        c, multi_step = replay.cols, self.config.n_step > 1
         with flush_denormals():
             for _ in range(n):
                 rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
                 self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]], rows[:, c["next_obs"]],
-                            rows[:, c["terminal"]], rows[:, c["steps"]] if self.multi_step else None)
+                            rows[:, c["terminal"]], rows[:, c["steps"]] if multi_step else None)
 
-    # ------------------------------------------------------------------ export
     def act(self, obs: np.ndarray):
         """The deterministic action on the car (for tests and comparison with the numpy policy)."""
         a = self.actor(torch.as_tensor(np.asarray(obs, np.float32)).reshape(1, -1))
@@ -268,29 +259,22 @@ class TD3:
         in nn.Linear's (out, in) layout.  average: the averaged actor, where kept (the
         trained policy to deploy; exploration drives the current one)."""
         cfg = self.config
-        arch = mlp_architecture(cfg.obs_size, cfg.hidden, cfg.action_scale, tuple(cfg.speeds) if cfg.speeds else None)
-        names = iter(name for name, _ in layer_names(arch))
+        arch = mlp_architecture(cfg.obs_size, cfg.hidden, cfg.action_scale, cfg.action_range.speeds)
         net = self.actor_average if average and self.actor_average is not None else self.actor
-        arrays = {}
-        for w, b in zip(net.weights, net.biases):
-            arrays[next(names)] = w[0].T.numpy().astype(np.float32, copy=True)
-            arrays[next(names)] = b[0, 0].numpy().astype(np.float32, copy=True)
+        tensors = [t for w, b in zip(net.weights, net.biases) for t in (w[0].T, b[0, 0])]
+        arrays = {name: t.numpy().astype(np.float32, copy=True) for (name, _), t in zip(layer_names(arch), tensors)}
         return PolicyWeights(version=version, architecture=arch, arrays=arrays)
 
-    # -------------------------------------------------------------- checkpoint
     def state_dict(self) -> dict:
         return {
-            "config": self.config.to_dict(),
-            "actor": self.actor.params.clone(), "critic": self.critic.params.clone(),
-            "actor_target": self.actor_target.params.clone(), "critic_target": self.critic_target.params.clone(),
+            "config": self.config.to_dict(), **{name: getattr(self, name).params.clone() for name in self.NETWORKS},
             "actor_average": None if self.actor_average is None else self.actor_average.params.clone(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "generator": self.generator.get_state(), "rng": self.rng.bit_generator.state,
-            "updates": self.updates,
+            "generator": self.generator.get_state(), "rng": self.rng.bit_generator.state, "updates": self.updates,
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("actor", "critic", "actor_target", "critic_target"):
+        for name in self.NETWORKS:
             getattr(self, name).params.copy_(state[name])
         if self.actor_average is not None:
             self.actor_average.params.copy_(state["actor_average"])
@@ -343,12 +327,7 @@ def save_checkpoint(path: str | Path, agent: TD3, replay: ReplayBuffer, extra: d
     head = _ENVELOPE.pack(CHECKPOINT_MAGIC, CHECKPOINT_VERSION, len(payload), hashlib.sha256(payload).digest())
     if keep_previous and path.is_file():
         replace_atomic(path, previous_checkpoint(path))
-
-    def write(f) -> None:
-        f.write(head)
-        f.write(payload)
-
-    write_atomic(path, write)
+    write_atomic(path, lambda f: f.writelines((head, payload)))
 
 
 @dataclass
@@ -362,8 +341,6 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     """Rebuild the agent and replay buffer from `save_checkpoint`'s file.  Anything wrong
     with the file (missing, truncated, damaged, not a checkpoint, inconsistent contents)
     is one `InputError` naming it; nothing half-loaded is returned."""
-    from shared.errors import InputError
-
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -415,8 +392,7 @@ def _restore(state: dict) -> Checkpoint:
         raise ValueError("replay buffer of the wrong size or shape")
     if not isinstance(state["extra"], dict):
         raise TypeError("extra is not a map")
-    if not all(torch.isfinite(state["agent"][name]).all() for name in ("actor", "critic", "actor_target",
-                                                                        "critic_target")):
+    if not all(torch.isfinite(state["agent"][name]).all() for name in TD3.NETWORKS):
         raise ValueError("non-finite network weights")
     agent = TD3(cfg)
     agent.load_state_dict(state["agent"])

@@ -100,8 +100,7 @@ class Trainer:
         return float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0
 
     def _adder(self, car: str) -> ReplayAdder:
-        a = self.adders.get(car)
-        if a is None:
+        if car not in self.adders:
             cfg = self.config
-            a = self.adders[car] = ReplayAdder(self.replay, cfg.action_range, cfg.n_step, cfg.gamma)
-        return a
+            self.adders[car] = ReplayAdder(self.replay, cfg.action_range, cfg.n_step, cfg.gamma)
+        return self.adders[car]
