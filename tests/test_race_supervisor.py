@@ -17,13 +17,14 @@ import pytest
 from kernels import KernelParams, build_kernel, save_kernel
 from shared.builtin_track import builtin_track, export_builtin
 from shared.collision import collides_at, map_frame
-from shared.track import Track
-from shared.vehicle_model import SPEED, X, VehicleParams, hold, hold_until_contact, initial_state
+from shared.track import Track, load_track
+from shared.vehicle_model import (SLIP, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, hold,
+                                  hold_until_contact, initial_state)
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
 from vehicle.supervisor import Supervisor
-from tests.conftest import SMALL_RACE, race_ring
+from tests.conftest import SMALL_RACE, map_yaml, race_ring
 
 SMALL = SMALL_RACE
 
@@ -106,6 +107,43 @@ def test_agents_meant_to_break_it_never_crash_at_speed(ring_race, agent):
     result = drive(car, make_driver(agent, track, seed=3, speeds=sup.speed_range), 1500, seed=3, supervisor=sup)
     assert result["collisions"] == 0 and result["emergencies"] == 0, result
     assert result["mean_speed_mps"] > 2.2 and result["laps"] >= 2
+
+
+
+# Two of the nominal car's emergencies in benchmarks/race_safety.py on f1_gbr (the car at
+# 7.5-7.9 m/s into turn 1, inside the kernel one checked period after the last safe plan
+# ran out): (pose, speed, steering, (yaw rate, slip) carried, the action, the fallback's
+# place).  The first has a mode only on the model's own tyres, not on the slipperier
+# ones too; the second only one a level faster than the raceline's speed there.
+_GBR_EDGE = [
+    ((30.854571501576554, 7.925726327004583, 578.7432064562381), 7.524076221552431, -0.04999999999999999,
+     (-0.5512753210331938, 0.03790693431891594), (-0.3936286414415493, 6.02238345674079), 168),
+    ((25.42602879148699, 15.143164192574424, 664.2234317754203), 7.827902074341261, 0.01845792969620334,
+     (0.33201904145244393, -0.027486509868498682), (-0.31566352870514375, 8.0), 498),
+]
+
+
+def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency():
+    """Where no mode no faster than the fallback is safe by both tyres, a faster one (a
+    level up at most) is tried, then one safe by the model alone: what the kernel promises,
+    so the nominal car has no emergency.  The mode chosen is clear of the walls for the
+    0.2 s and ends in the kernel by the model."""
+    track = load_track(map_yaml("f1_gbr"))
+    kernel = build_kernel(track, KernelParams.race())
+    sup = Supervisor(kernel, track)
+    p, frame = VehicleParams().array(), map_frame(track, 0.29, 0.155)
+    decisions = []
+    for pose, speed, steering, (yaw_rate, slip), action, hint in _GBR_EDGE:
+        sup.reset(yaw_rate_slip=(yaw_rate, slip))
+        sup.hint = hint
+        d = sup.check(pose, speed, steering, action)
+        assert d.reason == "mode" and not d.emergency, d
+        s = initial_state(*pose, speed=speed, steer=steering)
+        s[YAW_RATE], s[SLIP] = yaw_rate, slip
+        assert hold_until_contact(s, d.action, d.speed, p, 0.01, 20, 0, track.distance, track.resolution, frame)
+        assert kernel.contains(s[X], s[Y], s[YAW], s[STEER], s[SPEED])
+        decisions.append(d)
+    assert decisions[1].speed == 8.0        # the raceline's speed there is 7.83 m/s
 
 
 def _viable(*args: str) -> subprocess.CompletedProcess:

@@ -23,8 +23,10 @@ Then, in this order:
    ("mode") - a state inside the kernel always has one in the discrete model; the paper
    applies pure pursuit unchecked, we do not.  A racing mode is a steering angle of the
    kernel with a speed target one level down, the same or one level up from the car's
-   (or 0, the hardest braking, tried last), never faster than the fallback's; the last
-   decision's action, for what is left of its checked 0.2 s, comes after the modes;
+   (or 0, the hardest braking, tried last), faster than the fallback's only when no
+   slower one is safe; the last decision's action, for what is left of its checked 0.2 s,
+   comes after the modes, and then a mode safe by the model alone (what the kernel
+   promises), not also with less grip;
 4. if the car is already outside the kernel (a disturbance, a bad pose), or no mode is
    safe (the continuous car is not the discrete model), the best recovery mode: the one
    that gets back into the kernel soonest, else the one that stays clear of the walls
@@ -40,6 +42,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -80,8 +83,7 @@ class SupervisorConfig:
             raise ValueError("race_grip must be in (0, 1]")
 
 
-@dataclass(frozen=True)
-class Decision:
+class Decision(NamedTuple):        # (a named tuple: built on every check, and a dataclass costs ~2 us)
     action: float        # steering (rad) to apply
     intervened: bool     # True when the agent's action was replaced
     emergency: bool      # True when the car was outside the kernel, or nothing was safe
@@ -245,24 +247,40 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         m = modes.shape[0]
         cost = np.empty(m * speeds.shape[0])
         for j in range(speeds.shape[0]):
-            slower = speeds[j] <= max(pp_speed, speeds[0]) + 1e-9 and (speeds[j] == 0.0 or speeds[j] >= lo_v)
+            # no faster than the fallback while a slower mode is safe, then at most a level up
+            rank = 0.0 if speeds[j] <= max(pp_speed, speeds[0]) + 1e-9 else (1e2 if speeds[j] <= hi_v else np.inf)
             # stopping (racing: speed 0, the first of `speeds`) only when no mode moves on
-            last = 1e3 if speeds.shape[0] > 1 and speeds[j] == 0.0 else 0.0
+            if speeds.shape[0] > 1 and speeds[j] == 0.0:
+                rank = 1e3
+            elif speeds[j] < lo_v:
+                rank = np.inf
             for i in range(m):
-                cost[j * m + i] = (last + abs(modes[i] - pp) + steer_per_speed * abs(speeds[j] - pp_speed)) \
-                    if slower else np.inf
+                cost[j * m + i] = rank + abs(modes[i] - pp) + steer_per_speed * abs(speeds[j] - pp_speed)
+        nominal, kept = -1, np.empty_like(first)     # the first mode safe by the model alone, and its `first`
         for k in np.argsort(cost, kind="mergesort"):
             if not np.isfinite(cost[k]):
                 break
             target, v = modes[k % m], speeds[k // m]
-            if _safe(lut, dist, res, frame, state, target, v, p, p_low, dt, n, periods, integrator, sweep,
-                     first):
+            if not _safe_under(lut, dist, res, frame, state, target, v, p, dt, n, periods, integrator, sweep,
+                               first):
+                continue
+            if not sweep or _safe_under(lut, dist, res, frame, state, target, v, p_low, dt, n, periods, integrator,
+                                        sweep, np.empty_like(first)):
                 return target, v, _MODE, hint, True
-        # racing: the last decision's action for what is left of its checked periods, to
-        # the kernel state its check ended in (where the kernel promises a mode)
-        if sweep and plan[2] > 0 and _safe(lut, dist, res, frame, state, plan[0], plan[1], p, p_low, dt, n,
-                                           int(plan[2]), integrator, sweep, first):
-            return plan[0], plan[1], _MODE, hint, False
+            if nominal < 0:
+                nominal = k
+                kept[:] = first
+        if sweep:
+            # racing: the last decision's action for what is left of its checked periods, to
+            # the kernel state its check ended in (where the kernel promises a mode)
+            if plan[2] > 0 and _safe(lut, dist, res, frame, state, plan[0], plan[1], p, p_low, dt, n, int(plan[2]),
+                                     integrator, sweep, first):
+                return plan[0], plan[1], _MODE, hint, False
+            # then a mode safe by the model alone: what the kernel promises, without the
+            # margin of the slipperier tyres (near the edge a car may have to give that up)
+            if nominal >= 0:
+                first[:] = kept
+                return modes[nominal % m], speeds[nominal // m], _MODE, hint, True
     # emergency: the best way back, braking as hard as a racing car can (a car stopped
     # outside the kernel may also move on at the lowest level)
     best, best_v = pp, brake
@@ -413,11 +431,12 @@ class Supervisor:
         """The speeds the kernel holds safe (m/s): its lowest and top level."""
         return self.kernel.params.speed_range
 
-    def reset(self) -> None:
+    def reset(self, yaw_rate_slip: tuple[float, float] | None = None) -> None:
         """Forget where the car was: the fallback's place on its path, and the yaw rate and
-        slip carried from the last decision."""
+        slip carried from the last decision (or start the next one from `yaw_rate_slip`,
+        to replay a recorded decision)."""
         self.hint = -1
-        self._carried = (0.0, 0.0, False)
+        self._carried = (0.0, 0.0, False) if yaw_rate_slip is None else (*map(float, yaw_rate_slip), True)
         self._last_start = self._carried
         self._plan = (0.0, 0.0, 0)          # the last decision's (steering, speed), if it was checked safe
 
@@ -427,7 +446,9 @@ class Supervisor:
         (a bare steering angle holds the car's speed).  A non-finite steering angle is 0
         (a broken agent is just unsafe, never a crash of the loop); under a racing kernel a
         non-finite action is never let through."""
-        if isinstance(action, (float, int)) or np.ndim(action) == 0:
+        if (type(action) is tuple and len(action) == 2) or (type(action) is np.ndarray and action.shape == (2,)):
+            steer, target = float(action[0]), float(action[1])      # a racing action, without numpy's ~4 us
+        elif isinstance(action, (float, int)) or np.ndim(action) == 0:
             steer, target = float(action), speed
         else:
             steer, target = (float(v) for v in np.asarray(action, dtype=np.float64).reshape(-1)[:2])
@@ -437,7 +458,7 @@ class Supervisor:
         return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
 
     def check(self, pose: tuple[float, float, float], speed: float, steering: float, action) -> Decision:
-        x, y, yaw = (float(v) for v in pose)
+        x, y, yaw = map(float, pose)
         steer, target, ok = self._targets(action, float(speed))
         # A localiser reports pose, speed and steering but not yaw rate or slip: those come
         # from the last decision's prediction (exact when the car is the model), or, after a
@@ -454,8 +475,7 @@ class Supervisor:
         # what is left of the applied action's check after this period (racing: the fallback
         # of the next decision)
         self._plan = (float(applied), float(v), self._periods - 1 if full else max(int(self._plan[2]) - 1, 0))
-        return Decision(action=float(applied), intervened=code != _SAFE, emergency=code >= _EMERGENCY,
-                        reason=REASONS[code], speed=float(v))
+        return Decision(float(applied), code != _SAFE, code >= _EMERGENCY, REASONS[code], float(v))
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):
