@@ -48,7 +48,9 @@ def test_bad_stale_and_replayed_weights_are_refused_and_counted(tmp_path):
             pub.put(encode_policy(nan))                      # non-finite
             pub.put(encode_policy(good))
             pub.put(encode_policy(good))                     # replayed
-            wait_until(lambda: sub.received == 5, what="5 messages")
+            # (`received` counts a message before it is decoded: wait for the last one's outcome)
+            wait_until(lambda: sub.rejected.as_dict().get("stale version") == 2, what="5 messages")
+            assert sub.received == 5
             assert sub.rejected.as_dict() == {"stale version": 2, "malformed": 1, "non-finite": 1}
             assert sub.take().version == 6
             pub.undeclare()
@@ -105,8 +107,11 @@ def test_a_steering_car_refuses_a_racing_policy_and_a_racing_car_takes_one(tmp_p
             race = type(race)(3, race.architecture, race.arrays)
             pub.put(encode_policy(race))                     # a racing policy for a steering car
             pub2.put(encode_policy(race))
-            wait_until(lambda: plain.received == 1 and fast.received == 1, what="both messages")
-            assert plain.rejected.as_dict() == {"shape": 1} and plain.take() is None
-            assert fast.rejected.as_dict() == {} and fast.take().racing
+            # (`received` counts a message before it is decoded: wait for the outcomes themselves)
+            wait_until(lambda: plain.rejected.as_dict() == {"shape": 1}, what="the steering car's refusal")
+            taken = []
+            wait_until(lambda: taken.append(fast.take()) or taken[-1] is not None, what="the racing car's policy")
+            assert plain.received == 1 and plain.take() is None
+            assert fast.received == 1 and fast.rejected.as_dict() == {} and taken[-1].racing
             pub.undeclare()
             pub2.undeclare()

@@ -167,8 +167,7 @@ class Actor:
     def step(self, sensors: Sensors) -> ActorStep:
         nxt = self._next_policy
         if nxt is not None:
-            self._next_policy = None
-            self.policy = nxt
+            self._next_policy, self.policy = None, nxt
             self.stats.policy_swaps += 1
         obs = self.policy.observation(sensors)
         info = sensors.info
@@ -180,16 +179,12 @@ class Actor:
             return ActorStep(0.0, 0.0, False, False, transition, crashed=True, speed=self.config.speed)
 
         action = self._choose(obs)
-        if self.policy.racing:
-            applied, speed = float(action[0]), float(action[1])
-        else:
-            applied, speed = action, self.config.speed
+        applied, speed = (float(action[0]), float(action[1])) if self.policy.racing else (action, self.config.speed)
         intervened = emergency = False
         if self.supervisor is not None:
             d = self._check(sensors, action)
             applied, intervened, emergency = float(d.action), bool(d.intervened), bool(d.emergency)
-            if self.policy.racing:
-                speed = float(d.speed)
+            speed = float(d.speed) if self.policy.racing else speed
             if intervened:
                 self.stats.interventions += 1
                 self.stats.reasons[d.reason] = self.stats.reasons.get(d.reason, 0) + 1
@@ -334,8 +329,8 @@ class Actor:
             if self.stats.steps < cfg.random_steps:
                 return r.to_car(self.rng.uniform(-1.0, 1.0, 2))
             u = r.to_unit(self.policy.act(obs))
-            noise = np.array([cfg.exploration_noise,
-                              cfg.exploration_noise if cfg.speed_noise is None else cfg.speed_noise])
+            speed_noise = cfg.exploration_noise if cfg.speed_noise is None else cfg.speed_noise
+            noise = np.array([cfg.exploration_noise, speed_noise])
             if noise.any():
                 u += self.rng.normal(0.0, noise)
             return r.to_car(np.clip(u, -1.0, 1.0))

@@ -138,11 +138,12 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
                 overruns += 1
                 deadline = time.monotonic()
     st = actor.stats
+    period_ms = percentiles(periods, 0.0) | {"max": round(max(periods, default=0.0), 2), "overruns": overruns}
     return {"steps": step, "wall_s": round(time.monotonic() - start, 3), "laps": st.laps,
             "clean_laps": clean_laps, "interventions": st.interventions, "emergencies": st.emergencies,
             "crashes": st.crashes, "transitions_produced": st.transitions + st.counterfactuals,
             "policy_version": actor.policy_version, "policy_swaps": st.policy_swaps,
-            "held_steps": held, "held_by_reason": holds, "control_period_ms": _period_summary(periods, overruns),
+            "held_steps": held, "held_by_reason": holds, "control_period_ms": period_ms,
             "flow_waits": flow_waits, "flow_wait_s": round(flow_wait_s, 3)}
 
 
@@ -151,10 +152,6 @@ def percentiles(values, empty=None) -> dict:
     if len(values) == 0:
         return {"p50": empty, "p99": empty}
     return {f"p{q}": round(float(np.percentile(values, q)), 2) for q in (50, 99)}
-
-
-def _period_summary(periods: list, overruns: int) -> dict:
-    return percentiles(periods, 0.0) | {"max": round(max(periods, default=0.0), 2), "overruns": overruns}
 
 
 def _wait_for_learner(in_flight: Callable[[], int], window: int, stop: threading.Event) -> float:

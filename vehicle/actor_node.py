@@ -24,7 +24,7 @@ import zenoh
 
 from shared.keys import CarKeys
 from shared.messages import Telemetry
-from shared.policy import PolicyWeights
+from shared.policy import OBS_SIZE, RACE_OBS_SIZE, PolicyWeights, layer_names, mlp_architecture
 from vehicle.actor import Actor, ActorStep
 from vehicle.actor_loop import LoopConfig, OnStep, percentiles, run_actor
 from vehicle.experience_sender import ExperienceSender
@@ -129,7 +129,5 @@ def untrained_policy(speeds: tuple[float, float] | None = None) -> PolicyWeights
     """Version 0, until the learner's first weights arrive: all zeros, so it steers
     straight (plus exploration) and the supervisor does the rest; with `speeds`, a racing
     policy (steering and speed, the middle of the range)."""
-    from shared.policy import RACE_OBS_SIZE, OBS_SIZE, layer_names, mlp_architecture
-
     arch = mlp_architecture(OBS_SIZE if speeds is None else RACE_OBS_SIZE, speeds=speeds)
     return PolicyWeights(0, arch, {name: np.zeros(shape, np.float32) for name, shape in layer_names(arch)})

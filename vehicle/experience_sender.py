@@ -25,6 +25,7 @@ Zenoh callbacks only append to deques; the spool is touched by this thread alone
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import threading
 import time
@@ -64,9 +65,7 @@ class ExperienceSender:
         self._acks: collections.deque = collections.deque()      # from the ack callback
         self._queries: collections.deque = collections.deque()   # from the replay queryable
         self.rejected = Rejections("ack")
-        self.batches_published = 0
-        self.replays_served = 0
-        self.publish_errors = 0
+        self.batches_published = self.replays_served = self.publish_errors = 0
         self._stop = threading.Event()
         self._flush_on_stop = True
         self._thread = threading.Thread(target=self._run, name=f"experience-sender-{keys.car}", daemon=True)
@@ -109,8 +108,7 @@ class ExperienceSender:
         """Transitions dropped from the in-memory queue because it was full (never spooled).
         (`_puts` is read before the queue's length, so a concurrent put can only make this
         lag, never overcount.)"""
-        puts = self._puts
-        return max(0, puts - self._taken - len(self._queue))
+        return max(0, self._puts - self._taken - len(self._queue))
 
     # -- lifecycle ----------------------------------------------------------------------
 
@@ -131,12 +129,9 @@ class ExperienceSender:
                         "session's close", timeout)
             return
         for entity in (self._token, self._replay, self._ack_sub, self._pub):
-            if entity is None:
-                continue
-            try:
-                entity.undeclare()
-            except zenoh.ZError:
-                pass                                    # the session was closed first
+            if entity is not None:
+                with contextlib.suppress(zenoh.ZError):     # the session was closed first
+                    entity.undeclare()
         while self._queries:                            # finalize queries nobody will answer
             self._queries.popleft().drop()
         if self._produced is not None:
@@ -261,11 +256,9 @@ class ExperienceSender:
 
     def stats(self) -> dict:
         return {"transitions_put": self._puts, "queued": len(self._queue), "dropped_queue_full": self.dropped,
-                "in_flight": self.in_flight, "stored_seq": self._stored,
-                "batches_published": self.batches_published, "replays_served": self.replays_served,
-                "publish_errors": self.publish_errors,
-                "acks_rejected": self.rejected.as_dict(),
-                **{f"spool_{k}": v for k, v in self.spool.stats().items()}}
+                "in_flight": self.in_flight, "stored_seq": self._stored, "batches_published": self.batches_published,
+                "replays_served": self.replays_served, "publish_errors": self.publish_errors,
+                "acks_rejected": self.rejected.as_dict(), **{f"spool_{k}": v for k, v in self.spool.stats().items()}}
 
 
 def _param_int(params: zenoh.Parameters, name: str, default: int) -> int:

@@ -18,8 +18,8 @@ _SEARCH_ALL_M = 2.0      # a pose that moved further (a relocalisation) is proje
 
 
 class LapCounting:
-    """sensors() / drive() / close() of the wrapped platform, with laps; anything else
-    (wait_ready, stop, stats) is the wrapped platform's."""
+    """The wrapped platform with laps in its sensors(); anything else (drive, close,
+    wait_ready, stop, stats) is the wrapped platform's."""
 
     def __init__(self, platform, track: Track):
         self.platform, self.track = platform, track
@@ -43,12 +43,6 @@ class LapCounting:
         s.info["progress_m"] = self.counter.total
         s.info["lap_completed"] = lap
         return s
-
-    def drive(self, steering: float, speed: float) -> None:
-        self.platform.drive(steering, speed)
-
-    def close(self) -> None:
-        self.platform.close()
 
     def __getattr__(self, name):
         return getattr(self.platform, name)

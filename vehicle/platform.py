@@ -30,8 +30,7 @@ class Sensors:
 
     def observation(self) -> np.ndarray:
         """The agent's 20-beam observation, chosen by angle."""
-        idx = beam_indices(self.angle_min, self.angle_increment, len(self.ranges))
-        return observe(self.ranges, idx)
+        return observe(self.ranges, beam_indices(self.angle_min, self.angle_increment, len(self.ranges)))
 
 
 class Platform(Protocol):

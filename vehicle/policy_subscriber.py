@@ -24,6 +24,7 @@ clocks (NTP/chrony).
 from __future__ import annotations
 
 import collections
+import contextlib
 import logging
 import threading
 import time
@@ -43,7 +44,6 @@ class ReceivedPolicy:
     policy: NumpyPolicy
     weights: PolicyWeights
     published_at: float         # learner's clock
-    received_at: float          # ours
     pushed: bool                # False: fetched from policy/latest
 
 
@@ -80,7 +80,7 @@ class PolicySubscriber:
                 return False
             if pushed:
                 self.receive_latency_ms.append(1000.0 * (now - msg.published_at))
-            self._newest = ReceivedPolicy(policy, msg.weights, msg.published_at, now, pushed)
+            self._newest = ReceivedPolicy(policy, msg.weights, msg.published_at, pushed)
         return True
 
     def _check_like(self, weights: PolicyWeights) -> None:
@@ -97,8 +97,7 @@ class PolicySubscriber:
         Returns within `timeout` (at once when no learner is reachable)."""
         got = False
         try:
-            replies = self.session.get(self.keys.policy_latest, timeout=timeout)
-            for reply in replies:
+            for reply in self.session.get(self.keys.policy_latest, timeout=timeout):
                 if reply.ok is not None:
                     got = self._accept(reply.ok.payload.to_bytes(), pushed=False) or got
         except zenoh.ZError as e:
@@ -122,10 +121,8 @@ class PolicySubscriber:
         return self._taken.weights.version if self._taken is not None else -1
 
     def close(self) -> None:
-        try:
+        with contextlib.suppress(zenoh.ZError):
             self._sub.undeclare()
-        except zenoh.ZError:
-            pass
 
     def __enter__(self) -> "PolicySubscriber":
         return self

@@ -55,8 +55,5 @@ class PredictedTransitions:
         """Centerline metres from `pose` to each predicted state (negative: backwards)."""
         t = self.track
         s0, self._hint = t.progress(pose[0], pose[1], self._hint)
-        out = np.empty(len(states))
-        for i, s in enumerate(states):
-            ds = t.progress(s[X], s[Y], self._hint)[0] - s0
-            out[i] = (ds + t.length / 2) % t.length - t.length / 2       # across the start line either way
-        return out
+        ds = np.array([t.progress(s[X], s[Y], self._hint)[0] for s in states]) - s0
+        return (ds + t.length / 2) % t.length - t.length / 2       # across the start line either way

@@ -41,6 +41,7 @@ must never be called from the control loop.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -122,10 +123,8 @@ class ProducedCounter:
 
     def close(self) -> None:
         self._value = None
-        try:
+        with contextlib.suppress(BufferError):          # a view is still alive: the map goes with it
             self._map.close()
-        except BufferError:                             # a view is still alive: the map goes with it
-            pass
 
 
 class Spool:
@@ -141,11 +140,9 @@ class Spool:
         self.bytes = 0
         self.next_seq = 0
         self.acked = -1
-        self.lost_batches = 0
-        self.lost_transitions = 0
+        self.lost_batches = self.lost_transitions = 0
         self.unspooled = 0                          # produced, but never reached the spool (see `skip`)
-        self.corrupt = 0
-        self.write_errors = 0
+        self.corrupt = self.write_errors = 0
         self._in_memory: dict[int, bytes] = {}     # seq -> payload the disk refused
         self._load()
 
@@ -154,27 +151,20 @@ class Spool:
     def _load(self) -> None:
         state = self._read_state()
         self.stream = state.get("stream", "")
-        self.next_seq = state.get("next_seq", 0)
-        self.acked = state.get("acked", -1)
-        self.lost_batches = state.get("lost_batches", 0)
-        self.lost_transitions = state.get("lost_transitions", 0)
-        self.unspooled = state.get("unspooled", 0)
+        for k in _COUNTERS:                             # a counter the state lacks keeps __init__'s value
+            setattr(self, k, state.get(k, getattr(self, k)))
         for tmp in self.dir.glob("*.tmp"):              # a write that never reached its rename
             tmp.unlink()
-        found = []
-        for path in sorted(self.dir.glob("*.batch")):
+        for path in sorted(self.dir.glob("*.batch")):   # by name, which is by seq
             m = _BATCH.fullmatch(path.name)
-            entry = SpooledBatch(int(m.group(1)), int(m.group(2)), path.stat().st_size) if m else None
-            if entry is None or not self._verify(path, entry):
+            b = SpooledBatch(int(m.group(1)), int(m.group(2)), path.stat().st_size) if m else None
+            if b is None or not self._verify(path, b):
                 self.corrupt += 1
                 log.warning("spool %s: removed corrupt batch file %s", self.dir, path.name)
                 path.unlink()
                 continue
-            found.append(entry)
-        found.sort(key=lambda b: b.seq)
-        for b in found:
             if b.end - 1 <= self.acked:                 # acknowledged, but the delete was lost
-                (self.dir / b.name).unlink()
+                path.unlink()
                 continue
             self.batches.append(b)
             self.bytes += b.size
@@ -213,9 +203,8 @@ class Spool:
             batch = decode_experience(payload) if payload is not None else None
         except (MessageError, OSError):
             return False
-        if batch is None:
-            return False
-        if batch.seq != entry.seq or batch.n != entry.n or (self.car is not None and batch.car != self.car):
+        if (batch is None or batch.seq != entry.seq or batch.n != entry.n
+                or (self.car is not None and batch.car != self.car)):
             return False
         if not self.stream:
             self.stream = batch.stream
@@ -226,8 +215,10 @@ class Spool:
         """The batch in a file, if its sha256 matches (or, for a file written before batches
         carried one, if it is exactly one message: a damaged sealed file is never that)."""
         payload = _unsealed(data)
-        if payload is None and _decodes(data):
-            payload = data
+        if payload is None:
+            with contextlib.suppress(MessageError):
+                decode_experience(data)
+                payload = data
         return payload
 
     def _write_state(self) -> None:
@@ -355,11 +346,3 @@ class Spool:
                 "bytes": self.bytes, "first_seq": self.first_seq, "next_seq": self.next_seq, "acked": self.acked,
                 "lost_batches": self.lost_batches, "lost_transitions": self.lost_transitions,
                 "unspooled": self.unspooled, "corrupt_files": self.corrupt, "write_errors": self.write_errors}
-
-
-def _decodes(data: bytes) -> bool:
-    try:
-        decode_experience(data)
-        return True
-    except MessageError:
-        return False

@@ -62,12 +62,6 @@ class SupervisorConfig:
     second_check: bool = True         # also hold the action for a second period and check at 0.2 s
     physics_dt: float = 0.01          # s: the vehicle model's step (the simulator's)
     integrator: str = "rk4"
-    lookahead: float = LOOKAHEAD      # m: the pure-pursuit fallback's on the centerline
-    recovery_periods: int = 10        # how far (in periods) an emergency looks for a way back
-    # racing: the raceline fallback (the raceline driver's, vehicle/drivers.py)
-    race_lookahead: float = RACE_LOOKAHEAD   # m, plus race_gain s of speed
-    race_gain: float = RACE_GAIN
-    race_lead: float = RACE_LEAD             # s: the speed target is the profile this far ahead
     race_grip: float = 0.9            # racing: an action must also be safe by the model with this share of its
                                       # friction (a car on a slipperier floor than the model's)
 
@@ -77,8 +71,6 @@ class SupervisorConfig:
         ratio = self.horizon / self.physics_dt
         if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
             raise ValueError("horizon must be a whole multiple of physics_dt")
-        if self.recovery_periods < 1:
-            raise ValueError("recovery_periods must be >= 1")
         if not 0 < self.race_grip <= 1:
             raise ValueError("race_grip must be in (0, 1]")
 
@@ -114,6 +106,7 @@ _UNDERSHOOT = 0.15
 # throttle from low speed at a steering angle does it.  The fallbacks are not held to it:
 # they are what brings a sliding car back.
 _MAX_SLIP = 0.2
+_RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way back
 
 
 @numba.njit(cache=True)
@@ -324,14 +317,13 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
     the model's state one period after action i, where it was let through."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
     for i in range(actions.shape[0]):
-        first = firsts[i]
         h = yaw + yaw_offsets[i]
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
             continue
         state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
         if sweep or contains(lut, x, y, h, steer, speed):
             out[i] = _safe(lut, dist, res, frame, state, actions[i], speed_targets[i], p, p_low, dt, n, periods,
-                           integrator, sweep, first, _MAX_SLIP)
+                           integrator, sweep, firsts[i], _MAX_SLIP)
     return out
 
 
@@ -404,20 +396,18 @@ class Supervisor:
         levels = kernel.params.speed_levels()
         self._lowest_speed = float(levels[0])
         # the fallback's route: pure pursuit on the centerline at the lowest (or only) speed,
-        # or, racing on a map with a raceline, on the raceline at its profile
-        self._route = (track.centerline, track.arc, np.zeros(0), config.lookahead, 0.0, 0.0, self._lowest_speed)
+        # or, racing on a map with a raceline, on the raceline at its profile (as the raceline driver)
+        self._route = (track.centerline, track.arc, np.zeros(0), LOOKAHEAD, 0.0, 0.0, self._lowest_speed)
         if not self.racing:        # today's supervisor, exactly: one speed, the centerline, no sweep
             self._speeds, self._steer_per_speed, self._brake = levels, 0.0, self._lowest_speed
         else:
-            self._speeds = np.concatenate([[0.0], levels])
-            self._brake = 0.0
+            self._speeds, self._brake = np.concatenate([[0.0], levels]), 0.0
             # a speed level's gap weighs as much as a steering mode's
             self._steer_per_speed = (float(self._modes[1] - self._modes[0]) / float(np.min(np.diff(levels))))
             race = track.raceline_path
             if race is not None:
                 path, arc, profile = race
-                self._route = (path, arc, np.minimum(profile, levels[-1]), config.race_lookahead, config.race_gain,
-                               config.race_lead, 0.0)
+                self._route = (path, arc, np.minimum(profile, levels[-1]), RACE_LOOKAHEAD, RACE_GAIN, RACE_LEAD, 0.0)
         self.reset()
 
     @property
@@ -463,14 +453,12 @@ class Supervisor:
         # A localiser reports pose, speed and steering but not yaw rate or slip: those come
         # from the last decision's prediction (exact when the car is the model), or, after a
         # reset, the values of steady cornering.
-        cfg = self.config
         self._last_start = self._carried
         applied, v, code, self.hint, full, r, b = _decide(
             self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,
             self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake, x, y, yaw, float(speed),
-            float(steering),
-            *self._carried, steer, target, ok, self._plan, cfg.physics_dt, self._n, self._periods, self._integrator,
-            self.racing, cfg.recovery_periods)
+            float(steering), *self._carried, steer, target, ok, self._plan, self.config.physics_dt, self._n,
+            self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
         self._carried = (r, b, True)
         # what is left of the applied action's check after this period (racing: the fallback
         # of the next decision)
@@ -504,12 +492,10 @@ class Supervisor:
             steers = np.atleast_1d(actions)
             targets = np.full(len(steers), self.speed)
         offsets = np.zeros(len(steers)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
-        cfg = self.config
         firsts = np.empty((len(steers), STATE_SIZE))
         out = _accepts(self.kernel.lut, self._dist, self.track.resolution, self._frame, self._p, self._p_low, x, y,
-                       yaw,
-                       float(speed), float(steering), *self._last_start, steers, targets, offsets, cfg.physics_dt,
-                       self._n, self._periods, self._integrator, self.racing, firsts)
+                       yaw, float(speed), float(steering), *self._last_start, steers, targets, offsets,
+                       self.config.physics_dt, self._n, self._periods, self._integrator, self.racing, firsts)
         return (bool(out[0]), firsts[0]) if one else (out, firsts)
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
@@ -529,7 +515,7 @@ class Supervisor:
         periods = max(0, int(round(seconds / cfg.horizon)) - 1)
         return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
                          np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
-                         cfg.lookahead, periods, float(heading_margin))
+                         LOOKAHEAD, periods, float(heading_margin))
 
 
 def supervisor_for(track: Track, kernel_path: str | Path | None = None, speed: float = 2.0,

@@ -14,6 +14,7 @@ step reaches a recorder (one intervention marker per intervention) unless more t
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import logging
 import threading
@@ -34,9 +35,8 @@ class TelemetryPublisher:
             raise ValueError(f"scan_decimation must be >= 1, got {scan_decimation}")
         self.keys, self.scan_decimation, self.poll_s = keys, scan_decimation, poll_s
         self._pending: collections.deque = collections.deque(maxlen=max(1, backlog))
-        self.published = 0
+        self.published = self.errors = 0
         self.dropped = 0                    # the oldest records a full backlog pushed out
-        self.errors = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{keys.car}", daemon=True)
         self._pub = session.declare_publisher(keys.telemetry, encoding=zenoh.Encoding("application/msgpack"),
@@ -89,10 +89,8 @@ class TelemetryPublisher:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout)
-        try:
+        with contextlib.suppress(zenoh.ZError):
             self._pub.undeclare()
-        except zenoh.ZError:
-            pass
 
     def __enter__(self) -> "TelemetryPublisher":
         return self.start()

@@ -83,8 +83,7 @@ class Watchdog:
             self._unsettled = c.settle_poses
             self._jump = f"{moved:.2f} m, {turned:.2f} rad in {dt:.3f} s"
             return True
-        if self._unsettled:
-            self._unsettled -= 1
+        self._unsettled = max(self._unsettled - 1, 0)
         return False
 
     # -------------------------------------------------------------- the decision
@@ -110,14 +109,11 @@ class Watchdog:
         """None when the car may drive, else the first reason it may not.  Times are
         arrival times on the same monotonic clock as `now`; None = never arrived."""
         c = self.config
-        if scan_time is None:
-            return Stop("no_scan", "no scan received yet")
-        if now - scan_time > self.stale_after(c.max_scan_age):
-            return self._stale("scan", now - scan_time)
-        if pose_time is None:
-            return Stop("no_pose", "no pose received yet")
-        if now - pose_time > self.stale_after(c.max_pose_age):
-            return self._stale("pose", now - pose_time)
+        for what, t, max_age in (("scan", scan_time, c.max_scan_age), ("pose", pose_time, c.max_pose_age)):
+            if t is None:
+                return Stop(f"no_{what}", f"no {what} received yet")
+            if now - t > self.stale_after(max_age):
+                return self._stale(what, now - t)
         if self._unsettled:
             return Stop("pose_jump", self._jump)
         if command_time is None:

@@ -157,9 +157,8 @@ def decode_scan(raw: bytes) -> Scan:
 
 
 # ---------------------------------------------------------------- Odometry
-def encode_odometry(x: float, y: float, yaw: float, speed: float, stamp: float,
-                    yaw_rate: float = 0.0, frame_id: str = "map",
-                    child_frame_id: str = "base_link") -> bytes:
+def encode_odometry(x: float, y: float, yaw: float, speed: float, stamp: float, yaw_rate: float = 0.0,
+                    frame_id: str = "map", child_frame_id: str = "base_link") -> bytes:
     t = _T
     pose = t["geometry_msgs/msg/Pose"](
         position=t["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
@@ -202,5 +201,4 @@ def decode_drive(raw: bytes) -> Drive:
     m = _deserialize(raw, DRIVE)
     if not _finite(m.drive.steering_angle, m.drive.speed):
         raise CdrError("drive not finite")
-    return Drive(_seconds(m.header), m.header.frame_id, float(m.drive.steering_angle),
-                 float(m.drive.speed))
+    return Drive(_seconds(m.header), m.header.frame_id, float(m.drive.steering_angle), float(m.drive.speed))

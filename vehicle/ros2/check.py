@@ -56,8 +56,7 @@ class PursuitLoop:
     def _run(self) -> None:
         due = time.monotonic()
         while not self._stop.is_set():
-            s = self.platform.sensors()
-            self.sensors = s
+            s = self.sensors = self.platform.sensors()
             steer = self.pursuit.steer(*s.pose) if self.pursuit is not None and s.pose_age < 1.0 else 0.0
             if self._stall:
                 self._stop.wait(self._stall)

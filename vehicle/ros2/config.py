@@ -16,8 +16,7 @@ _NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*/?$")
 
 def bridge_key(topic: str, namespace: str = "") -> str:
     """The bridge's key for a ROS topic name."""
-    key = topic.strip("/")
-    namespace = namespace.strip("/")
+    key, namespace = topic.strip("/"), namespace.strip("/")
     return f"{namespace}/{key}" if namespace else key
 
 

@@ -78,9 +78,7 @@ class FakeCar:
         self.publish_scan = True
         self.publish_pose = True
         self.pose_offset = (0.0, 0.0)
-        self.collisions = 0
-        self.laps = 0
-        self.ticks = 0
+        self.collisions = self.laps = self.ticks = 0
         self.late_ticks = 0                 # ticks that started more than one period late
         self.drives = deque(maxlen=100_000)  # (arrival, steering, speed) of each /drive
         self.rejected = 0
@@ -90,12 +88,9 @@ class FakeCar:
         self._progress = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._scan_pub = session.declare_publisher(
-            ros.scan_key, congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.REAL_TIME, express=True)
-        self._pose_pub = session.declare_publisher(
-            ros.odom_key, congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.REAL_TIME, express=True)
+        sensor = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True)
+        self._scan_pub = session.declare_publisher(ros.scan_key, **sensor)
+        self._pose_pub = session.declare_publisher(ros.odom_key, **sensor)
         self._drive_sub = session.declare_subscriber(ros.drive_key, self._on_drive)
 
     # ------------------------------------------------------------------ lifecycle
@@ -125,9 +120,8 @@ class FakeCar:
         t = np.array([d[0] for d in self.drives if d[0] >= since])
         if len(t) < 2:
             return {"messages": int(len(t)), "rate_hz": 0.0, "max_gap_s": None}
-        gaps = np.diff(t)
         return {"messages": int(len(t)), "rate_hz": float((len(t) - 1) / (t[-1] - t[0])),
-                "max_gap_s": float(gaps.max())}
+                "max_gap_s": float(np.diff(t).max())}
 
     def stats(self) -> dict:
         return {"ticks": self.ticks, "late_ticks": self.late_ticks,
@@ -164,8 +158,7 @@ class FakeCar:
                 speed = 0.0          # ackermann_mux has dropped the input: the car stops
             _, _, crashed, _, info = self.car.step(steering, speed=speed)
             self.ticks += 1
-            if info["lap_completed"]:
-                self.laps += 1
+            self.laps += info["lap_completed"]
             stamp = time.time()
             if self.publish_scan:
                 self._scan_pub.put(encode_scan(self.car.scan, lidar.angle_min, lidar.angle_increment,

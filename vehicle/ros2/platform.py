@@ -10,13 +10,12 @@ Never blocks the control loop:
   time (one attribute assignment, no lock);
 - `drive()` stores the command and wakes a publisher thread; that thread owns the
   network: it publishes each new command at once, repeats the last one so /drive never
-  falls below `repeat_hz` (ackermann_mux drops navigation input after 0.2 s), and sends
+  falls below `REPEAT_HZ` (ackermann_mux drops navigation input after 0.2 s), and sends
   speed 0 whenever the watchdog says the scan or pose is stale, the pose jumped or the
   loop overran -- waking exactly when an input turns stale, and at once on a jump or
   when fresh data returns.  A stop holds the steering last published, at every repeat,
   whatever the loop asks meanwhile: the car brakes along the arc it was driving, the one
-  the supervisor checked.  Why it stopped is in
-  `sensors().info["stop"]` and counted in `stats()`.
+  the supervisor checked.  Why it stopped is in `sensors().info["stop"]`, counted in `stats()`.
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ from vehicle.watchdog import Stop, Watchdog, WatchdogConfig
 log = logging.getLogger(__name__)
 
 _NO_SCAN = np.zeros(1, dtype=np.float32)
+REPEAT_HZ = 20.0                # the lowest rate /drive goes out at
 
 
 class Ros2Platform:
@@ -49,18 +49,13 @@ class Ros2Platform:
     """
 
     def __init__(self, session: zenoh.Session, ros: Ros2Config = Ros2Config(),
-                 watchdog: WatchdogConfig = WatchdogConfig(), repeat_hz: float = 20.0,
-                 frame_id: str = "base_link", clock=time.monotonic, wall_clock=time.time):
-        if not repeat_hz >= 10.0:
-            raise ValueError("repeat_hz must be >= 10 (ackermann_mux times out after 0.2 s)")
+                 watchdog: WatchdogConfig = WatchdogConfig(), clock=time.monotonic):
         self.ros = ros
         self.watchdog = Watchdog(watchdog)
-        self._period = 1.0 / repeat_hz
-        self._frame_id = frame_id
-        self._clock, self._wall = clock, wall_clock
+        self._period = 1.0 / REPEAT_HZ
+        self._clock = clock
         # newest (message, arrival time); replaced whole, so readers need no lock
-        self._scan = None
-        self._pose = None
+        self._scan = self._pose = None
         self._command = None                 # (steering, speed, time)
         self._stop: Stop | None = None
         self._published = (0.0, 0.0)         # what went out last: steering, speed
@@ -121,7 +116,7 @@ class Ros2Platform:
         for sub in self._subscribers:
             sub.undeclare()
         try:   # leave the car stopped rather than holding the last command for 0.2 s
-            self._publisher.put(encode_drive(self._published[0], 0.0, self._wall(), self._frame_id))
+            self._publisher.put(encode_drive(self._published[0], 0.0, time.time()))
         finally:
             self._publisher.undeclare()
 
@@ -183,7 +178,6 @@ class Ros2Platform:
             self._wake.set()
 
     def _publish_loop(self) -> None:
-        last_put = -float("inf")
         while not self._closed:
             now = self._clock()
             scan_t = self._scan[1] if self._scan else None
@@ -197,24 +191,21 @@ class Ros2Platform:
                 # brake along the arc last driven; a command sent meanwhile was steered from stale inputs
                 steering, speed = self._published[0], 0.0
             try:
-                self._publisher.put(encode_drive(steering, speed, self._wall(), self._frame_id))
+                self._publisher.put(encode_drive(steering, speed, time.time()))
                 self._published = (steering, speed)
                 self.published += 1
             except zenoh.ZError:   # the session closed under us
                 return
-            last_put = now
             # sleep until the repeat is due, an input turns stale, or a command arrives
             stale_in = self.watchdog.next_change(now, scan_t, pose_t, command[2] if command else None)
-            timeout = min(last_put + self._period - self._clock(), stale_in + 5e-4)
+            timeout = min(now + self._period - self._clock(), stale_in + 5e-4)
             if self._wake.wait(max(timeout, 0.0)):
                 self._wake.clear()
 
     def _note(self, stop: Stop | None) -> None:
-        was = self._stop
+        was, self._stop = self._stop, stop      # a stop of the same kind: its freshest detail
         if (stop and stop.kind) == (was and was.kind):
-            self._stop = stop      # same state; keep the freshest detail
             return
-        self._stop = stop
         if stop is not None:
             self.stops[stop.kind] += 1
             log.warning("speed 0: %s", stop)

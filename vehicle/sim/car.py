@@ -113,15 +113,12 @@ class SimCar:
         # the reset the car is taken to have been where it starts)
         self._poses = np.tile([x, y, yaw], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
         self.steps = 0
-        self.time = 0.0
-        self._lap_start = 0.0
+        self.time = self._lap_start = 0.0
         self._hint = -1
-        s = self._progress()
-        self.laps.reset(s)
+        self.laps.reset(self._progress())
         self._last_total = 0.0
-        self.collided = self._collides()
-        obs = self._sense()
-        return obs, self._info(lap=False, lap_time=None)
+        self.collided = bool(collides_at(self._dist, self.track.resolution, self._frame, *self.true_pose()))
+        return self._sense(), self._info(lap=False, lap_time=None)
 
     def step(self, action, speed: float | None = None):
         """One agent step steering `action`; `speed` overrides the constant speed
@@ -167,9 +164,6 @@ class SimCar:
         self._last_total = self.laps.total
         return r
 
-    def _collides(self) -> bool:
-        return bool(collides_at(self._dist, self.track.resolution, self._frame, *self.true_pose()))
-
     def _sense(self) -> np.ndarray:
         mx, my, myaw = self.map_pose()
         self.scan = self.lidar.scan(self.grid, self.track.resolution, mx, my, myaw, self.rng)
@@ -188,16 +182,7 @@ class SimCar:
         return x, y, yaw
 
     def _info(self, lap: bool, lap_time: float | None) -> dict:
-        return {
-            "pose": self.measured_pose(),
-            "true_pose": self.true_pose(),
-            "speed": float(self.state[SPEED]),
-            "steering": float(self.state[STEER]),
-            "progress_m": self.laps.total,
-            "laps": self.laps.laps,
-            "lap_completed": lap,
-            "lap_time_s": lap_time,
-            "collision": self.collided,
-            "time_s": self.time,
-            "step": self.steps,
-        }
+        return {"pose": self.measured_pose(), "true_pose": self.true_pose(), "speed": float(self.state[SPEED]),
+                "steering": float(self.state[STEER]), "progress_m": self.laps.total, "laps": self.laps.laps,
+                "lap_completed": lap, "lap_time_s": lap_time, "collision": self.collided, "time_s": self.time,
+                "step": self.steps}

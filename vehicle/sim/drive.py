@@ -37,12 +37,10 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
         return out
 
     obs, info = reset(seed)
-    collisions = 0
+    collisions = laps = emergencies = 0
     lap_times: list[float] = []
     progress = 0.0          # metres along the centerline, summed over episodes
-    laps = 0
     reasons: Counter[str] = Counter()
-    emergencies = 0
     distance = speeds = 0.0
     stalls = still = 0      # a car held stopped for STALL_STEPS (a supervisor's braking) is put back too
     begin = time.perf_counter()
@@ -76,26 +74,16 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
             on_step(step)
     progress += info["progress_m"]
     wall = time.perf_counter() - begin
-    result = {
-        "steps": steps,
-        "collisions": collisions,
-        "laps": laps,
-        "lap_times_s": lap_times,
-        "mean_lap_time_s": round(sum(lap_times) / len(lap_times), 3) if lap_times else None,
-        "progress_m": round(progress, 3),
-        "mean_speed_mps": round(speeds / steps, 3) if steps else None,
-        "stalls": stalls,
-        "wall_s": round(wall, 3),
-        "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-    }
+    result = {"steps": steps, "collisions": collisions, "laps": laps, "lap_times_s": lap_times,
+              "mean_lap_time_s": round(sum(lap_times) / len(lap_times), 3) if lap_times else None,
+              "progress_m": round(progress, 3), "mean_speed_mps": round(speeds / steps, 3) if steps else None,
+              "stalls": stalls, "wall_s": round(wall, 3), "steps_per_s": round(steps / wall, 1) if wall > 0 else None}
     if supervisor is not None:
         interventions = steps - reasons["safe"]
         laps_driven = distance / car.track.length           # track lengths driven
-        result.update({
-            "interventions": interventions,
-            "interventions_per_lap": round(interventions / laps_driven, 2) if laps_driven > 0 else None,
-            "emergencies": emergencies,
-            "agent_action_fraction": round(reasons["safe"] / steps, 4) if steps else None,
-            "reasons": dict(reasons),
-        })
+        result |= {"interventions": interventions,
+                   "interventions_per_lap": round(interventions / laps_driven, 2) if laps_driven > 0 else None,
+                   "emergencies": emergencies,
+                   "agent_action_fraction": round(reasons["safe"] / steps, 4) if steps else None,
+                   "reasons": dict(reasons)}
     return result

@@ -80,7 +80,6 @@ class F1TenthEnv(gymnasium.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": round(1 / config.agent_dt)}
         self.observation_space = spaces.Box(0.0, 1.0, (OBS_BEAMS,), np.float32)
-        self._low, self._high = -ACTION_SCALE, ACTION_SCALE
         self.speeds = None if speeds is None else (lo, hi)
         if speeds is None:
             self.action_space = spaces.Box(-ACTION_SCALE, ACTION_SCALE, (1,), np.float32)
@@ -102,7 +101,7 @@ class F1TenthEnv(gymnasium.Env):
         return sensors.observation(), dict(self._info)
 
     def step(self, action):
-        out = self.platform.step(steering_of(action, self._low, self._high), self.speed_of(action))
+        out = self.platform.step(steering_of(action, -ACTION_SCALE, ACTION_SCALE), self.speed_of(action))
         self._info = out[4]
         return out
 

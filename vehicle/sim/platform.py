@@ -27,7 +27,9 @@ class SimPlatform:
         """The readings after the last step, made when first asked for (the Gymnasium env
         steps without asking)."""
         if self._sensors is None:
-            self._sensors = self._read(self._info)
+            info, lidar = self._info, self.car.lidar
+            self._sensors = Sensors(self.car.scan, lidar.angle_min, lidar.angle_increment, info["pose"], info["speed"],
+                                    info["steering"], info=info)
         return self._sensors
 
     def drive(self, steering: float, speed: float | None = None) -> None:
@@ -43,8 +45,3 @@ class SimPlatform:
 
     def close(self) -> None:
         pass
-
-    def _read(self, info: dict) -> Sensors:
-        lidar = self.car.lidar
-        return Sensors(ranges=self.car.scan, angle_min=lidar.angle_min, angle_increment=lidar.angle_increment,
-                       pose=info["pose"], speed=info["speed"], steering=info["steering"], info=info)

@@ -53,10 +53,9 @@ class TopView:
         angles = yaw + angle_min + angle_increment * every * np.arange(len(ranges))
         hit = np.isfinite(ranges) & (ranges > 0) & (ranges < 0.99 * max_range)
         r, c = self.pixels(x + ranges[hit] * np.cos(angles[hit]), y + ranges[hit] * np.sin(angles[hit]))
-        for dr in (0, 1):
-            for dc in (0, 1):
-                ok = self._inside(r + dr, c + dc)
-                image[r[ok] + dr, c[ok] + dc] = SCAN
+        for dr, dc in ((0, 0), (0, 1), (1, 0), (1, 1)):        # a 2x2 dot
+            ok = self._inside(r + dr, c + dc)
+            image[r[ok] + dr, c[ok] + dc] = SCAN
         self._paint_car(image, x, y, yaw, half_length, half_width)
         return image
 
