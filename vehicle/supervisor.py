@@ -106,6 +106,7 @@ _UNDERSHOOT = 0.15
 # throttle from low speed at a steering angle does it.  The fallbacks are not held to it:
 # they are what brings a sliding car back.
 _MAX_SLIP = 0.2
+_SAFE_MODEL, _SAFE_BOTH = 1, 2     # `_safety`: by the model alone, or also with less grip
 _RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way back
 
 
@@ -161,16 +162,27 @@ def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, 
 
 
 @numba.njit(cache=True)
-def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
-          max_slip=np.inf):
+def _safety(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+            max_slip=np.inf):
     """`_safe_under` by the model, and, racing, by the model with less grip (`p_low`) as
-    well: an action is safe only if it is safe on both tyres (the state after the first
-    period, in `first`, is the model's)."""
+    well: SAFE_BOTH (fixed-speed: safe by the model), SAFE_MODEL (racing: by the model but
+    not also on the slipperier tyres) or 0.  The state after the first period, in `first`,
+    is the model's."""
     if not _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
                        max_slip):
-        return False
-    return not sweep or _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
-                                    sweep, np.empty_like(first), max_slip)
+        return 0
+    if not sweep or _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
+                                sweep, np.empty_like(first), max_slip):
+        return _SAFE_BOTH
+    return _SAFE_MODEL
+
+
+@numba.njit(cache=True)
+def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+          max_slip=np.inf):
+    """Safe on both tyres (`_safety`)."""
+    return _safety(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+                   max_slip) == _SAFE_BOTH
 
 
 @numba.njit(cache=True)
@@ -254,13 +266,11 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
             if not np.isfinite(cost[k]):
                 break
             target, v = modes[k % m], speeds[k // m]
-            if not _safe_under(lut, dist, res, frame, state, target, v, p, dt, n, periods, integrator, sweep,
-                               first):
-                continue
-            if not sweep or _safe_under(lut, dist, res, frame, state, target, v, p_low, dt, n, periods, integrator,
-                                        sweep, np.empty_like(first)):
+            safety = _safety(lut, dist, res, frame, state, target, v, p, p_low, dt, n, periods, integrator, sweep,
+                             first)
+            if safety == _SAFE_BOTH:
                 return target, v, _MODE, hint, True
-            if nominal < 0:
+            if safety == _SAFE_MODEL and nominal < 0:
                 nominal = k
                 kept[:] = first
         if sweep:

@@ -203,7 +203,7 @@ class Ros2Platform:
                 self._wake.clear()
 
     def _note(self, stop: Stop | None) -> None:
-        was, self._stop = self._stop, stop      # a stop of the same kind: its freshest detail
+        was, self._stop = self._stop, stop      # (kept whole: a stop of the same kind has its freshest detail)
         if (stop and stop.kind) == (was and was.kind):
             return
         if stop is not None:
