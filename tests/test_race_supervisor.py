@@ -146,6 +146,23 @@ def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency():
     assert decisions[1].speed == 8.0        # the raceline's speed there is 7.83 m/s
 
 
+def test_on_a_slipperier_floor_than_the_model_the_car_does_not_crash():
+    """Tyres with 10 % less friction than the model: full throttle or full braking then
+    leaves them nothing to steer with, and the car slides where the model corners.  The
+    low-grip model carries its own yaw rate and slip from one decision to the next (and
+    the model whose heading came out nearer the car's gives both), so a slide building
+    over several periods is seen; an emergency picks its way back by both tyres.  Top speed and random steering on the built-in track (the supervisor before
+    this crashed 1-2 times in each of these runs), no collision and no emergency."""
+    track = builtin_track()
+    kernel = build_kernel(track, KernelParams.race())
+    for seed in (0, 3):
+        sup = Supervisor(kernel, track)
+        car = SimCar(track, SimConfig(speed=2.0, friction_scale=0.9))
+        result = drive(car, make_driver("full-speed", track, seed=seed, speeds=sup.speed_range), 2000, seed=seed,
+                       supervisor=sup)
+        assert result["collisions"] == 0 and result["emergencies"] == 0, result
+
+
 def _viable(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=300)
 

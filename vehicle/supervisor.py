@@ -9,9 +9,11 @@ second check, over two periods holding it (0.2 s).  Every predicted state must b
 kernel, looked up at its predicted speed.  Under a racing kernel, which promises only the
 ends of its 0.2 s periods, the footprint must instead be clear of walls at every physics
 step on the way (0.08 m apart at 8 m/s) and the end of the 0.2 s in the kernel, by the
-model and by the model with 10 % less friction (a floor slipperier than the model's); and
-the agent's own action must not make the car slide (its slip angle at most 0.2 rad at the
-end of each period): docs/kernels.md, "The supervisor at speed".
+model and by the model with 10 % less friction (a floor slipperier than the model's), each
+from its own yaw rate and slip carried from the last decision (the one whose heading
+came out nearer the car's replaces the other's); and the agent's own action must not make
+the car slide (its slip angle at most 0.2 rad at the end of each period):
+docs/kernels.md, "The supervisor at speed".
 Then, in this order:
 
 1. the agent's action, if its prediction is safe ("safe");
@@ -30,8 +32,9 @@ Then, in this order:
 4. if the car is already outside the kernel (a disturbance, a bad pose), or no mode is
    safe (the continuous car is not the discrete model), the best recovery mode: the one
    that gets back into the kernel soonest, else the one that stays clear of the walls
-   longest; under a racing kernel at the hardest braking.  Flagged as an emergency
-   ("emergency", "no-safe-mode").
+   longest; under a racing kernel at the hardest braking or a level down from the car's
+   speed, scored by the worse of the two models.  Flagged as an emergency ("emergency",
+   "no-safe-mode").
 
 The whole decision is one compiled call (numpy and numba only, no torch): a few
 microseconds when the agent's action is safe.
@@ -108,6 +111,7 @@ _UNDERSHOOT = 0.15
 _MAX_SLIP = 0.2
 _SAFE_MODEL, _SAFE_BOTH = 1, 2     # `_safety`: by the model alone, or also with less grip
 _RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way back
+_HEADING_MATCH = 0.01       # rad: how much nearer one model's heading must be for it to be the car's
 
 
 @numba.njit(cache=True)
@@ -162,27 +166,28 @@ def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, 
 
 
 @numba.njit(cache=True)
-def _safety(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
-            max_slip=np.inf):
-    """`_safe_under` by the model, and, racing, by the model with less grip (`p_low`) as
-    well: SAFE_BOTH (fixed-speed: safe by the model), SAFE_MODEL (racing: by the model but
-    not also on the slipperier tyres) or 0.  The state after the first period, in `first`,
-    is the model's."""
+def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep,
+            first, first_low, max_slip=np.inf):
+    """`_safe_under` by the model from `state`, and, racing, by the model with less grip
+    (`p_low`) from `state_low` (that model's own yaw rate and slip) as well: SAFE_BOTH
+    (fixed-speed: safe by the model), SAFE_MODEL (racing: by the model but not also on the
+    slipperier tyres) or 0.  The states after the first period are left in `first` and
+    `first_low` (the latter complete only when it is SAFE_BOTH)."""
     if not _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
                        max_slip):
         return 0
-    if not sweep or _safe_under(lut, dist, res, frame, state, target, speed, p_low, dt, n, periods, integrator,
-                                sweep, np.empty_like(first), max_slip):
+    if not sweep or _safe_under(lut, dist, res, frame, state_low, target, speed, p_low, dt, n, periods, integrator,
+                                sweep, first_low, max_slip):
         return _SAFE_BOTH
     return _SAFE_MODEL
 
 
 @numba.njit(cache=True)
-def _safe(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
-          max_slip=np.inf):
+def _safe(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
+          first_low, max_slip=np.inf):
     """Safe on both tyres (`_safety`)."""
-    return _safety(lut, dist, res, frame, state, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
-                   max_slip) == _SAFE_BOTH
+    return _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator,
+                   sweep, first, first_low, max_slip) == _SAFE_BOTH
 
 
 @numba.njit(cache=True)
@@ -217,8 +222,9 @@ def _fallback(x, y, yaw, speed, route, hint, p):
 
 
 @numba.njit(cache=True)
-def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, action,
-            speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first):
+def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, state_low,
+            action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first,
+            first_low):
     """(applied steering, speed target, reason code, the fallback's new hint, whether the
     action was checked for all `periods`) for the car in `state`; `first` is left holding
     the state one period after the applied action.  `speeds` are the speed targets a mode
@@ -231,8 +237,8 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     # checked, since between the ends of its periods the car is not expected to be in it
     # (whether it is, is asked only to name an emergency)
     may = sweep or contains(lut, x, y, yaw, steer, state[SPEED])
-    if may and agent_ok and _safe(lut, dist, res, frame, state, action, speed_target, p, p_low, dt, n, periods,
-                                  integrator, sweep, first, _MAX_SLIP):
+    if may and agent_ok and _safe(lut, dist, res, frame, state, state_low, action, speed_target, p, p_low, dt, n,
+                                  periods, integrator, sweep, first, first_low, _MAX_SLIP):
         return action, speed_target, _SAFE, hint, True
     pp, pp_speed, hint = _fallback(x, y, yaw, state[SPEED], route, hint, p)
     # racing: the fallback and the modes change speed by at most a level per decision, as
@@ -245,11 +251,11 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
                 cur = j
         lo_v, hi_v = speeds[max(cur - 1, 1)], speeds[min(cur + 1, speeds.shape[0] - 1)]
         pp_speed = min(pp_speed, hi_v)
-    if may and _safe(lut, dist, res, frame, state, pp, pp_speed, p, p_low, dt, n, periods, integrator, sweep,
-                     first):
+    if may and _safe(lut, dist, res, frame, state, state_low, pp, pp_speed, p, p_low, dt, n, periods, integrator,
+                     sweep, first, first_low):
         return pp, pp_speed, _PURE_PURSUIT, hint, True
+    m = modes.shape[0]
     if may:
-        m = modes.shape[0]
         cost = np.empty(m * speeds.shape[0])
         for j in range(speeds.shape[0]):
             # no faster than the fallback while a slower mode is safe, then at most a level up
@@ -266,8 +272,8 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
             if not np.isfinite(cost[k]):
                 break
             target, v = modes[k % m], speeds[k // m]
-            safety = _safety(lut, dist, res, frame, state, target, v, p, p_low, dt, n, periods, integrator, sweep,
-                             first)
+            safety = _safety(lut, dist, res, frame, state, state_low, target, v, p, p_low, dt, n, periods,
+                             integrator, sweep, first, first_low)
             if safety == _SAFE_BOTH:
                 return target, v, _MODE, hint, True
             if safety == _SAFE_MODEL and nominal < 0:
@@ -276,52 +282,65 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         if sweep:
             # racing: the last decision's action for what is left of its checked periods, to
             # the kernel state its check ended in (where the kernel promises a mode)
-            if plan[2] > 0 and _safe(lut, dist, res, frame, state, plan[0], plan[1], p, p_low, dt, n, int(plan[2]),
-                                     integrator, sweep, first):
+            if plan[2] > 0 and _safe(lut, dist, res, frame, state, state_low, plan[0], plan[1], p, p_low, dt, n,
+                                     int(plan[2]), integrator, sweep, first, first_low):
                 return plan[0], plan[1], _MODE, hint, False
             # then a mode safe by the model alone: what the kernel promises, without the
             # margin of the slipperier tyres (near the edge a car may have to give that up)
             if nominal >= 0:
                 first[:] = kept
+                first_low[:] = state_low
+                hold(first_low, modes[nominal % m], speeds[nominal // m], p_low, dt, n, integrator)
                 return modes[nominal % m], speeds[nominal // m], _MODE, hint, True
-    # emergency: the best way back, braking as hard as a racing car can (a car stopped
-    # outside the kernel may also move on at the lowest level)
-    best, best_v = pp, brake
-    best_score = _recovery_score(lut, dist, res, frame, state, pp, brake, p, dt, n, recovery_periods, integrator,
-                                 sweep)
-    creep = 2 if sweep and state[SPEED] < speeds[1] else 1
-    for c in range(creep):
-        v = brake if c == 0 else speeds[1]
-        for j in np.argsort(np.abs(modes - pp), kind="mergesort"):
-            score = _recovery_score(lut, dist, res, frame, state, modes[j], v, p, dt, n, recovery_periods,
-                                    integrator, sweep)
+    # emergency: the best way back by both tyres' reckoning, braking as hard as a racing car
+    # can or, racing, a level down from the car's speed: on a slipperier floor the hardest
+    # braking leaves the tyres nothing to steer with (and a car stopped outside the kernel
+    # may move on at the lowest level)
+    best, best_v, best_score = pp, brake, np.inf
+    order = np.argsort(np.abs(modes - pp), kind="mergesort")
+    for c in range(2 if sweep else 1):
+        v = brake if c == 0 else lo_v
+        for j in range(-1, m):
+            target = pp if j < 0 else modes[order[j]]
+            score = max(_recovery_score(lut, dist, res, frame, state, target, v, p, dt, n, recovery_periods,
+                                        integrator, sweep),
+                        _recovery_score(lut, dist, res, frame, state_low, target, v, p_low, dt, n,
+                                        recovery_periods, integrator, sweep) if sweep else 0)
             if score < best_score:
-                best, best_v, best_score = modes[j], v, score
+                best, best_v, best_score = target, v, score
     first[:] = state
     hold(first, best, best_v, p, dt, n, integrator)
+    if sweep:
+        first_low[:] = state_low
+        hold(first_low, best, best_v, p_low, dt, n, integrator)
     inside = _in_kernel(lut, dist, res, frame, state, steer, p, dt, n, integrator, sweep) if sweep else may
     return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
 
 
 @numba.njit(cache=True)
 def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, x, y, yaw, speed,
-            steer, yaw_rate, slip, carried, action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep,
-            recovery_periods):
-    """One whole decision: the model state now, the choice, and the yaw rate and slip the
-    model expects one period later (for the next decision).  Returns (applied steering,
-    speed target, reason code, hint, checked for all periods, yaw rate, slip)."""
+            steer, yaw_rate, slip, yaw_rate_low, slip_low, carried, action, speed_target, agent_ok, plan, dt, n,
+            periods, integrator, sweep, recovery_periods):
+    """One whole decision: the model states now (the model's and, racing, the low-grip
+    model's), the choice, and the yaw rate and slip each model expects one period later
+    (for the next decision).  Returns (applied steering, speed target, reason code, hint,
+    checked for all periods, yaw rate, slip, low-grip yaw rate, low-grip slip, heading,
+    low-grip heading)."""
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
+    state_low = _start_state(p_low, x, y, yaw, speed, steer, yaw_rate_low, slip_low, carried) if sweep else state
     hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
     first = np.empty_like(state)
+    first_low = np.empty_like(state) if sweep else first
     applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
-                                           steer_per_speed, brake, state, action, speed_target, agent_ok, plan, dt,
-                                           n, periods, integrator, sweep, recovery_periods, first)
-    return applied, v, code, hint, full, first[YAW_RATE], first[SLIP]
+                                           steer_per_speed, brake, state, state_low, action, speed_target, agent_ok,
+                                           plan, dt, n, periods, integrator, sweep, recovery_periods, first, first_low)
+    return (applied, v, code, hint, full, first[YAW_RATE], first[SLIP], first_low[YAW_RATE], first_low[SLIP],
+            first[YAW], first_low[YAW])
 
 
 @numba.njit(cache=True)
-def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, carried, actions, speed_targets,
-             yaw_offsets, dt, n, periods, integrator, sweep, firsts):
+def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, yaw_rate_low, slip_low, carried,
+             actions, speed_targets, yaw_offsets, dt, n, periods, integrator, sweep, firsts):
     """Per action: would `_decide` let it through from this state, the heading off by its
     `yaw_offsets` entry?  The decision's first branch alone.  `firsts[i]` is left holding
     the model's state one period after action i, where it was let through."""
@@ -331,9 +350,10 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
             continue
         state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
+        state_low = _start_state(p_low, x, y, h, speed, steer, yaw_rate_low, slip_low, carried)
         if sweep or contains(lut, x, y, h, steer, speed):
-            out[i] = _safe(lut, dist, res, frame, state, actions[i], speed_targets[i], p, p_low, dt, n, periods,
-                           integrator, sweep, firsts[i], _MAX_SLIP)
+            out[i] = _safe(lut, dist, res, frame, state, state_low, actions[i], speed_targets[i], p, p_low, dt, n,
+                           periods, integrator, sweep, firsts[i], np.empty_like(state), _MAX_SLIP)
     return out
 
 
@@ -436,8 +456,10 @@ class Supervisor:
         slip carried from the last decision (or start the next one from `yaw_rate_slip`,
         to replay a recorded decision)."""
         self.hint = -1
-        self._carried = (0.0, 0.0, False) if yaw_rate_slip is None else (*map(float, yaw_rate_slip), True)
+        self._carried = ((0.0, 0.0, 0.0, 0.0, False) if yaw_rate_slip is None
+                         else (*map(float, yaw_rate_slip), *map(float, yaw_rate_slip), True))
         self._last_start = self._carried
+        self._headings = (0.0, 0.0)         # the heading each model expects at the next check
         self._plan = (0.0, 0.0, 0)          # the last decision's (steering, speed), if it was checked safe
 
     def _targets(self, action, speed: float) -> tuple[float, float, bool]:
@@ -461,15 +483,24 @@ class Supervisor:
         x, y, yaw = map(float, pose)
         steer, target, ok = self._targets(action, float(speed))
         # A localiser reports pose, speed and steering but not yaw rate or slip: those come
-        # from the last decision's prediction (exact when the car is the model), or, after a
-        # reset, the values of steady cornering.
-        self._last_start = self._carried
-        applied, v, code, self.hint, full, r, b = _decide(
+        # from the last decision's prediction, each model's from its own (exact when the car
+        # is that model), or, after a reset, the values of steady cornering.
+        r, b, r_low, b_low, carried = self._carried
+        if carried and self.racing:
+            # the heading the car reached tells which tyres it is on: the one model's yaw
+            # rate and slip replace the other's when its heading was clearly nearer
+            miss, miss_low = (abs(math.remainder(yaw - h, math.tau)) for h in self._headings)
+            if miss_low + _HEADING_MATCH < miss:
+                r, b = r_low, b_low
+            elif miss + _HEADING_MATCH < miss_low:
+                r_low, b_low = r, b
+        self._last_start = (r, b, r_low, b_low, carried)
+        applied, v, code, self.hint, full, r, b, r_low, b_low, h, h_low = _decide(
             self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,
             self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake, x, y, yaw, float(speed),
-            float(steering), *self._carried, steer, target, ok, self._plan, self.config.physics_dt, self._n,
+            float(steering), *self._last_start, steer, target, ok, self._plan, self.config.physics_dt, self._n,
             self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
-        self._carried = (r, b, True)
+        self._carried, self._headings = (r, b, r_low, b_low, True), (h, h_low)
         # what is left of the applied action's check after this period (racing: the fallback
         # of the next decision)
         self._plan = (float(applied), float(v), self._periods - 1 if full else max(int(self._plan[2]) - 1, 0))
@@ -521,7 +552,8 @@ class Supervisor:
             raise ValueError("progress_gain steers at one speed; a racing kernel's labels are not built yet")
         x, y, yaw = (float(v) for v in pose)
         cfg = self.config
-        state = _start_state(self._p, x, y, yaw, float(speed), float(steering), *self._last_start)
+        r, b, _, _, carried = self._last_start
+        state = _start_state(self._p, x, y, yaw, float(speed), float(steering), r, b, carried)
         periods = max(0, int(round(seconds / cfg.horizon)) - 1)
         return _progress(self.kernel.lut, self.track.centerline, self.track.arc, self.hint, self._p, state,
                          np.asarray(actions, np.float64), self.speed, cfg.physics_dt, self._n, self._integrator,
