@@ -148,11 +148,10 @@ def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency():
 
 def test_on_a_slipperier_floor_than_the_model_the_car_does_not_crash():
     """Tyres with 10 % less friction than the model: full throttle or full braking then
-    leaves them nothing to steer with, and the car slides where the model corners.  The
-    low-grip model carries its own yaw rate and slip from one decision to the next (and
-    the model whose heading came out nearer the car's gives both), so a slide building
-    over several periods is seen; an emergency picks its way back by both tyres.  Top speed and random steering on the built-in track (the supervisor before
-    this crashed 1-2 times in each of these runs), no collision and no emergency."""
+    leaves them nothing to steer with, and the car slides where the model corners.  With
+    each model carrying its own yaw rate and slip, a slide building over several periods
+    is seen before it is a crash: top speed and random steering on the built-in track, no
+    collision and no emergency (the supervisor before crashed 1-2 times in each run)."""
     track = builtin_track()
     kernel = build_kernel(track, KernelParams.race())
     for seed in (0, 3):

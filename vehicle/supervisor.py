@@ -171,8 +171,8 @@ def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt
     """`_safe_under` by the model from `state`, and, racing, by the model with less grip
     (`p_low`) from `state_low` (that model's own yaw rate and slip) as well: SAFE_BOTH
     (fixed-speed: safe by the model), SAFE_MODEL (racing: by the model but not also on the
-    slipperier tyres) or 0.  The states after the first period are left in `first` and
-    `first_low` (the latter complete only when it is SAFE_BOTH)."""
+    slipperier tyres) or 0.  The states after the first period are left in `first` and,
+    racing, `first_low` (complete only when it is SAFE_BOTH; fixed-speed: not written)."""
     if not _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep, first,
                        max_slip):
         return 0
@@ -226,12 +226,15 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
             action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first,
             first_low):
     """(applied steering, speed target, reason code, the fallback's new hint, whether the
-    action was checked for all `periods`) for the car in `state`; `first` is left holding
-    the state one period after the applied action.  `speeds` are the speed targets a mode
-    may take (the fixed speed alone, or 0 and the racing levels); `steer_per_speed` weighs
-    a speed difference against a steering one when ordering modes by nearness to the
-    fallback; `brake` is the emergency's speed target; `plan` the last decision's
-    (steering, speed, periods of its check still ahead)."""
+    action was checked for all `periods`) for the car in `state` (racing: in `state_low`
+    by the low-grip model); `first` and `first_low` are left holding each model's state
+    one period after the applied action (fixed-speed: `first_low` is `first`, and only the
+    model runs).  `speeds` are the speed targets a mode may take (the fixed speed alone,
+    or 0 and the racing levels); `steer_per_speed` weighs a speed difference against a
+    steering one when ordering modes by nearness to the fallback; `brake` is the
+    emergency's speed target (racing: also a level down from the car's, or the lowest
+    level from under it); `plan` the last decision's (steering, speed, periods of its
+    check still ahead)."""
     x, y, yaw, steer = state[X], state[Y], state[YAW], state[STEER]
     # fixed-speed: only from a kernel state; racing: any action whose whole prediction is
     # checked, since between the ends of its periods the car is not expected to be in it
@@ -345,15 +348,16 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
     `yaw_offsets` entry?  The decision's first branch alone.  `firsts[i]` is left holding
     the model's state one period after action i, where it was let through."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
+    scratch = np.empty(firsts.shape[1])
     for i in range(actions.shape[0]):
         h = yaw + yaw_offsets[i]
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
             continue
         state = _start_state(p, x, y, h, speed, steer, yaw_rate, slip, carried)
-        state_low = _start_state(p_low, x, y, h, speed, steer, yaw_rate_low, slip_low, carried)
+        state_low = _start_state(p_low, x, y, h, speed, steer, yaw_rate_low, slip_low, carried) if sweep else state
         if sweep or contains(lut, x, y, h, steer, speed):
             out[i] = _safe(lut, dist, res, frame, state, state_low, actions[i], speed_targets[i], p, p_low, dt, n,
-                           periods, integrator, sweep, firsts[i], np.empty_like(state), _MAX_SLIP)
+                           periods, integrator, sweep, firsts[i], scratch, _MAX_SLIP)
     return out
 
 
@@ -452,9 +456,9 @@ class Supervisor:
         return self.kernel.params.speed_range
 
     def reset(self, yaw_rate_slip: tuple[float, float] | None = None) -> None:
-        """Forget where the car was: the fallback's place on its path, and the yaw rate and
-        slip carried from the last decision (or start the next one from `yaw_rate_slip`,
-        to replay a recorded decision)."""
+        """Forget where the car was: the fallback's place on its path, the yaw rate and slip
+        each model carried from the last decision and the headings they expected (or start
+        the next decision of both models from `yaw_rate_slip`, to replay a recorded one)."""
         self.hint = -1
         self._carried = ((0.0, 0.0, 0.0, 0.0, False) if yaw_rate_slip is None
                          else (*map(float, yaw_rate_slip), *map(float, yaw_rate_slip), True))
