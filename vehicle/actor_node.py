@@ -33,6 +33,8 @@ from vehicle.policy_subscriber import PolicySubscriber
 from vehicle.spool import Spool
 from vehicle.telemetry import TelemetryPublisher
 
+_RECORDER_SETTLE_S = 1.0    # s: after some subscriber matches the car's telemetry (see run_node)
+
 
 @dataclass(frozen=True)
 class ActorNodeConfig:
@@ -73,6 +75,11 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
         deadline = time.monotonic() + config.listener_wait_s
         while not telemetry.listening and time.monotonic() < deadline and not stop.wait(0.02):
             pass
+        if config.listener_wait_s > 0 and telemetry.listening:
+            # `listening` is any subscriber, the learner's too (it reads every car's telemetry);
+            # a recorder's reaches the car by gossip a little later (on a loaded machine a car
+            # that drove at once lost its first 12 records, 0.3 s), so it gives it a moment more
+            stop.wait(_RECORDER_SETTLE_S)
 
         def observe(step: int, tick: float, sensors: Sensors, s: ActorStep | None, hold: str) -> None:
             telemetry.publish(_telemetry(keys.car, step, tick, sensors, s, actor, hold))
