@@ -94,10 +94,10 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-# A car of a recorded run drives once its telemetry has a subscriber, and a moment more for
-# the recorder's (vehicle/actor_node.py), waiting at most this long (s): a peer learns of the
-# recorder's subscription only once gossip has linked the two, a few tenths of a second after
-# it connects, and would lose its first steps.
+# A car of a recorded run drives once it sees the recorder's liveliness token
+# (vehicle/actor_node.py), waiting at most this long (s): a peer learns of the recorder's
+# subscription only once gossip has linked the two, a few tenths of a second after it
+# connects, and would lose its first steps.
 RECORDER_WAIT_S = 30.0
 
 

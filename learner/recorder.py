@@ -32,6 +32,7 @@ from PIL import Image
 
 from shared.errors import InputError
 from shared.messages import Rejections, Telemetry, decode_learner_stats, decode_telemetry
+from shared.presence import announce
 from shared.track import Track
 
 log = logging.getLogger("viable.recorder")
@@ -392,7 +393,9 @@ class FleetSubscription:
     """Feed a Recorder from Zenoh: the cars' telemetry (every car of `fleet`, or the
     `cars` named) and the learner's statistics.  The callbacks only decode and hand
     over; bad messages are counted by reason (`rejected()`).  A car's policy lag is
-    taken against the learner's version as of its last report (about once a second)."""
+    taken against the learner's version as of its last report (about once a second).
+    Once subscribed it declares a recorder's liveliness token for the cars it records, so
+    that a car can wait for it before driving (`vehicle/actor_node.py`)."""
 
     def __init__(self, session, fleet, recorder: Recorder, cars: list[str] | None = None):
         self.recorder = recorder
@@ -401,6 +404,9 @@ class FleetSubscription:
         self._telemetry, self._stats = Rejections("telemetry"), Rejections("learner_stats")
         self._subs = [session.declare_subscriber(key, self._on_telemetry) for key in self.keys]
         self._subs.append(session.declare_subscriber(fleet.learner_stats, self._on_learner_stats))
+        # declared after the subscribers, so a car that sees the token has their declarations too
+        self._tokens = [announce(session, fleet.car(car).alive_recorder) for car in cars] if cars \
+            else [announce(session, fleet.all_alive_recorder)]
 
     def _on_telemetry(self, sample) -> None:
         t = self._telemetry.decode(decode_telemetry, sample)
@@ -417,9 +423,9 @@ class FleetSubscription:
         return {**self._telemetry.as_dict(), **{f"learner_stats {k}": v for k, v in self._stats.as_dict().items()}}
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._subs = []
+        for entity in (*self._tokens, *self._subs):
+            entity.undeclare()
+        self._subs, self._tokens = [], []
 
 
 def _send(rec: rr.RecordingStream, calls: list) -> None:

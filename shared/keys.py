@@ -98,6 +98,11 @@ class CarKeys:
         """liveliness of a learner serving this car (the learner declares the fleet-wide form)."""
         return f"{self.prefix}/alive/learner"
 
+    @property
+    def alive_recorder(self) -> str:
+        """liveliness of a recorder of this car's telemetry (one of the whole fleet declares the fleet-wide form)."""
+        return f"{self.prefix}/alive/recorder"
+
 
 @dataclass(frozen=True)
 class FleetKeys:
@@ -149,6 +154,11 @@ class FleetKeys:
     def all_alive_learner(self) -> str:
         """The learner's liveliness token: matches every car's `alive/learner`."""
         return f"{self.prefix}/*/alive/learner"
+
+    @property
+    def all_alive_recorder(self) -> str:
+        """A recorder's liveliness token: matches every car's `alive/recorder`."""
+        return f"{self.prefix}/*/alive/recorder"
 
     def car_of(self, key: str) -> str | None:
         """The car id in a concrete key under this fleet (e.g. a sample's key), or None

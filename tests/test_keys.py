@@ -14,6 +14,7 @@ def test_car_keys_follow_the_wire_contract():
     assert k.telemetry == "viable/lab/car1/telemetry"
     assert k.alive_actor == "viable/lab/car1/alive/actor"
     assert k.alive_learner == "viable/lab/car1/alive/learner"
+    assert k.alive_recorder == "viable/lab/car1/alive/recorder"
     assert CarKeys("lab", "car1", root="team/viable").ack == "team/viable/lab/car1/ack"
 
 
@@ -23,6 +24,7 @@ def test_fleet_keys_use_a_wildcard_for_the_car():
     assert f.all_policy == "viable/lab/*/policy"
     assert f.all_policy_latest == "viable/lab/*/policy/latest"
     assert f.all_alive_actors == "viable/lab/*/alive/actor"
+    assert f.all_alive_recorder == "viable/lab/*/alive/recorder"
     assert f.car("c2") == CarKeys("lab", "c2")
     assert f.car_of("viable/lab/car7/experience") == "car7"
     assert f.car_of("viable/other/car7/experience") is None

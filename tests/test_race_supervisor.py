@@ -151,7 +151,7 @@ def test_on_a_slipperier_floor_than_the_model_the_car_does_not_crash():
     leaves them nothing to steer with, and the car slides where the model corners.  With
     each model carrying its own yaw rate and slip, a slide building over several periods
     is seen before it is a crash: top speed and random steering on the built-in track, no
-    collision and no emergency (the supervisor before crashed 1-2 times in each run)."""
+    collision and no emergency (the supervisor before crashed twice in each run)."""
     track = builtin_track()
     kernel = build_kernel(track, KernelParams.race())
     for seed in (0, 3):

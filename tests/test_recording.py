@@ -27,7 +27,9 @@ from shared.messages import (LearnerReport, MessageError, decode_learner_stats, 
 from conftest import SMALL_RACE  # noqa: E402
 from tests.test_recorder import telemetry, temporal_rows  # noqa: E402
 from tests.processes import terminate  # noqa: E402
-from tests.wire_util import endpoint, listen_config, wait_until  # noqa: E402
+from tests.wire_util import endpoint, listen_config, sessions, wait_until  # noqa: E402
+from learner.recorder import FleetSubscription, Recorder  # noqa: E402
+from shared.presence import Presence  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,6 +73,24 @@ def test_view_records_every_car_of_a_fleet_from_a_telemetry_publisher(tmp_path):
         assert temporal_rows(rrd, f"/map/history/{car}/interventions") == n
     entities = {c.entity_path for c in RrdReader(str(rrd)).stream()}
     assert {"/map/occupancy", "/map/centerline"} <= entities
+
+
+def test_a_recorder_announces_itself_to_the_cars_it_records(tmp_path):
+    """A recorded run's car waits for the recorder's liveliness token, not for any
+    subscriber of its telemetry (the learner's matches too): the token is there while the
+    subscription is, for every car of the fleet, or for the cars named."""
+    with sessions(tmp_path) as (rec_s, car_s), Recorder(builtin_track()) as rec:
+        seen = {car: Presence(car_s, CarKeys("lab", car).alive_recorder) for car in ("car0", "car1")}
+        feed = FleetSubscription(rec_s, FleetKeys("lab"), rec)
+        wait_until(lambda: all(seen.values()), what="the recorder's token")
+        feed.close()
+        wait_until(lambda: not any(seen.values()), what="the token to go")
+        only = FleetSubscription(rec_s, FleetKeys("lab"), rec, cars=["car1"])
+        wait_until(lambda: bool(seen["car1"]), what="car1's recorder token")
+        assert not seen["car0"]
+        only.close()
+        for p in seen.values():
+            p.close()
 
 
 def test_learner_stats_round_trip_and_refuse_bad_fields():

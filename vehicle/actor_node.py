@@ -24,6 +24,7 @@ import zenoh
 
 from shared.keys import CarKeys
 from shared.messages import Telemetry
+from shared.presence import Presence
 from shared.policy import OBS_SIZE, RACE_OBS_SIZE, PolicyWeights, layer_names, mlp_architecture
 from vehicle.actor import Actor, ActorStep
 from vehicle.actor_loop import LoopConfig, OnStep, percentiles, run_actor
@@ -32,8 +33,6 @@ from vehicle.platform import Sensors
 from vehicle.policy_subscriber import PolicySubscriber
 from vehicle.spool import Spool
 from vehicle.telemetry import TelemetryPublisher
-
-_RECORDER_SETTLE_S = 1.0    # s: after some subscriber matches the car's telemetry (see run_node)
 
 
 @dataclass(frozen=True)
@@ -46,8 +45,8 @@ class ActorNodeConfig:
     fetch_timeout_s: float = 2.0        # how long to ask for the learner's current policy at start
     drain_timeout_s: float = 15.0       # after driving, wait this long for the learner to ack everything
     scan_decimation: int = 4            # telemetry carries every n-th beam
-    listener_wait_s: float = 0.0        # before driving, wait up to this long for a telemetry subscriber (a
-                                        # recorded simulated run, so that its recording has every step)
+    listener_wait_s: float = 0.0        # before driving, wait up to this long for a recorder (its liveliness
+                                        # token): a recorded simulated run, so that its recording has every step
 
 
 def experience_sender(session: zenoh.Session, keys: CarKeys, config: ActorNodeConfig) -> ExperienceSender:
@@ -68,18 +67,18 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
     sender = sender if sender is not None else experience_sender(session, keys, config)
     policies = PolicySubscriber(session, keys, current=None, like=actor.policy)
     telemetry = TelemetryPublisher(session, keys, scan_decimation=config.scan_decimation)
+    recorder = Presence(session, keys.alive_recorder) if config.listener_wait_s > 0 else None
     sender.start()
     telemetry.start()
     try:
         policies.fetch_latest(timeout=config.fetch_timeout_s)     # the loop's first take() installs it
+        # a recorded run: wait for the recorder's token, not just for some subscriber (the
+        # learner reads every car's telemetry too; a car that drove once the learner's
+        # subscription matched lost its first 12 records, 0.3 s, on a loaded machine)
         deadline = time.monotonic() + config.listener_wait_s
-        while not telemetry.listening and time.monotonic() < deadline and not stop.wait(0.02):
+        while (recorder is not None and not (recorder and telemetry.listening)
+               and time.monotonic() < deadline and not stop.wait(0.02)):
             pass
-        if config.listener_wait_s > 0 and telemetry.listening:
-            # `listening` is any subscriber, the learner's too (it reads every car's telemetry);
-            # a recorder's reaches the car by gossip a little later (on a loaded machine a car
-            # that drove at once lost its first 12 records, 0.3 s), so it gives it a moment more
-            stop.wait(_RECORDER_SETTLE_S)
 
         def observe(step: int, tick: float, sensors: Sensors, s: ActorStep | None, hold: str) -> None:
             telemetry.publish(_telemetry(keys.car, step, tick, sensors, s, actor, hold))
@@ -94,6 +93,8 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
                          "experience": sender.stats(), "policy": policies.stats(),
                          "telemetry": telemetry.stats()}
     finally:
+        if recorder is not None:
+            recorder.close()
         telemetry.close()
         policies.close()
         sender.close()

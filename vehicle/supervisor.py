@@ -305,10 +305,11 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         v = brake if c == 0 else lo_v
         for j in range(-1, m):
             target = pp if j < 0 else modes[order[j]]
-            score = max(_recovery_score(lut, dist, res, frame, state, target, v, p, dt, n, recovery_periods,
-                                        integrator, sweep),
-                        _recovery_score(lut, dist, res, frame, state_low, target, v, p_low, dt, n,
-                                        recovery_periods, integrator, sweep) if sweep else 0)
+            score = _recovery_score(lut, dist, res, frame, state, target, v, p, dt, n, recovery_periods, integrator,
+                                    sweep)
+            if sweep and score < best_score:       # (the worse of the two can only be worse still)
+                score = max(score, _recovery_score(lut, dist, res, frame, state_low, target, v, p_low, dt, n,
+                                                   recovery_periods, integrator, sweep))
             if score < best_score:
                 best, best_v, best_score = target, v, score
     first[:] = state
