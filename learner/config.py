@@ -19,8 +19,11 @@ from vehicle.actor import ActorConfig
 # What the conventional baseline changes in the actor: no supervisor labels, the
 # progress reward and +1 a lap (docs/design.md §4).
 BASELINE_ACTOR = {"counterfactuals": 0, "progress_reward": True, "lap_reward": 1.0}
-# and a racing one: no labels; the racing recipe's progress reward already values time
+# and a racing one: no labels; the racing recipe's progress reward already values time.  Its
+# learner keeps the 10-step returns it was measured with (docs/racing.md): `race` went to one
+# step for its predicted transitions, and the baseline has none.
 BASELINE_RACING_ACTOR = {"counterfactuals": 0}
+BASELINE_RACING_TD3 = {"n_step": 10}
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,8 @@ class TrainConfig:
         """The recipe's actor and TD3 settings with `actor` / `td3` changes over them (the
         baseline's actor changes first), and the run's own fields."""
         t = TD3Config.from_recipe(recipe, **(td3 or {}))
+        if baseline and t.action_dim > 1:
+            t = TD3Config.from_recipe(recipe, **{**BASELINE_RACING_TD3, **(td3 or {})})
         base = (BASELINE_RACING_ACTOR if t.action_dim > 1 else BASELINE_ACTOR) if baseline else {}
         a = ActorConfig.from_recipe(recipe, **{**base, **(actor or {})})
         return cls(recipe=recipe, baseline=baseline, actor=a, td3=t, **run)

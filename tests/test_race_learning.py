@@ -254,6 +254,15 @@ def test_inline_racing_training_drives_faster_than_the_lowest_level_without_a_cr
     assert rows["agent_speed"].min() >= SPEEDS[0] and rows["agent_speed"].max() <= SPEEDS[1]
 
 
+def test_race_learns_from_one_step_returns_and_its_baseline_from_ten():
+    # race's predicted transitions are one step each: n-step returns on the driven transitions alone
+    # bias the critic towards the speed the agent already drives (docs/racing.md); the baseline has
+    # no predicted transitions and keeps the returns it was measured with
+    assert TrainConfig.from_recipe("race").td3.n_step == 1
+    assert TrainConfig.from_recipe("race", baseline=True).td3.n_step == 10
+    assert TrainConfig.from_recipe("race", baseline=True, td3={"n_step": 3}).td3.n_step == 3
+
+
 def _viable(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=timeout,
                           cwd=ROOT)
