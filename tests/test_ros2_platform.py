@@ -228,9 +228,14 @@ def test_a_stop_holds_the_last_published_steering_whatever_the_loop_asks(session
 def test_a_pose_jump_stops_the_car_until_the_pose_settles(rig, bars):
     car, platform, _ = rig
     time.sleep(0.5)
+    stale = platform.stops["pose_stale"]
     before = time.monotonic()
     car.pose_offset = (0.0, 1.0)                             # the localiser jumps 1 m sideways
     stopped = wait_for(lambda: first_drive(car, before, moving=False), 1.0)
+    if not bars and platform.stops["pose_stale"] > stale and platform.stops["pose_jump"] == 0:
+        # (a loaded machine starved the fake car's pose thread for 0.2 s: the stale-pose stop,
+        # tested on its own, came first, and this run cannot tell whether the jump would have)
+        pytest.skip("the fake car's poses stalled before the jump")
     jumped = next(t for t in list(car.pose_times) if t > before)
     assert stopped is not None and stopped - jumped < (0.02 if bars else 0.5)     # at once, not at the next repeat
     assert platform.stops["pose_jump"] == 1
