@@ -46,10 +46,10 @@ class TrainConfig:
     def from_recipe(cls, recipe: str = "fast", *, baseline: bool = False, actor: dict | None = None,
                     td3: dict | None = None, **run) -> "TrainConfig":
         """The recipe's actor and TD3 settings with `actor` / `td3` changes over them (the
-        baseline's actor changes first), and the run's own fields."""
+        baseline's changes first), and the run's own fields."""
         t = TD3Config.from_recipe(recipe, **(td3 or {}))
-        if baseline and t.action_dim > 1:
-            t = TD3Config.from_recipe(recipe, **{**BASELINE_RACING_TD3, **(td3 or {})})
+        if baseline and t.action_dim > 1:       # (the caller's `td3` still wins)
+            t = replace(t, **{k: v for k, v in BASELINE_RACING_TD3.items() if k not in (td3 or {})})
         base = (BASELINE_RACING_ACTOR if t.action_dim > 1 else BASELINE_ACTOR) if baseline else {}
         a = ActorConfig.from_recipe(recipe, **{**base, **(actor or {})})
         return cls(recipe=recipe, baseline=baseline, actor=a, td3=t, **run)

@@ -76,7 +76,7 @@ def run_node(platform, actor: Actor, session: zenoh.Session, keys: CarKeys, conf
         # learner reads every car's telemetry too; a car that drove once the learner's
         # subscription matched lost its first 12 records, 0.3 s, on a loaded machine)
         deadline = time.monotonic() + config.listener_wait_s
-        while (recorder is not None and not (recorder and telemetry.listening)
+        while (recorder is not None and not (recorder.alive and telemetry.listening)
                and time.monotonic() < deadline and not stop.wait(0.02)):
             pass
 
