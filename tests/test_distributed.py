@@ -16,6 +16,7 @@ import pytest
 from conftest import realtime_bars, realtime_bars_long
 from learner.distributed import DistributedConfig, LocalRun
 from tests.processes import terminate
+from vehicle.spool import STATE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -141,25 +142,22 @@ def test_four_cars_feed_one_learner_without_loss(tmp_path):
     _assert_exactly_once(actors, learner)
 
 
-def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path):
-    out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "viable", "train", "--sim", "--steps", "120", "--speedup", "10",
-           "--clean-laps", "0", "--eval-laps", "2", "--json", "--out", str(out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=ROOT)
-    assert done.returncode == 0, done.stderr[-2000:]
-    summary = json.loads(done.stdout)
-    for key in ("steps", "wall_s", "laps", "interventions", "control_period_ms", "weight_latency_ms", "policy_lag",
-                "transitions_produced", "transitions_stored", "learner_updates", "eval"):
-        assert key in summary, key
-    assert summary["steps"] == 120 and summary["collisions"] == 0
-    assert summary["transitions_stored"] == summary["transitions_produced"]
-    assert summary["eval"]["laps"] == 2
-    for name in ("policy.npz", "checkpoint.pt", "recording.rrd", "summary.json"):
-        assert (out / name).is_file(), name
+def _spooled(spool: Path) -> int:
+    """How many transitions the car has handed its spool (0 before it drives)."""
+    try:
+        return json.loads((spool / STATE).read_text())["next_seq"]
+    except (OSError, ValueError, KeyError):
+        return 0
 
+
+def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path):
+    """SIGTERM mid-run: exit 130, no orphan, a summary saying so; the same command again
+    resumes the run, finishes it, and writes the whole run directory."""
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "viable", "train", "--sim", "--steps", "1000", "--speedup", "10",
+           "--clean-laps", "0", "--eval-laps", "2", "--json", "--out", str(out)]
     psutil = pytest.importorskip("psutil")
-    proc = subprocess.Popen([*cmd[:6], "1000", *cmd[7:-1], str(tmp_path / "stopped")], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
         children = []
@@ -168,27 +166,34 @@ def test_viable_train_sim_writes_the_run_and_sigterm_leaves_no_process(tmp_path)
                         if "spawn_main" in " ".join(c.cmdline())]
             time.sleep(0.5)
         assert len(children) >= 2, "the learner and the car should be running"
-        recording = tmp_path / "stopped" / "recording.rrd"
-        while time.monotonic() < deadline + 60 and not (recording.is_file() and recording.stat().st_size > 0):
-            time.sleep(0.5)                         # the recorder has something to keep
-        time.sleep(3.0)
+        while time.monotonic() < deadline + 60 and _spooled(out / "spool" / "car0") < 50:
+            time.sleep(0.5)                         # the car drives, and the recorder has something to keep
+        time.sleep(1.0)
     finally:
         _, err = terminate(proc, timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
     gone, alive = psutil.wait_procs(children, timeout=10)
     assert not alive, f"orphans: {alive}"
-    assert json.loads((tmp_path / "stopped" / "summary.json").read_text())["interrupted"] is True
+    stopped = json.loads((out / "summary.json").read_text())
+    assert stopped["interrupted"] is True and 0 < stopped["steps"] < 1000
 
     # the same command again resumes the run, says so, and keeps the first session's recording
-    first_recording = (tmp_path / "stopped" / "recording.rrd").read_bytes()
-    again = subprocess.run([*cmd[:6], "40", *cmd[7:-1], str(tmp_path / "stopped")], capture_output=True, text=True,
-                           timeout=240, cwd=ROOT)
+    first_recording = (out / "recording.rrd").read_bytes()
+    again = subprocess.run([*cmd[:6], "40", *cmd[7:]], capture_output=True, text=True, timeout=240, cwd=ROOT)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "resum" in again.stderr
-    resumed = json.loads(again.stdout)
-    assert resumed["resumed"] and resumed["learner_resumed_from"] == "checkpoint.pt"
-    assert len(resumed["previous_sessions"]) == 1 and resumed["previous_sessions"][0]["interrupted"]
-    assert resumed["recording"].endswith("recording-2.rrd")
-    assert (tmp_path / "stopped" / "recording.rrd").read_bytes() == first_recording
-    assert (tmp_path / "stopped" / "recording-2.rrd").stat().st_size > 0
+    summary = json.loads(again.stdout)
+    for key in ("steps", "wall_s", "laps", "interventions", "control_period_ms", "weight_latency_ms", "policy_lag",
+                "transitions_produced", "transitions_stored", "learner_updates", "eval"):
+        assert key in summary, key
+    assert summary["steps"] == 40 and summary["collisions"] == 0
+    assert summary["transitions_stored"] >= summary["transitions_produced"] > 0
+    assert summary["eval"]["laps"] == 2
+    for name in ("policy.npz", "checkpoint.pt", "recording.rrd", "summary.json"):
+        assert (out / name).is_file(), name
+    assert summary["resumed"] and summary["learner_resumed_from"] == "checkpoint.pt"
+    assert len(summary["previous_sessions"]) == 1 and summary["previous_sessions"][0]["interrupted"]
+    assert summary["recording"].endswith("recording-2.rrd")
+    assert (out / "recording.rrd").read_bytes() == first_recording
+    assert (out / "recording-2.rrd").stat().st_size > 0

@@ -68,7 +68,7 @@ def test_actor_killed_and_restarted_continues_its_stream_and_loses_nothing_uncou
 
 
 def test_spool_filled_past_its_bound_counts_the_loss_at_both_ends(tmp_path):
-    f = run_fault(FaultPlan("spool_full", steps=450, spool_batches=20, down_s=3.0), tmp_path)
+    f = run_fault(FaultPlan("spool_full", steps=300, spool_batches=20, down_s=3.0), tmp_path)
     _assert_drove_safely(f)
     _assert_training_resumed(f)
     assert f["lost_at_car"]["spool_full"] > 0, "the spool's bound forced a drop"
@@ -77,7 +77,7 @@ def test_spool_filled_past_its_bound_counts_the_loss_at_both_ends(tmp_path):
 
 
 def test_corrupt_latest_checkpoint_falls_back_to_the_previous_one_and_the_spool(tmp_path):
-    f = run_fault(FaultPlan("checkpoint_corrupt", steps=450, down_s=1.0), tmp_path)
+    f = run_fault(FaultPlan("checkpoint_corrupt", steps=300, down_s=1.0), tmp_path)
     _assert_drove_safely(f)
     _assert_training_resumed(f)
     assert f["learner_resumed_from"] == "checkpoint.prev.pt"

@@ -79,7 +79,11 @@ def race_kernel_file(tmp_path_factory) -> Path:
 def stop_in_time(p: subprocess.Popen, within: float) -> tuple[dict, float]:
     """SIGTERM it; its JSON result (exit 0 asserted) and how long it took to exit."""
     t0 = time.monotonic()
-    out, err = terminate(p, timeout=within + 10)
+    try:
+        out, err = terminate(p, timeout=within + 10)
+    except subprocess.TimeoutExpired as e:      # killed: say what it was doing
+        err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
+        pytest.fail(f"still running {within + 10:.0f} s after SIGTERM; its stderr:\n{err[-3000:]}")
     assert p.returncode == 0, err[-3000:]
     return json.loads(out), time.monotonic() - t0
 
