@@ -370,15 +370,39 @@ def _first_file(paths: list[Path]) -> Path | None:
     return next((p for p in paths if p.is_file()), None)
 
 
+def map_yaml(path: str | Path) -> Path:
+    """The map YAML a user named: the file itself, or, for a folder (a track of the
+    f1tenth_racetracks layout: T/T_map.yaml beside its image and CSVs), the one map_server
+    YAML in it."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    maps = sorted(f for f in (*path.glob("*.yaml"), *path.glob("*.yml")) if f.is_file() and _is_map_yaml(f))
+    if len(maps) == 1:
+        return maps[0]
+    if not maps:
+        raise InputError(path, "a folder with no map YAML in it (a map_server YAML with 'image', "
+                               "'resolution' and 'origin')")
+    raise InputError(path, f"a folder with {len(maps)} map YAMLs ({', '.join(f.name for f in maps)}); name one")
+
+
+def _is_map_yaml(path: Path) -> bool:
+    try:
+        meta = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        return False
+    return isinstance(meta, dict) and all(key in meta for key in ("image", "resolution", "origin"))
+
+
 def load_track(yaml_path: str | Path, centerline: str | Path | None = None,
                raceline: str | Path | None = None) -> Track:
-    """Load a map_server YAML and its reference path.
+    """Load a map_server YAML (or the one in a folder, `map_yaml`) and its reference path.
 
     The centerline and raceline are the files beside the YAML (see `_find_path_files`)
     unless given.  A map with only a raceline uses it as its reference path, with widths
     from the distance transform.
     """
-    yaml_path = Path(yaml_path)
+    yaml_path = map_yaml(yaml_path)
     meta = read_map_yaml(yaml_path)
     folders = dict.fromkeys(d for d, _ in _beside(yaml_path))     # the YAML's, then a symlink target's
     image_path = _first_file([d / meta["image"] for d in folders]) or yaml_path.parent / meta["image"]
@@ -428,6 +452,8 @@ class TrackSource:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, os.fspath(value))
+        if self.map is not None:                # a track's folder names its map YAML
+            object.__setattr__(self, "map", os.fspath(map_yaml(self.map)))
         if self.map is None:
             for name in ("centerline", "raceline"):
                 if getattr(self, name) is not None:

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from shared.errors import InputError
-from shared.track import LapCounter, load_track
+from shared.track import LapCounter, TrackSource, load_track
 from tests.conftest import ALL_MAPS, map_yaml
 
 
@@ -83,6 +83,21 @@ def test_bad_yaml_names_the_file_and_field(tmp_path, yaml_text, problem):
     with pytest.raises(InputError) as e:
         load_track(path)
     assert str(path) in str(e.value) and problem in str(e.value)
+
+
+def test_a_tracks_folder_reads_as_the_one_map_yaml_in_it(tmp_path):
+    track_dir = tmp_path / "T"
+    track_dir.mkdir()
+    path = _write_map(track_dir, np.full((4, 4), 255, np.uint8))
+    (track_dir / "notes.yaml").write_text("author: someone\n")          # a YAML that is not a map
+    assert load_track(track_dir).files.yaml_path == path
+    assert TrackSource(track_dir).map == str(path)                   # what a run is named and logged by
+    with pytest.raises(InputError, match=r"T: a folder with 2 map YAMLs \(m\.yaml, n\.yaml\); name one"):
+        (track_dir / "n.yaml").write_text((track_dir / "m.yaml").read_text())
+        load_track(track_dir)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="empty: a folder with no map YAML in it"):
+        TrackSource(tmp_path / "empty")
 
 
 def test_missing_and_unreadable_files(tmp_path):
