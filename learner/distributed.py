@@ -87,10 +87,19 @@ def recording_path(run_dir: str | Path) -> Path:
 def _stop_on_signals() -> threading.Event:
     """This node's stop, set by SIGTERM (how the parent stops a node) or SIGINT (Ctrl-C
     reaches the whole process group).  No multiprocessing primitive is shared: one held
-    by a node that dies (or is killed, as the fault tests do) would hang the others."""
+    by a node that dies (or is killed, as the fault tests do) would hang the others.  A
+    node still running a while after it was stopped prints where its threads are."""
+    from shared.zenoh_session import report_if_stuck
+
     stop = threading.Event()
+
+    def handler(*_):
+        if not stop.is_set():
+            stop.set()
+            report_if_stuck()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, handler)
     return stop
 
 

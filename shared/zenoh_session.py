@@ -22,9 +22,11 @@ SIGTERM/SIGINT end the main loop and the `with` closes the session.
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import re
 import signal
+import sys
 import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -204,10 +206,23 @@ def session(config: zenoh.Config | NodeConfig) -> Iterator[zenoh.Session]:
         s.close()
 
 
+# s: a node still running this long after it was asked to stop prints where each of its
+# threads is (stderr), so a shutdown that hangs says where instead of only timing out
+STUCK_REPORT_S = 20.0
+
+
+def report_if_stuck(after_s: float | None = None) -> None:
+    """From now, if this process is still running `after_s` (default `STUCK_REPORT_S`)
+    later, print every thread's stack to stderr (once; the process goes on).  Safe to
+    call from a signal handler."""
+    faulthandler.dump_traceback_later(STUCK_REPORT_S if after_s is None else after_s, exit=False, file=sys.stderr)
+
+
 def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:
     """An event set by the first SIGTERM/SIGINT, for a node's main loop to poll
     (`while not stop.is_set()`); the loop then leaves its `with session(...)` and the
     session closes.  A second signal raises SystemExit at once.  Call from the main thread.
+    A node that has not exited `STUCK_REPORT_S` after the first prints its threads' stacks.
 
     Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
     is the signal a supervisor (systemd, a parent process) should send."""
@@ -217,6 +232,7 @@ def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
         if stop.is_set():
             raise SystemExit(128 + signum)
         stop.set()
+        report_if_stuck()
 
     for s in signals:
         signal.signal(s, handler)

@@ -121,3 +121,33 @@ def test_node_closes_its_session_and_exits_on_sigterm(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+STUCK_NODE = textwrap.dedent("""
+    import time
+    import shared.zenoh_session as z
+    z.STUCK_REPORT_S = 0.5
+    stop = z.shutdown_on_signals()
+    print("ready", flush=True)
+    stop.wait()
+
+    def close_that_hangs():
+        time.sleep(3.0)
+
+    close_that_hangs()
+    print("closed", flush=True)
+""")
+
+
+def test_a_node_whose_shutdown_hangs_prints_where_its_threads_are():
+    proc = subprocess.Popen([sys.executable, "-c", STUCK_NODE], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        out, err = terminate(proc, timeout=20)
+        assert proc.returncode == 0 and out.strip() == "closed", err
+        assert "most recent call first" in err and "close_that_hangs" in err, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
