@@ -214,8 +214,17 @@ STUCK_REPORT_S = 20.0
 def report_if_stuck(after_s: float | None = None) -> None:
     """From now, if this process is still running `after_s` (default `STUCK_REPORT_S`)
     later, print every thread's stack to stderr (once; the process goes on).  Safe to
-    call from a signal handler."""
-    faulthandler.dump_traceback_later(STUCK_REPORT_S if after_s is None else after_s, exit=False, file=sys.stderr)
+    call from a signal handler: where stderr is no file (an embedding that replaced it),
+    the process's own stderr is used, or nothing is."""
+    for stream in (sys.stderr, sys.__stderr__):
+        if stream is None:
+            continue
+        try:
+            faulthandler.dump_traceback_later(STUCK_REPORT_S if after_s is None else after_s, exit=False,
+                                              file=stream)
+            return
+        except (AttributeError, OSError, ValueError, RuntimeError):   # no usable fileno()
+            continue
 
 
 def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:

@@ -151,3 +151,19 @@ def test_a_node_whose_shutdown_hangs_prints_where_its_threads_are():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_the_stuck_report_never_raises_where_stderr_is_no_file(monkeypatch):
+    import faulthandler
+    import io
+
+    from shared.zenoh_session import report_if_stuck
+
+    try:
+        for stderr in (io.StringIO(), None):     # an embedding's stand-in, or none at all
+            monkeypatch.setattr(sys, "stderr", stderr)
+            report_if_stuck(60.0)
+        monkeypatch.setattr(sys, "__stderr__", None)
+        report_if_stuck(60.0)
+    finally:
+        faulthandler.cancel_dump_traceback_later()
