@@ -86,21 +86,12 @@ def recording_path(run_dir: str | Path) -> Path:
 
 def _stop_on_signals() -> threading.Event:
     """This node's stop, set by SIGTERM (how the parent stops a node) or SIGINT (Ctrl-C
-    reaches the whole process group).  No multiprocessing primitive is shared: one held
-    by a node that dies (or is killed, as the fault tests do) would hang the others.  A
-    node still running a while after it was stopped prints where its threads are."""
-    from shared.zenoh_session import report_if_stuck
+    reaches the whole process group, so a node may get both: the second is ignored).  No
+    multiprocessing primitive is shared: one held by a node that dies (or is killed, as
+    the fault tests do) would hang the others."""
+    from shared.zenoh_session import shutdown_on_signals
 
-    stop = threading.Event()
-
-    def handler(*_):
-        if not stop.is_set():
-            stop.set()
-            report_if_stuck()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, handler)
-    return stop
+    return shutdown_on_signals(exit_on_second=False)
 
 
 # A car of a recorded run drives once it sees the recorder's liveliness token

@@ -237,6 +237,9 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+MAP_KEYS = ("image", "resolution", "origin")      # what makes a YAML a map_server map
+
+
 def read_map_yaml(path: Path) -> dict:
     """The map_server YAML fields we use, validated."""
     if not path.is_file():
@@ -247,7 +250,7 @@ def read_map_yaml(path: Path) -> dict:
         raise InputError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(meta, dict):
         raise InputError(path, "not a map_server YAML mapping")
-    for key in ("image", "resolution", "origin"):
+    for key in MAP_KEYS:
         if key not in meta:
             raise InputError(path, f"missing '{key}'")
     try:
@@ -381,8 +384,7 @@ def map_yaml(path: str | Path) -> Path:
     if len(maps) == 1:
         return maps[0]
     if not maps:
-        raise InputError(path, "a folder with no map YAML in it (a map_server YAML with 'image', "
-                               "'resolution' and 'origin')")
+        raise InputError(path, f"a folder with no map YAML in it (a map_server YAML with {', '.join(MAP_KEYS)})")
     raise InputError(path, f"a folder with {len(maps)} map YAMLs ({', '.join(f.name for f in maps)}); name one")
 
 
@@ -391,7 +393,7 @@ def _is_map_yaml(path: Path) -> bool:
         meta = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError, UnicodeDecodeError):
         return False
-    return isinstance(meta, dict) and all(key in meta for key in ("image", "resolution", "origin"))
+    return isinstance(meta, dict) and all(key in meta for key in MAP_KEYS)
 
 
 def load_track(yaml_path: str | Path, centerline: str | Path | None = None,
@@ -454,7 +456,7 @@ class TrackSource:
                 object.__setattr__(self, name, os.fspath(value))
         if self.map is not None:                # a track's folder names its map YAML
             object.__setattr__(self, "map", os.fspath(map_yaml(self.map)))
-        if self.map is None:
+        else:
             for name in ("centerline", "raceline"):
                 if getattr(self, name) is not None:
                     raise InputError(f"--{name}", "needs --map: it replaces the file beside a map, and the "

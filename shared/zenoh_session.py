@@ -227,11 +227,14 @@ def report_if_stuck(after_s: float | None = None) -> None:
             continue
 
 
-def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)) -> threading.Event:
+def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT), *,
+                        exit_on_second: bool = True) -> threading.Event:
     """An event set by the first SIGTERM/SIGINT, for a node's main loop to poll
     (`while not stop.is_set()`); the loop then leaves its `with session(...)` and the
-    session closes.  A second signal raises SystemExit at once.  Call from the main thread.
-    A node that has not exited `STUCK_REPORT_S` after the first prints its threads' stacks.
+    session closes.  A second signal raises SystemExit at once (`exit_on_second`; a node
+    of a local run, which Ctrl-C reaches beside its parent's SIGTERM, ignores it and
+    finishes saving).  Call from the main thread.  A node that has not exited
+    `STUCK_REPORT_S` after the first prints its threads' stacks.
 
     Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
     is the signal a supervisor (systemd, a parent process) should send."""
@@ -239,7 +242,9 @@ def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
 
     def handler(signum, frame):
         if stop.is_set():
-            raise SystemExit(128 + signum)
+            if exit_on_second:
+                raise SystemExit(128 + signum)
+            return
         stop.set()
         report_if_stuck()
 

@@ -15,8 +15,8 @@ import pytest
 
 from conftest import realtime_bars, realtime_bars_long
 from learner.distributed import DistributedConfig, LocalRun
+from tests.fault_scenarios import spool_left
 from tests.processes import terminate
-from vehicle.spool import STATE
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,9 +143,9 @@ def test_four_cars_feed_one_learner_without_loss(tmp_path):
 
 
 def _spooled(spool: Path) -> int:
-    """How many transitions the car has handed its spool (0 before it drives)."""
+    """How many transitions the car has handed its spool (0 before it has one)."""
     try:
-        return json.loads((spool / STATE).read_text())["next_seq"]
+        return spool_left(spool)["spooled"]
     except (OSError, ValueError, KeyError):
         return 0
 
