@@ -117,10 +117,12 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
                            LearnerNodeConfig(td3=cfg.train.td3, checkpoint_every_s=cfg.checkpoint_every_s,
                                              flat_out=cfg.flat_out, export_average=cfg.clean_laps == 0),
                            on_stats=lambda row: status.put(("learner", row)))
-        status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
-                                "stored": node.trainer.stats.stored}))
-        # written before the session closes: a close that hangs (and is killed) loses no figure
-        write_json(Path(run_dir) / "learner.json", node.run(stop))
+        with node:
+            status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
+                                    "stored": node.trainer.stats.stored}))
+            # written before the node and the session close: a close that hangs (and is
+            # aborted) loses no figure
+            write_json(Path(run_dir) / "learner.json", node.run(stop))
 
 
 def zenoh_recorder_process(track: TrackSource, rrd_path: str | None, connect_url: str | None, run_dir: str,
@@ -277,14 +279,18 @@ class LocalRun:
         return any(self.procs[c][0].is_alive() for c in self.cars if c in self.procs)
 
     def stop(self, name: str, timeout: float = 60.0) -> int | None:
-        """Ask a node to finish (SIGTERM: it saves what it has) and wait; kill it if it hangs."""
+        """Ask a node to finish (SIGTERM: it saves what it has) and wait.  One that hangs
+        is aborted (SIGABRT: it prints where each of its threads was, see
+        `report_if_crashed`), then killed; its exit code then says which (-6, -9)."""
         proc, _ = self.procs[name]
         if proc.is_alive():
             proc.terminate()
         proc.join(timeout)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(5)
+        for sig in (signal.SIGABRT, signal.SIGKILL):
+            if proc.is_alive():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(proc.pid, sig)
+                proc.join(10)
         return proc.exitcode
 
     def close(self) -> None:

@@ -16,6 +16,7 @@ versions, take its weights at once.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -62,7 +63,8 @@ class NodeStats:
 
 
 class LearnerNode:
-    """Build with an open session; `run(stop)` trains until the event is set."""
+    """Build with an open session; `run(stop)` trains until the event is set, saves and
+    returns the run's figures; `close()` (or `with node:`) then undeclares it."""
 
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, run_dir: str | Path,
                  config: LearnerNodeConfig = LearnerNodeConfig(), *,
@@ -143,11 +145,21 @@ class LearnerNode:
             self._drain()
             self.checkpoint()
             self.export()
-            self._telemetry_sub.undeclare()
-            self._stats_pub.undeclare()
-            self.receiver.close()
-            self.publisher.close()
         return self.summary()
+
+    def close(self) -> None:
+        """Undeclare what the node declared (after `run`, whose summary is then safe)."""
+        for entity in (self._telemetry_sub, self._stats_pub):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+        self.receiver.close()
+        self.publisher.close()
+
+    def __enter__(self) -> "LearnerNode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def summary(self) -> dict:
         receiver, t, s = self.receiver.stats(), self.trainer.stats, self.stats

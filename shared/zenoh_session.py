@@ -31,7 +31,7 @@ import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import zenoh
 
@@ -211,20 +211,34 @@ def session(config: zenoh.Config | NodeConfig) -> Iterator[zenoh.Session]:
 STUCK_REPORT_S = 20.0
 
 
-def report_if_stuck(after_s: float | None = None) -> None:
-    """From now, if this process is still running `after_s` (default `STUCK_REPORT_S`)
-    later, print every thread's stack to stderr (once; the process goes on).  Safe to
-    call from a signal handler: where stderr is no file (an embedding that replaced it),
-    the process's own stderr is used, or nothing is."""
+def _on_stderr(arm: Callable[..., None]) -> None:
+    """`arm(file=...)` a faulthandler report on stderr: where stderr is no file (an
+    embedding that replaced it), on the process's own stderr, or on nothing.  Never
+    raises (it runs inside a signal handler)."""
     for stream in (sys.stderr, sys.__stderr__):
         if stream is None:
             continue
         try:
-            faulthandler.dump_traceback_later(STUCK_REPORT_S if after_s is None else after_s, exit=False,
-                                              file=stream)
+            arm(file=stream)
             return
         except (AttributeError, OSError, ValueError, RuntimeError):   # no usable fileno()
             continue
+
+
+def report_if_stuck(after_s: float | None = None) -> None:
+    """From now, if this process is still running `after_s` (default `STUCK_REPORT_S`)
+    later, print every thread's stack to stderr (once; the process goes on).  Safe to
+    call from a signal handler."""
+    _on_stderr(lambda file: faulthandler.dump_traceback_later(STUCK_REPORT_S if after_s is None else after_s,
+                                                              exit=False, file=file))
+
+
+def report_if_crashed() -> None:
+    """A crash in native code (SIGSEGV, SIGBUS, ...) or an abort (SIGABRT: how a parent
+    ends a node that did not stop in time) prints every thread's stack to stderr before
+    the process dies; it is done in C, so it works where Python's own signal handlers
+    never run (a thread stuck in a native call)."""
+    _on_stderr(lambda file: faulthandler.enable(file=file, all_threads=True))
 
 
 def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT), *,
@@ -234,11 +248,13 @@ def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
     session closes.  A second signal raises SystemExit at once (`exit_on_second`; a node
     of a local run, which Ctrl-C reaches beside its parent's SIGTERM, ignores it and
     finishes saving).  Call from the main thread.  A node that has not exited
-    `STUCK_REPORT_S` after the first prints its threads' stacks.
+    `STUCK_REPORT_S` after the first prints its threads' stacks, and so does one that
+    crashes or is aborted (`report_if_crashed`).
 
     Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
     is the signal a supervisor (systemd, a parent process) should send."""
     stop = threading.Event()
+    report_if_crashed()
 
     def handler(signum, frame):
         if stop.is_set():

@@ -215,6 +215,14 @@ def corrupt(path: Path) -> None:
     path.write_bytes(bytes(data))
 
 
+def _written(path: Path, exit_code: int | None) -> str:
+    """A node's result file; if it wrote none, a failure that says how the node ended
+    (-6: it did not stop in time and was aborted: its stderr above says where it was)."""
+    if not path.is_file():
+        raise AssertionError(f"{path.name} was not written; the node's exit code: {exit_code}")
+    return path.read_text()
+
+
 def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
     """Drive, inject `plan.fault`, recover, finish; the figures (see the module docstring)."""
     if plan.fault not in FAULTS:
@@ -255,8 +263,8 @@ def run_fault(plan: FaultPlan, run_dir: str | Path) -> dict:
         run.close()
         if relay is not None:
             relay.close()
-    actor = json.loads((run.run_dir / "actors" / f"{CAR}.json").read_text())
-    learner = json.loads((run.run_dir / "learner.json").read_text())
+    actor = json.loads(_written(run.run_dir / "actors" / f"{CAR}.json", run.process(CAR).exitcode))
+    learner = json.loads(_written(run.run_dir / "learner.json", learner_exit))
     exp, seqs = actor["experience"], learner["receiver"]["cars"][CAR]
     assigned = exp["spool_next_seq"]                # every transition produced in the car's stream got a seq
     # training resumed: the car takes weights newer than those it ran when the fault ended

@@ -46,14 +46,21 @@ def still_running(pids: list[int], within: float) -> list[int]:
 
 
 def terminate(proc, timeout: float) -> tuple[str, str]:
-    """SIGTERM a command and wait for it (at most `timeout` s); kill it if it is still
-    running then.  Returns its (stdout, stderr)."""
+    """SIGTERM a command and wait for it (at most `timeout` s).  One still running then
+    is aborted (SIGABRT: a node prints where each of its threads was) and, failing that,
+    killed; `subprocess.TimeoutExpired` then carries what it printed.  Returns its
+    (stdout, stderr)."""
     import signal
+    import subprocess
 
     proc.send_signal(signal.SIGTERM)
     try:
         return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
+    except subprocess.TimeoutExpired as e:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            out, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
             proc.kill()
-            proc.communicate()
+            out, err = proc.communicate()
+        raise subprocess.TimeoutExpired(e.cmd, e.timeout, output=out, stderr=err) from None

@@ -123,6 +123,7 @@ def test_no_stored_n_step_row_spans_a_hold_a_drop_a_late_gap_or_a_restart(tmp_pa
         finally:
             stop.set()
             learner.join(30)
+            node.close()
     assert first["held_steps"] == 100 and lost > 0, (first["held_steps"], lost)
     assert node.receiver.stats()["cars"]["car1"]["pulls"] >= 1, "the lost batch was pulled back"
 

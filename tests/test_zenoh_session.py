@@ -1,6 +1,7 @@
 """Session set-up: explicit configs, config files with one-line errors, clean close."""
 
 import json
+import signal
 import subprocess
 import sys
 import textwrap
@@ -147,6 +148,35 @@ def test_a_node_whose_shutdown_hangs_prints_where_its_threads_are():
         out, err = terminate(proc, timeout=20)
         assert proc.returncode == 0 and out.strip() == "closed", err
         assert "most recent call first" in err and "close_that_hangs" in err, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+HUNG_NODE = textwrap.dedent("""
+    import threading
+    import shared.zenoh_session as z
+    z.STUCK_REPORT_S = 60.0
+    z.shutdown_on_signals()
+    print("ready", flush=True)
+
+    def a_call_that_never_returns():
+        threading.Event().wait()
+
+    a_call_that_never_returns()
+""")
+
+
+def test_a_node_that_never_stops_and_is_aborted_prints_where_its_threads_were():
+    proc = subprocess.Popen([sys.executable, "-c", HUNG_NODE], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        with pytest.raises(subprocess.TimeoutExpired) as e:
+            terminate(proc, timeout=1.0)            # SIGTERM, then SIGABRT
+        assert proc.returncode == -signal.SIGABRT
+        assert "a_call_that_never_returns" in e.value.stderr, e.value.stderr
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -82,13 +82,15 @@ def run(args) -> int:
                 status.update(row["updates"], stored=row["stored"], updates_s=row["updates_per_s"],
                               version=row["policy_version"], lag=row["lag_p50"])
 
-            node = LearnerNode(s, node_config.fleet_keys, run_dir, config, recorder=recorder, on_stats=on_stats)
-            resumed = node.resumed_from is not None     # the latest checkpoint, or the one before if damaged
-            print(f"viable learner: fleet {node_config.fleet!r}, "
-                  + (f"resumed from {run_dir / node.resumed_from} (version {node.version}, {len(node.replay)} "
-                     f"transitions)" if resumed else f"a new run in {run_dir}")
-                  + (f", recording to {rrd}" if rrd else "") + "; Ctrl-C to stop", file=sys.stderr, flush=True)
-            summary = node.run(stop)
+            with LearnerNode(s, node_config.fleet_keys, run_dir, config, recorder=recorder,
+                             on_stats=on_stats) as node:
+                resumed = node.resumed_from is not None     # the latest checkpoint, or the one before if damaged
+                print(f"viable learner: fleet {node_config.fleet!r}, "
+                      + (f"resumed from {run_dir / node.resumed_from} (version {node.version}, "
+                         f"{len(node.replay)} transitions)" if resumed else f"a new run in {run_dir}")
+                      + (f", recording to {rrd}" if rrd else "") + "; Ctrl-C to stop", file=sys.stderr,
+                      flush=True)
+                summary = node.run(stop)
     finally:
         if recorder is not None:
             recorder.close()
