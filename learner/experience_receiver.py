@@ -117,7 +117,7 @@ class _Stream:
     last_new: float = 0.0           # monotonic time new data last arrived
     last_sync: float = 0.0
     duplicates: int = 0             # transitions received again (re-sends, replays)
-    pulls: int = 0
+    pulls: int = 0                  # replay requests that fetched seqs it lacked
     closed: bool = False            # the car has moved on to another stream
     reported: int = -1              # the highest `stored` sent to the car
     reported_at: float = 0.0        # monotonic time it was sent
@@ -149,6 +149,9 @@ class ExperienceReceiver:
         self._lock = threading.RLock()              # held by the worker while it stores
         self.streams: dict[tuple[str, str], _Stream] = {}
         self.current: dict[str, str] = {}           # car -> the stream it sends now
+        # alive cars whose stream is not known yet (their first look got no answer) -> when
+        # it was last tried: retried every `sync_every_s` until one answers or the car leaves
+        self._first_look: dict[str, float] = {}
         if state:
             self.import_state(state)
         self.rejected = Rejections("experience")
@@ -193,8 +196,8 @@ class ExperienceReceiver:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         car = self.fleet.car_of(str(sample.key_expr))
-        if sample.kind == zenoh.SampleKind.PUT and car is not None:
-            self._enqueue(("alive", car, None))
+        if car is not None:
+            self._enqueue(("alive" if sample.kind == zenoh.SampleKind.PUT else "gone", car, None))
 
     # -- checkpoint support -------------------------------------------------------------
 
@@ -278,7 +281,12 @@ class ExperienceReceiver:
         if what == "alive":
             car = key_or_car
             stream = self.current.get(car)
+            if stream is None:
+                self._first_look[car] = time.monotonic()
             self._pull(car, stream, self._stream(car, stream).seqs.next if stream else 0)
+            return
+        if what == "gone":
+            self._first_look.pop(key_or_car, None)
             return
         key_car = self.fleet.car_of(key_or_car)
         try:
@@ -353,7 +361,7 @@ class ExperienceReceiver:
                 st = self._stream(car, stream)
                 st.last_sync = time.monotonic()
                 st.pulls += 1
-            status = None
+            status, fetched = None, False
             for reply in self.session.get(f"{key}?{params}", timeout=self.PULL_TIMEOUT_S,
                                           consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
@@ -366,6 +374,7 @@ class ExperienceReceiver:
                         status = msg
                     else:
                         self._store(msg)
+                        fetched = True
                 except MessageError as e:
                     self.rejected.count(e, key)
             if status is None:                          # no actor, or the reply timed out: retry later
@@ -373,6 +382,9 @@ class ExperienceReceiver:
             if stream is None:                          # a car we knew nothing of: this is its stream
                 stream = status.stream
                 self.current.setdefault(car, stream)
+                self._first_look.pop(car, None)
+                if fetched:                             # (the first look counts as a pull if it brought any)
+                    self._stream(car, stream).pulls += 1
             elif status.stream != stream:               # the car has a new spool: move on to it
                 if self.current.get(car) == stream:
                     self._switch(car, status.stream)
@@ -396,6 +408,12 @@ class ExperienceReceiver:
 
     def _sync_idle_cars(self) -> None:
         now = time.monotonic()
+        for car, tried in list(self._first_look.items()):
+            if car in self.current:                 # a live batch told its stream meanwhile
+                del self._first_look[car]
+            elif now - tried >= self.sync_every_s:
+                self._first_look[car] = now
+                self._pull(car, None, 0)
         for car, stream in list(self.current.items()):
             st = self.streams.get((car, stream))
             if st is not None and now - max(st.last_new, st.last_sync) >= self.sync_every_s:

@@ -134,10 +134,46 @@ def test_lost_batches_are_pulled_back_from_the_spool(tmp_path):
             wait_until(lambda: tx.listening, what="the learner's subscriber")
             produce(tx, make_transitions(100))            # the last batch (90) is lost too: found by sync
             wait_until(lambda: store.count() == 100, what="100 transitions stored")
+            # (by gap or sync pulls, or by the first look if the car was already done when
+            # the learner looked; that one counts once its reply is done)
+            wait_until(lambda: rx.stats()["cars"]["car1"]["pulls"] >= 1, what="a pull counted")
             time.sleep(0.3)
             assert store.exactly_once("car1", 100)
-            assert rx.stats()["cars"]["car1"]["pulls"] >= 1
             wait_until(lambda: tx.spool.acked == 99, what="the final ack")
+
+
+def test_a_learner_that_starts_after_the_car_pulls_what_it_missed_and_counts_it(tmp_path):
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
+            produce(tx, make_transitions(50))             # nobody listening: all of it only in the spool
+            wait_until(lambda: tx.batches_published == 5, what="everything published (to nobody)")
+            with ExperienceReceiver(learner_s, FLEET, store, sync_every_s=0.5) as rx:
+                wait_until(lambda: store.count() == 50, what="50 transitions stored")
+                # (a first look counts once its reply is done, a moment after the last store)
+                wait_until(lambda: rx.stats()["cars"]["car1"]["pulls"] >= 1, what="the pull counted")
+                assert store.exactly_once("car1", 50)
+
+
+def test_a_first_look_that_gets_no_answer_is_tried_again(tmp_path):
+    """A car idle with a full spool (it drove while no learner ran) whose first pull got no
+    answer (a reply lost on a flaky link) is looked at again, not forgotten until it drives."""
+    store = Store()
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
+            produce(tx, make_transitions(30))
+            wait_until(lambda: tx.batches_published == 3, what="everything published (to nobody)")
+            rx = ExperienceReceiver(learner_s, FLEET, store, sync_every_s=0.5)
+            pull, looks = rx._pull, []
+
+            def first_look_lost(car, stream, first, last=None):
+                looks.append(stream)
+                if len(looks) > 1:
+                    pull(car, stream, first, last)
+            rx._pull = first_look_lost
+            with rx:
+                wait_until(lambda: store.count() == 30, what="30 transitions stored")
+            assert looks[:2] == [None, None] and store.exactly_once("car1", 30)
 
 
 def test_learner_restart_with_its_checkpoint_state_loses_nothing(tmp_path):
