@@ -280,17 +280,20 @@ class LocalRun:
 
     def stop(self, name: str, timeout: float = 60.0) -> int | None:
         """Ask a node to finish (SIGTERM: it saves what it has) and wait.  One that hangs
-        is aborted (SIGABRT: it prints where each of its threads was, see
-        `report_if_crashed`), then killed; its exit code then says which (-6, -9)."""
+        prints where each of its threads is (`STACKS_SIGNAL`) and is killed (exit code -9)."""
+        from shared.zenoh_session import STACKS_SIGNAL
+
         proc, _ = self.procs[name]
         if proc.is_alive():
             proc.terminate()
         proc.join(timeout)
-        for sig in (signal.SIGABRT, signal.SIGKILL):
-            if proc.is_alive():
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(proc.pid, sig)
-                proc.join(10)
+        if proc.is_alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, STACKS_SIGNAL)
+            proc.join(2)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
         return proc.exitcode
 
     def close(self) -> None:

@@ -233,12 +233,18 @@ def report_if_stuck(after_s: float | None = None) -> None:
                                                               exit=False, file=file))
 
 
-def report_if_crashed() -> None:
-    """A crash in native code (SIGSEGV, SIGBUS, ...) or an abort (SIGABRT: how a parent
-    ends a node that did not stop in time) prints every thread's stack to stderr before
-    the process dies; it is done in C, so it works where Python's own signal handlers
-    never run (a thread stuck in a native call)."""
+# a node prints every thread's stack to stderr on this signal and goes on: a parent sends
+# it to a node that did not stop in time, before it kills it
+STACKS_SIGNAL = signal.SIGUSR1
+
+
+def report_stacks_on_crash_or_signal() -> None:
+    """A crash in native code (SIGSEGV, SIGABRT, ...) prints every thread's stack to
+    stderr before the process dies, and `STACKS_SIGNAL` prints them at any time.  Both
+    are done in C, so they work where Python's own signal handlers never run (the main
+    thread stuck in a native call)."""
     _on_stderr(lambda file: faulthandler.enable(file=file, all_threads=True))
+    _on_stderr(lambda file: faulthandler.register(STACKS_SIGNAL, file=file, all_threads=True))
 
 
 def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT), *,
@@ -249,12 +255,12 @@ def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
     of a local run, which Ctrl-C reaches beside its parent's SIGTERM, ignores it and
     finishes saving).  Call from the main thread.  A node that has not exited
     `STUCK_REPORT_S` after the first prints its threads' stacks, and so does one that
-    crashes or is aborted (`report_if_crashed`).
+    crashes or gets `STACKS_SIGNAL` (`report_stacks_on_crash_or_signal`).
 
     Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
     is the signal a supervisor (systemd, a parent process) should send."""
     stop = threading.Event()
-    report_if_crashed()
+    report_stacks_on_crash_or_signal()
 
     def handler(signum, frame):
         if stop.is_set():

@@ -217,7 +217,7 @@ def corrupt(path: Path) -> None:
 
 def _written(path: Path, exit_code: int | None) -> str:
     """A node's result file; if it wrote none, a failure that says how the node ended
-    (-6: it did not stop in time and was aborted: its stderr above says where it was)."""
+    (-9: it did not stop in time and was killed; its stderr above says where it was)."""
     if not path.is_file():
         raise AssertionError(f"{path.name} was not written; the node's exit code: {exit_code}")
     return path.read_text()

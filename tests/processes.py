@@ -47,19 +47,20 @@ def still_running(pids: list[int], within: float) -> list[int]:
 
 def terminate(proc, timeout: float) -> tuple[str, str]:
     """SIGTERM a command and wait for it (at most `timeout` s).  One still running then
-    is aborted (SIGABRT: a node prints where each of its threads was) and, failing that,
-    killed; `subprocess.TimeoutExpired` then carries what it printed.  Returns its
-    (stdout, stderr)."""
+    is asked where its threads are (`STACKS_SIGNAL`: a node prints them) and killed;
+    `subprocess.TimeoutExpired` then carries what it printed.  Returns its (stdout, stderr)."""
     import signal
     import subprocess
+
+    from shared.zenoh_session import STACKS_SIGNAL
 
     proc.send_signal(signal.SIGTERM)
     try:
         return proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired as e:
-        proc.send_signal(signal.SIGABRT)
+        proc.send_signal(STACKS_SIGNAL)
         try:
-            out, err = proc.communicate(timeout=10)
+            out, err = proc.communicate(timeout=2)
         except subprocess.TimeoutExpired:
             proc.kill()
             out, err = proc.communicate()

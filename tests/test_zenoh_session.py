@@ -168,14 +168,14 @@ HUNG_NODE = textwrap.dedent("""
 """)
 
 
-def test_a_node_that_never_stops_and_is_aborted_prints_where_its_threads_were():
+def test_a_node_that_never_stops_prints_where_its_threads_are_before_it_is_killed():
     proc = subprocess.Popen([sys.executable, "-c", HUNG_NODE], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "ready"
         with pytest.raises(subprocess.TimeoutExpired) as e:
-            terminate(proc, timeout=1.0)            # SIGTERM, then SIGABRT
-        assert proc.returncode == -signal.SIGABRT
+            terminate(proc, timeout=1.0)            # SIGTERM, then STACKS_SIGNAL, then SIGKILL
+        assert proc.returncode == -signal.SIGKILL
         assert "a_call_that_never_returns" in e.value.stderr, e.value.stderr
     finally:
         if proc.poll() is None:
