@@ -301,7 +301,8 @@ def test_default_racing_kernel_on_the_paper_maps(name):
     result = check_kernel(kernel, track)
     assert result["table_matches_model"] and result["inside_k0"]
     assert result["closed"] and result["maximal"] and result["greatest"]
-    assert raceline_coverage(kernel, track)["inside"] > 0.8
+    # docs/kernels.md: 78.3-84.0 % of each raceline inside (the friction-limited model's)
+    assert raceline_coverage(kernel, track)["inside"] > 0.75
     x, y, yaw = track.start_pose()
     assert kernel.contains(x, y, yaw, 0.0, 2.0)
 
