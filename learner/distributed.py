@@ -121,7 +121,7 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
             status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
                                     "stored": node.trainer.stats.stored}))
             # written before the node and the session close: a close that hangs (and is
-            # aborted) loses no figure
+            # killed) loses no figure
             write_json(Path(run_dir) / "learner.json", node.run(stop))
 
 

@@ -214,7 +214,7 @@ STUCK_REPORT_S = 20.0
 def _on_stderr(arm: Callable[..., None]) -> None:
     """`arm(file=...)` a faulthandler report on stderr: where stderr is no file (an
     embedding that replaced it), on the process's own stderr, or on nothing.  Never
-    raises (it runs inside a signal handler)."""
+    raises (`report_if_stuck` runs inside a signal handler)."""
     for stream in (sys.stderr, sys.__stderr__):
         if stream is None:
             continue
