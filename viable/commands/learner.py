@@ -90,17 +90,19 @@ def run(args) -> int:
                          f"{len(node.replay)} transitions)" if resumed else f"a new run in {run_dir}")
                       + (f", recording to {rrd}" if rrd else "") + "; Ctrl-C to stop", file=sys.stderr,
                       flush=True)
-                summary = node.run(stop)
+                figures = node.run(stop)
+                summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir),
+                                                 "resumed": resumed, "recording": str(rrd) if rrd else None,
+                                                 "map": map_name(source),
+                                                 "wall_s": round(time.monotonic() - start, 2), **figures},
+                                                default=float))
+                # written before the node and the session close: a close that hangs loses no figure
+                write_json(run_dir / "learner.json", summary)
     finally:
         if recorder is not None:
             recorder.close()
             if args.record:
                 write_json(rrd.with_suffix(".json"), recorder.stats.as_dict())
-    summary = json.loads(json.dumps({"fleet": node_config.fleet, "run_dir": str(run_dir), "resumed": resumed,
-                                     "recording": str(rrd) if rrd else None,
-                                     "map": map_name(source), "wall_s": round(time.monotonic() - start, 2),
-                                     **summary}, default=float))
-    write_json(run_dir / "learner.json", summary)
     if args.json:
         emit_json(summary)
     else:
