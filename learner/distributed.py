@@ -113,11 +113,10 @@ def learner_process(cfg: DistributedConfig, run_dir: str, endpoint: str, status)
     from shared.zenoh_session import make_config, session
 
     with session(make_config("peer", listen=[endpoint])) as s:
-        node = LearnerNode(s, FleetKeys(FLEET), run_dir,
-                           LearnerNodeConfig(td3=cfg.train.td3, checkpoint_every_s=cfg.checkpoint_every_s,
-                                             flat_out=cfg.flat_out, export_average=cfg.clean_laps == 0),
-                           on_stats=lambda row: status.put(("learner", row)))
-        with node:
+        with LearnerNode(s, FleetKeys(FLEET), run_dir,
+                         LearnerNodeConfig(td3=cfg.train.td3, checkpoint_every_s=cfg.checkpoint_every_s,
+                                           flat_out=cfg.flat_out, export_average=cfg.clean_laps == 0),
+                         on_stats=lambda row: status.put(("learner", row))) as node:
             status.put(("learner", {"resumed_from": node.resumed_from, "version": node.version,
                                     "stored": node.trainer.stats.stored}))
             # written before the node and the session close: a close that hangs (and is

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
 import time
 from pathlib import Path
+
+from shared.zenoh_session import STACKS_SIGNAL
 
 
 def children(pid: int) -> list[int]:
@@ -49,11 +53,6 @@ def terminate(proc, timeout: float) -> tuple[str, str]:
     """SIGTERM a command and wait for it (at most `timeout` s).  One still running then
     is asked where its threads are (`STACKS_SIGNAL`: a node prints them) and killed;
     `subprocess.TimeoutExpired` then carries what it printed.  Returns its (stdout, stderr)."""
-    import signal
-    import subprocess
-
-    from shared.zenoh_session import STACKS_SIGNAL
-
     proc.send_signal(signal.SIGTERM)
     try:
         return proc.communicate(timeout=timeout)

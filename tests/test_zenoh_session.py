@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -93,6 +94,21 @@ def test_client_without_router_is_an_input_error():
         open_session(make_config(mode="client", connect=["tcp/127.0.0.1:9"]))
 
 
+@contextmanager
+def node_script(script: str, *args: str):
+    """Run `script` as a node (a Python process of its own) until it prints "ready";
+    killed on the way out if it is still running."""
+    proc = subprocess.Popen([sys.executable, "-c", script, *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 NODE = textwrap.dedent("""
     import sys, time
     from shared.zenoh_session import make_config, session, shutdown_on_signals
@@ -108,20 +124,13 @@ NODE = textwrap.dedent("""
 
 
 def test_node_closes_its_session_and_exits_on_sigterm(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-c", NODE, endpoint(tmp_path)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
-        with zenoh.open(make_config(connect=[endpoint(tmp_path)])) as peer:
-            wait_until(lambda: peer.info.peers_zid(), what="the node")
-            start = time.monotonic()
-            out, err = terminate(proc, timeout=10)
-            assert proc.returncode == 0, err
-            assert out.strip() == "closed" and time.monotonic() - start < 5
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    with node_script(NODE, endpoint(tmp_path)) as proc, \
+            zenoh.open(make_config(connect=[endpoint(tmp_path)])) as peer:
+        wait_until(lambda: peer.info.peers_zid(), what="the node")
+        start = time.monotonic()
+        out, err = terminate(proc, timeout=10)
+        assert proc.returncode == 0, err
+        assert out.strip() == "closed" and time.monotonic() - start < 5
 
 
 STUCK_NODE = textwrap.dedent("""
@@ -141,17 +150,10 @@ STUCK_NODE = textwrap.dedent("""
 
 
 def test_a_node_whose_shutdown_hangs_prints_where_its_threads_are():
-    proc = subprocess.Popen([sys.executable, "-c", STUCK_NODE], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
+    with node_script(STUCK_NODE) as proc:
         out, err = terminate(proc, timeout=20)
         assert proc.returncode == 0 and out.strip() == "closed", err
         assert "most recent call first" in err and "close_that_hangs" in err, err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 HUNG_NODE = textwrap.dedent("""
@@ -169,18 +171,11 @@ HUNG_NODE = textwrap.dedent("""
 
 
 def test_a_node_that_never_stops_prints_where_its_threads_are_before_it_is_killed():
-    proc = subprocess.Popen([sys.executable, "-c", HUNG_NODE], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout.readline().strip() == "ready"
+    with node_script(HUNG_NODE) as proc:
         with pytest.raises(subprocess.TimeoutExpired) as e:
             terminate(proc, timeout=1.0)            # SIGTERM, then STACKS_SIGNAL, then SIGKILL
         assert proc.returncode == -signal.SIGKILL
         assert "a_call_that_never_returns" in e.value.stderr, e.value.stderr
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_the_stuck_report_never_raises_where_stderr_is_no_file(monkeypatch):
