@@ -19,7 +19,7 @@ from shared.track import Track
 from shared.vehicle_model import VehicleParams
 
 STAGES = ("cells", "transitions", "footprints", "fixed point")
-MAX_BYTES = 8 << 30       # working memory (bitmaps over the map's grid): beyond this, use fewer cells or headings
+MAX_BYTES = 8 << 30       # the fixed point's working memory (`Lattice.working_bytes`): beyond it, fewer cells or headings
 
 
 def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: VehicleParams = VehicleParams(),
@@ -43,7 +43,7 @@ def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: V
     substates = substate_map(params, vehicle)
     rows = k0_rows(substates, params.headings)
     lattice = Lattice.of(grid, table, params, rows)
-    working = lattice.size * 10           # the bitmaps (8 bytes a word) and marks
+    working = lattice.working_bytes()
     if working > MAX_BYTES:
         raise InputError(track.name, f"would need {working / 2**30:.1f} GiB; lower --cells-per-m or --headings")
     stage("footprints")

@@ -81,7 +81,7 @@ def check_kernel(kernel: Kernel, track: Track) -> dict:
     rows = k0_rows(kernel.substates, p.headings)
     lattice = Lattice.of(grid, kernel.table, p, rows)
     k0 = safe_footprints(grid, p, kernel.vehicle, lattice, table.transient).ravel()
-    safe = np.zeros(lattice.size, dtype=np.uint64)
+    safe = lattice.zeros(np.uint64)
     packed = np.zeros(kernel.n_states // 64 + 2, dtype=np.uint64)
     packed.view(np.uint8)[:kernel.safe.size] = kernel.safe
     scatter_states(packed, lattice.track, lattice.active, lattice.planes, kernel.n_cells, safe)

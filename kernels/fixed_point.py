@@ -143,11 +143,11 @@ def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_
     from K0's (uint64 [row * plane_words + grid word]; plane p starts from row rows[p],
     `kernels/footprint.py: k0_rows`).  `on_sweep(deaths)` after each sweep."""
     # zeroed pages are mapped when first touched: only the words near the track ever are
-    bits = np.zeros(lattice.size, dtype=np.uint64)
+    bits = lattice.zeros(np.uint64)
     spread_k0(k0, rows, lattice.active, lattice.plane_words, bits)
-    todo = np.zeros(lattice.size, dtype=np.uint8)
-    marks = np.zeros(lattice.size, dtype=np.uint8)
-    hints = np.zeros(lattice.size, dtype=np.uint8)      # per word, the mode that last kept its states
+    todo = lattice.zeros(np.uint8)
+    marks = lattice.zeros(np.uint8)
+    hints = lattice.zeros(np.uint8)      # per word, the mode that last kept its states
     arrays = (k0, lattice.active, *lattice.evaluation(), *lattice.predecessors())
     live = k0_states(k0, rows, lattice.plane_words)
     # full passes while whole layers die; then one full pass that marks; then marked passes

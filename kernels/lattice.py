@@ -23,6 +23,7 @@ that, and the footprints of points that close overlap anyway: `k0_count`).
 
 from __future__ import annotations
 
+import mmap
 from dataclasses import dataclass
 
 import numba
@@ -31,6 +32,18 @@ from numba import prange
 
 from kernels.grid import CellGrid, count_bits, popcount  # noqa: F401  (count_bits: re-exported)
 from kernels.params import mode_test_order
+
+# Bytes of a state bitmap (`Lattice.size` words of 8 bytes) above which `Lattice.zeros`
+# maps its arrays 4 kB at a time.  numpy asks the OS for 2 MB pages on large arrays, and
+# one word written maps the whole 2 MB around it, so the padded box around a thin loop of
+# track became resident nearly whole (BrandsHatch's racing bitmap: 2.3 GB, 0.4 GB of it
+# near the track).  Under this (the fixed-speed kernels of the paper maps, 34-182 MiB; the
+# racing ones of the built-in track and f1_aut, 189-256 MiB) the large pages cost little
+# and make a fixed-speed fixed point about 10 % faster; over it (the other paper maps'
+# racing kernels, 615-877 MiB) 4 kB pages were no slower (docs/kernels.md, "Memory on a
+# big map").
+SMALL_PAGES_ABOVE = 256 << 20
+WORKING_BYTES_PER_WORD = 11     # the fixed point's bitmap (8 bytes a word), its two mark arrays and its hints
 
 
 @dataclass
@@ -63,6 +76,29 @@ class Lattice:
     def size(self) -> int:
         """Words of a state bitmap: every plane of every grid word."""
         return self.plane_words * self.planes
+
+    @property
+    def small_pages(self) -> bool:
+        """Whether `zeros` maps its arrays 4 kB at a time (a big map: SMALL_PAGES_ABOVE)."""
+        return self.size * 8 > SMALL_PAGES_ABOVE
+
+    def working_bytes(self) -> int:
+        """About the memory the fixed point's arrays take when written: the whole padded
+        box, or on a big map (`small_pages`) the track's grid words alone."""
+        words = self.active.size * self.planes if self.small_pages else self.size
+        return words * WORKING_BYTES_PER_WORD
+
+    def zeros(self, dtype) -> np.ndarray:
+        """A zeroed array of one `dtype` per word of a state bitmap.  Only the track's grid
+        words are ever written, and the pages of the rest stay unmapped; on a big map
+        (`small_pages`) 4 kB pages rather than numpy's 2 MB ones (SMALL_PAGES_ABOVE)."""
+        if not (self.small_pages and hasattr(mmap, "MAP_PRIVATE")):     # (MAP_PRIVATE: a POSIX system)
+            return np.zeros(self.size, dtype=dtype)
+        n_bytes = self.size * np.dtype(dtype).itemsize
+        pages = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)    # zero until written
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):
+            pages.madvise(mmap.MADV_NOHUGEPAGE)
+        return np.frombuffer(pages, dtype=dtype)
 
     @classmethod
     def of(cls, grid: CellGrid, table, params=None, k0_rows=None) -> "Lattice":

@@ -1,14 +1,17 @@
 """Racing kernels (speed levels in the state): one level is today's kernel bit for bit; the
 fast builder against the plain recursion; closed, maximal and greatest; the speed modes
-and the friction limit; the transient margin; the file, the lookups, the commands."""
+and the friction limit; the transient margin; memory on a big map; the file, the
+lookups, the commands."""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import math
+import os
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -19,7 +22,9 @@ from kernels.envelope import path_states, raceline_coverage, speed_envelope
 from kernels.file import FORMAT_VERSION, RACE_FORMAT_VERSION, read_header
 from kernels.footprint import k0_rows, safe_footprints
 from kernels.grid import cell_grid
-from kernels.lattice import Lattice, dense_planes
+from kernels import build as build_module
+from kernels import lattice as lattice_module
+from kernels.lattice import WORKING_BYTES_PER_WORD, Lattice, dense_planes, spread_k0
 from kernels.transitions import _speed_commands, cornering, substate_map, transition_table
 from shared.builtin_track import export_builtin
 from shared.errors import InputError
@@ -99,6 +104,52 @@ def test_racing_kernel_is_closed_maximal_and_greatest_and_check_finds_a_flip():
     kernel.safe = np.packbits(bad, bitorder="little")
     result = check_kernel(kernel, track)
     assert not result["maximal"] and not result["greatest"]
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def test_a_big_maps_bitmaps_are_the_same_kernel_on_small_pages(monkeypatch):
+    """Past SMALL_PAGES_ABOVE the fixed point's arrays are mapped 4 kB at a time: the same
+    kernel, state for state, and `kernel check` finds it closed, maximal and greatest."""
+    track = ring_track(3.0, 1.6)
+    on_large = build_kernel(track, SMALL)
+    monkeypatch.setattr(lattice_module, "SMALL_PAGES_ABOVE", 0)
+    on_small = build_kernel(track, SMALL)
+    assert np.array_equal(on_small.safe, on_large.safe) and on_small.safe_states > 0
+    result = check_kernel(on_small, track)
+    assert result["closed"] and result["maximal"] and result["greatest"] and result["inside_k0"]
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads the resident size from /proc")
+def test_a_big_maps_bitmaps_are_resident_only_near_the_track(monkeypatch):
+    """The builder writes only the track's grid words of the padded box; on small pages
+    only those become resident (numpy's 2 MB pages would map nearly the whole box of a
+    big map: BrandsHatch's racing bitmap, 2.3 GB, was resident whole where 0.4 GB is near
+    the track)."""
+    params = KernelParams.race()
+    track = load_track(export_builtin(tempfile.mkdtemp()))
+    table = transition_table(params, VehicleParams())
+    rows = k0_rows(substate_map(params, VehicleParams()), params.headings)
+    lattice = Lattice.of(cell_grid(track, params.cell), table, params, rows)
+    monkeypatch.setattr(lattice_module, "SMALL_PAGES_ABOVE", 0)
+    assert lattice.small_pages
+    k0 = np.full(rows.max(initial=0) * lattice.plane_words + lattice.plane_words, ~np.uint64(0))
+    spread_k0(k0[:lattice.plane_words], np.zeros(1, np.int64), lattice.active[:1], lattice.plane_words,
+              np.zeros(lattice.plane_words, np.uint64))                           # (compiles; maps nothing big)
+    written = lattice.active.size * lattice.planes * 8
+    box = lattice.size * 8
+    assert written < box / 3, "the built-in track's box is not sparse enough to tell"
+    before = _resident_bytes()
+    bits = lattice.zeros(np.uint64)
+    spread_k0(k0, rows, lattice.active, lattice.plane_words, bits)
+    grown = _resident_bytes() - before
+    assert bits.sum(dtype=np.uint64) > 0
+    assert grown < 1.2 * written + (16 << 20), f"{grown / 2**20:.0f} MB resident for {written / 2**20:.0f} MB " \
+                                               f"written of a {box / 2**20:.0f} MB box"
+    assert lattice.working_bytes() < lattice.size * WORKING_BYTES_PER_WORD
 
 
 # ------------------------------------------------------------ the discrete model
@@ -319,3 +370,14 @@ def test_a_racing_kernels_heading_slice_is_its_lowest_levels_plane():
         safe, h, s = heading_slice(kernel, heading, steering)
         assert (safe == dense[h * kernel.per_heading + kernel.substate(0, s)]).all()
         assert safe.any()
+
+
+def test_a_build_that_would_not_fit_is_refused_before_it_starts(monkeypatch):
+    """Over `kernels.build.MAX_BYTES` of working memory (on small pages: the track's grid
+    words, not the padded box) the build stops with one line naming the map and the fix."""
+    track = ring_track(3.0, 1.6)
+    stages = []
+    monkeypatch.setattr(build_module, "MAX_BYTES", 1 << 10)
+    with pytest.raises(InputError, match="would need .* GiB; lower --cells-per-m or --headings"):
+        build_kernel(track, SMALL, on_stage=stages.append)
+    assert stages == ["cells", "transitions"]
