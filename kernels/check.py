@@ -31,24 +31,24 @@ from shared.track import Track
 
 
 @numba.njit(parallel=True, cache=True)
-def _tally(safe, k0, rows, active, plane_words, offset, shift, valid, k0_offset, k0_shift, k0_count):
+def _tally(safe, k0, rows, active, plane_words, offset, shift, valid, k0_offset, k0_shift, k0_count, k0_planes):
     """Over all words: (safe states with no safe mode, removed states of K0 with a safe
-    mode, safe states outside K0).  k0 is row-major, plane p's row rows[p]."""
+    mode, safe states outside K0).  Plane p's K0 is K0 plane rows[p] (`spread_k0`)."""
     planes = offset.shape[0]
     unsafe, addable, outside = 0, 0, 0
     for a in prange(active.shape[0]):
         j = active[a]
         base = j * planes
         for p in range(planes):
-            live, free = safe[base + p], k0[rows[p] * plane_words + j]
+            live, free = safe[base + p], k0[j * k0_planes + rows[p]]
             if live != 0:
                 unsafe += popcount(live & ~open_bits(live, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
-                                                     k0_count)[0])
+                                                     k0_count, k0_planes)[0])
                 outside += popcount(live & ~free)
             removed = free & ~live
             if removed != 0:
                 addable += popcount(open_bits(removed, safe, p, base, offset, shift, valid, k0, k0_offset, k0_shift,
-                                              k0_count)[0])
+                                              k0_count, k0_planes)[0])
     return unsafe, addable, outside
 
 

@@ -33,7 +33,7 @@ import numba
 import numpy as np
 from numba import prange
 
-from kernels.lattice import Lattice, count_bits, open_bits, popcount, spread_k0
+from kernels.lattice import Lattice, open_bits, popcount, spread_k0
 
 FULL_PAYS = 5       # full passes (no marking) while a pass kills over 1/5 of the live states (measured)
 MIN_SWEEP = 20000   # below this many marked words a worklist beats another parallel pass (measured)
@@ -62,7 +62,7 @@ def _mark_readers(bits, x, lost, planes, rev_start, rev_offset, rev_shift, marks
 
 @numba.njit(parallel=True, cache=True)
 def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, offset, shift, valid, k0_offset,
-           k0_shift, k0_count, rev_start, rev_offset, rev_shift):
+           k0_shift, k0_count, k0_planes, rev_start, rev_offset, rev_shift):
     """Test in place every live word (`everything`) or those set in `todo` (clearing them);
     with `mark`, mark in `marks` the readers of words that lost states.  `backward` runs
     grid words and planes in reverse order.  Returns (dead states, newly marked words)."""
@@ -88,7 +88,7 @@ def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, off
             if live == 0:
                 continue
             keep, hints[x] = open_bits(live, bits, p, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count,
-                                       hints[x])
+                                       k0_planes, hints[x])
             if keep != live:
                 bits[x] = keep
                 deaths += popcount(live & ~keep)
@@ -99,7 +99,7 @@ def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, off
 
 @numba.njit(cache=True)
 def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_offset, k0_shift, k0_count,
-              rev_start, rev_offset, rev_shift):
+              k0_planes, rev_start, rev_offset, rev_shift):
     """Test the words `seeds` (set in `marks`), and the readers of those that change, until
     none is left.  A word is queued once at a time and only while it has live states, so
     `capacity` (the number of live words at most) bounds the queue."""
@@ -114,7 +114,7 @@ def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_
         live = bits[y]
         p = y % planes
         keep, hints[y] = open_bits(live, bits, p, y - p, offset, shift, valid, k0, k0_offset, k0_shift, k0_count,
-                                   hints[y])
+                                   k0_planes, hints[y])
         if keep != live:
             bits[y] = keep
             lost = live & ~keep
@@ -132,10 +132,20 @@ def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_
                     top += 1
 
 
+@numba.njit(cache=True)
+def _plane_bits(k0, planes):
+    """Set bits in each of the `planes` interleaved planes of k0."""
+    out = np.zeros(planes, dtype=np.int64)
+    for j in range(k0.shape[0] // planes):
+        for r in range(planes):
+            out[r] += popcount(k0[j * planes + r])
+    return out
+
+
 def k0_states(k0: np.ndarray, rows: np.ndarray, plane_words: int) -> int:
-    """States in K0: each row's set bits times the planes that start from it."""
-    uses = np.bincount(rows, minlength=k0.size // plane_words)
-    return sum(int(n) * count_bits(k0[r * plane_words:(r + 1) * plane_words]) for r, n in enumerate(uses) if n)
+    """States in K0: each K0 plane's set bits times the planes that start from it."""
+    planes = k0.size // plane_words
+    return int((np.bincount(rows, minlength=planes) * _plane_bits(k0, planes)).sum())
 
 
 def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_sweep=None) -> np.ndarray:

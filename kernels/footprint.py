@@ -94,13 +94,15 @@ def boundary_walls(grid: CellGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @numba.njit(parallel=True, cache=True)
-def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, out):
-    """out[h] = the track bits less the cells some wall run's stencil covers at heading h."""
+def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, active, first, out):
+    """K0 plane first + h of `out` (uint64 [grid word * K0 planes + K0 plane]) = the track
+    bits less the cells some wall run's stencil covers at heading h; written on the
+    track's grid words only (`active`: off them the track bits are 0, as `out` is)."""
     H = lo.shape[0]
+    R = out.shape[0] // track.shape[0]
     width = words * 64
     for h in prange(H):
-        plane = out[h]
-        plane[:] = track
+        plane = track.copy()
         for b in range(run_r.shape[0]):
             for k in range(2 * D + 1):
                 a, z = lo[h, k], hi[h, k]
@@ -119,26 +121,31 @@ def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, out
                     if w == w1 and (c1 & 63) != 63:
                         m &= (np.uint64(1) << np.uint64((c1 & 63) + 1)) - np.uint64(1)
                     plane[r * words + w] &= ~m
+        for a in range(active.shape[0]):
+            out[active[a] * R + first + h] = plane[active[a]]
 
 
 def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams, lattice: Lattice,
                     extra=None) -> np.ndarray:
-    """K0 as bitmaps, uint64 [heading, plane_words] on the lattice's padded grid; with
-    `extra` (m per speed level: a racing kernel's transient margins, which grow the
-    footprint on every side), one such block per level: [level * headings + heading]."""
+    """K0 as bitmaps on the lattice's padded grid, one K0 plane per heading; with `extra`
+    (m per speed level: a racing kernel's transient margins, which grow the footprint on
+    every side), one such block per level: K0 plane level * headings + heading.  Interleaved
+    as the kernel's bitmaps are (uint64 [grid word * K0 planes + K0 plane], the K0 planes
+    of one grid word side by side): a transition's K0 reads stay near the word it tests,
+    and only the track's grid words are written (`Lattice.zeros`)."""
     runs = boundary_walls(grid)
     extras = np.zeros(1) if extra is None else np.asarray(extra, dtype=np.float64)
-    out = np.empty((len(extras) * params.headings, lattice.plane_words), dtype=np.uint64)
+    out = lattice.zeros(np.uint64, planes=len(extras) * params.headings)
     for i, e in enumerate(extras):
         lo, hi, D = stencils(params, vehicle, float(e))
         _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.row0, lattice.col0,
-               out[i * params.headings:(i + 1) * params.headings])
+               lattice.active, i * params.headings, out)
     return out
 
 
 def k0_rows(substates: np.ndarray, headings: int) -> np.ndarray:
-    """int64 [plane]: the row of `safe_footprints` (one per speed level and heading) that
-    is K0 for each plane (heading x states per heading + state, `kernels/lattice.py`)."""
+    """int64 [plane]: the K0 plane of `safe_footprints` (one per speed level and heading)
+    that is K0 for each plane (heading x states per heading + state, `kernels/lattice.py`)."""
     Q = int(substates.max()) + 1
     level = np.empty(Q, dtype=np.int64)
     for v, q in zip(*np.nonzero(substates >= 0)):

@@ -15,8 +15,8 @@ plane p lies in plane t at (row + dr, col + dc), so the 64 cells of a word read 
 consecutive bits of plane t, `dr` rows and `dc` bits away: one or two word loads and a
 shift.  `open_bits` tests all 64 states of a word at once.  A checked point that need only
 be clear of walls (`KernelParams.kernel_checks`) reads K0 instead, which never changes:
-the same loads from K0's rows (one per heading and speed level, `k0_offset`), and no
-reverse entry; of those, a transition reads only as many as keep its read points at most
+the same loads from K0's planes (one per heading and speed level, interleaved by grid
+word as the bitmaps are: `k0_offset`), and no reverse entry; of those, a transition reads only as many as keep its read points at most
 `KernelParams.check_spacing` apart (a slow transition's recorded points are closer than
 that, and the footprints of points that close overlap anyway: `k0_count`).
 """
@@ -53,13 +53,14 @@ class Lattice:
     row0: int                  # grid row r is padded row r - row0
     col0: int                  # grid col c is bit c - col0 of its padded row
     planes: int
+    k0_planes: int             # K0's planes: one per heading, and racing per speed level (`kernels/footprint.py`)
     track: np.ndarray          # uint64 [rows * words]: the track cells
     active: np.ndarray         # int64 [n]: grid word (row * words + word) of every word with a track cell
     offset: np.ndarray         # int64 [plane, mode, check]: (dr * words + (dc >> 6)) * planes + target plane
     shift: np.ndarray          # int64 [plane, mode, check]: dc & 63
     valid: np.ndarray          # bool [plane, mode]   (modes and checks in test order, see `of`)
-    k0_offset: np.ndarray      # int64 [plane, mode, K0 check]: K0 row of the target * plane_words + dr * words
-                               #        + (dc >> 6), from the grid word
+    k0_offset: np.ndarray      # int64 [plane, mode, K0 check]: (dr * words + (dc >> 6)) * k0_planes + the
+                               #        target's K0 plane, from the grid word's K0
     k0_shift: np.ndarray       # int64 [plane, mode, K0 check]: dc & 63
     k0_count: np.ndarray       # int64 [plane, mode]: K0 checks read (the first ones of k0_offset)
     rev_start: np.ndarray      # int64 [plane + 1]: CSR over target planes of ...
@@ -83,18 +84,20 @@ class Lattice:
         return self.size * 8 > SMALL_PAGES_ABOVE
 
     def working_bytes(self) -> int:
-        """About the memory the fixed point's arrays take when written: the whole padded
-        box, or on a big map (`small_pages`) the track's grid words alone."""
-        words = self.active.size * self.planes if self.small_pages else self.size
-        return words * WORKING_BYTES_PER_WORD
+        """About the memory the fixed point's arrays and K0 take when written: the whole
+        padded box, or on a big map (`small_pages`) the track's grid words alone."""
+        grid_words = self.active.size if self.small_pages else self.plane_words
+        return grid_words * (self.planes * WORKING_BYTES_PER_WORD + self.k0_planes * 8)
 
-    def zeros(self, dtype) -> np.ndarray:
-        """A zeroed array of one `dtype` per word of a state bitmap.  Only the track's grid
-        words are ever written, and the pages of the rest stay unmapped; on a big map
-        (`small_pages`) 4 kB pages rather than numpy's 2 MB ones (SMALL_PAGES_ABOVE)."""
+    def zeros(self, dtype, planes: int | None = None) -> np.ndarray:
+        """A zeroed array of one `dtype` per word of a state bitmap (or of `planes` planes:
+        K0's).  Only the track's grid words are ever written, and the pages of the rest
+        stay unmapped; on a big map (`small_pages`) 4 kB pages rather than numpy's 2 MB
+        ones (SMALL_PAGES_ABOVE)."""
+        n = self.plane_words * (self.planes if planes is None else planes)
         if not (self.small_pages and hasattr(mmap, "MAP_PRIVATE")):     # (MAP_PRIVATE: a POSIX system)
-            return np.zeros(self.size, dtype=dtype)
-        n_bytes = self.size * np.dtype(dtype).itemsize
+            return np.zeros(n, dtype=dtype)
+        n_bytes = n * np.dtype(dtype).itemsize
         pages = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)    # zero until written
         if hasattr(mmap, "MADV_NOHUGEPAGE"):
             pages.madvise(mmap.MADV_NOHUGEPAGE)
@@ -130,9 +133,10 @@ class Lattice:
         # test order (the result does not depend on it): straight modes first, the end of a
         # transition before its middle - the likeliest to cover a word, the likeliest to fail
         order = mode_test_order(M // speed_modes, speed_modes)
+        k0_planes = int(k0_rows.max()) + 1 if k0_rows is not None else H
         k0_offset = np.zeros((P, M, 0), dtype=np.int64)
         if not in_k.all():
-            k0_offset = k0_rows[target[:, :, ~in_k]] * (rows * words) + dr[:, :, ~in_k] * words + (dc[:, :, ~in_k] >> 6)
+            k0_offset = (dr[:, :, ~in_k] * words + (dc[:, :, ~in_k] >> 6)) * k0_planes + k0_rows[target[:, :, ~in_k]]
         k0_shift = shift[:, :, ~in_k]
         spacing = params.check_spacing / grid.cell if params is not None else 0.0
         k0_offset, k0_shift, k0_count = _thin(k0_offset, k0_shift, dr, dc, in_k, spacing)
@@ -145,7 +149,8 @@ class Lattice:
         keep = np.broadcast_to(valid[:, :, None], (P, M, Ck))
         key = np.unique(np.stack([target[keep], src[keep], dr[keep], dc[keep]], axis=1), axis=0)
         rev_start = np.searchsorted(key[:, 0], np.arange(P + 1)).astype(np.int64)
-        return cls(rows=rows, words=words, row0=r0 - pad_rows, col0=c0 - pad_cols, planes=P, track=track,
+        return cls(rows=rows, words=words, row0=r0 - pad_rows, col0=c0 - pad_cols, planes=P, k0_planes=k0_planes,
+                   track=track,
                    active=active, offset=np.ascontiguousarray(offset[first]),
                    shift=np.ascontiguousarray(shift[first]), valid=np.ascontiguousarray(valid[:, order]),
                    k0_offset=np.ascontiguousarray(k0_offset[first_k0]),
@@ -156,8 +161,8 @@ class Lattice:
                    rev_shift=key[:, 3] & 63)
 
     def evaluation(self):
-        """The arrays `open_bits` needs (but K0)."""
-        return self.offset, self.shift, self.valid, self.k0_offset, self.k0_shift, self.k0_count
+        """What `open_bits` needs but the bitmaps and K0."""
+        return self.offset, self.shift, self.valid, self.k0_offset, self.k0_shift, self.k0_count, self.k0_planes
 
     def predecessors(self):
         return self.rev_start, self.rev_offset, self.rev_shift
@@ -204,15 +209,17 @@ def read_bits(bits, at, shift, stride):
 
 
 @numba.njit(cache=True, inline="always")
-def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count, start=0):
+def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count, k0_planes,
+              start=0):
     """Of the states set in `live` (word base + plane, base = grid word * planes), those
     with a mode whose kernel checked points are all set in `bits` and whose other checked
-    points are all set in `k0` (row-major, `spread_k0`); and the first mode that kept any.
+    points are all set in `k0` (`k0_planes` planes, interleaved as the bitmaps' are:
+    `spread_k0`); and the first mode that kept any.
     Modes are tried from `start` on (the word's last witness: the likeliest again), round
     the test order."""
     stride = offset.shape[0]
     modes = offset.shape[1]
-    j = base // stride
+    k0_base = (base // stride) * k0_planes
     covered = np.uint64(0)
     first = start
     for i in range(modes):
@@ -229,7 +236,7 @@ def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_s
         for k in range(k0_count[plane, u]):
             if m == 0:
                 break
-            m &= read_bits(k0, k0_offset[plane, u, k] + j, k0_shift[plane, u, k], 1)
+            m &= read_bits(k0, k0_offset[plane, u, k] + k0_base, k0_shift[plane, u, k], k0_planes)
         if m != 0 and covered == 0:
             first = u
         covered |= m
@@ -240,14 +247,15 @@ def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_s
 
 @numba.njit(parallel=True, cache=True)
 def spread_k0(k0, rows, active, plane_words, bits):
-    """Every plane p starts from its K0, row rows[p] of k0 (uint64 [row * plane_words +
-    grid word]: one row per heading, and per speed level for a racing kernel,
-    `kernels/footprint.py: k0_rows`); only the track's grid words are written."""
+    """Every plane p starts from its K0, K0 plane rows[p] (k0: uint64 [grid word *
+    K0 planes + K0 plane], one per heading, and per speed level for a racing kernel:
+    `kernels/footprint.py`); only the track's grid words are written."""
     P = bits.shape[0] // plane_words
+    R = k0.shape[0] // plane_words
     for a in prange(active.shape[0]):
         j = active[a]
         for p in range(P):
-            bits[j * P + p] = k0[rows[p] * plane_words + j]
+            bits[j * P + p] = k0[j * R + rows[p]]
 
 
 @numba.njit(cache=True, inline="always")
@@ -384,10 +392,10 @@ def _ctz(x):
 
 
 def dense_planes(bits: np.ndarray, lattice: Lattice, grid_rows: int, grid_cols: int) -> np.ndarray:
-    """Plane-major bitmaps (K0: [heading * plane_words + grid word]) -> bool [plane, row,
-    col] on the whole grid (for tests)."""
+    """Bitmaps interleaved by grid word (K0: [grid word * planes + plane]) -> bool [plane,
+    row, col] on the whole grid (for tests)."""
     planes = bits.size // lattice.plane_words
-    raw = bits.reshape(planes, lattice.rows, lattice.words).view(np.uint8)
+    raw = np.ascontiguousarray(bits.reshape(lattice.rows, lattice.words, planes).transpose(2, 0, 1)).view(np.uint8)
     flags = np.unpackbits(raw, axis=2, bitorder="little").astype(bool)
     out = np.zeros((planes, grid_rows, grid_cols), dtype=bool)
     r0, c0 = max(0, lattice.row0), max(0, lattice.col0)
