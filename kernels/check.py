@@ -31,7 +31,7 @@ from shared.track import Track
 
 
 @numba.njit(parallel=True, cache=True)
-def _tally(safe, k0, rows, active, plane_words, offset, shift, valid, k0_offset, k0_shift, k0_count, k0_planes):
+def _tally(safe, k0, rows, active, offset, shift, valid, k0_offset, k0_shift, k0_count, k0_planes):
     """Over all words: (safe states with no safe mode, removed states of K0 with a safe
     mode, safe states outside K0).  Plane p's K0 is K0 plane rows[p] (`spread_k0`)."""
     planes = offset.shape[0]
@@ -86,7 +86,7 @@ def check_kernel(kernel: Kernel, track: Track) -> dict:
     packed.view(np.uint8)[:kernel.safe.size] = kernel.safe
     scatter_states(packed, lattice.track, lattice.active, lattice.planes, kernel.n_cells, safe)
     closure_violations, could_be_added, safe_outside_k0 = (int(v) for v in _tally(
-        safe, k0, rows, lattice.active, lattice.plane_words, *lattice.evaluation()))
+        safe, k0, rows, lattice.active, *lattice.evaluation()))
     differ = int(_differ(greatest_fixed_point(k0, rows, lattice), safe))
     return {**result, "closed": closure_violations == 0, "maximal": could_be_added == 0, "greatest": differ == 0,
             "inside_k0": safe_outside_k0 == 0, "k0_states": k0_states(k0, rows, lattice.plane_words),

@@ -150,8 +150,8 @@ def k0_states(k0: np.ndarray, rows: np.ndarray, plane_words: int) -> int:
 
 def greatest_fixed_point(k0: np.ndarray, rows: np.ndarray, lattice: Lattice, on_sweep=None) -> np.ndarray:
     """The kernel as bitmaps (uint64 [grid word * planes + plane], `kernels/lattice.py`)
-    from K0's (uint64 [row * plane_words + grid word]; plane p starts from row rows[p],
-    `kernels/footprint.py: k0_rows`).  `on_sweep(deaths)` after each sweep."""
+    from K0's (uint64 [grid word * K0 planes + K0 plane]; plane p starts from K0 plane
+    rows[p], `kernels/footprint.py: k0_rows`).  `on_sweep(deaths)` after each sweep."""
     # zeroed pages are mapped when first touched: only the words near the track ever are
     bits = lattice.zeros(np.uint64)
     spread_k0(k0, rows, lattice.active, lattice.plane_words, bits)

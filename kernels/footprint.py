@@ -121,8 +121,8 @@ def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, act
                     if w == w1 and (c1 & 63) != 63:
                         m &= (np.uint64(1) << np.uint64((c1 & 63) + 1)) - np.uint64(1)
                     plane[r * words + w] &= ~m
-        for a in range(active.shape[0]):
-            out[active[a] * R + first + h] = plane[active[a]]
+        for i in range(active.shape[0]):
+            out[active[i] * R + first + h] = plane[active[i]]
 
 
 def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams, lattice: Lattice,
@@ -135,7 +135,10 @@ def safe_footprints(grid: CellGrid, params: KernelParams, vehicle: VehicleParams
     and only the track's grid words are written (`Lattice.zeros`)."""
     runs = boundary_walls(grid)
     extras = np.zeros(1) if extra is None else np.asarray(extra, dtype=np.float64)
-    out = lattice.zeros(np.uint64, planes=len(extras) * params.headings)
+    if len(extras) * params.headings != lattice.k0_planes:
+        raise ValueError(f"{len(extras)} transient margins x {params.headings} headings are not the lattice's "
+                         f"{lattice.k0_planes} K0 planes")
+    out = lattice.zeros(np.uint64, planes=lattice.k0_planes)
     for i, e in enumerate(extras):
         lo, hi, D = stencils(params, vehicle, float(e))
         _paint(*runs, lo, hi, D, lattice.track, lattice.rows, lattice.words, lattice.row0, lattice.col0,

@@ -30,20 +30,21 @@ import numba
 import numpy as np
 from numba import prange
 
-from kernels.grid import CellGrid, count_bits, popcount  # noqa: F401  (count_bits: re-exported)
+from kernels.grid import CellGrid, count_bits, popcount
 from kernels.params import mode_test_order
 
 # Bytes of a state bitmap (`Lattice.size` words of 8 bytes) above which `Lattice.zeros`
 # maps its arrays 4 kB at a time.  numpy asks the OS for 2 MB pages on large arrays, and
 # one word written maps the whole 2 MB around it, so the padded box around a thin loop of
 # track became resident nearly whole (BrandsHatch's racing bitmap: 2.3 GB, 0.4 GB of it
-# near the track).  Under this (the fixed-speed kernels of the paper maps, 34-182 MiB; the
-# racing ones of the built-in track and f1_aut, 189-256 MiB) the large pages cost little
+# near the track).  Under this (the fixed-speed kernels of the built-in track and the paper
+# maps, 34-182 MiB; the racing ones of the built-in track and f1_aut, 189-256 MiB) the large pages cost little
 # and make a fixed-speed fixed point about 10 % faster; over it (the other paper maps'
 # racing kernels, 615-877 MiB) 4 kB pages were no slower (docs/kernels.md, "Memory on a
 # big map").
 SMALL_PAGES_ABOVE = 256 << 20
 WORKING_BYTES_PER_WORD = 11     # the fixed point's bitmap (8 bytes a word), its two mark arrays and its hints
+PAGE = 4096
 
 
 @dataclass
@@ -84,10 +85,16 @@ class Lattice:
         return self.size * 8 > SMALL_PAGES_ABOVE
 
     def working_bytes(self) -> int:
-        """About the memory the fixed point's arrays and K0 take when written: the whole
-        padded box, or on a big map (`small_pages`) the track's grid words alone."""
-        grid_words = self.active.size if self.small_pages else self.plane_words
-        return grid_words * (self.planes * WORKING_BYTES_PER_WORD + self.k0_planes * 8)
+        """About the build's peak memory beyond the interpreter and the map: the fixed
+        point's bitmap, its two mark arrays and its hints, K0, and the kernel's packed
+        states (a bit a state).  The whole padded box, or on a big map (`small_pages`) the
+        4 kB pages that hold the track's grid words."""
+        packed = self.planes * count_bits(self.track) // 8
+        if not self.small_pages:
+            return self.plane_words * (self.planes * WORKING_BYTES_PER_WORD + self.k0_planes * 8) + packed
+        pages = (_pages(self.active, self.planes * 8) + 3 * _pages(self.active, self.planes)
+                 + _pages(self.active, self.k0_planes * 8))
+        return pages * PAGE + packed
 
     def zeros(self, dtype, planes: int | None = None) -> np.ndarray:
         """A zeroed array of one `dtype` per word of a state bitmap (or of `planes` planes:
@@ -98,9 +105,12 @@ class Lattice:
         if not (self.small_pages and hasattr(mmap, "MAP_PRIVATE")):     # (MAP_PRIVATE: a POSIX system)
             return np.zeros(n, dtype=dtype)
         n_bytes = n * np.dtype(dtype).itemsize
-        pages = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)    # zero until written
+        pages = mmap.mmap(-1, n_bytes, flags=mmap.MAP_PRIVATE)      # anonymous: zero until written
         if hasattr(mmap, "MADV_NOHUGEPAGE"):
-            pages.madvise(mmap.MADV_NOHUGEPAGE)
+            try:
+                pages.madvise(mmap.MADV_NOHUGEPAGE)
+            except OSError:         # a kernel without huge pages: 4 kB pages are all there are
+                pass
         return np.frombuffer(pages, dtype=dtype)
 
     @classmethod
@@ -133,7 +143,10 @@ class Lattice:
         # test order (the result does not depend on it): straight modes first, the end of a
         # transition before its middle - the likeliest to cover a word, the likeliest to fail
         order = mode_test_order(M // speed_modes, speed_modes)
-        k0_planes = int(k0_rows.max()) + 1 if k0_rows is not None else H
+        # K0's planes: one per heading, and racing per speed level (its transient margin), as
+        # `safe_footprints` paints them; a speed level may hold no plane (no steering its grip
+        # allows), so this is not the planes' highest K0 plane
+        k0_planes = H * (len(params.speed_levels()) if params is not None and params.racing else 1)
         k0_offset = np.zeros((P, M, 0), dtype=np.int64)
         if not in_k.all():
             k0_offset = (dr[:, :, ~in_k] * words + (dc[:, :, ~in_k] >> 6)) * k0_planes + k0_rows[target[:, :, ~in_k]]
@@ -166,6 +179,15 @@ class Lattice:
 
     def predecessors(self):
         return self.rev_start, self.rev_offset, self.rev_shift
+
+
+def _pages(active: np.ndarray, block: int) -> int:
+    """The 4 kB pages that blocks of `block` bytes, one per grid word of `active` (in
+    order), cover; a page shared by two blocks counts once."""
+    first = active * block // PAGE
+    last = ((active + 1) * block - 1) // PAGE
+    start = np.maximum(first, np.concatenate([[-1], last[:-1]]) + 1)
+    return int(np.maximum(0, last - start + 1).sum())
 
 
 @numba.njit(cache=True)

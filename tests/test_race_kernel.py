@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 from kernels import KernelParams, build_kernel, load_kernel, save_kernel, state_index
+from kernels import build as build_module
+from kernels import lattice as lattice_module
 from kernels.check import check_kernel
 from kernels.envelope import path_states, raceline_coverage, speed_envelope
 from kernels.file import FORMAT_VERSION, RACE_FORMAT_VERSION, read_header
 from kernels.footprint import k0_rows, safe_footprints
 from kernels.grid import cell_grid
-from kernels import build as build_module
-from kernels import lattice as lattice_module
 from kernels.lattice import WORKING_BYTES_PER_WORD, Lattice, dense_planes, spread_k0
 from kernels.transitions import _speed_commands, cornering, substate_map, transition_table
 from shared.builtin_track import export_builtin
@@ -78,18 +78,23 @@ def _reference(track: Track, params: KernelParams) -> np.ndarray:
     return reference_kernel(k0_dense, table, rows, params.kernel_checks(), params.check_spacing / params.cell)
 
 
-@pytest.mark.parametrize("params", [SMALL, KernelParams.race(cells_per_m=10, headings=32, modes=5, spread=0.5,
-                                                             speeds=(2.0, 3.0, 4.0), checks=6, margin=0.02)],
-                         ids=["two-levels", "three-levels-coarse"])
-def test_racing_builder_matches_the_plain_recursion_state_for_state(params):
+@pytest.mark.parametrize("params, every_level_kept", [
+    (SMALL, True),
+    (KernelParams.race(cells_per_m=10, headings=32, modes=5, spread=0.5, speeds=(2.0, 3.0, 4.0), checks=6,
+                       margin=0.02), True),
+    # even modes: no straight-ahead angle; the top level holds no (speed, steering) pair, so
+    # K0 has more planes than the planes read (and this ring keeps nothing at 3.5 m/s)
+    (KernelParams.race(cells_per_m=20, headings=32, modes=4, speeds=(2.0, 3.5, 8.0)), False),
+], ids=["two-levels", "three-levels-coarse", "a-level-with-no-pair"])
+def test_racing_builder_matches_the_plain_recursion_state_for_state(params, every_level_kept):
     track = ring_track(3.0, 1.6)
     kernel = build_kernel(track, params)
     got, expected = _dense(kernel), _reference(track, params)
     assert 0 < got.sum() < expected.size and np.array_equal(got, expected)
-    # every level keeps something: the ring is taken at each speed or by braking to one
-    levels = kernel.states().reshape(params.headings, kernel.per_heading, -1)
-    for v, row in enumerate(kernel.substates):
-        assert levels[:, row[row >= 0]].any(), f"level {params.speed_levels()[v]} empty"
+    if every_level_kept:        # the ring is taken at each speed or by braking to one
+        levels = kernel.states().reshape(params.headings, kernel.per_heading, -1)
+        for v, row in enumerate(kernel.substates):
+            assert levels[:, row[row >= 0]].any(), f"level {params.speed_levels()[v]} empty"
 
 
 def test_racing_kernel_is_closed_maximal_and_greatest_and_check_finds_a_flip():
@@ -123,7 +128,16 @@ def test_a_big_maps_bitmaps_are_the_same_kernel_on_small_pages(monkeypatch):
     assert result["closed"] and result["maximal"] and result["greatest"] and result["inside_k0"]
 
 
+def _huge_pages_never() -> bool:
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+            return "[never]" in f.read()
+    except OSError:
+        return True
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads the resident size from /proc")
+@pytest.mark.skipif(_huge_pages_never(), reason="without large pages numpy's arrays are lean too: nothing to tell")
 def test_a_big_maps_bitmaps_are_resident_only_near_the_track(monkeypatch):
     """The builder writes only the track's grid words of the padded box; on small pages
     only those become resident (numpy's 2 MB pages would map nearly the whole box of a
@@ -370,6 +384,25 @@ def test_a_racing_kernels_heading_slice_is_its_lowest_levels_plane():
         safe, h, s = heading_slice(kernel, heading, steering)
         assert (safe == dense[h * kernel.per_heading + kernel.substate(0, s)]).all()
         assert safe.any()
+
+
+def test_a_big_sparse_map_is_counted_by_its_track_not_its_box(monkeypatch):
+    """On small pages the working memory is the track's pages, not the padded box: a map
+    whose box would not fit but whose track does is built, not refused."""
+    params = KernelParams.race(cells_per_m=40, headings=32, modes=5, speeds=(2.0, 3.5))
+    track = load_track(export_builtin(tempfile.mkdtemp()))
+    monkeypatch.setattr(lattice_module, "SMALL_PAGES_ABOVE", 0)
+    table = transition_table(params, VehicleParams())
+    lattice = Lattice.of(cell_grid(track, params.cell), table, params,
+                         k0_rows(substate_map(params, VehicleParams()), params.headings))
+    box = lattice.size * WORKING_BYTES_PER_WORD + lattice.plane_words * lattice.k0_planes * 8
+    need = lattice.working_bytes()
+    assert need < 0.9 * box, "the built-in track's box is not sparse enough to tell"
+    monkeypatch.setattr(build_module, "MAX_BYTES", (need + box) // 2)
+    assert build_kernel(track, params).safe_states > 0
+    monkeypatch.setattr(build_module, "MAX_BYTES", need - 1)
+    with pytest.raises(InputError, match="would need"):
+        build_kernel(track, params)
 
 
 def test_a_build_that_would_not_fit_is_refused_before_it_starts(monkeypatch):
