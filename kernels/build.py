@@ -19,7 +19,7 @@ from shared.track import Track
 from shared.vehicle_model import VehicleParams
 
 STAGES = ("cells", "transitions", "footprints", "fixed point")
-MAX_BYTES = 8 << 30       # the fixed point's working memory (`Lattice.working_bytes`): beyond it, fewer cells or headings
+MAX_BYTES = 8 << 30       # the build's working memory (`Lattice.working_bytes`): beyond it, fewer cells or headings
 
 
 def build_kernel(track: Track, params: KernelParams = KernelParams(), vehicle: VehicleParams = VehicleParams(),

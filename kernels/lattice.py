@@ -16,8 +16,8 @@ consecutive bits of plane t, `dr` rows and `dc` bits away: one or two word loads
 shift.  `open_bits` tests all 64 states of a word at once.  A checked point that need only
 be clear of walls (`KernelParams.kernel_checks`) reads K0 instead, which never changes:
 the same loads from K0's planes (one per heading and speed level, interleaved by grid
-word as the bitmaps are: `k0_offset`), and no reverse entry; of those, a transition reads only as many as keep its read points at most
-`KernelParams.check_spacing` apart (a slow transition's recorded points are closer than
+word as the bitmaps are: `k0_offset`), and no reverse entry; of those, a transition reads
+only as many as keep its read points at most `KernelParams.check_spacing` apart (a slow transition's recorded points are closer than
 that, and the footprints of points that close overlap anyway: `k0_count`).
 """
 
@@ -37,11 +37,11 @@ from kernels.params import mode_test_order
 # maps its arrays 4 kB at a time.  numpy asks the OS for 2 MB pages on large arrays, and
 # one word written maps the whole 2 MB around it, so the padded box around a thin loop of
 # track became resident nearly whole (BrandsHatch's racing bitmap: 2.3 GB, 0.4 GB of it
-# near the track).  Under this (the fixed-speed kernels of the built-in track and the paper
-# maps, 34-182 MiB; the racing ones of the built-in track and f1_aut, 189-256 MiB) the large pages cost little
-# and make a fixed-speed fixed point about 10 % faster; over it (the other paper maps'
-# racing kernels, 615-877 MiB) 4 kB pages were no slower (docs/kernels.md, "Memory on a
-# big map").
+# near the track).  Under this (the fixed-speed kernels of the built-in track and the
+# paper maps, 34-182 MiB; the racing ones of the built-in track and f1_aut, 189-256 MiB)
+# the large pages cost little and make a fixed-speed fixed point about 10 % faster; over
+# it (the other paper maps' racing kernels, 615-877 MiB) 4 kB pages were no slower
+# (docs/kernels.md, "Memory on a big map").
 SMALL_PAGES_ABOVE = 256 << 20
 WORKING_BYTES_PER_WORD = 11     # the fixed point's bitmap (8 bytes a word), its two mark arrays and its hints
 PAGE = 4096

@@ -280,7 +280,7 @@ class LocalRun:
     def stop(self, name: str, timeout: float = 60.0) -> int | None:
         """Ask a node to finish (SIGTERM: it saves what it has) and wait.  One that hangs
         prints where each of its threads is (`STACKS_SIGNAL`) and is killed (exit code -9)."""
-        from shared.zenoh_session import STACKS_SIGNAL
+        from shared.zenoh_session import STACKS_SIGNAL, STACKS_WAIT_S
 
         proc, _ = self.procs[name]
         if proc.is_alive():
@@ -289,7 +289,7 @@ class LocalRun:
         if proc.is_alive():
             with contextlib.suppress(ProcessLookupError):
                 os.kill(proc.pid, STACKS_SIGNAL)
-            proc.join(2)
+            proc.join(STACKS_WAIT_S)
         if proc.is_alive():
             proc.kill()
             proc.join(5)

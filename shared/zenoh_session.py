@@ -234,8 +234,9 @@ def report_if_stuck(after_s: float | None = None) -> None:
 
 
 # a node prints every thread's stack to stderr on this signal and goes on: a parent sends
-# it to a node that did not stop in time, before it kills it
+# it to a node that did not stop in time, and kills it STACKS_WAIT_S later
 STACKS_SIGNAL = signal.SIGUSR1
+STACKS_WAIT_S = 2.0
 
 
 def report_stacks_on_crash_or_signal() -> None:

@@ -8,7 +8,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from shared.zenoh_session import STACKS_SIGNAL
+from shared.zenoh_session import STACKS_SIGNAL, STACKS_WAIT_S
 
 
 def children(pid: int) -> list[int]:
@@ -59,7 +59,7 @@ def terminate(proc, timeout: float) -> tuple[str, str]:
     except subprocess.TimeoutExpired as e:
         proc.send_signal(STACKS_SIGNAL)
         try:
-            out, err = proc.communicate(timeout=2)
+            out, err = proc.communicate(timeout=STACKS_WAIT_S)
         except subprocess.TimeoutExpired:
             proc.kill()
             out, err = proc.communicate()
