@@ -248,10 +248,22 @@ def report_stacks_on_crash_or_signal() -> None:
     _on_stderr(lambda file: faulthandler.register(STACKS_SIGNAL, file=file, all_threads=True))
 
 
+class SignalSafeEvent(threading.Event):
+    """A `threading.Event` that a signal handler may set.  Python runs a handler on the
+    main thread between two of its bytecodes, and there it can land while that thread is
+    inside the event's own `wait()`, holding the event's lock: `set()` then waits for a
+    lock its own thread holds, for ever (a node that never stopped after SIGTERM).  Its
+    condition's lock is re-entrant instead, so the handler's `set()` goes through."""
+
+    def __init__(self):
+        super().__init__()
+        self._cond = threading.Condition(threading.RLock())     # (the lock every Event method takes)
+
+
 def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT), *,
                         exit_on_second: bool = True) -> threading.Event:
-    """An event set by the first SIGTERM/SIGINT, for a node's main loop to poll
-    (`while not stop.is_set()`); the loop then leaves its `with session(...)` and the
+    """An event (a `SignalSafeEvent`) set by the first SIGTERM/SIGINT, for a node's main
+    loop to poll (`while not stop.is_set()`); the loop then leaves its `with session(...)` and the
     session closes.  A second signal raises SystemExit at once (`exit_on_second`; a node
     of a local run, which Ctrl-C reaches beside its parent's SIGTERM, ignores it and
     finishes saving).  Call from the main thread.  A node that has not exited
@@ -260,7 +272,7 @@ def shutdown_on_signals(signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT)
 
     Background processes started by a non-interactive shell ignore SIGINT, so SIGTERM
     is the signal a supervisor (systemd, a parent process) should send."""
-    stop = threading.Event()
+    stop = SignalSafeEvent()
     report_stacks_on_crash_or_signal()
 
     def handler(signum, frame):

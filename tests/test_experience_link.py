@@ -454,9 +454,11 @@ def test_progress_acks_come_at_most_every_ack_every_s_and_after_a_store_or_a_con
                     n = len(acks)
                     time.sleep(0.3)                         # quiet: nothing new, nothing said
                     assert len(acks) == n
+                    # (the last batches may still wait in the inbox: the loop drained up to seq - 2)
+                    queued = rx.waiting
                     pub.put(encode_experience(make_batch(1, 60, stream=stream)))
                     if confirm:
-                        wait_until(lambda: rx.waiting == 1, what="the batch in the inbox")
+                        wait_until(lambda: rx.waiting == queued + 1, what="the batch in the inbox")
                         time.sleep(0.2)
                         assert acks[-1][1].stored < 60, "not drained yet: not said"
                         assert drained_up_to(60)            # no message follows

@@ -178,6 +178,27 @@ def test_a_node_that_never_stops_prints_where_its_threads_are_before_it_is_kille
         assert "a_call_that_never_returns" in e.value.stderr, e.value.stderr
 
 
+LOCKED_WHEN_SIGNALLED = textwrap.dedent("""
+    import os, signal
+    from shared.zenoh_session import shutdown_on_signals
+    stop = shutdown_on_signals()
+    print("ready", flush=True)
+    with stop._cond:            # the lock stop.wait() holds between its checks (a node's main loop)
+        os.kill(os.getpid(), signal.SIGTERM)    # the handler runs here, on this thread, the lock held
+        landed = True           # (a bytecode to run the handler before)
+    print("stopped" if stop.is_set() and stop.wait(0) else "running", flush=True)
+""")
+
+
+def test_a_signal_that_lands_inside_the_stop_events_wait_still_stops_the_node():
+    """The handler runs between two bytecodes of the main thread, which may be inside
+    `stop.wait()` holding the event's lock: setting a plain `threading.Event` there waits
+    for that lock for ever (a learner that never stopped after SIGTERM)."""
+    with node_script(LOCKED_WHEN_SIGNALLED) as proc:
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0 and out.strip() == "stopped", err
+
+
 def test_the_stuck_report_never_raises_where_stderr_is_no_file(monkeypatch):
     import faulthandler
     import io

@@ -12,7 +12,6 @@ import argparse
 import json
 import signal
 import sys
-import threading
 import time
 
 from viable.commands.common import (Parser, add_map_argument, emit_json, load_map, map_name, non_negative_float,
@@ -49,7 +48,7 @@ def run(args) -> int:
 
     from shared.errors import InputError
     from vehicle.ros2.fake_car import FakeCar, FakeCarConfig, bridge_config
-    from shared.zenoh_session import load_config
+    from shared.zenoh_session import SignalSafeEvent, load_config
     from vehicle.ros2.config import Ros2Config
 
     source = track_source(args)
@@ -69,7 +68,7 @@ def run(args) -> int:
     except ValueError as e:
         raise InputError("--rate", str(e)) from None
 
-    done = threading.Event()
+    done = SignalSafeEvent()          # (set by the handler while the loop below waits on it)
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
         session = zenoh.open(config)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import signal
-import threading
 import time
 
 from viable.commands.common import (Parser, add_map_argument, emit_json, float_arg, load_map, map_name, positive_float,
@@ -43,7 +42,7 @@ def run(args) -> int:
     from shared.errors import InputError
     from vehicle.ros2 import Ros2Platform, Ros2Config
     from vehicle.ros2.check import PursuitLoop
-    from shared.zenoh_session import load_config, make_config
+    from shared.zenoh_session import SignalSafeEvent, load_config, make_config
 
     if bool(args.config) == bool(args.connect):
         raise InputError("--config/--connect", "give exactly one")
@@ -58,7 +57,7 @@ def run(args) -> int:
     source = track_source(args)
     track = load_map(source) if args.speed > 0 else None
 
-    done = threading.Event()
+    done = SignalSafeEvent()          # (set by the handler while the loop below waits on it)
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     try:
         session = zenoh.open(config)

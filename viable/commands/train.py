@@ -155,7 +155,9 @@ def run(args) -> int:
 def _stop_on_signals():
     """Ctrl-C and SIGTERM end the run at the next step boundary, where it saves what it
     learned (the handlers before are back afterwards)."""
-    stop = threading.Event()
+    from shared.zenoh_session import SignalSafeEvent
+
+    stop = SignalSafeEvent()
     before = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield stop
