@@ -182,7 +182,6 @@ LOCKED_WHEN_SIGNALLED = textwrap.dedent("""
     import os, signal
     from shared.zenoh_session import shutdown_on_signals
     stop = shutdown_on_signals()
-    print("ready", flush=True)
     with stop._cond:            # the lock stop.wait() holds between its checks (a node's main loop)
         os.kill(os.getpid(), signal.SIGTERM)    # the handler runs here, on this thread, the lock held
         landed = True           # (a bytecode to run the handler before)
@@ -194,9 +193,9 @@ def test_a_signal_that_lands_inside_the_stop_events_wait_still_stops_the_node():
     """The handler runs between two bytecodes of the main thread, which may be inside
     `stop.wait()` holding the event's lock: setting a plain `threading.Event` there waits
     for that lock for ever (a learner that never stopped after SIGTERM)."""
-    with node_script(LOCKED_WHEN_SIGNALLED) as proc:
-        out, err = proc.communicate(timeout=20)
-        assert proc.returncode == 0 and out.strip() == "stopped", err
+    done = subprocess.run([sys.executable, "-c", LOCKED_WHEN_SIGNALLED], cwd=ROOT, capture_output=True, text=True,
+                          timeout=20)                 # (a node that deadlocks is killed at the timeout)
+    assert done.returncode == 0 and done.stdout.strip() == "stopped", done.stderr
 
 
 def test_the_stuck_report_never_raises_where_stderr_is_no_file(monkeypatch):
