@@ -361,7 +361,7 @@ class ExperienceReceiver:
                 st = self._stream(car, stream)
                 st.last_sync = time.monotonic()
                 st.pulls += 1
-            status, fetched = None, False
+            status, fetched, replied = None, False, {}
             for reply in self.session.get(f"{key}?{params}", timeout=self.PULL_TIMEOUT_S,
                                           consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
@@ -372,7 +372,8 @@ class ExperienceReceiver:
                         raise MessageError("car", f"replay of {msg.car!r} for {car!r}")
                     if isinstance(msg, ReplayStatus):
                         status = msg
-                    else:
+                    else:                       # in the spool, whether or not the sink takes it now
+                        replied.setdefault(msg.stream, CarSeqs()).add(msg.seq, msg.end)
                         self._store(msg)
                         fetched = True
                 except MessageError as e:
@@ -391,16 +392,21 @@ class ExperienceReceiver:
                 stream, first, last = status.stream, self._stream(car, status.stream).seqs.next, None
                 continue
             target = status.next if last is None else min(last + 1, status.next)
-            self._skip_missing(car, stream, first, min(status.upto, target))
+            self._skip_missing(car, stream, first, min(status.upto, target), replied.get(stream))
             if status.upto >= target:
                 return
             first = status.upto
 
-    def _skip_missing(self, car: str, stream: str, first: int, upto: int) -> None:
-        """The reply covered [first, upto): what is still missing there is not in the spool."""
+    def _skip_missing(self, car: str, stream: str, first: int, upto: int, replied: CarSeqs | None) -> None:
+        """The reply covered [first, upto): what is still missing there and was not among
+        its batches (`replied`: a batch the sink refused is still in the spool) is not in
+        the spool."""
         st = self._stream(car, stream)
+        replied = replied or CarSeqs()
         with self._lock:
-            for a, b in st.seqs.add(first, upto):
+            gone = [part for a, b in st.seqs.fresh(first, upto) for part in replied.fresh(a, b)]
+            for a, b in gone:
+                st.seqs.mark(a, b)
                 st.seqs.skipped += b - a
                 self._stored_more(st)
                 log.warning("experience receiver: %s seqs %d-%d are no longer in the actor's spool "

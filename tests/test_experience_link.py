@@ -357,6 +357,28 @@ def test_a_batch_the_sink_refuses_is_pulled_again(tmp_path):
             assert store.exactly_once("car1", 30)
 
 
+def test_a_batch_the_sink_refuses_in_a_pull_is_not_given_up_as_gone(tmp_path):
+    """The learner starts after the car: its first look pulls all three batches, and
+    the one the sink refuses there is still in the spool, so it is pulled again, not
+    counted as skipped."""
+    store = Store()
+    failures = []
+
+    def flaky(batch):
+        if batch.seq == 10 and not failures:
+            failures.append(batch.seq)
+            raise RuntimeError("buffer busy")
+        store(batch)
+
+    with sessions(tmp_path) as (learner_s, actor_s):
+        with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
+            produce(tx, make_transitions(30))
+            with ExperienceReceiver(learner_s, FLEET, flaky, sync_every_s=0.3) as rx:
+                wait_until(lambda: store.count() == 30, what="30 stored")
+                assert failures == [10] and rx.sink_errors == 1
+                assert store.exactly_once("car1", 30) and rx.stats()["skipped"] == 0
+
+
 def test_batches_the_disk_refuses_are_kept_in_memory_and_still_replayed(tmp_path, monkeypatch):
     store = Store()
     lost = {0, 10}
