@@ -2,6 +2,7 @@
 the default racing kernel, and the raceline agent races under it.
 
     python benchmarks/race_safety.py [--maps DIR] [--tracks NAME ...] [--steps N] [--workers W]
+                                     [--race-grip F]
 
 For the built-in track and every track of `--tracks` found in DIR (the paper maps and
 BrandsHatch by default; any track of the f1tenth_racetracks layout, `<T>/<T>_map.yaml`, runs
@@ -18,7 +19,9 @@ the same way), the kernel is `KernelParams.race()` built for the track, and:
   lap speed it keeps, and the interventions per lap (bars: >= 98 %, <= 1).
 
 A car the supervisor has braked to a stop for 5 s is put back at the start and counted as
-a stall (vehicle/sim/drive.py).  Prints one JSON object; one process per track and car.
+a stall (vehicle/sim/drive.py).  `--race-grip` sets the share of the friction every check is
+also made on (`SupervisorConfig.race_grip`), to measure what another margin buys and costs.
+Prints one JSON object; one process per track and car.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import time
 from pathlib import Path
 
 from tracks import track_yaml
+from vehicle.supervisor import SupervisorConfig
 
 TRACKS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco", "BrandsHatch")
 AGENTS = ("random", "bang-bang", "full-speed")
@@ -49,13 +53,13 @@ def run_track(job: dict) -> dict:
     from vehicle.drivers import make_driver
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.drive import drive
-    from vehicle.supervisor import Supervisor
+    from vehicle.supervisor import Supervisor, SupervisorConfig
 
     track = builtin_track() if job["path"] is None else load_track(job["path"])
     start = time.perf_counter()
     kernel = build_kernel(track, KernelParams.race())
     build_s = time.perf_counter() - start
-    supervisor = Supervisor(kernel, track)
+    supervisor = Supervisor(kernel, track, config=SupervisorConfig(race_grip=job["race_grip"]))
     lo, hi = supervisor.speed_range
     config = SimConfig(speed=lo, **{**CONDITIONS, **ONE_FAULT}[job["condition"]])
     keep = ("steps", "collisions", "emergencies", "stalls", "laps", "interventions_per_lap", "mean_speed_mps",
@@ -90,12 +94,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100_000, help="steps per track, agent and car (default 100,000)")
     ap.add_argument("--race-steps", type=int, default=2000, help="raceline agent steps, each way (default 2000)")
     ap.add_argument("--conditions", nargs="*", default=list(CONDITIONS), choices=list(CONDITIONS) + list(ONE_FAULT))
+    ap.add_argument("--race-grip", type=float, default=SupervisorConfig.race_grip,
+                    help="the share of the friction every check is also safe on (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     tracks = ([] if args.no_builtin else [("builtin", None)]) + \
         [(n, str(p)) for n in args.tracks if (p := track_yaml(args.maps, n)) is not None]
     jobs = [{"track": n, "path": p, "condition": c, "steps": args.steps, "race_steps": args.race_steps,
-             "seed": 10 * i} for i, (n, p) in enumerate(tracks) for c in args.conditions]
+             "seed": 10 * i, "race_grip": args.race_grip} for i, (n, p) in enumerate(tracks) for c in args.conditions]
     load_before = os.getloadavg()
     start = time.perf_counter()
     with mp.get_context("spawn").Pool(args.workers) as pool:
@@ -107,7 +113,8 @@ def main() -> None:
         "benchmark": "race_safety", "python": platform.python_version(), "machine": platform.machine(),
         "cpus": os.cpu_count(), "load_before": [round(v, 2) for v in load_before],
         "load_after": [round(v, 2) for v in os.getloadavg()],
-        "steps_per_run": args.steps, "conditions": {c: {**CONDITIONS, **ONE_FAULT}[c] for c in args.conditions},
+        "steps_per_run": args.steps, "race_grip": args.race_grip,
+        "conditions": {c: {**CONDITIONS, **ONE_FAULT}[c] for c in args.conditions},
         "agents": AGENTS,
         "bars": {"collisions": 0, "emergencies_nominal": 0, "raceline_lap_speed_kept_min": 0.98,
                  "raceline_interventions_per_lap_max": 1},

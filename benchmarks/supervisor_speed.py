@@ -2,7 +2,7 @@
 API, on the actions of agents meant to break it (a realistic mix of safe actions, pure
 pursuit, mode fallbacks and, with pose noise, emergencies).
 
-    python benchmarks/supervisor_speed.py [--maps DIR] [--steps N] [--race]
+    python benchmarks/supervisor_speed.py [--maps DIR] [--steps N] [--race [--race-grip F]]
 
 Prints one JSON object.  For each map: `random` and `bang-bang` drive the simulated car
 (pose noise 0.02 m, 10 % less grip) for N steps each under the supervisor; every check is
@@ -27,7 +27,7 @@ from tracks import MAPS_DIR, PAPER_MAPS, benchmark_tracks
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import STALL_SPEED, STALL_STEPS
-from vehicle.supervisor import Supervisor
+from vehicle.supervisor import Supervisor, SupervisorConfig
 
 FAULTY = {"pose_noise": 0.02, "friction_scale": 0.9}
 RACE_FAULTY = RACE_CONDITIONS["faulty"]         # the racing safety run's faulty car
@@ -62,12 +62,15 @@ def main() -> None:
     ap.add_argument("--maps", default=str(MAPS_DIR))
     ap.add_argument("--steps", type=int, default=10000, help="steps per agent and map")
     ap.add_argument("--race", action="store_true", help="the default racing kernel, speed governed too")
+    ap.add_argument("--race-grip", type=float, default=SupervisorConfig.race_grip,
+                    help="racing: the share of the friction every check is also safe on (default %(default)s)")
     args = ap.parse_args()
     tracks = benchmark_tracks(args.maps, names=PAPER_MAPS + (("BrandsHatch",) if args.race else ()))
     agents = ("random", "bang-bang", "full-speed") if args.race else ("random", "bang-bang")
     per_map, everything, reasons = {}, [], Counter()
     for name, track in tracks.items():
-        supervisor = Supervisor(build_kernel(track, KernelParams.race() if args.race else KernelParams()), track)
+        supervisor = Supervisor(build_kernel(track, KernelParams.race() if args.race else KernelParams()), track,
+                                config=SupervisorConfig(race_grip=args.race_grip))
         time_checks(track, supervisor, "random", 200, seed=99)          # compile / warm up
         times = []
         for seed, agent in enumerate(agents):
@@ -80,7 +83,8 @@ def main() -> None:
         everything += times
     print(json.dumps({
         "benchmark": "supervisor_speed", "python": platform.python_version(), "machine": platform.machine(),
-        "kernel": "race" if args.race else "fixed-speed", "load": [round(v, 2) for v in os.getloadavg()],
+        "kernel": "race" if args.race else "fixed-speed", "race_grip": args.race_grip,
+        "load": [round(v, 2) for v in os.getloadavg()],
         "conditions": {"agents": list(agents), **(RACE_FAULTY if args.race else FAULTY)},
         "bar": {"median_us_max": 30, "p99_us_max": 150} if args.race else {"median_us_max": 20, "p99_us_max": 100},
         "median_us": round(float(np.median(everything)), 2),

@@ -9,7 +9,7 @@ second check, over two periods holding it (0.2 s).  Every predicted state must b
 kernel, looked up at its predicted speed.  Under a racing kernel, which promises only the
 ends of its 0.2 s periods, the footprint must instead be clear of walls at every physics
 step on the way (0.08 m apart at 8 m/s) and the end of the 0.2 s in the kernel, by the
-model and by the model with 10 % less friction (a floor slipperier than the model's), each
+model and by the model with 20 % less friction (a floor slipperier than the model's), each
 from its own yaw rate and slip carried from the last decision (the one whose heading
 came out nearer the car's replaces the other's); and the agent's own action must not make
 the car slide (its slip angle at most 0.2 rad at the end of each period):
@@ -65,8 +65,10 @@ class SupervisorConfig:
     second_check: bool = True         # also hold the action for a second period and check at 0.2 s
     physics_dt: float = 0.01          # s: the vehicle model's step (the simulator's)
     integrator: str = "rk4"
-    race_grip: float = 0.9            # racing: an action must also be safe by the model with this share of its
-                                      # friction (a car on a slipperier floor than the model's)
+    race_grip: float = 0.8            # racing: an action must also be safe by the model with this share of its
+                                      # friction (a car on a slipperier floor than the model's; 0.8 and not
+                                      # the faulty car's own 0.9 leaves room for a late, noisy pose as well:
+                                      # docs/safety.md, "At racing speed")
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
