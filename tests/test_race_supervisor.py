@@ -68,6 +68,19 @@ def test_an_unsafe_speed_is_replaced_by_a_checked_one(ring_race):
         [True, False, False]
 
 
+def test_a_car_well_under_its_level_is_sped_up_to_that_level_not_past_it(ring_race):
+    """Speeding up is a level per decision counted from the car's own speed: at 1 m/s,
+    looked up at the 2 m/s level, the fallback (the raceline at 3 m/s) may ask for 2 m/s
+    only, full throttle for the whole period being no way to steer on less grip; at
+    1.8 m/s it has reached the level and may ask for the raceline's 3 m/s."""
+    track, kernel = ring_race
+    for speed, most in ((1.0, 2.0), (1.8, 3.0)):
+        sup = Supervisor(kernel, track)
+        pose, _, steer = _on_line(track, speed)
+        d = sup.check(pose, speed, steer, (math.nan, 3.0))       # never let through: the fallback decides
+        assert d.intervened and not d.emergency and d.speed == most, (speed, d)
+
+
 def test_a_fixed_speed_supervisor_ignores_the_actions_speed(ring):
     kernel = build_kernel(ring, KernelParams(cells_per_m=20, headings=32, modes=5))
     sup = Supervisor(kernel, ring)

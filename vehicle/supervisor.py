@@ -25,7 +25,8 @@ Then, in this order:
    ("mode") - a state inside the kernel always has one in the discrete model; the paper
    applies pure pursuit unchecked, we do not.  A racing mode is a steering angle of the
    kernel with a speed target one level down, the same or one level up from the car's
-   (or 0, the hardest braking, tried last), faster than the fallback's only when no
+   (a car well under the level it is looked up at: up to that level only; or 0, the
+   hardest braking, tried last), faster than the fallback's only when no
    slower one is safe; the last decision's action, for what is left of its checked 0.2 s,
    comes after the modes, and then a mode safe by the model alone (what the kernel
    promises), not also with less grip;
@@ -111,6 +112,9 @@ _UNDERSHOOT = 0.15
 # throttle from low speed at a steering angle does it.  The fallbacks are not held to it:
 # they are what brings a sliding car back.
 _MAX_SLIP = 0.2
+# m/s: a racing car more than this under the speed level it is looked up at may speed up
+# to that level, not to the one above it, in one decision
+_LEVEL_REACHED = 0.5
 _SAFE_MODEL, _SAFE_BOTH = 1, 2     # `_safety`: by the model alone, or also with less grip
 _RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way back
 _HEADING_MATCH = 0.01       # rad: how much nearer one model's heading must be for it to be the car's
@@ -254,7 +258,10 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         for j in range(speeds.shape[0] - 1, 0, -1):
             if speeds[j] >= state[SPEED] - 1e-6:
                 cur = j
-        lo_v, hi_v = speeds[max(cur - 1, 1)], speeds[min(cur + 1, speeds.shape[0] - 1)]
+        # a car well under the level it is looked up at has not reached it: that level is
+        # as far up as it may go (the one above is more than a level's acceleration away)
+        up = 0 if speeds[cur] > state[SPEED] + _LEVEL_REACHED else 1
+        lo_v, hi_v = speeds[max(cur - 1, 1)], speeds[min(cur + up, speeds.shape[0] - 1)]
         pp_speed = min(pp_speed, hi_v)
     if may and _safe(lut, dist, res, frame, state, state_low, pp, pp_speed, p, p_low, dt, n, periods, integrator,
                      sweep, first, first_low):
