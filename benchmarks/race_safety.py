@@ -53,7 +53,7 @@ def run_track(job: dict) -> dict:
     from vehicle.drivers import make_driver
     from vehicle.sim import SimCar, SimConfig
     from vehicle.sim.drive import drive
-    from vehicle.supervisor import Supervisor, SupervisorConfig
+    from vehicle.supervisor import Supervisor
 
     track = builtin_track() if job["path"] is None else load_track(job["path"])
     start = time.perf_counter()

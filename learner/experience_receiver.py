@@ -392,17 +392,16 @@ class ExperienceReceiver:
                 stream, first, last = status.stream, self._stream(car, status.stream).seqs.next, None
                 continue
             target = status.next if last is None else min(last + 1, status.next)
-            self._skip_missing(car, stream, first, min(status.upto, target), replied.get(stream))
+            self._skip_missing(car, stream, first, min(status.upto, target), replied.get(stream, CarSeqs()))
             if status.upto >= target:
                 return
             first = status.upto
 
-    def _skip_missing(self, car: str, stream: str, first: int, upto: int, replied: CarSeqs | None) -> None:
+    def _skip_missing(self, car: str, stream: str, first: int, upto: int, replied: CarSeqs) -> None:
         """The reply covered [first, upto): what is still missing there and was not among
         its batches (`replied`: a batch the sink refused is still in the spool) is not in
         the spool."""
         st = self._stream(car, stream)
-        replied = replied or CarSeqs()
         with self._lock:
             gone = [part for a, b in st.seqs.fresh(first, upto) for part in replied.fresh(a, b)]
             for a, b in gone:

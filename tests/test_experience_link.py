@@ -337,16 +337,23 @@ def test_put_never_blocks_while_a_stalled_learner_blocks_the_sender(tmp_path, ba
             learner.kill()
 
 
-def test_a_batch_the_sink_refuses_is_pulled_again(tmp_path):
-    store = Store()
+def refusing_once(store, seq=10):
+    """A sink that refuses (raises on) the batch starting at `seq` the first time, as a
+    busy replay buffer would, and stores everything else in `store`; and the seqs it
+    refused."""
     failures = []
 
-    def flaky(batch):
-        if batch.seq == 10 and not failures:                # the replay buffer fails once
+    def sink(batch):
+        if batch.seq == seq and not failures:
             failures.append(batch.seq)
             raise RuntimeError("buffer busy")
         store(batch)
+    return sink, failures
 
+
+def test_a_batch_the_sink_refuses_is_pulled_again(tmp_path):
+    store = Store()
+    flaky, failures = refusing_once(store)
     with sessions(tmp_path) as (learner_s, actor_s):
         with ExperienceReceiver(learner_s, FLEET, flaky, sync_every_s=0.3) as rx, \
                 ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
@@ -362,14 +369,7 @@ def test_a_batch_the_sink_refuses_in_a_pull_is_not_given_up_as_gone(tmp_path):
     the one the sink refuses there is still in the spool, so it is pulled again, not
     counted as skipped."""
     store = Store()
-    failures = []
-
-    def flaky(batch):
-        if batch.seq == 10 and not failures:
-            failures.append(batch.seq)
-            raise RuntimeError("buffer busy")
-        store(batch)
-
+    flaky, failures = refusing_once(store)
     with sessions(tmp_path) as (learner_s, actor_s):
         with ExperienceSender(actor_s, FLEET.car("car1"), Spool(tmp_path / "spool"), batch_size=10) as tx:
             produce(tx, make_transitions(30))

@@ -53,6 +53,7 @@ import numpy as np
 
 from kernels.check import check_start
 from kernels.kernel import Kernel, MapInfo, contains
+from kernels.params import speed_level_index
 from shared.collision import collides_at, map_frame
 from shared.errors import InputError
 from shared.track import PROJECT_WINDOW, Track, project
@@ -254,10 +255,8 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     # the kernel's modes do (a target far above the car's speed is full throttle in a turn)
     lo_v, hi_v = 0.0, np.inf
     if speeds.shape[0] > 1:
-        cur = speeds.shape[0] - 1
-        for j in range(speeds.shape[0] - 1, 0, -1):
-            if speeds[j] >= state[SPEED] - 1e-6:
-                cur = j
+        level = speed_level_index(state[SPEED], speeds[1:])     # (speeds[0] is the hardest braking's 0)
+        cur = speeds.shape[0] - 1 if level < 0 else level + 1    # the level it is looked up at; above the top: the top
         # a car well under the level it is looked up at has not reached it: that level is
         # as far up as it may go (the one above is more than a level's acceleration away)
         up = 0 if speeds[cur] > state[SPEED] + _LEVEL_REACHED else 1
