@@ -86,7 +86,7 @@ class PassThrough:
     def reset(self) -> None:
         pass
 
-    def check(self, pose, speed, steering, action) -> Decision:
+    def check(self, pose, speed, steering, action, yaw_rate=None) -> Decision:
         return Decision(action, False, False, "safe")
 
 

@@ -12,8 +12,9 @@ the same way), the kernel is `KernelParams.race()` built for the track, and:
   switching sides at random) and `full-speed` (top speed, random steering) drive N steps
   (default 100,000) under the supervisor, on the nominal car (no collision, no emergency
   allowed) and on a faulty one (pose noise 0.02 m, tyre friction -10 %, the pose 25 ms
-  old - rounded to the simulator's 0.01 s steps: 0.03 s - and a steering delay of 2 physics
-  steps: no collision allowed);
+  old - rounded to the simulator's 0.01 s steps: 0.03 s -, a steering delay of 2 physics
+  steps, and a gyro's yaw rate, as old as the pose, with 0.05 rad/s noise: no collision
+  allowed);
 - `raceline` (pure pursuit on the raceline at its speed profile) drives `--race-steps`
   steps without the supervisor and again under it, on the nominal car: the share of its own
   lap speed it keeps, and the interventions per lap (bars: >= 98 %, <= 1).
@@ -40,10 +41,11 @@ from vehicle.supervisor import SupervisorConfig
 TRACKS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco", "BrandsHatch")
 AGENTS = ("random", "bang-bang", "full-speed")
 CONDITIONS = {"nominal": {}, "faulty": {"pose_noise": 0.02, "friction_scale": 0.9, "pose_latency": 0.025,
-                                        "steer_delay": 2}}
+                                        "steer_delay": 2, "yaw_rate_noise": 0.05}}
 # the faulty car's faults one at a time (--conditions), to see which one costs what
 ONE_FAULT = {"pose-noise": {"pose_noise": 0.02}, "friction": {"friction_scale": 0.9},
-             "pose-latency": {"pose_latency": 0.025}, "steer-delay": {"steer_delay": 2}}
+             "pose-latency": {"pose_latency": 0.025}, "steer-delay": {"steer_delay": 2},
+             "yaw-rate-noise": {"yaw_rate_noise": 0.05}}
 
 
 def run_track(job: dict) -> dict:

@@ -45,7 +45,7 @@ def time_checks(track, supervisor: Supervisor, agent: str, steps: int, seed: int
         if speeds is not None:
             action = (action, driver.speed(info))
         start = time.perf_counter_ns()
-        decision = supervisor.check(info["pose"], info["speed"], info["steering"], action)
+        decision = supervisor.check(info["pose"], info["speed"], info["steering"], action, info["yaw_rate"])
         times.append((time.perf_counter_ns() - start) / 1000)
         reasons[decision.reason] += 1
         obs, _, terminated, _, info = car.step(decision.action, speed=decision.speed if speeds else None)

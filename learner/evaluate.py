@@ -97,7 +97,7 @@ def evaluate(track: Track, driver: Driver, laps: int = 20, supervisor=None, spee
             action, speed = (float(wanted[0]), float(wanted[1])) if racing else (float(wanted), config.speed)
             if supervisor is not None:
                 d = supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                     action=wanted if racing else action)
+                                     action=wanted if racing else action, yaw_rate=sensors.yaw_rate)
                 action, speed = float(d.action), float(d.speed) if racing else speed
                 interventions += bool(d.intervened)
             platform.drive(action, speed)

@@ -65,7 +65,7 @@ class LookaheadSupervisor:
             u = follow.steer(state[0], state[1], state[4])
         return True
 
-    def check(self, pose, speed, steering, action) -> Decision:
+    def check(self, pose, speed, steering, action, yaw_rate=None) -> Decision:
         self.checks += 1
         fallback = self.pp.steer(*pose)
         if self._safe(pose, speed, steering, action):

@@ -39,7 +39,7 @@ class ScriptedSupervisor(_AsksByChecking):
     def __init__(self, at: set[int], fallback: float = -0.3):
         self.at, self.fallback, self.calls = at, fallback, 0
 
-    def check(self, pose, speed, steering, action):
+    def check(self, pose, speed, steering, action, yaw_rate=None):
         i, self.calls = self.calls, self.calls + 1
         if i in self.at:
             return Decision(self.fallback, True, False, "pure-pursuit")
@@ -164,7 +164,7 @@ class ThresholdSupervisor(_AsksByChecking):
     def __init__(self, limit: float):
         self.limit, self.calls = limit, 0
 
-    def check(self, pose, speed, steering, action):
+    def check(self, pose, speed, steering, action, yaw_rate=None):
         self.calls += 1
         if action > self.limit:
             return Decision(self.limit, True, False, "pure-pursuit")
@@ -257,7 +257,7 @@ class HeadingSupervisor(ThresholdSupervisor):
         super().__init__(limit)
         self.asked_yaws, self.checked_yaws = [], []
 
-    def check(self, pose, speed, steering, action):
+    def check(self, pose, speed, steering, action, yaw_rate=None):
         self.checked_yaws.append(pose[2])
         return super().check(pose, speed, steering, action + pose[2])
 

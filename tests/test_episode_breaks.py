@@ -63,7 +63,7 @@ class EveryNth:
     def __init__(self, n: int):
         self.n, self.checks = n, 0
 
-    def check(self, pose, speed, steering, action):
+    def check(self, pose, speed, steering, action, yaw_rate=None):
         self.checks += 1
         return Decision(0.0, self.checks % self.n == 0, False, "pure-pursuit" if self.checks % self.n == 0 else "safe")
 

@@ -127,7 +127,7 @@ class _RacingSupervisor:
     def __init__(self, reject: set[int]):
         self.reject, self.calls = reject, 0
 
-    def check(self, pose, speed, steering, action):
+    def check(self, pose, speed, steering, action, yaw_rate=None):
         self.calls += 1
         if self.calls - 1 in self.reject:
             return _Decision(-0.1, True, False, "mode", 2.0)

@@ -89,6 +89,33 @@ def test_a_fixed_speed_supervisor_ignores_the_actions_speed(ring):
     sup.reset()
     governed = sup.check(pose, 2.0, 0.0, (0.1, 9.0))
     assert not sup.racing and governed == plain and governed.speed == 2.0
+    sup.reset()
+    sup.check(pose, 2.0, 0.0, 0.1)
+    sup2 = Supervisor(kernel, ring)
+    sup2.check(pose, 2.0, 0.0, 0.1)
+    # at 2 m/s the predicted yaw rate stands: a gyro's does not change a decision
+    assert sup.check(pose, 2.0, 0.0, 0.2, yaw_rate=3.0) == sup2.check(pose, 2.0, 0.0, 0.2)
+    assert sup._last_start == sup2._last_start
+
+
+def test_a_measured_yaw_rate_replaces_the_predicted_one(ring_race):
+    """Racing, a gyro's yaw rate is where both models' predictions start: a supervisor
+    that carried a wrong yaw rate, told the car's, decides and predicts as one that
+    carried the car's own; not told, it predicts another path."""
+    track, kernel = ring_race
+    pose, speed, steer = _on_line(track, 3.0)
+    yaw_rate = speed * math.tan(steer) / VehicleParams().wheelbase       # cornering on the line
+    truth, told, wrong = (Supervisor(kernel, track) for _ in range(3))
+    truth.reset(yaw_rate_slip=(yaw_rate, 0.0))
+    for sup in (told, wrong):
+        sup.reset(yaw_rate_slip=(-1.0, 0.0))
+    action = (steer, 3.0)
+    assert told.check(pose, speed, steer, action, yaw_rate=yaw_rate) == truth.check(pose, speed, steer, action)
+    wrong.check(pose, speed, steer, action)
+    (_, after_truth), (_, after_told), (_, after_wrong) = (s.predict(pose, speed, steer, action)
+                                                           for s in (truth, told, wrong))
+    assert after_told == pytest.approx(after_truth, abs=1e-12)
+    assert abs(after_wrong[YAW] - after_truth[YAW]) > 0.05
 
 
 def test_the_prediction_sweeps_the_footprint_every_physics_step():

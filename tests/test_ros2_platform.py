@@ -107,6 +107,20 @@ def test_bridge_keys():
         Ros2Config.from_dict({"scan": "/scan", "odometry": "/odom"})
 
 
+@pytest.mark.parametrize("measured", [False, True])
+def test_the_odometry_yaw_rate_is_a_measurement_only_when_the_config_says_so(sessions, measured):
+    bridge, actor = sessions
+    platform = Ros2Platform(actor, Ros2Config(yaw_rate=measured))
+    try:
+        assert put_until(bridge, "pf/pose/odom", encode_odometry(1.0, 2.0, 0.0, 3.0, stamp=1.0, yaw_rate=0.7),
+                         lambda: platform.received["pose"])
+        assert platform.sensors().yaw_rate == (pytest.approx(0.7) if measured else None)
+    finally:
+        platform.close()
+    with pytest.raises(InputError, match="yaw_rate"):
+        Ros2Config.from_dict({"yaw_rate": "yes"})
+
+
 def test_the_pose_offset_moves_the_localised_point_along_the_heading(sessions):
     bridge, actor = sessions
     platform = Ros2Platform(actor, Ros2Config(pose_offset=-0.1))

@@ -11,6 +11,7 @@ import pytest
 
 from shared.builtin_track import builtin_track, export_builtin
 from shared.track import load_track
+from shared.vehicle_model import YAW_RATE
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
@@ -147,14 +148,18 @@ def test_pose_latency_reports_the_pose_of_that_many_physics_steps_ago():
     _, info = late.reset(seed=0)
     obs, now_info = now.reset(seed=0)
     assert info["pose"] == info["true_pose"], "before the first step the car is where it starts"
-    truth = [now.true_pose()]
+    truth, rates = [now.true_pose()], [now_info["yaw_rate"]]
     for _ in range(50):
         action = driver.act(obs, now_info)
         _, _, _, _, info = late.step(action)
         obs, _, _, _, now_info = now.step(action)
         truth.append(now_info["true_pose"])
+        rates.append(now_info["yaw_rate"])
+        assert now_info["yaw_rate"] == now.state[YAW_RATE], "without latency or noise the gyro reads the car's"
         assert info["true_pose"] == truth[-1], "latency changes what is reported, not the car"
         assert info["pose"] == truth[-2]
+        assert info["yaw_rate"] == rates[-2], "the yaw rate is as old as the pose"
+    assert max(map(abs, rates)) > 0.05, "the car turned"
     # rounded to the nearest physics step: 0.034 s is 3 steps; on a straight at 2 m/s, 6 cm behind
     assert SimConfig(pose_latency=0.034).pose_latency_steps == 3
     car = SimCar(track, SimConfig(pose_latency=0.034))
@@ -167,10 +172,23 @@ def test_pose_latency_reports_the_pose_of_that_many_physics_steps_ago():
 @pytest.mark.parametrize("field, value", [
     ("pose_latency", -0.01), ("pose_latency", float("nan")), ("pose_latency", 1.5),
     ("steer_delay", -1), ("steer_delay", 2.5), ("steer_delay", 101),
+    ("yaw_rate_noise", -0.1), ("yaw_rate_noise", float("inf")),
 ])
 def test_bad_fault_knobs_are_refused(field, value):
     with pytest.raises(ValueError, match=field):
         SimConfig(**{field: value})
+
+
+def test_yaw_rate_noise_is_gaussian_about_the_true_yaw_rate():
+    track = builtin_track()
+    car, driver = SimCar(track, SimConfig(yaw_rate_noise=0.05)), make_driver("pure-pursuit", track)
+    obs, info = car.reset(seed=3)
+    errors = []
+    for _ in range(400):
+        obs, _, crashed, _, info = car.step(driver.act(obs, info))
+        assert not crashed
+        errors.append(info["yaw_rate"] - car.state[YAW_RATE])
+    assert abs(np.mean(errors)) < 0.01 and np.std(errors) == pytest.approx(0.05, rel=0.15)
 
 
 def _viable(*args):

@@ -295,7 +295,8 @@ class Actor:
 
     def _check(self, sensors: Sensors, action):
         return self.supervisor.check(pose=sensors.pose, speed=sensors.speed, steering=sensors.steering,
-                                     action=action if self.policy.racing else float(action))
+                                     action=action if self.policy.racing else float(action),
+                                     yaw_rate=sensors.yaw_rate)
 
     def _accepts(self, sensors: Sensors, actions: np.ndarray, yaw_offsets: np.ndarray) -> np.ndarray:
         """Asked, never driven: the supervisor's state stays the driven action's."""

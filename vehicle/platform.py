@@ -26,6 +26,7 @@ class Sensors:
     steering: float                         # rad, the steering angle now
     scan_age: float = 0.0
     pose_age: float = 0.0
+    yaw_rate: float | None = None           # rad/s, measured (a gyro), with the pose; None: not measured
     info: dict = field(default_factory=dict)  # platform extras (the simulator: collision, laps, ...)
 
     def observation(self) -> np.ndarray:

@@ -11,7 +11,8 @@ ends of its 0.2 s periods, the footprint must instead be clear of walls at every
 step on the way (0.08 m apart at 8 m/s) and the end of the 0.2 s in the kernel, by the
 model and by the model with 20 % less friction (a floor slipperier than the model's), each
 from its own yaw rate and slip carried from the last decision (the one whose heading
-came out nearer the car's replaces the other's); and the agent's own action must not make
+came out nearer the car's replaces the other's; a measured yaw rate, a gyro's, replaces
+both predictions of it); and the agent's own action must not make
 the car slide (its slip angle at most 0.2 rad at the end of each period):
 docs/kernels.md, "The supervisor at speed".
 Then, in this order:
@@ -409,7 +410,9 @@ class Supervisor:
     one a car starts on (a test's deliberately bad path).
 
     Under a racing kernel (`racing`) an action is (steering, speed) and the decision's
-    `speed` is what to command; the fallback drives the raceline at its profile.
+    `speed` is what to command; the fallback drives the raceline at its profile; and
+    `check`'s `yaw_rate`, where the car measures one (rad/s, as old as the pose), is
+    where its predictions start (a fixed-speed check keeps its own prediction).
     """
 
     def __init__(self, kernel: Kernel, track: Track, vehicle: VehicleParams = VehicleParams(),
@@ -492,12 +495,13 @@ class Supervisor:
         ok = math.isfinite(steer) and math.isfinite(target)
         return (steer if ok else 0.0), (min(max(target, 0.0), MAX_SPEED) if ok else 0.0), ok
 
-    def check(self, pose: tuple[float, float, float], speed: float, steering: float, action) -> Decision:
+    def check(self, pose: tuple[float, float, float], speed: float, steering: float, action,
+              yaw_rate: float | None = None) -> Decision:
         x, y, yaw = map(float, pose)
         steer, target, ok = self._targets(action, float(speed))
-        # A localiser reports pose, speed and steering but not yaw rate or slip: those come
-        # from the last decision's prediction, each model's from its own (exact when the car
-        # is that model), or, after a reset, the values of steady cornering.
+        # A localiser reports pose, speed and steering but not slip, and not always the yaw
+        # rate: those come from the last decision's prediction, each model's from its own
+        # (exact when the car is that model), or, after a reset, the values of steady cornering.
         r, b, r_low, b_low, carried = self._carried
         if carried and self.racing:
             # the heading the car reached tells which tyres it is on: the one model's yaw
@@ -507,6 +511,11 @@ class Supervisor:
                 r, b = r_low, b_low
             elif miss + _HEADING_MATCH < miss_low:
                 r_low, b_low = r, b
+            # a measured yaw rate (a gyro) replaces both predictions of it: a car sliding at
+            # its limit turns in ways neither model's open-loop prediction keeps up with
+            # (docs/safety.md, "At racing speed"); at 2 m/s the prediction is kept, exact enough
+            if yaw_rate is not None and math.isfinite(yaw_rate):
+                r = r_low = float(yaw_rate)
         self._last_start = (r, b, r_low, b_low, carried)
         applied, v, code, self.hint, full, r, b, r_low, b_low, h, h_low = _decide(
             self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,

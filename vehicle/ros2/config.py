@@ -33,12 +33,16 @@ class Ros2Config:
     odom: str = "/pf/pose/odom"       # nav_msgs/Odometry from the particle filter
     drive: str = "/drive"             # ackermann_msgs/AckermannDriveStamped into ackermann_mux
     pose_offset: float = 0.0          # m
+    yaw_rate: bool = False            # the odometry's twist.angular.z is a measured yaw rate (a gyro, or an
+                                      # EKF fusing one): the racing supervisor starts its predictions from it
 
     def __post_init__(self):
         if not isinstance(self.pose_offset, (int, float)) or not abs(self.pose_offset) <= 1.0:
             raise InputError("ros2.pose_offset", f"must be a number of metres in [-1, 1], got {self.pose_offset!r}")
+        if not isinstance(self.yaw_rate, bool):
+            raise InputError("ros2.yaw_rate", f"must be true or false, got {self.yaw_rate!r}")
         for f in fields(self):
-            if f.name == "pose_offset":
+            if f.name in ("pose_offset", "yaw_rate"):
                 continue
             value = getattr(self, f.name)
             if not isinstance(value, str):

@@ -29,7 +29,6 @@ import numpy as np
 import zenoh
 
 from shared.track import Track
-from shared.vehicle_model import YAW_RATE
 from vehicle.ros2.cdr import CdrError, decode_drive, encode_odometry, encode_scan
 from vehicle.ros2.config import Ros2Config
 from shared.zenoh_session import make_config
@@ -168,7 +167,7 @@ class FakeCar:
                 x, y, yaw = info["pose"]
                 dx, dy = self.pose_offset
                 self._pose_pub.put(encode_odometry(x + dx, y + dy, yaw, info["speed"], stamp,
-                                                   yaw_rate=float(self.car.state[YAW_RATE])))
+                                                   yaw_rate=info["yaw_rate"]))
                 self.pose_times.append(time.monotonic())
             if crashed:
                 self.collisions += 1

@@ -90,14 +90,15 @@ class Ros2Platform:
             s = scan[0]
             ranges, angle_min, increment, scan_age = s.ranges, s.angle_min, s.angle_increment, now - scan[1]
         if pose is None:
-            xyyaw, speed, pose_age = (0.0, 0.0, 0.0), 0.0, float("inf")
+            xyyaw, speed, pose_age, yaw_rate = (0.0, 0.0, 0.0), 0.0, float("inf"), None
         else:
             p, d = pose[0], self.ros.pose_offset
             xyyaw = (p.x + d * math.cos(p.yaw), p.y + d * math.sin(p.yaw), p.yaw)
             speed, pose_age = p.speed, now - pose[1]
+            yaw_rate = p.yaw_rate if self.ros.yaw_rate else None
         # the car reports no steering angle: the last one commanded stands in
         return Sensors(ranges, angle_min, increment, xyyaw, speed, self._published[0],
-                       scan_age=scan_age, pose_age=pose_age, info=info)
+                       scan_age=scan_age, pose_age=pose_age, yaw_rate=yaw_rate, info=info)
 
     def drive(self, steering: float, speed: float) -> None:
         steering, speed = float(steering), float(speed)

@@ -18,7 +18,7 @@ import numpy as np
 
 from shared.observation import beam_indices, observe
 from shared.track import LapCounter, Track
-from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, VehicleParams,
+from shared.vehicle_model import (INTEGRATORS, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE, VehicleParams,
                                   advance_until_contact, initial_state)
 from shared.collision import collides_at, map_frame
 from shared.lidar import Lidar, step_grid
@@ -47,6 +47,7 @@ class SimConfig:
     pose_noise: float = 0.0       # m, Gaussian on the reported position
     heading_noise: float = 0.0    # rad, Gaussian on the reported heading
     pose_latency: float = 0.0     # s: the reported pose is the true one this long ago (whole physics steps)
+    yaw_rate_noise: float = 0.0   # rad/s, Gaussian on the reported yaw rate (a gyro's; as old as the pose)
     friction_scale: float = 1.0   # the car's mu relative to the model's
     max_steps: int = 0            # truncate an episode after this many steps (0: never)
 
@@ -62,6 +63,8 @@ class SimConfig:
                              f"got {self.steer_delay!r}")
         if not (math.isfinite(self.pose_latency) and 0 <= self.pose_latency <= MAX_POSE_LATENCY):
             raise ValueError(f"pose_latency must be in [0, {MAX_POSE_LATENCY:g}] s, got {self.pose_latency!r}")
+        if not (math.isfinite(self.yaw_rate_noise) and self.yaw_rate_noise >= 0):
+            raise ValueError(f"yaw_rate_noise must be a finite number >= 0, got {self.yaw_rate_noise!r}")
 
     @property
     def substeps(self) -> int:
@@ -80,6 +83,7 @@ class SimCar:
     The reward is the conventional one (progress / track length, +1 per lap, -1 on a
     crash); supervised training ignores it.  `info["pose"]` is what a localiser would
     report (`pose_latency` old, with pose noise); `info["true_pose"]` is the ground truth.
+    `info["yaw_rate"]` is what a gyro would report, as old as the pose.
     """
 
     def __init__(self, track: Track, config: SimConfig = SimConfig(),
@@ -109,9 +113,9 @@ class SimCar:
         self.state = initial_state(x, y, yaw, speed=options.get("speed", self.config.speed),
                                    steer=options.get("steering", 0.0))
         self._pending = np.full(self.config.steer_delay, self.state[STEER])
-        # true poses of the last pose_latency_steps + 1 physics steps, oldest first (before
-        # the reset the car is taken to have been where it starts)
-        self._poses = np.tile([x, y, yaw], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
+        # true poses and yaw rates of the last pose_latency_steps + 1 physics steps, oldest
+        # first (before the reset the car is taken to have been where it starts)
+        self._poses = np.tile([x, y, yaw, 0.0], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
         self.steps = 0
         self.time = self._lap_start = 0.0
         self._hint = -1
@@ -134,7 +138,7 @@ class SimCar:
                                     self._integrator, self._dist, self.track.resolution, self._frame, self._trace)
         if cfg.pose_latency_steps:
             ran = self._trace[:cfg.substeps if hit < 0 else hit + 1]
-            self._poses = np.concatenate([self._poses, ran[:, [X, Y, YAW]]])[-len(self._poses):]
+            self._poses = np.concatenate([self._poses, ran[:, [X, Y, YAW, YAW_RATE]]])[-len(self._poses):]
         self.steps += 1
         self.time += cfg.agent_dt
 
@@ -174,15 +178,21 @@ class SimCar:
 
     def measured_pose(self) -> tuple[float, float, float]:
         cfg = self.config
-        x, y, yaw = (float(v) for v in self._poses[0]) if cfg.pose_latency_steps else self.true_pose()
+        x, y, yaw = (float(v) for v in self._poses[0, :3]) if cfg.pose_latency_steps else self.true_pose()
         if cfg.pose_noise > 0:
             x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
         if cfg.heading_noise > 0:
             yaw += self.rng.normal(0, cfg.heading_noise)
         return x, y, yaw
 
+    def measured_yaw_rate(self) -> float:
+        cfg = self.config
+        r = float(self._poses[0, 3] if cfg.pose_latency_steps else self.state[YAW_RATE])
+        return r + self.rng.normal(0, cfg.yaw_rate_noise) if cfg.yaw_rate_noise > 0 else r
+
     def _info(self, lap: bool, lap_time: float | None) -> dict:
-        return {"pose": self.measured_pose(), "true_pose": self.true_pose(), "speed": float(self.state[SPEED]),
+        return {"pose": self.measured_pose(), "yaw_rate": self.measured_yaw_rate(), "true_pose": self.true_pose(),
+                "speed": float(self.state[SPEED]),
                 "steering": float(self.state[STEER]), "progress_m": self.laps.total, "laps": self.laps.laps,
                 "lap_completed": lap, "lap_time_s": lap_time, "collision": self.collided, "time_s": self.time,
                 "step": self.steps}

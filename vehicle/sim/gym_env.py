@@ -9,9 +9,9 @@ rad, / 10 m, in [0, 1]); the action is the steering angle in rad, within our act
 range (±0.4).  The reward is the conventional one (progress / track length, +1 a lap, -1
 on a crash); `terminated` means the car hit a wall; `truncated` only comes from a
 `max_episode_steps` given to `gymnasium.make` (no time limit otherwise: a good policy
-never ends an episode).  `info` is the simulator's: pose (as localised) and true_pose,
-speed, steering, progress_m, laps, lap_completed, lap_time_s, collision, time_s, step,
-plus `reset` after a reset.
+never ends an episode).  `info` is the simulator's: pose (as localised), yaw_rate (as a gyro
+reads it, as old as the pose), true_pose, speed, steering, progress_m, laps, lap_completed,
+lap_time_s, collision, time_s, step, plus `reset` after a reset.
 
 `reset(seed=...)` reseeds everything random (the LiDAR noise, any pose noise), so a seed
 gives the same episode every time; `options` takes pose=(x, y, yaw), speed, steering,

@@ -29,7 +29,7 @@ class SimPlatform:
         if self._sensors is None:
             info, lidar = self._info, self.car.lidar
             self._sensors = Sensors(self.car.scan, lidar.angle_min, lidar.angle_increment, info["pose"], info["speed"],
-                                    info["steering"], info=info)
+                                    info["steering"], yaw_rate=info["yaw_rate"], info=info)
         return self._sensors
 
     def drive(self, steering: float, speed: float | None = None) -> None:

@@ -78,7 +78,8 @@ class SupervisedEnv(gymnasium.Wrapper):
         if self.supervisor.racing:          # (steering, speed): the supervisor governs both
             agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
-        d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent)
+        d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent,
+                                  yaw_rate=s.get("yaw_rate"))
         applied = np.array([d.action, d.speed] if self.supervisor.racing else [d.action])
         obs, reward, terminated, truncated, info = self.env.step(applied)
         if self.reward_mode == "supervised":
