@@ -411,8 +411,10 @@ class Supervisor:
 
     Under a racing kernel (`racing`) an action is (steering, speed) and the decision's
     `speed` is what to command; the fallback drives the raceline at its profile; and
-    `check`'s `yaw_rate`, where the car measures one (rad/s, as old as the pose), is
-    where its predictions start (a fixed-speed check keeps its own prediction).
+    `check`'s `yaw_rate`, where the car measures one (rad/s, as old as the pose),
+    replaces the yaw rate carried from the last decision (after a reset the first check
+    starts from steady cornering, as without one; a fixed-speed check keeps its own
+    prediction).
     """
 
     def __init__(self, kernel: Kernel, track: Track, vehicle: VehicleParams = VehicleParams(),

@@ -51,7 +51,7 @@ def drive(car: SimCar, driver, steps: int, seed: int | None = None,
         if supervisor is not None:
             if supervisor.racing:       # it governs the speed too: the driver's, or the car's constant one
                 action = (action, car.config.speed if speed is None else speed)
-            decision = supervisor.check(info["pose"], info["speed"], info["steering"], action, info.get("yaw_rate"))
+            decision = supervisor.check(info["pose"], info["speed"], info["steering"], action, info["yaw_rate"])
             reasons[decision.reason] += 1
             emergencies += decision.emergency
             action = decision.action
