@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import time
 
-import numba
 import numpy as np
 from numba import prange
 
@@ -27,10 +26,11 @@ from kernels.kernel import Kernel
 from kernels.lattice import Lattice, open_bits, scatter_states
 from kernels.transitions import substate_map, transition_table
 from shared.errors import InputError
+from shared.jit import jit
 from shared.track import Track
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _tally(safe, k0, rows, active, offset, shift, valid, k0_offset, k0_shift, k0_count, k0_planes):
     """Over all words: (safe states with no safe mode, removed states of K0 with a safe
     mode, safe states outside K0).  Plane p's K0 is K0 plane rows[p] (`spread_k0`)."""
@@ -52,7 +52,7 @@ def _tally(safe, k0, rows, active, offset, shift, valid, k0_offset, k0_shift, k0
     return unsafe, addable, outside
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _differ(a, b):
     n = a.shape[0]
     chunks = 64

@@ -29,17 +29,17 @@ MIN_SWEEP are marked.  So the whole is linear.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 from numba import prange
 
 from kernels.lattice import Lattice, open_bits, popcount, spread_k0
+from shared.jit import jit
 
 FULL_PAYS = 5       # full passes (no marking) while a pass kills over 1/5 of the live states (measured)
 MIN_SWEEP = 20000   # below this many marked words a worklist beats another parallel pass (measured)
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def _mark_readers(bits, x, lost, planes, rev_start, rev_offset, rev_shift, marks):
     """Mark the live words that read word x, which lost the bits `lost`.  Returns how many
     were newly marked."""
@@ -60,7 +60,7 @@ def _mark_readers(bits, x, lost, planes, rev_start, rev_offset, rev_shift, marks
     return n
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, offset, shift, valid, k0_offset,
            k0_shift, k0_count, k0_planes, rev_start, rev_offset, rev_shift):
     """Test in place every live word (`everything`) or those set in `todo` (clearing them);
@@ -97,7 +97,7 @@ def _sweep(bits, todo, marks, everything, mark, backward, hints, k0, active, off
     return deaths, marked
 
 
-@numba.njit(cache=True)
+@jit
 def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_offset, k0_shift, k0_count,
               k0_planes, rev_start, rev_offset, rev_shift):
     """Test the words `seeds` (set in `marks`), and the readers of those that change, until
@@ -132,7 +132,7 @@ def _worklist(bits, seeds, marks, capacity, hints, k0, offset, shift, valid, k0_
                     top += 1
 
 
-@numba.njit(cache=True)
+@jit
 def _plane_bits(k0, planes):
     """Set bits in each of the `planes` interleaved planes of k0."""
     out = np.zeros(planes, dtype=np.int64)

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from numba import prange
 
 from kernels.grid import CellGrid
 from kernels.lattice import Lattice
 from kernels.params import KernelParams
+from shared.jit import jit
 from shared.vehicle_model import VehicleParams
 
 
@@ -93,7 +93,7 @@ def boundary_walls(grid: CellGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return (r0 - 1).astype(np.int32), (c0 - 1).astype(np.int32), (c1 - 2).astype(np.int32)
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _paint(run_r, run_c0, run_c1, lo, hi, D, track, rows, words, row0, col0, active, first, out):
     """K0 plane first + h of `out` (uint64 [grid word * K0 planes + K0 plane]) = the track
     bits less the cells some wall run's stencil covers at heading h; written on the

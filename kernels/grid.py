@@ -14,12 +14,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numba import prange
 from scipy import ndimage
 
 from shared.errors import InputError
+from shared.jit import jit
 from shared.track import Track
 
 
@@ -53,7 +53,7 @@ def _pixel_span(n_cells: int, cell: float, res: float, n_pixels: int) -> tuple[n
     return first, np.maximum(first, last)
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _classify(occupied, in_track, r0, r1, c0, c1, centre_r, centre_c, wall, track):
     """wall: the cell overlaps an occupied pixel or the map edge; track: not a wall and
     the pixel under its centre is in a track region."""
@@ -114,7 +114,7 @@ def pack_mask(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return words, rank
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def popcount(x):
     x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
     x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
@@ -122,7 +122,7 @@ def popcount(x):
     return int((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _count(bits, chunks):
     step = (bits.shape[0] + chunks - 1) // chunks
     out = np.zeros(chunks, dtype=np.int64)
@@ -139,7 +139,7 @@ def count_bits(bits: np.ndarray) -> int:
     return int(_count(bits.ravel(), 64).sum())
 
 
-@numba.njit(cache=True)
+@jit
 def packed_index(words, rank, cols, row, col):
     """Index of track cell (row, col) from the packed mask, or -1 (also off the grid)."""
     if row < 0 or col < 0 or col >= cols:

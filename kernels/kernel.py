@@ -15,12 +15,12 @@ import os
 import struct
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
 from kernels.grid import count_bits, packed_index
 from kernels.params import KernelParams, heading_index, speed_level_index, steering_state_index
 from kernels.transitions import Transitions, substate_map
+from shared.jit import jit
 from shared.track import MapFiles, Track
 from shared.vehicle_model import VehicleParams
 
@@ -233,7 +233,7 @@ class Kernel:
         return bool(contains(self.lut, float(x), float(y), float(yaw), float(steering), speed))
 
 
-@numba.njit(cache=True)
+@jit
 def state_index(lut, x, y, yaw, steer, speed=0.0):
     """The kernel state of a world pose, steering angle and speed, or -1 off the track
     cells (or, for a racing kernel, above its top speed or at a steering angle the tyres
@@ -259,7 +259,7 @@ def state_index(lut, x, y, yaw, steer, speed=0.0):
     return (h * int(g[_Q]) + q) * int(g[_NCELLS]) + cell
 
 
-@numba.njit(cache=True)
+@jit
 def contains(lut, x, y, yaw, steer, speed=0.0):
     """True when the state of (x, y, yaw, steer[, speed]) is safe; off the track cells is not."""
     state = state_index(lut, x, y, yaw, steer, speed)

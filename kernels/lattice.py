@@ -26,12 +26,12 @@ from __future__ import annotations
 import mmap
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numba import prange
 
 from kernels.grid import CellGrid, count_bits, popcount
 from kernels.params import mode_test_order
+from shared.jit import jit
 
 # Bytes of a state bitmap (`Lattice.size` words of 8 bytes) above which `Lattice.zeros`
 # maps its arrays 4 kB at a time.  numpy asks the OS for 2 MB pages on large arrays, and
@@ -190,7 +190,7 @@ def _pages(active: np.ndarray, block: int) -> int:
     return int(np.maximum(0, last - start + 1).sum())
 
 
-@numba.njit(cache=True)
+@jit
 def _thin(k0_offset, k0_shift, dr, dc, in_k, spacing):
     """Of each transition's K0 checks, those that keep the points read - the start, these,
     the kernel checks - at most `spacing` cells apart (dr, dc: every check's cell offset,
@@ -221,7 +221,7 @@ def _thin(k0_offset, k0_shift, dr, dc, in_k, spacing):
     return offset, shift, count
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def read_bits(bits, at, shift, stride):
     """64 bits of a plane starting `shift` bits into word `at` (the next grid word of the
     same plane is `stride` words on)."""
@@ -230,7 +230,7 @@ def read_bits(bits, at, shift, stride):
     return (bits[at] >> np.uint64(shift)) | (bits[at + stride] << np.uint64(64 - shift))
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_shift, k0_count, k0_planes,
               start=0):
     """Of the states set in `live` (word base + plane, base = grid word * planes), those
@@ -267,7 +267,7 @@ def open_bits(live, bits, plane, base, offset, shift, valid, k0, k0_offset, k0_s
     return covered, first
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def spread_k0(k0, rows, active, plane_words, bits):
     """Every plane p starts from its K0, K0 plane rows[p] (k0: uint64 [grid word *
     K0 planes + K0 plane], one per heading, and per speed level for a racing kernel:
@@ -280,7 +280,7 @@ def spread_k0(k0, rows, active, plane_words, bits):
             bits[j * P + p] = k0[j * R + rows[p]]
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def _first_run(m):
     """(start, length) of the lowest run of set bits of a non-zero word, and the word
     without it."""
@@ -292,12 +292,12 @@ def _first_run(m):
     return start, run, m & ~(((np.uint64(1) << np.uint64(run)) - np.uint64(1)) << np.uint64(start))
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def _low_bits(x, n):
     return x if n >= 64 else x & ((np.uint64(1) << np.uint64(n)) - np.uint64(1))
 
 
-@numba.njit(cache=True)
+@jit
 def _first_cells(track, active):
     """Index of the first track cell of every active grid word (cells in row-major order)."""
     out = np.empty(active.shape[0], dtype=np.int64)
@@ -311,7 +311,7 @@ def _first_cells(track, active):
 GATHER_BLOCK = 8     # planes packed together: one cache line of each grid word's planes
 
 
-@numba.njit(cache=True)
+@jit
 def _track_runs(track, active):
     """The runs of track cells of every active grid word: (start bit, length) pairs,
     `count[a]` of them from `first[a]` (the same for every plane, so found once)."""
@@ -330,7 +330,7 @@ def _track_runs(track, active):
     return first, starts, lengths
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def _gather_block(bits, active, cells, runs, planes, n_cells, p0, p1, out):
     """Pack planes p0..p1-1: one pass over the grid words, which reads their planes side
     by side, writing as many sequential streams of `out`."""
@@ -350,7 +350,7 @@ def _gather_block(bits, active, cells, runs, planes, n_cells, p0, p1, out):
                 pos += run
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def gather_states(bits, track, active, planes, n_cells, out):
     """Pack the bits of track cells, plane by plane in cell order, into `out` (zeroed
     uint64, little-endian bit stream: state plane * n_cells + cell).  Both cores, a block
@@ -369,7 +369,7 @@ def gather_states(bits, track, active, planes, n_cells, out):
             _gather_block(bits, active, cells, runs, planes, n_cells, b * B, min(planes, (b + 1) * B), out)
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def scatter_states(packed, track, active, planes, n_cells, bits):
     """The inverse of `gather_states`: spread a state bit stream over the bitmaps."""
     first = _first_cells(track, active)
@@ -389,7 +389,7 @@ def scatter_states(packed, track, active, planes, n_cells, bits):
             bits[j * planes + p] = word
 
 
-@numba.njit(cache=True, inline="always")
+@jit(inline="always")
 def _ctz(x):
     """Trailing zeros of a non-zero uint64."""
     n = 0

@@ -25,10 +25,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 
-import numba
 import numpy as np
 
 from shared.errors import InputError
+from shared.jit import jit
 from shared.vehicle_model import INTEGRATORS
 
 
@@ -241,14 +241,14 @@ RACE_SPEEDS = (2.0, 3.5, 5.0, 6.5, 8.0)
 _RACING_FIELDS = ("speeds", "grip", "decisions", "spread")
 
 
-@numba.njit(cache=True)
+@jit
 def heading_index(yaw, headings):
     """The heading bin nearest `yaw` (rad, in the map frame): bin h is centred on
     h x the bin width, and a full turn wraps around."""
     return int(math.floor(yaw * headings / (2.0 * math.pi) + 0.5)) % headings
 
 
-@numba.njit(cache=True)
+@jit
 def speed_level_index(speed, levels):
     """The lowest speed level at or above `speed` (a car between two levels is looked up at
     the faster one), or -1 above the top level; a fixed-speed kernel's one level takes
@@ -262,7 +262,7 @@ def speed_level_index(speed, levels):
     return -1
 
 
-@numba.njit(cache=True)
+@jit
 def steering_state_index(steer, max_steer, modes):
     """The mode whose angle is nearest to `steer` (angles beyond the modes go to the end ones)."""
     if modes == 1:

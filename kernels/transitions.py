@@ -36,11 +36,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from numba import prange
 
 from kernels.params import KernelParams, heading_index, speed_level_index, steering_state_index
+from shared.jit import jit
 from shared.vehicle_model import (GRAVITY, INTEGRATORS, SPEED, STEER, X, Y, YAW, YAW_RATE, VehicleParams, rollout,
                                   steady_state)
 
@@ -128,7 +128,7 @@ def transition_table(params: KernelParams, vehicle: VehicleParams = VehicleParam
     return Transitions(d_row, d_col, heading, steer, valid, transient)
 
 
-@numba.njit(cache=True)
+@jit
 def _command(state, steer_target, speed, p, dt, n_steps, integrator):
     """The speed command that takes `state` to exactly `speed` at the end of the period,
     by bisection (the end speed grows with the command), or NaN if the model's
@@ -147,7 +147,7 @@ def _command(state, steer_target, speed, p, dt, n_steps, integrator):
     return hi if up else lo
 
 
-@numba.njit(cache=True)
+@jit
 def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, friction, period, p, dt, n_steps, integrator,
                     out):
     """out[state, mode]: the mode's speed command from the state, NaN where the mode is not
@@ -185,7 +185,7 @@ def _speed_commands(angles, steering, levels, qmap, reach, lateral, grip, fricti
                         out[q, d * M + u] = command
 
 
-@numba.njit(cache=True)
+@jit
 def _within_grip(state, steer, command, limit, p, dt, n_steps, integrator):
     """Whether the car stays inside the friction circle all along the mode's rollout:
     sqrt(a_x^2 + a_y^2) <= limit at every physics step, a_x from the speed change and
@@ -204,7 +204,7 @@ def _within_grip(state, steer, command, limit, p, dt, n_steps, integrator):
     return True
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _rollouts(angles, steering, levels, qmap, commands, heading_bin, cell, p, dt, n_steps, integrator, at,
               max_steer, edges, d_row, d_col, heading, steer, valid):
     """One rollout per (heading, state, allowed mode), in compiled code: the table in
@@ -252,7 +252,7 @@ def _rollouts(angles, steering, levels, qmap, commands, heading_bin, cell, p, dt
                             heading[h, q, m, k], steer[h, q, m, k] = row[2, k], row[3, k]
 
 
-@numba.njit(cache=True)
+@jit
 def _allowed(commands, q, m, levels, qmap, angles, cmd_state, p, dt, n_steps, integrator, max_steer, at):
     """Whether mode m from state q passes `_rollouts`' test (every checked point a state)."""
     M = angles.shape[0]
@@ -266,7 +266,7 @@ def _allowed(commands, q, m, levels, qmap, angles, cmd_state, p, dt, n_steps, in
     return True
 
 
-@numba.njit(parallel=True, cache=True)
+@jit(parallel=True)
 def _transient_deviation(angles, levels, qmap, commands, p, dt, n_steps, integrator, at, max_steer, radius, worst):
     """worst[level]: the farthest the footprint (a rectangle of half-diagonal `radius`) at a
     checked point of that speed level can be from the one the table assumes, in metres:

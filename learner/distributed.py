@@ -4,8 +4,8 @@ The processes are spawned (never forked: a forked Zenoh is unsafe) and talk over
 on this machine exactly as a car and a laptop would over WiFi: the learner listens on
 a loopback TCP port, each actor connects.  Each car runs the one actor loop in real
 time (10 Hz, or `speedup` times faster) until it has driven `clean_laps` laps in a row
-without an intervention, or `train.steps` steps; the policy is then evaluated without
-the supervisor.  RUN_DIR gets the policy, the checkpoint, the recording, each node's
+without an intervention, the last of them on one set of weights (vehicle/actor_loop.py),
+or `train.steps` steps; those weights are exported and evaluated without the supervisor.  RUN_DIR gets the policy, the checkpoint, the recording, each node's
 figures and summary.json.  A RUN_DIR that holds a checkpoint is resumed: the learner
 carries on from it, the cars start again from the start line, and this session records
 to a file of its own.
@@ -46,8 +46,8 @@ class DistributedConfig:
     train: TrainConfig = field(default_factory=lambda: _train_config(steps=6000, eval_laps=20))
     track: TrackSource = field(default_factory=TrackSource)
     kernel: str | None = None           # kernel file (None: built for the map, cached)
-    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row, and export
-                                        # the actor that drove them (so soon the average leans on the first weights)
+    clean_laps: int = 2                 # stop a car after this many intervention-free laps in a row, the last on
+                                        # one set of weights, and export those (the average would lean on the first)
     actors: int = 1
     speedup: float = 1.0                # 1: real time, 10 Hz
     record: bool = True                 # RUN_DIR/recording.rrd (then recording-2.rrd, ... for resumed sessions)

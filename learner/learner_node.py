@@ -33,11 +33,12 @@ from learner.trainer import Trainer
 from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import LearnerReport, Rejections, decode_telemetry, encode_learner_stats
-from shared.policy import POLICY_FILE, save_policy
+from shared.policy import POLICY_FILE, PolicyWeights, save_policy
 
 log = logging.getLogger("viable.learner")
 
 CHECKPOINT = "checkpoint.pt"
+SENT_KEPT = 16          # published versions kept for `export`, beside the one a car reports running
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,7 @@ class LearnerNode:
         self.recorder, self.on_stats = recorder, on_stats
         self.stats = NodeStats()
         self.fleet_version = -1             # the newest policy version a car reported running
+        self._sent: dict[int, PolicyWeights] = {}     # recent published versions, by version (`export`)
         self.resumed_from: str | None = None
         self.checkpoint_problems: list[str] = []
         ckpt = self._resume(self.run_dir / CHECKPOINT)
@@ -211,8 +213,13 @@ class LearnerNode:
         return None
 
     def export(self) -> None:
-        """The trained policy as the car runs it (policy.npz)."""
-        weights = self.trainer.agent.policy_weights(self.version, average=self.config.export_average)
+        """The trained policy as the car runs it (policy.npz): the averaged actor, or
+        (`export_average` off) the weights the cars last reported running, as sent, where
+        this learner sent them (a car that met its clean-lap goal drove its last lap on
+        them; the learner's own newest weights never drove), else its current actor."""
+        weights = None if self.config.export_average else self._sent.get(self.fleet_version)
+        if weights is None:
+            weights = self.trainer.agent.policy_weights(self.version, average=self.config.export_average)
         save_policy(self.run_dir / POLICY_FILE, weights)
 
     def _drain(self) -> None:
@@ -232,7 +239,11 @@ class LearnerNode:
 
     def _publish(self) -> None:
         self._due_since = None
-        self.publisher.publish(self.trainer.publish(above=self.fleet_version))     # above what any car runs
+        weights = self.trainer.publish(above=self.fleet_version)       # above what any car runs
+        self._sent[weights.version] = weights
+        if len(self._sent) > SENT_KEPT:      # the oldest goes, but never what a car reports running
+            del self._sent[min(v for v in self._sent if v != self.fleet_version)]
+        self.publisher.publish(weights)
         self.stats.published += 1
 
     def _report(self, updates_per_s: float) -> None:

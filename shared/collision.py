@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import math
 
-import numba
+from shared.jit import jit
+
 
 _SQRT2 = math.sqrt(2.0)
 
 
-@numba.njit(cache=True)
+@jit
 def footprint_collides(dist, res, x, y, yaw, half_length, half_width):
     """True when the rectangle centred at map-frame (x, y), heading yaw, touches a wall."""
     rows, cols = dist.shape
@@ -63,7 +64,7 @@ def map_frame(track, half_length: float, half_width: float) -> tuple:
     return (ox, oy, math.cos(yaw0), math.sin(yaw0), yaw0, float(half_length), float(half_width))
 
 
-@numba.njit(cache=True)
+@jit
 def collides_at(dist, res, frame, x, y, yaw):
     """`footprint_collides` for a world-frame pose (`frame` from `map_frame`)."""
     ox, oy, c, sn, yaw0, half_length, half_width = frame

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 from scipy.ndimage import distance_transform_edt
+
+from shared.jit import jit
 
 _LANES = 8           # beams marched together
 _MIN_STEP = 0.5      # cells
@@ -26,7 +27,7 @@ def step_grid(free: np.ndarray) -> np.ndarray:
     return np.where(d > 0, np.maximum(d - math.sqrt(2.0), _MIN_STEP), 0.0).astype(np.float32)
 
 
-@numba.njit(cache=True, fastmath=True, boundscheck=False)
+@jit(fastmath=True, boundscheck=False)
 def cast(grid, x, y, yaw, cos_rel, sin_rel, max_range, out):
     """Ranges (cells) of beams at angles yaw + rel from (x, y) into `out`.
 
@@ -90,7 +91,7 @@ def cast(grid, x, y, yaw, cos_rel, sin_rel, max_range, out):
                 live -= 1
 
 
-@numba.njit(cache=True)
+@jit
 def to_metres(cells, resolution, noise, offset, noise_std, max_range, out):
     """Cells to metres plus Gaussian noise read from a table at `offset`, clipped."""
     mask = noise.shape[0] - 1

@@ -18,13 +18,13 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
-import numba
 import numpy as np
 import yaml
 from PIL import Image, UnidentifiedImageError
 from scipy.ndimage import distance_transform_edt
 
 from shared.errors import InputError
+from shared.jit import jit
 
 FREE_ABOVE = 128  # the F1Tenth gym's rule: pixel > 128 is free
 
@@ -174,7 +174,7 @@ def closed_polyline(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 PROJECT_WINDOW = 25  # segments either side of the hint (5 m at 0.2 m spacing)
 
 
-@numba.njit(cache=True)
+@jit
 def project(x, y, path, arc, hint, window):
     """Nearest point of the closed polyline `path` to (x, y).
 

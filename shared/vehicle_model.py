@@ -19,10 +19,10 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 
-import numba
 import numpy as np
 
 from shared.collision import collides_at
+from shared.jit import jit
 
 X, Y, STEER, SPEED, YAW, YAW_RATE, SLIP = range(7)
 STATE_SIZE = 7
@@ -85,7 +85,7 @@ GRAVITY = 9.81   # m/s^2
 _G = GRAVITY
 
 
-@numba.njit(cache=True)
+@jit
 def steering_rate(target, current, p, dt):
     """Steering rate that reaches `target` without overshoot, within the rate limit.
 
@@ -96,7 +96,7 @@ def steering_rate(target, current, p, dt):
     return min(p[_SVMAX], max(p[_SVMIN], (target - current) / dt))
 
 
-@numba.njit(cache=True)
+@jit
 def acceleration(target, current, p):
     """The gym's proportional speed controller."""
     diff = target - current
@@ -107,7 +107,7 @@ def acceleration(target, current, p):
     return kp * diff
 
 
-@numba.njit(cache=True)
+@jit
 def _constrain(state, sv, acc, p):
     """The gym's steering and acceleration constraints."""
     steer, v = state[STEER], state[SPEED]
@@ -124,7 +124,7 @@ def _constrain(state, sv, acc, p):
     return sv, min(limit, max(-limit, acc))
 
 
-@numba.njit(cache=True)
+@jit
 def lateral_grip(acc, mu):
     """The part of the friction circle left for cornering while accelerating at `acc`: each
     axle's lateral force is at most mu * its load * this."""
@@ -132,20 +132,20 @@ def lateral_grip(acc, mu):
     return math.sqrt(max(0.0, 1.0 - used * used))
 
 
-@numba.njit(cache=True)
+@jit
 def yaw_rate_limit(v, p):
     """The fastest the car turns at speed v: lateral acceleration v * yaw rate = mu g."""
     return p[_MU] * _G / max(abs(v), 1e-9)
 
 
-@numba.njit(cache=True)
+@jit
 def _slip_angles(state, p):
     """Front and rear tyre slip angles of the dynamic model."""
     steer, v, r, beta = state[STEER], state[SPEED], state[YAW_RATE], state[SLIP]
     return steer - beta - p[_LF] * r / v, p[_LR] * r / v - beta
 
 
-@numba.njit(cache=True)
+@jit
 def grip_used(state, acc, p):
     """How much of the grip left by `lateral_grip` the state asks of its tyres: the larger
     axle's |C_S * slip angle| (kinematic regime: |v * yaw rate| / mu g) over it.  Up to 1
@@ -160,7 +160,7 @@ def grip_used(state, acc, p):
     return demand / grip if grip > 0.0 else (math.inf if demand > 0.0 else 0.0)
 
 
-@numba.njit(cache=True)
+@jit
 def _derivatives(state, sv, acc, p, out, saturate):
     """`derivatives`; with `saturate` False, the gym's linear tyres everywhere (the
     affine model `steady_state` solves)."""
@@ -211,14 +211,14 @@ def _derivatives(state, sv, acc, p, out, saturate):
         out[YAW_RATE] = 0.0
 
 
-@numba.njit(cache=True)
+@jit
 def derivatives(state, sv, acc, p, out):
     """d(state)/dt of the single-track model into `out` (kinematic at low speed), tyre
     forces limited by the friction circle."""
     _derivatives(state, sv, acc, p, out, True)
 
 
-@numba.njit(cache=True)
+@jit
 def _step(state, steer_target, speed_target, p, dt, integrator, k):
     """One physics step in place, with k (5, 7) as scratch (so a loop allocates nothing)."""
     sv = steering_rate(steer_target, state[STEER], p, dt)
@@ -247,13 +247,13 @@ def _step(state, steer_target, speed_target, p, dt, integrator, k):
         state[YAW_RATE] = math.copysign(limit, state[YAW_RATE])
 
 
-@numba.njit(cache=True)
+@jit
 def physics_step(state, steer_target, speed_target, p, dt, integrator):
     """One physics step in place: controllers, then RK4 or Euler with inputs held."""
     _step(state, steer_target, speed_target, p, dt, integrator, np.empty((5, STATE_SIZE)))
 
 
-@numba.njit(cache=True)
+@jit
 def advance(state, steer_targets, speed_target, p, dt, integrator):
     """Run len(steer_targets) physics steps in place (one target per step, so a
     steering delay is just a shifted target sequence)."""
@@ -262,7 +262,7 @@ def advance(state, steer_targets, speed_target, p, dt, integrator):
         _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
 
 
-@numba.njit(cache=True)
+@jit
 def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator, dist, res, frame, trace):
     """`advance`, testing the footprint against the walls after every physics step; stops
     at the first step whose footprint touches a wall and returns its index (-1: none did),
@@ -278,7 +278,7 @@ def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator,
     return -1
 
 
-@numba.njit(cache=True)
+@jit
 def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """Run n_steps physics steps in place with one steering target (the supervisor's
     prediction of an action held for a period)."""
@@ -287,7 +287,7 @@ def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
         _step(state, steer_target, speed_target, p, dt, integrator, k)
 
 
-@numba.njit(cache=True)
+@jit
 def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integrator, dist, res, frame):
     """`hold`, testing the footprint after every physics step (`collides_at`'s `dist`,
     `res`, `frame`): False at the first step that touches a wall (the state left there),
@@ -300,7 +300,7 @@ def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integr
     return True
 
 
-@numba.njit(cache=True)
+@jit
 def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """States after each of n_steps physics steps with a constant target: (n_steps, 7).
     `state` is not modified."""
@@ -319,7 +319,7 @@ def initial_state(x: float, y: float, yaw: float, speed: float = 0.0, steer: flo
     return state
 
 
-@numba.njit(cache=True)
+@jit
 def steady_state(x, y, yaw, speed, steer, p):
     """The full state of a car cornering steadily at `steer`: yaw rate and slip angle are the
     ones the model settles to (they settle within ~0.05 s at 2 m/s).

@@ -54,7 +54,8 @@ class LatestPolicy:
 class LoopConfig:
     period_s: float = 0.1               # the control period (10 Hz on the car; 0: no pacing)
     steps: int = 0                      # stop after this many control steps (0: until stopped)
-    stop_after_clean_laps: int = 0      # stop after this many consecutive laps without an intervention
+    stop_after_clean_laps: int = 0      # stop after this many consecutive laps without an intervention, the
+                                        # last of them driven by one policy (no new weights taken in it)
     flow_window: int = 0                # simulated cars only: pause while more transitions than this are
                                         # not yet stored at the learner (0: never pause; a real car's value)
 
@@ -79,6 +80,11 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
     periods, overruns = [], 0                         # ms between control steps; deadlines missed
     flow_waits, flow_wait_s = 0, 0.0                  # pauses for the learner (flow control) and their time
     clean_laps = lap_interventions = step = 0
+    goal = config.stop_after_clean_laps
+    # the goal's last lap is one policy's: new weights wait from the lap that can meet it
+    # (and at least one clean lap behind), so the policy the car ends on drove a whole lap
+    # without an intervention; an intervention lets new weights in again at once
+    holding = False
     held, holds = 0, {}                               # iterations the platform held the car, by reason
     steering = 0.0                                    # the last steering commanded
     start = deadline = time.monotonic()
@@ -91,7 +97,7 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
         last = now
 
         new = policies.take()
-        if new is not None:
+        if new is not None and not holding:
             actor.set_policy(new)
         sensors = platform.sensors()
         hold = sensors.info.get("stop")
@@ -111,16 +117,20 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
                 s = replace(actor.step(sensors), transition=s.transition, crashed=True)
             steering = s.steering
             platform.drive(steering, s.speed)
+            done = False
             if s.transition is not None and s.transition.lap:     # the lap the actor just counted
                 clean_laps = clean_laps + 1 if lap_interventions == 0 else 0
                 lap_interventions = 0
+                done = goal > 0 and clean_laps >= goal and holding
+                holding = goal > 0 and clean_laps >= max(goal - 1, 1)
             lap_interventions += s.intervened
+            holding = holding and not s.intervened
             if observe is not None:
                 observe(step, tick, sensors, s, "")
             step += 1
             if on_step is not None:
                 on_step(step, s, sensors)
-            if config.stop_after_clean_laps and clean_laps >= config.stop_after_clean_laps:
+            if done:
                 break
 
         if in_flight is not None and config.flow_window > 0:   # a paused simulator's clock stops

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from shared.jit import jit
 from shared.track import PROJECT_WINDOW, Track, project
 
 LOOKAHEAD = 1.5   # m
@@ -15,7 +15,7 @@ LOOKAHEAD = 1.5   # m
 RACE_LOOKAHEAD, RACE_GAIN, RACE_LEAD = 0.5, 0.15, 0.3
 
 
-@numba.njit(cache=True)
+@jit
 def pure_pursuit(x, y, yaw, path, arc, hint, lookahead, wheelbase, max_steer):
     """Steering toward the path point `lookahead` m of arc ahead of the nearest point.
 
@@ -44,7 +44,7 @@ def pure_pursuit(x, y, yaw, path, arc, hint, lookahead, wheelbase, max_steer):
     return min(max_steer, max(-max_steer, steer)), i
 
 
-@numba.njit(cache=True)
+@jit
 def profile_speed(arc, profile, s, speed, lead):
     """The speed profile's value `lead` s ahead of arc length `s` at `speed` (at least
     1 m/s ahead), round the lap: what a raceline follower brakes for before a corner."""

@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
 from kernels.check import check_start
@@ -57,6 +56,7 @@ from kernels.kernel import Kernel, MapInfo, contains
 from kernels.params import speed_level_index
 from shared.collision import collides_at, map_frame
 from shared.errors import InputError
+from shared.jit import direct, jit
 from shared.track import PROJECT_WINDOW, Track, project
 from shared.vehicle_model import (INTEGRATORS, MAX_SPEED, SLIP, SPEED, STATE_SIZE, STEER, X, Y, YAW, YAW_RATE,
                                   VehicleParams, hold, hold_until_contact, steady_state)
@@ -95,7 +95,7 @@ REASONS = ("safe", "pure-pursuit", "mode", "emergency", "no-safe-mode")
 _SAFE, _PURE_PURSUIT, _MODE, _EMERGENCY, _NO_SAFE_MODE = range(5)
 
 
-@numba.njit(cache=True)
+@jit
 def _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried):
     """The model state a decision starts from: steady cornering, or the yaw rate and slip
     the last decision predicted."""
@@ -122,7 +122,7 @@ _RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way 
 _HEADING_MATCH = 0.01       # rad: how much nearer one model's heading must be for it to be the car's
 
 
-@numba.njit(cache=True)
+@jit
 def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
     """Is the car in state `s` safe by the kernel?  A kernel state at its speed (looked up
     at the level at or above it); or, for a racing kernel's car between two levels, one
@@ -146,7 +146,7 @@ def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
     return contains(lut, t[X], t[Y], t[YAW], t[STEER], t[SPEED])
 
 
-@numba.njit(cache=True)
+@jit
 def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep,
                 first, max_slip=np.inf):
     """Holding (steering `target`, `speed`) for `periods` periods, is the car safe: in the
@@ -173,7 +173,7 @@ def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, 
     return True
 
 
-@numba.njit(cache=True)
+@jit
 def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep,
             first, first_low, max_slip=np.inf):
     """`_safe_under` by the model from `state`, and, racing, by the model with less grip
@@ -190,7 +190,7 @@ def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt
     return _SAFE_MODEL
 
 
-@numba.njit(cache=True)
+@jit
 def _safe(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
           first_low, max_slip=np.inf):
     """Safe on both tyres (`_safety`)."""
@@ -198,7 +198,7 @@ def _safe(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, 
                    sweep, first, first_low, max_slip) == _SAFE_BOTH
 
 
-@numba.njit(cache=True)
+@jit
 def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep):
     """Lower is better: the period at which holding (`target`, `speed`) gets back into the
     kernel, or past `periods` less the periods it stays clear of walls."""
@@ -216,7 +216,7 @@ def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, perio
     return periods
 
 
-@numba.njit(cache=True)
+@jit
 def _fallback(x, y, yaw, speed, route, hint, p):
     """The fallback driver's (steering, speed target, hint): pure pursuit on the route's
     path, its lookahead `lookahead + gain x speed`, at the route's profile `lead` s ahead
@@ -229,7 +229,7 @@ def _fallback(x, y, yaw, speed, route, hint, p):
     return steer, profile_speed(arc, profile, s, speed, lead), hint
 
 
-@numba.njit(cache=True)
+@jit
 def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, state_low,
             action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first,
             first_low):
@@ -330,7 +330,7 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
 
 
-@numba.njit(cache=True)
+@jit
 def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, x, y, yaw, speed,
             steer, yaw_rate, slip, yaw_rate_low, slip_low, carried, action, speed_target, agent_ok, plan, dt, n,
             periods, integrator, sweep, recovery_periods):
@@ -351,7 +351,7 @@ def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
             first[YAW], first_low[YAW])
 
 
-@numba.njit(cache=True)
+@jit
 def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, yaw_rate_low, slip_low, carried,
              actions, speed_targets, yaw_offsets, dt, n, periods, integrator, sweep, firsts):
     """Per action: would `_decide` let it through from this state, the heading off by its
@@ -371,7 +371,7 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
     return out
 
 
-@numba.njit(cache=True)
+@jit
 def _progress(lut, path, arc, hint, p, state, actions, speed_target, dt, n, integrator, lookahead, periods,
               heading_margin):
     """Per action: centerline progress (m) after holding it one period, then following
@@ -456,6 +456,13 @@ class Supervisor:
             if race is not None:
                 path, arc, profile = race
                 self._route = (path, arc, np.minimum(profile, levels[-1]), RACE_LOOKAHEAD, RACE_GAIN, RACE_LEAD, 0.0)
+        # `_decide`'s arguments that are the same at every check, gathered once, and the
+        # compiled `_decide` called directly: looking them up one by one and numba's
+        # dispatch were a fifth of a 2 m/s check
+        self._decide = None
+        self._world = (kernel.lut, self._dist, track.resolution, self._frame, self._route)
+        self._model = (self._p, self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake)
+        self._steps = (config.physics_dt, self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
         self.reset()
 
     @property
@@ -519,11 +526,11 @@ class Supervisor:
             if yaw_rate is not None and math.isfinite(yaw_rate):
                 r = r_low = float(yaw_rate)
         self._last_start = (r, b, r_low, b_low, carried)
-        applied, v, code, self.hint, full, r, b, r_low, b_low, h, h_low = _decide(
-            self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint, self._p,
-            self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake, x, y, yaw, float(speed),
-            float(steering), *self._last_start, steer, target, ok, self._plan, self.config.physics_dt, self._n,
-            self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
+        args = (*self._world, self.hint, *self._model, x, y, yaw, float(speed), float(steering), *self._last_start,
+                steer, target, ok, self._plan, *self._steps)
+        if self._decide is None:          # (every argument's type is the same at every check)
+            self._decide = direct(_decide, args)
+        applied, v, code, self.hint, full, r, b, r_low, b_low, h, h_low = self._decide(*args)
         self._carried, self._headings = (r, b, r_low, b_low, True), (h, h_low)
         # what is left of the applied action's check after this period (racing: the fallback
         # of the next decision)

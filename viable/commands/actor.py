@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=non_negative_int, default=0,
                    help="stop after N control steps (default: 0 = until stopped)")
     p.add_argument("--clean-laps", type=non_negative_int, default=0, metavar="N",
-                   help="stop after N laps in a row without an intervention (default: 0 = never)")
+                   help="stop after N laps in a row without an intervention, the last of them on one set of "
+                        "weights (default: 0 = never)")
     p.add_argument("--speed", type=speed_arg, default=None, metavar="M/S",
                    help=f"speed, m/s: the kernel's, at most {MAX_SPEED:g} (default: 2.0; not with --race)")
     p.add_argument("--race", action="store_true",

@@ -73,8 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "stored at the learner, so it runs only as fast as the learner takes them (0: never "
                            "pause; default: sized for --actors when --speedup > 1, else 0)")
     dist.add_argument("--clean-laps", type=non_negative_int, default=None, metavar="N",
-                      help="stop once a car drives N laps in a row without an intervention (0: run all steps; "
-                           "default: 2)")
+                      help="stop once a car drives N laps in a row without an intervention, the last of them on "
+                           "one set of weights, which are exported (0: run all steps; default: 2)")
     add_recording_arguments(dist)
     dist.set_defaults(record=None)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
