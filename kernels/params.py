@@ -84,6 +84,8 @@ class KernelParams:
                 problems.append("speed, period and physics_dt must be positive")
             if self.margin < 0 or self.max_steer < 0:
                 problems.append("margin and max_steer must be >= 0")
+            if self.max_steer == 0 and self.modes > 1:
+                problems.append("max_steer must be > 0 with more than one mode")
             ratio = self.period / self.physics_dt
             if not problems and (ratio < 1 or abs(ratio - round(ratio)) > 1e-9):
                 problems.append("period must be a whole multiple of physics_dt")

@@ -219,6 +219,8 @@ class LearnerNode:
         them; the learner's own newest weights never drove), else its current actor."""
         weights = None if self.config.export_average else self._sent.get(self.fleet_version)
         if weights is None:
+            if not self.config.export_average:
+                log.warning("no car reported running weights this learner sent: exporting its current actor")
             weights = self.trainer.agent.policy_weights(self.version, average=self.config.export_average)
         save_policy(self.run_dir / POLICY_FILE, weights)
 
@@ -241,8 +243,9 @@ class LearnerNode:
         self._due_since = None
         weights = self.trainer.publish(above=self.fleet_version)       # above what any car runs
         self._sent[weights.version] = weights
+        running = self.fleet_version         # (read once: the telemetry thread moves it)
         if len(self._sent) > SENT_KEPT:      # the oldest goes, but never what a car reports running
-            del self._sent[min(v for v in self._sent if v != self.fleet_version)]
+            del self._sent[min(v for v in self._sent if v != running)]
         self.publisher.publish(weights)
         self.stats.published += 1
 

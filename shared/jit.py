@@ -1,11 +1,12 @@
 """How the project compiles its numeric code (the model, the kernel, the supervisor, the
 ray casting): numba's `njit`, cached on disk, with numpy's error model.
 
-Under numba's default (Python's) error model every float division first tests its
-divisor for zero, to raise ZeroDivisionError; numpy's gives inf or nan instead, as numpy
-does.  The results are bit for bit the same wherever no divisor is zero (the code never
-divides by one: low speeds take the kinematic model, and so on), and the model step is a
-third faster without the tests.
+Under numba's default (Python's) error model every division first tests its divisor for
+zero, to raise ZeroDivisionError; numpy's gives inf or nan instead (an integer division:
+0), as numpy does.  The results are bit for bit the same wherever no divisor is zero
+(the code never divides by one: low speeds take the kinematic model, parameters that
+would are refused where they are read), and the model step is a third faster without
+the tests.
 """
 
 from __future__ import annotations
@@ -24,4 +25,6 @@ def direct(dispatcher, args):
     """`dispatcher`'s compiled function for the types of `args`, to call without numba's
     dispatch (which types every argument at every call: a microsecond for thirty of
     them).  Only for arguments whose types never change between calls."""
+    if not hasattr(dispatcher, "compile"):          # NUMBA_DISABLE_JIT=1: a plain function
+        return dispatcher
     return dispatcher.compile(tuple(map(dispatcher.typeof_pyval, args)))

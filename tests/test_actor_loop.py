@@ -45,21 +45,24 @@ class Platform:
         pass
 
 
-class EveryStep:
-    """New weights at every step, numbered 1, 2, ..."""
+class Arrivals:
+    """New weights before each of `steps` (None: every step), numbered by that step; `take`
+    returns the newest not taken, as the policy subscriber does."""
 
-    def __init__(self):
-        self.version = 0
+    def __init__(self, actor, steps=None):
+        self.actor, self.steps, self.given = actor, steps, 0
 
     def take(self):
-        self.version += 1
-        return self.version
+        upcoming = self.actor.stats.steps + 1
+        arrived = [n for n in range(self.given + 1, upcoming + 1) if self.steps is None or n in self.steps]
+        self.given = upcoming
+        return arrived[-1] if arrived else None
 
 
-def drive(goal: int, interventions=()):
+def drive(goal: int, interventions=(), arrivals=None, steps=100):
     actor = ScriptedActor(interventions)
-    result = run_actor(Platform(), actor, lambda t: None, EveryStep(), LoopConfig(period_s=0.0, steps=100,
-                                                                                    stop_after_clean_laps=goal))
+    result = run_actor(Platform(), actor, lambda t: None, Arrivals(actor, arrivals),
+                       LoopConfig(period_s=0.0, steps=steps, stop_after_clean_laps=goal))
     return result, actor
 
 
@@ -81,3 +84,9 @@ def test_an_intervention_lets_new_weights_in_and_starts_the_count_again():
 def test_a_goal_of_one_lap_holds_the_policy_for_a_second():
     result, actor = drive(goal=1)
     assert result["steps"] == 2 * LAP and max(actor.swaps_before) == LAP
+
+
+def test_weights_that_arrive_in_a_held_lap_are_taken_once_it_is_released():
+    # held from step 6 (lap 1 was clean); weights arrive before step 7, then step 9 intervenes
+    _, actor = drive(goal=2, interventions=(9,), arrivals={7}, steps=12)
+    assert actor.swaps_before == [10] and actor.policy_version == 7

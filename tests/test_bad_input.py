@@ -69,6 +69,7 @@ def test_number_flags_are_checked_where_they_are_parsed(capsys, tmp_path, monkey
     refused(capsys, "ros2-check", "--connect", "tcp/127.0.0.1:7447", "--speed", "6",
             says="argument --speed: must be a finite number in [0, 5] m/s")
     refused(capsys, "kernel", "build", "-o", "never.kernel", "--margin", "-0.1", says="argument --margin")
+    refused(capsys, "kernel", "build", "-o", "never.kernel", "--max-steer", "0", says="max_steer must be > 0")
     refused(capsys, "sim", "--friction-scale", "0", says="argument --friction-scale")
     assert list(tmp_path.iterdir()) == []
 

@@ -55,7 +55,8 @@ class LoopConfig:
     period_s: float = 0.1               # the control period (10 Hz on the car; 0: no pacing)
     steps: int = 0                      # stop after this many control steps (0: until stopped)
     stop_after_clean_laps: int = 0      # stop after this many consecutive laps without an intervention, the
-                                        # last of them driven by one policy (no new weights taken in it)
+                                        # last of them driven by one policy (no new weights taken in it; so a
+                                        # goal of 1 is met by the clean lap after a clean lap)
     flow_window: int = 0                # simulated cars only: pause while more transitions than this are
                                         # not yet stored at the learner (0: never pause; a real car's value)
 
@@ -96,8 +97,8 @@ def run_actor(platform, actor: Actor, adder: Adder, policies: PolicySource, conf
             periods.append((now - last) * 1000.0)
         last = now
 
-        new = policies.take()
-        if new is not None and not holding:
+        new = None if holding else policies.take()      # (held: they stay the newest, not taken)
+        if new is not None:
             actor.set_policy(new)
         sensors = platform.sensors()
         hold = sensors.info.get("stop")
