@@ -159,16 +159,18 @@ class FakeCar:
             self.ticks += 1
             self.laps += info["lap_completed"]
             stamp = time.time()
+            # (each send's time is noted before the put: a receiver may act on it before
+            # this thread runs again)
             if self.publish_scan:
+                self.scan_times.append(time.monotonic())
                 self._scan_pub.put(encode_scan(self.car.scan, lidar.angle_min, lidar.angle_increment,
                                                stamp, range_max=lidar.max_range, scan_time=period))
-                self.scan_times.append(time.monotonic())
             if self.publish_pose:
                 x, y, yaw = info["pose"]
                 dx, dy = self.pose_offset
+                self.pose_times.append(time.monotonic())
                 self._pose_pub.put(encode_odometry(x + dx, y + dy, yaw, info["speed"], stamp,
                                                    yaw_rate=info["yaw_rate"]))
-                self.pose_times.append(time.monotonic())
             if crashed:
                 self.collisions += 1
                 log.warning("fake car: collision at %s after %.1f m", info["true_pose"],
