@@ -5,7 +5,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 from vehicle.actor import ActorStats, ActorStep
-from vehicle.actor_loop import LoopConfig, run_actor
+from vehicle.actor_loop import LatestPolicy, LoopConfig, run_actor
 
 LAP = 5         # steps a lap
 
@@ -45,24 +45,17 @@ class Platform:
         pass
 
 
-class Arrivals:
-    """New weights before each of `steps` (None: every step), numbered by that step; `take`
-    returns the newest not taken, as the policy subscriber does."""
-
-    def __init__(self, actor, steps=None):
-        self.actor, self.steps, self.given = actor, steps, 0
-
-    def take(self):
-        upcoming = self.actor.stats.steps + 1
-        arrived = [n for n in range(self.given + 1, upcoming + 1) if self.steps is None or n in self.steps]
-        self.given = upcoming
-        return arrived[-1] if arrived else None
-
-
 def drive(goal: int, interventions=(), arrivals=None, steps=100):
-    actor = ScriptedActor(interventions)
-    result = run_actor(Platform(), actor, lambda t: None, Arrivals(actor, arrivals),
-                       LoopConfig(period_s=0.0, steps=steps, stop_after_clean_laps=goal))
+    """Drive under the loop's own policy source, new weights put before each step in
+    `arrivals` (None: every step), numbered by that step."""
+    actor, policies = ScriptedActor(interventions), LatestPolicy()
+
+    def arrive(step, _s, _sensors):
+        if arrivals is None or step + 1 in arrivals:
+            policies.put(step + 1)
+
+    result = run_actor(Platform(), actor, lambda t: None, policies,
+                       LoopConfig(period_s=0.0, steps=steps, stop_after_clean_laps=goal), on_step=arrive)
     return result, actor
 
 
