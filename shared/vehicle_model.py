@@ -108,9 +108,8 @@ def acceleration(target, current, p):
 
 
 @jit
-def _constrain(state, sv, acc, p):
+def _constrain(steer, v, sv, acc, p):
     """The gym's steering and acceleration constraints."""
-    steer, v = state[STEER], state[SPEED]
     if (steer <= p[_SMIN] and sv <= 0.0) or (steer >= p[_SMAX] and sv >= 0.0):
         sv = 0.0
     else:
@@ -139,9 +138,8 @@ def yaw_rate_limit(v, p):
 
 
 @jit
-def _slip_angles(state, p):
+def _slip_angles(steer, v, r, beta, p):
     """Front and rear tyre slip angles of the dynamic model."""
-    steer, v, r, beta = state[STEER], state[SPEED], state[YAW_RATE], state[SLIP]
     return steer - beta - p[_LF] * r / v, p[_LR] * r / v - beta
 
 
@@ -155,60 +153,63 @@ def grip_used(state, acc, p):
     if abs(v) < p[_VKIN]:
         demand = abs(v * v / (p[_LF] + p[_LR]) * math.tan(state[STEER])) / (p[_MU] * _G)
     else:
-        slip_front, slip_rear = _slip_angles(state, p)
+        slip_front, slip_rear = _slip_angles(state[STEER], v, state[YAW_RATE], state[SLIP], p)
         demand = max(abs(p[_CSF] * slip_front), abs(p[_CSR] * slip_rear))
     return demand / grip if grip > 0.0 else (math.inf if demand > 0.0 else 0.0)
 
 
-@jit
-def _derivatives(state, sv, acc, p, out, saturate):
-    """`derivatives`; with `saturate` False, the gym's linear tyres everywhere (the
-    affine model `steady_state` solves)."""
-    sv, acc = _constrain(state, sv, acc, p)
-    steer, v, yaw, r, beta = state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
+@jit(inline="always")
+def _rates(x, y, steer, v, yaw, r, beta, sv, acc, p, saturate):
+    """d(state)/dt as a tuple in state order, from the state's seven numbers (scalars, not
+    an array: held in registers, and inlined into each RK4 stage, a model step takes half
+    the time it took on arrays); with `saturate` False, the gym's linear tyres everywhere
+    (the affine model `steady_state` solves)."""
+    sv, acc = _constrain(steer, v, sv, acc, p)
     lf, lr = p[_LF], p[_LR]
     lwb = lf + lr
     mu = p[_MU]
     grip = lateral_grip(acc, mu) if saturate else math.inf
-    out[STEER] = sv
-    out[SPEED] = acc
     if abs(v) < p[_VKIN]:
-        out[X] = v * math.cos(yaw)
-        out[Y] = v * math.sin(yaw)
-        out[YAW] = v / lwb * math.tan(steer)
-        out[YAW_RATE] = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
-        out[SLIP] = 0.0
-        if abs(v * out[YAW]) > mu * _G * grip:       # past the grip: turn at mu g, no tighter
-            out[YAW] = math.copysign(mu * _G * grip / abs(v), out[YAW])
-            out[YAW_RATE] = 0.0
-        return
+        d_yaw = v / lwb * math.tan(steer)
+        d_r = acc / lwb * math.tan(steer) + v / (lwb * math.cos(steer) ** 2) * sv
+        if abs(v * d_yaw) > mu * _G * grip:       # past the grip: turn at mu g, no tighter
+            d_yaw = math.copysign(mu * _G * grip / abs(v), d_yaw)
+            d_r = 0.0
+        return v * math.cos(yaw), v * math.sin(yaw), sv, acc, d_yaw, d_r, 0.0
     csf, csr, h, m, inertia = p[_CSF], p[_CSR], p[_H], p[_M], p[_I]
     front = csf * (_G * lr - acc * h)
     rear = csr * (_G * lf + acc * h)
-    out[X] = v * math.cos(beta + yaw)
-    out[Y] = v * math.sin(beta + yaw)
-    out[YAW] = r
-    slip_front, slip_rear = _slip_angles(state, p)
+    slip_front, slip_rear = _slip_angles(steer, v, r, beta, p)
     if abs(csf * slip_front) <= grip and abs(csr * slip_rear) <= grip:
         # linear tyres: the gym's expressions as they were, so below the limit nothing changes
-        out[YAW_RATE] = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
-                         + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
-                         + mu * m / (inertia * lwb) * lf * front * steer)
-        out[SLIP] = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
-                     - mu / (v * lwb) * (rear + front) * beta
-                     + mu / (v * lwb) * front * steer)
+        d_r = (-mu * m / (v * inertia * lwb) * (lf * lf * front + lr * lr * rear) * r
+               + mu * m / (inertia * lwb) * (lr * rear - lf * front) * beta
+               + mu * m / (inertia * lwb) * lf * front * steer)
+        d_beta = ((mu / (v * v * lwb) * (rear * lr - front * lf) - 1.0) * r
+                  - mu / (v * lwb) * (rear + front) * beta
+                  + mu / (v * lwb) * front * steer)
     else:
         # saturated: an axle's lateral force per unit mass, mu / lwb * (C_S * load term) * slip,
         # stops where C_S * |slip| = grip, i.e. at mu * its load * grip; so |a_y| <= mu g grip
         limit_f, limit_r = grip / csf, grip / csr
         force_f = mu / lwb * front * min(limit_f, max(-limit_f, slip_front))
         force_r = mu / lwb * rear * min(limit_r, max(-limit_r, slip_rear))
-        out[YAW_RATE] = m / inertia * (lf * force_f - lr * force_r)
-        out[SLIP] = (force_f + force_r) / v - r
-    if saturate and abs(r) >= yaw_rate_limit(v, p) and out[YAW_RATE] * r > 0.0:
+        d_r = m / inertia * (lf * force_f - lr * force_r)
+        d_beta = (force_f + force_r) / v - r
+    if saturate and abs(r) >= yaw_rate_limit(v, p) and d_r * r > 0.0:
         # with both axles at their limit the yaw moment vanishes at any yaw rate, so a yaw
         # rate overshot at turn-in would stay and spin the car; it is held at the path's
-        out[YAW_RATE] = 0.0
+        d_r = 0.0
+    return v * math.cos(beta + yaw), v * math.sin(beta + yaw), sv, acc, r, d_r, d_beta
+
+
+@jit
+def _derivatives(state, sv, acc, p, out, saturate):
+    """`derivatives`; with `saturate` False, the linear tyres (`_rates`)."""
+    d = _rates(state[X], state[Y], state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP], sv, acc,
+               p, saturate)
+    for i in range(STATE_SIZE):
+        out[i] = d[i]
 
 
 @jit
@@ -219,47 +220,65 @@ def derivatives(state, sv, acc, p, out):
 
 
 @jit
-def _step(state, steer_target, speed_target, p, dt, integrator, k):
-    """One physics step in place, with k (5, 7) as scratch (so a loop allocates nothing)."""
-    sv = steering_rate(steer_target, state[STEER], p, dt)
-    acc = acceleration(speed_target, state[SPEED], p)
-    k1, k2, k3, k4, tmp = k[0], k[1], k[2], k[3], k[4]
-    derivatives(state, sv, acc, p, k1)
+def _step(s, steer_target, speed_target, p, dt, integrator):
+    """One physics step of the state tuple `s`: the controllers, then RK4 or Euler with
+    their inputs held; the next state's tuple."""
+    x, y, steer, v, yaw, r, beta = s
+    sv = steering_rate(steer_target, steer, p, dt)
+    acc = acceleration(speed_target, v, p)
+    k1 = _rates(x, y, steer, v, yaw, r, beta, sv, acc, p, True)
     if integrator == EULER:
-        for i in range(STATE_SIZE):
-            state[i] += dt * k1[i]
+        x, y, steer, v, yaw, r, beta = (x + dt * k1[0], y + dt * k1[1], steer + dt * k1[2], v + dt * k1[3],
+                                        yaw + dt * k1[4], r + dt * k1[5], beta + dt * k1[6])
     else:
-        for i in range(STATE_SIZE):
-            tmp[i] = state[i] + 0.5 * dt * k1[i]
-        derivatives(tmp, sv, acc, p, k2)
-        for i in range(STATE_SIZE):
-            tmp[i] = state[i] + 0.5 * dt * k2[i]
-        derivatives(tmp, sv, acc, p, k3)
-        for i in range(STATE_SIZE):
-            tmp[i] = state[i] + dt * k3[i]
-        derivatives(tmp, sv, acc, p, k4)
-        for i in range(STATE_SIZE):
-            state[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        h = 0.5 * dt
+        k2 = _rates(x + h * k1[0], y + h * k1[1], steer + h * k1[2], v + h * k1[3], yaw + h * k1[4],
+                    r + h * k1[5], beta + h * k1[6], sv, acc, p, True)
+        k3 = _rates(x + h * k2[0], y + h * k2[1], steer + h * k2[2], v + h * k2[3], yaw + h * k2[4],
+                    r + h * k2[5], beta + h * k2[6], sv, acc, p, True)
+        k4 = _rates(x + dt * k3[0], y + dt * k3[1], steer + dt * k3[2], v + dt * k3[3], yaw + dt * k3[4],
+                    r + dt * k3[5], beta + dt * k3[6], sv, acc, p, True)
+        w = dt / 6.0
+        x += w * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        y += w * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        steer += w * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        v += w * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        yaw += w * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+        r += w * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+        beta += w * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
     # integration can step a hair past the limits; the car's steering and grip cannot
-    state[STEER] = min(p[_SMAX], max(p[_SMIN], state[STEER]))
-    limit = yaw_rate_limit(state[SPEED], p)
-    if abs(state[YAW_RATE]) > limit and abs(state[SPEED]) >= p[_VKIN]:
-        state[YAW_RATE] = math.copysign(limit, state[YAW_RATE])
+    steer = min(p[_SMAX], max(p[_SMIN], steer))
+    limit = yaw_rate_limit(v, p)
+    if abs(r) > limit and abs(v) >= p[_VKIN]:
+        r = math.copysign(limit, r)
+    return x, y, steer, v, yaw, r, beta
+
+
+@jit
+def _load(state):
+    return state[X], state[Y], state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
+
+
+@jit
+def _store(s, state):
+    for i in range(STATE_SIZE):
+        state[i] = s[i]
 
 
 @jit
 def physics_step(state, steer_target, speed_target, p, dt, integrator):
     """One physics step in place: controllers, then RK4 or Euler with inputs held."""
-    _step(state, steer_target, speed_target, p, dt, integrator, np.empty((5, STATE_SIZE)))
+    _store(_step(_load(state), steer_target, speed_target, p, dt, integrator), state)
 
 
 @jit
 def advance(state, steer_targets, speed_target, p, dt, integrator):
     """Run len(steer_targets) physics steps in place (one target per step, so a
     steering delay is just a shifted target sequence)."""
-    k = np.empty((5, STATE_SIZE))
+    s = _load(state)
     for i in range(steer_targets.shape[0]):
-        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
+        s = _step(s, steer_targets[i], speed_target, p, dt, integrator)
+    _store(s, state)
 
 
 @jit
@@ -269,12 +288,14 @@ def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator,
     so a crash is seen where it happens, however far the car moves per agent step.
     `trace[i]` is the state after step i, for the steps run; `dist`, `res` and `frame`
     are `collides_at`'s."""
-    k = np.empty((5, STATE_SIZE))
+    s = _load(state)
     for i in range(steer_targets.shape[0]):
-        _step(state, steer_targets[i], speed_target, p, dt, integrator, k)
-        trace[i] = state
-        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
+        s = _step(s, steer_targets[i], speed_target, p, dt, integrator)
+        _store(s, trace[i])
+        if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
+            _store(s, state)
             return i
+    _store(s, state)
     return -1
 
 
@@ -282,9 +303,10 @@ def advance_until_contact(state, steer_targets, speed_target, p, dt, integrator,
 def hold(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """Run n_steps physics steps in place with one steering target (the supervisor's
     prediction of an action held for a period)."""
-    k = np.empty((5, STATE_SIZE))
+    s = _load(state)
     for _ in range(n_steps):
-        _step(state, steer_target, speed_target, p, dt, integrator, k)
+        s = _step(s, steer_target, speed_target, p, dt, integrator)
+    _store(s, state)
 
 
 @jit
@@ -292,11 +314,13 @@ def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integr
     """`hold`, testing the footprint after every physics step (`collides_at`'s `dist`,
     `res`, `frame`): False at the first step that touches a wall (the state left there),
     True when all n_steps are clear.  At 8 m/s a car moves 0.8 m in a 0.1 s period."""
-    k = np.empty((5, STATE_SIZE))
+    s = _load(state)
     for _ in range(n_steps):
-        _step(state, steer_target, speed_target, p, dt, integrator, k)
-        if collides_at(dist, res, frame, state[X], state[Y], state[YAW]):
+        s = _step(s, steer_target, speed_target, p, dt, integrator)
+        if collides_at(dist, res, frame, s[X], s[Y], s[YAW]):
+            _store(s, state)
             return False
+    _store(s, state)
     return True
 
 
@@ -304,12 +328,11 @@ def hold_until_contact(state, steer_target, speed_target, p, dt, n_steps, integr
 def rollout(state, steer_target, speed_target, p, dt, n_steps, integrator):
     """States after each of n_steps physics steps with a constant target: (n_steps, 7).
     `state` is not modified."""
-    s = state.copy()
-    k = np.empty((5, STATE_SIZE))
+    s = _load(state)
     out = np.empty((n_steps, STATE_SIZE))
     for i in range(n_steps):
-        _step(s, steer_target, speed_target, p, dt, integrator, k)
-        out[i] = s
+        s = _step(s, steer_target, speed_target, p, dt, integrator)
+        _store(s, out[i])
     return out
 
 
@@ -340,14 +363,9 @@ def steady_state(x, y, yaw, speed, steer, p):
             state[YAW_RATE] = math.copysign(limit / abs(speed), state[YAW_RATE])
         return state
     # yaw-rate and slip derivatives are affine in (yaw rate, slip): solve d/dt = 0
-    d0 = np.empty(STATE_SIZE)
-    dr = np.empty(STATE_SIZE)
-    db = np.empty(STATE_SIZE)
-    _derivatives(state, 0.0, 0.0, p, d0, False)
-    state[YAW_RATE] = 1.0
-    _derivatives(state, 0.0, 0.0, p, dr, False)
-    state[YAW_RATE], state[SLIP] = 0.0, 1.0
-    _derivatives(state, 0.0, 0.0, p, db, False)
+    d0 = _rates(x, y, steer, speed, yaw, 0.0, 0.0, 0.0, 0.0, p, False)
+    dr = _rates(x, y, steer, speed, yaw, 1.0, 0.0, 0.0, 0.0, p, False)
+    db = _rates(x, y, steer, speed, yaw, 0.0, 1.0, 0.0, 0.0, p, False)
     a11, a12 = dr[YAW_RATE] - d0[YAW_RATE], db[YAW_RATE] - d0[YAW_RATE]
     a21, a22 = dr[SLIP] - d0[SLIP], db[SLIP] - d0[SLIP]
     det = a11 * a22 - a12 * a21
