@@ -24,19 +24,19 @@ import os
 import time
 from pathlib import Path
 
-import numba
 import numpy as np
 
 from kernels import KernelParams, build_kernel, contains
 from kernels.params import speed_level_index
 from shared.collision import footprint_collides
+from shared.jit import jit
 from shared.track import load_track
 from shared.vehicle_model import INTEGRATORS, SPEED, STEER, X, Y, YAW, rollout, steady_state
 
 MAPS = ("f1_aut", "f1_esp", "f1_gbr", "f1_mco")
 
 
-@numba.njit(cache=True)
+@jit
 def _clear_and_viable(lut, dist, res, frame, state, steer, command, p, dt, n, integrator):
     """(the rollout touches no wall at any step, its end is a kernel state, the end state)."""
     points = rollout(state, steer, command, p, dt, n, integrator)

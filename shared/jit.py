@@ -11,8 +11,11 @@ the tests.
 numba's own cache knows only the file a function is written in: a supervisor compiled
 before the vehicle model changed would go on inlining the old model.  So the cache is
 kept per version of the compiled code: a folder named by a digest of every source file
-under `shared/`, `kernels/` and `vehicle/` ($NUMBA_CACHE_DIR, default
-~/.cache/viable/numba; the newest few versions are kept).
+under `shared/`, `kernels/`, `vehicle/` and `benchmarks/` (taken once, at the first
+compiled function), in ~/.cache/viable/numba (or $NUMBA_CACHE_DIR/viable).  Version
+folders that no process has opened for a day are removed, beyond the newest eight.
+Where there is no such folder to write (no home, a read-only one), the code is compiled
+at each start instead, never cached where a stale copy could be picked up.
 """
 
 from __future__ import annotations
@@ -20,38 +23,58 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import re
 import shutil
+import time
 from pathlib import Path
 
 import numba
 
-COMPILED_PACKAGES = ("shared", "kernels", "vehicle")
-_KEPT_VERSIONS = 4
+COMPILED_PACKAGES = ("shared", "kernels", "vehicle", "benchmarks")
+_KEPT_VERSIONS = 8
+_IN_USE_S = 24 * 3600          # a version folder opened this recently is never removed
+_VERSION = re.compile(r"[0-9a-f]{16}")
 
 
 def source_digest(root: Path) -> str:
-    """A digest of the compiled packages' sources under `root` (paths and contents)."""
+    """A digest of the compiled packages' sources under `root` (paths and contents; a file
+    that cannot be read, such as an editor's lock link, is left out)."""
     digest = hashlib.sha256()
     for package in COMPILED_PACKAGES:
         for path in sorted((root / package).rglob("*.py")):
-            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+            try:
+                data = path.read_bytes()
+            except OSError:
+                continue
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + data + b"\0")
     return digest.hexdigest()[:16]
 
 
-@functools.cache
-def cache_dir() -> str:
-    """This version's cache folder (created, and the versions before the newest few
-    removed, on first use)."""
-    base = Path(os.environ.get("NUMBA_CACHE_DIR") or Path.home() / ".cache" / "viable" / "numba")
-    here = base / source_digest(Path(__file__).resolve().parents[1])
-    try:
-        here.mkdir(parents=True, exist_ok=True)
-        os.utime(here)                       # (the newest in use, for the pruning below)
-        old = sorted((p for p in base.iterdir() if p.is_dir() and p != here), key=lambda p: p.stat().st_mtime)
-        for stale in old[:max(0, len(old) - (_KEPT_VERSIONS - 1))]:
+def _prune(base: Path, here: Path) -> None:
+    """Remove old version folders under `base` (only digest-named ones: never anything else)."""
+    now = time.time()
+    old = sorted((p for p in base.iterdir() if p != here and p.is_dir() and _VERSION.fullmatch(p.name)),
+                 key=lambda p: p.stat().st_mtime, reverse=True)
+    for stale in old[_KEPT_VERSIONS - 1:]:
+        if now - stale.stat().st_mtime > _IN_USE_S:
             shutil.rmtree(stale, ignore_errors=True)
-    except OSError:
-        pass                                 # not writable: numba falls back to its own places
+
+
+@functools.cache
+def cache_dir() -> str | None:
+    """This version's cache folder, created on first use; None where none can be written
+    (then nothing is cached)."""
+    try:
+        user = os.environ.get("NUMBA_CACHE_DIR")
+        base = Path(user) / "viable" if user else Path.home() / ".cache" / "viable" / "numba"
+        here = base / source_digest(Path(__file__).resolve().parents[1])
+        here.mkdir(parents=True, exist_ok=True)
+        if not os.access(here, os.W_OK):
+            return None
+        os.utime(here)                       # (in use: see `_prune`)
+        _prune(base, here)
+    except (OSError, RuntimeError):          # (RuntimeError: no home directory to be found)
+        return None
     return str(here)
 
 
@@ -61,10 +84,14 @@ def jit(fn=None, **options):
     options = {"cache": True, "error_model": "numpy", **options}
 
     def compile_(f):
-        saved = numba.config.CACHE_DIR           # numba picks a function's cache folder here, once
-        numba.config.CACHE_DIR = cache_dir() if options["cache"] else saved
-        try:
+        if numba.config.DISABLE_JIT:
             return numba.njit(f, **options)
+        opts, folder = dict(options), cache_dir() if options["cache"] else None
+        opts["cache"] = folder is not None
+        saved = numba.config.CACHE_DIR          # numba picks a function's cache folder here, once
+        numba.config.CACHE_DIR = folder or saved
+        try:
+            return numba.njit(f, **opts)
         finally:
             numba.config.CACHE_DIR = saved
 
