@@ -53,6 +53,18 @@ def test_a_safe_action_passes(ring):
     assert (d.action, d.intervened, d.emergency, d.reason) == (steer, False, False, "safe")
 
 
+def test_a_supervisor_that_has_checked_pickles_and_its_copy_decides_the_same(ring):
+    import pickle
+
+    track, kernel = ring
+    sup = Supervisor(kernel, track)
+    pose = _on_ring(0.0, 2.3)
+    sup.check(pose, 2.0, 0.1, 0.1)
+    copy_ = pickle.loads(pickle.dumps(sup))
+    for action in (0.1, -0.4, 0.4):
+        assert copy_.check(pose, 2.0, 0.1, action) == sup.check(pose, 2.0, 0.1, action)
+
+
 def test_an_unsafe_action_gets_pure_pursuit(ring):
     """Near the outer wall, turned towards it, the agent steers further out: pure pursuit
     (whose prediction is checked) takes over."""

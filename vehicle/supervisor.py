@@ -465,6 +465,11 @@ class Supervisor:
         self._steps = (config.physics_dt, self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
         self.reset()
 
+    def __getstate__(self) -> dict:
+        """Pickled without the compiled decision (a process's own code): the copy compiles
+        it again, or loads it from the cache, at its first check."""
+        return {**self.__dict__, "_decide": None}
+
     @property
     def speed(self) -> float:
         """The speed the kernel was built for (the car's constant speed target); a racing
