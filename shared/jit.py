@@ -84,14 +84,13 @@ def jit(fn=None, **options):
     options = {"cache": True, "error_model": "numpy", **options}
 
     def compile_(f):
-        if numba.config.DISABLE_JIT:
-            return numba.njit(f, **options)
-        opts, folder = dict(options), cache_dir() if options["cache"] else None
-        opts["cache"] = folder is not None
+        folder = cache_dir() if options["cache"] and not numba.config.DISABLE_JIT else None
+        if folder is None:
+            return numba.njit(f, **{**options, "cache": False})
         saved = numba.config.CACHE_DIR          # numba picks a function's cache folder here, once
-        numba.config.CACHE_DIR = folder or saved
+        numba.config.CACHE_DIR = folder
         try:
-            return numba.njit(f, **opts)
+            return numba.njit(f, **options)
         finally:
             numba.config.CACHE_DIR = saved
 

@@ -256,11 +256,13 @@ def _step(s, steer_target, speed_target, p, dt, integrator):
 
 @jit
 def _load(state):
+    """The state array's seven numbers, as `_step` takes them."""
     return state[X], state[Y], state[STEER], state[SPEED], state[YAW], state[YAW_RATE], state[SLIP]
 
 
 @jit
 def _store(s, state):
+    """`_step`'s tuple `s` written into the state array `state`."""
     for i in range(STATE_SIZE):
         state[i] = s[i]
 

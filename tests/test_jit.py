@@ -2,13 +2,12 @@
 compiled sources, numpy's error model."""
 
 import math
+import os
 import re
+import time
 from pathlib import Path
 
 import numpy as np
-
-import os
-import time
 
 import shared.jit
 from shared.jit import COMPILED_PACKAGES, cache_dir, direct, jit, source_digest
@@ -16,7 +15,7 @@ from shared.jit import COMPILED_PACKAGES, cache_dir, direct, jit, source_digest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_numeric_code_compiles_only_through_shared_jit_and_only_where_its_digest_looks():
+def test_the_numeric_code_compiles_only_through_shared_jit_and_only_in_the_digested_packages():
     sources = [path for path in sorted(ROOT.rglob("*.py")) if not {".venv", "tests"} & set(path.relative_to(ROOT).parts)]
     stray = [f"{path.relative_to(ROOT)}:{n}" for path in sources if path.name != "jit.py"
              for n, line in enumerate(path.read_text().splitlines(), 1) if re.search(r"\bnjit\b|numba\.jit\b", line)]
