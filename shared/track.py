@@ -185,13 +185,14 @@ def project(x, y, path, arc, hint, window):
     if hint < 0 or 2 * window + 1 >= n:
         lo, count = 0, n
     else:
-        lo, count = hint - window, 2 * window + 1
+        lo, count = (hint - window) % n, 2 * window + 1
     best_d2, best_i, best_t = 1e300, 0, 0.0
-    for k in range(count):
-        i = (lo + k) % n
-        j = (i + 1) % n
-        ax, ay = path[i, 0], path[i, 1]
-        dx, dy = path[j, 0] - ax, path[j, 1] - ay
+    i = lo
+    ax, ay = path[i, 0], path[i, 1]
+    for _ in range(count):          # (segment i runs from point i to j, wrapping at the end)
+        j = i + 1 if i + 1 < n else 0
+        bx, by = path[j, 0], path[j, 1]
+        dx, dy = bx - ax, by - ay
         seg2 = dx * dx + dy * dy
         t = ((x - ax) * dx + (y - ay) * dy) / seg2
         t = min(1.0, max(0.0, t))
@@ -199,6 +200,7 @@ def project(x, y, path, arc, hint, window):
         d2 = px * px + py * py
         if d2 < best_d2:
             best_d2, best_i, best_t = d2, i, t
+        i, ax, ay = j, bx, by
     s = arc[best_i] + best_t * (arc[best_i + 1] - arc[best_i])
     if s >= arc[n]:
         s -= arc[n]

@@ -65,6 +65,23 @@ def test_a_supervisor_that_has_checked_pickles_and_its_copy_decides_the_same(rin
         assert copy_.check(pose, 2.0, 0.1, action) == sup.check(pose, 2.0, 0.1, action)
 
 
+def test_any_numbers_are_taken_as_floats_whatever_the_first_check_was_given(ring):
+    """The compiled decision is built once, at the first check: ints or float32s given
+    there must not make it read the floats of later checks as ints."""
+    track, kernel = ring
+    x, y, yaw = _on_ring(0.3, 2.3)
+    first = Supervisor(kernel, track)
+    first.check((int(x), int(y), int(yaw)), 2, 0, 0)                 # ints, then floats
+    as_floats = Supervisor(kernel, track)
+    as_floats.check((float(int(x)), float(int(y)), float(int(yaw))), 2.0, 0.0, 0.0)
+    for action in (0.05, -0.4, 0.4):
+        pose = (x + 0.013, y - 0.007, yaw + 0.011)
+        assert first.check(pose, 2.0, 0.05, action) == as_floats.check(pose, 2.0, 0.05, action)
+    pose32 = tuple(np.float32(v) for v in (x, y, yaw))
+    assert first.check(pose32, np.float32(2.0), np.float32(0.05), 0.1) == \
+        as_floats.check(tuple(map(float, pose32)), 2.0, float(np.float32(0.05)), 0.1)
+
+
 def test_an_unsafe_action_gets_pure_pursuit(ring):
     """Near the outer wall, turned towards it, the agent steers further out: pure pursuit
     (whose prediction is checked) takes over."""

@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from shared.errors import InputError
-from shared.track import LapCounter, TrackSource, load_track
+from shared.track import PROJECT_WINDOW, LapCounter, TrackSource, load_track, project
 from tests.conftest import ALL_MAPS, map_yaml
 
 
@@ -181,3 +181,24 @@ def test_lap_counter_driving_backwards_counts_nothing():
     for s in np.arange(0.0, -350.0, -1.0) % 100.0:
         assert not counter.update(float(s))
     assert counter.total < -300
+
+
+def test_projection_finds_the_nearest_point_of_the_loop_from_a_hint_across_the_wrap():
+    track = load_track(map_yaml("f1_aut"))
+    path, arc = track.centerline, track.arc
+    n = len(path)
+    a, b = path, np.roll(path, -1, axis=0)                 # segment i: point i to point i + 1, the last back to 0
+    rng = np.random.default_rng(3)
+    for i in [0, 1, 2, n - 3, n - 2, n - 1, *rng.integers(0, n, 40)]:
+        x, y = path[i] + 0.3 * (b[i] - a[i]) + rng.normal(0.0, 0.2, 2)
+        d = b - a
+        t = np.clip(((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / (d ** 2).sum(axis=1), 0.0, 1.0)
+        d2 = (a[:, 0] + t * d[:, 0] - x) ** 2 + (a[:, 1] + t * d[:, 1] - y) ** 2
+        nearest = int(np.argmin(d2))
+        everywhere = project(x, y, path, arc, -1, PROJECT_WINDOW)
+        assert everywhere[1] == nearest and everywhere[2] == pytest.approx(d2[nearest], abs=1e-12)
+        assert everywhere[0] == pytest.approx((arc[nearest] + t[nearest] * (arc[nearest + 1] - arc[nearest])) % arc[n])
+        for hint in (nearest, (nearest + PROJECT_WINDOW) % n, (nearest - PROJECT_WINDOW) % n):
+            assert project(x, y, path, arc, hint, PROJECT_WINDOW) == everywhere, (i, hint)
+        far = (nearest + n // 2) % n                      # a window that misses it finds another point
+        assert project(x, y, path, arc, far, PROJECT_WINDOW)[1] != nearest

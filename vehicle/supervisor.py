@@ -331,14 +331,15 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
 
 
 @jit
-def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, x, y, yaw, speed,
-            steer, yaw_rate, slip, yaw_rate_low, slip_low, carried, action, speed_target, agent_ok, plan, dt, n,
-            periods, integrator, sweep, recovery_periods):
-    """One whole decision: the model states now (the model's and, racing, the low-grip
-    model's), the choice, and the yaw rate and slip each model expects one period later
-    (for the next decision).  Returns (applied steering, speed target, reason code, hint,
-    checked for all periods, yaw rate, slip, low-grip yaw rate, low-grip slip, heading,
-    low-grip heading)."""
+def _decide(lut, dist, res, frame, route, p, p_low, modes, speeds, steer_per_speed, brake, dt, n, periods, integrator,
+            sweep, recovery_periods, hint, x, y, yaw, speed, steer, yaw_rate, slip, yaw_rate_low, slip_low, carried,
+            action, speed_target, agent_ok, plan):
+    """One whole decision (the arguments the same at every check first): the model states
+    now (the model's and, racing, the low-grip model's), the choice, and what the next
+    decision carries from it.  Returns (applied steering, speed target, reason code, hint,
+    (yaw rate, slip, low-grip yaw rate, low-grip slip, True): what each model expects one
+    period later, (heading, low-grip heading): the same, and the plan: (applied steering,
+    speed target, periods of its check still ahead after this one))."""
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     state_low = _start_state(p_low, x, y, yaw, speed, steer, yaw_rate_low, slip_low, carried) if sweep else state
     hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
@@ -347,8 +348,11 @@ def _decide(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
                                            steer_per_speed, brake, state, state_low, action, speed_target, agent_ok,
                                            plan, dt, n, periods, integrator, sweep, recovery_periods, first, first_low)
-    return (applied, v, code, hint, full, first[YAW_RATE], first[SLIP], first_low[YAW_RATE], first_low[SLIP],
-            first[YAW], first_low[YAW])
+    # what is left of the applied action's check after this period (racing: the fallback
+    # of the next decision)
+    left = periods - 1 if full else max(plan[2] - 1, 0)
+    return (applied, v, code, hint, (first[YAW_RATE], first[SLIP], first_low[YAW_RATE], first_low[SLIP], True),
+            (first[YAW], first_low[YAW]), (applied, v, left))
 
 
 @jit
@@ -460,10 +464,17 @@ class Supervisor:
         # compiled `_decide` called directly: looking them up one by one and numba's
         # dispatch were a fifth of a 2 m/s check
         self._decide = None
-        self._world = (kernel.lut, self._dist, track.resolution, self._frame, self._route)
-        self._model = (self._p, self._p_low, self._modes, self._speeds, self._steer_per_speed, self._brake)
-        self._steps = (config.physics_dt, self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
+        self._fixed = (kernel.lut, self._dist, track.resolution, self._frame, self._route, self._p, self._p_low,
+                       self._modes, self._speeds, self._steer_per_speed, self._brake, config.physics_dt, self._n,
+                       self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
         self.reset()
+
+    def _compiled_decide(self):
+        """`_decide` compiled for the types its arguments have at every check: the car's
+        numbers (pose, speed, steering, action) as floats, so that numba takes any number
+        given for one as float() would."""
+        return direct(_decide, (*self._fixed, self.hint, 0.0, 0.0, 0.0, 0.0, 0.0, *self._last_start, 0.0, 0.0, True,
+                                self._plan))
 
     def __getstate__(self) -> dict:
         """Pickled without the compiled decision (a process's own code): the copy compiles
@@ -511,8 +522,11 @@ class Supervisor:
 
     def check(self, pose: tuple[float, float, float], speed: float, steering: float, action,
               yaw_rate: float | None = None) -> Decision:
-        x, y, yaw = map(float, pose)
-        steer, target, ok = self._targets(action, float(speed))
+        x, y, yaw = pose            # (numbers: the compiled call takes each as a float)
+        if type(action) is float and not self.racing:          # the usual fixed-speed action, without a call
+            steer, target, ok = (action if math.isfinite(action) else 0.0), self._lowest_speed, True
+        else:
+            steer, target, ok = self._targets(action, float(speed))
         # A localiser reports pose, speed and steering but not slip, and not always the yaw
         # rate: those come from the last decision's prediction, each model's from its own
         # (exact when the car is that model), or, after a reset, the values of steady cornering.
@@ -530,17 +544,14 @@ class Supervisor:
             # (docs/safety.md, "At racing speed"); at 2 m/s the prediction is kept, exact enough
             if yaw_rate is not None and math.isfinite(yaw_rate):
                 r = r_low = float(yaw_rate)
-        self._last_start = (r, b, r_low, b_low, carried)
-        args = (*self._world, self.hint, *self._model, x, y, yaw, float(speed), float(steering), *self._last_start,
-                steer, target, ok, self._plan, *self._steps)
-        if self._decide is None:          # (every argument's type is the same at every check)
-            self._decide = direct(_decide, args)
-        applied, v, code, self.hint, full, r, b, r_low, b_low, h, h_low = self._decide(*args)
-        self._carried, self._headings = (r, b, r_low, b_low, True), (h, h_low)
-        # what is left of the applied action's check after this period (racing: the fallback
-        # of the next decision)
-        self._plan = (float(applied), float(v), self._periods - 1 if full else max(int(self._plan[2]) - 1, 0))
-        return Decision(float(applied), code != _SAFE, code >= _EMERGENCY, REASONS[code], float(v))
+            self._last_start = (r, b, r_low, b_low, carried)
+        else:
+            self._last_start = self._carried
+        args = (*self._fixed, self.hint, x, y, yaw, speed, steering, *self._last_start, steer, target, ok, self._plan)
+        if self._decide is None:
+            self._decide = self._compiled_decide()
+        applied, v, code, self.hint, self._carried, self._headings, self._plan = self._decide(*args)
+        return Decision(applied, code != _SAFE, code >= _EMERGENCY, REASONS[code], v)
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):

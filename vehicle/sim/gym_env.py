@@ -41,8 +41,8 @@ from vehicle.sim.top_view import TopView
 def steering_of(action, low: float, high: float) -> float:
     """The steering angle in an action (an array of one, or a number), clipped to
     [low, high]; NaN reads as straight on, as in the simulator."""
-    if type(action) is np.ndarray and action.shape == (1,):      # the usual case, in a fraction of a µs
-        steer = float(action[0])
+    if type(action) is np.ndarray and action.size == 1:      # the usual case, in a fraction of a µs
+        steer = float(action.item())
     else:
         steer = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
     return min(high, max(low, steer)) if steer == steer else 0.0

@@ -74,13 +74,13 @@ class SupervisedEnv(gymnasium.Wrapper):
     def step(self, action):
         if self._state is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
+        racing = self.supervisor.racing
         agent = steering_of(action, self._low, self._high)
-        if self.supervisor.racing:          # (steering, speed): the supervisor governs both
+        if racing:          # (steering, speed): the supervisor governs both
             agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
-        d = self.supervisor.check(pose=s["pose"], speed=s["speed"], steering=s["steering"], action=agent,
-                                  yaw_rate=s.get("yaw_rate"))
-        applied = np.array([d.action, d.speed] if self.supervisor.racing else [d.action])
+        d = self.supervisor.check(s["pose"], s["speed"], s["steering"], agent, s.get("yaw_rate"))
+        applied = np.array((d.action, d.speed) if racing else (d.action,))
         obs, reward, terminated, truncated, info = self.env.step(applied)
         if self.reward_mode == "supervised":
             reward = 0.0
@@ -93,9 +93,8 @@ class SupervisedEnv(gymnasium.Wrapper):
             self.interventions += 1
         self.collisions += bool(info["collision"])
         self._state = info
-        info = {**info, "agent_action": agent, "applied_action": (d.action, d.speed) if self.supervisor.racing
-                else d.action, "intervened": d.intervened,
-                "emergency": d.emergency, "reason": d.reason}
+        info = {**info, "agent_action": agent, "applied_action": (d.action, d.speed) if racing else d.action,
+                "intervened": d.intervened, "emergency": d.emergency, "reason": d.reason}
         return obs, float(reward), bool(terminated), bool(truncated), info
 
 
