@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -11,7 +12,7 @@ import pytest
 
 from shared.builtin_track import builtin_track, export_builtin
 from shared.track import load_track
-from shared.vehicle_model import YAW_RATE
+from shared.vehicle_model import X, Y, YAW, YAW_RATE
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
@@ -160,13 +161,31 @@ def test_pose_latency_reports_the_pose_of_that_many_physics_steps_ago():
         assert info["pose"] == truth[-2]
         assert info["yaw_rate"] == rates[-2], "the yaw rate is as old as the pose"
     assert max(map(abs, rates)) > 0.05, "the car turned"
-    # rounded to the nearest physics step: 0.034 s is 3 steps; on a straight at 2 m/s, 6 cm behind
-    assert SimConfig(pose_latency=0.034).pose_latency_steps == 3
+    # between physics steps the pose is interpolated: 0.034 s on a straight at 2 m/s is 6.8 cm behind
     car = SimCar(track, SimConfig(pose_latency=0.034))
     _, info = car.reset(seed=0, options={"pose": (0.0, 0.0, 0.0)})
     for _ in range(3):
         _, _, _, _, info = car.step(0.0)
-    assert info["true_pose"][0] - info["pose"][0] == pytest.approx(0.06, abs=1e-9)
+    assert info["true_pose"][0] - info["pose"][0] == pytest.approx(0.068, abs=1e-9)
+
+
+def test_a_latency_between_physics_steps_reports_the_pose_between_them():
+    """25 ms at 0.01 s steps: halfway between the poses 20 and 30 ms old (the heading and
+    the gyro's yaw rate too), not either of them."""
+    track = builtin_track()
+    late = SimCar(track, SimConfig(pose_latency=0.025, speed=1.0))
+    start = (0.0, 0.0, math.pi - 0.02)                       # turning left, on through +pi
+    late.reset(seed=0, options={"pose": start, "steering": 0.3})
+    trace = []
+    for _ in range(2):
+        late.step(0.3)
+        trace.extend(late._trace[:late.config.substeps].copy())
+    x, y, yaw = late.measured_pose()
+    a, b = trace[-4], trace[-3]                             # the true states 30 and 20 ms ago
+    assert (x, y) == pytest.approx(((a[X] + b[X]) / 2, (a[Y] + b[Y]) / 2), abs=1e-12)
+    assert math.remainder(b[YAW] - a[YAW], math.tau) > 0.005, "the car turns between the two"
+    assert math.remainder(yaw - a[YAW], math.tau) == pytest.approx(math.remainder(b[YAW] - a[YAW], math.tau) / 2)
+    assert late.measured_yaw_rate() == pytest.approx((a[YAW_RATE] + b[YAW_RATE]) / 2)
 
 
 @pytest.mark.parametrize("field, value", [

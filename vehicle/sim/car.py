@@ -46,7 +46,8 @@ class SimConfig:
     lidar_noise: float = 0.01     # m, Gaussian
     pose_noise: float = 0.0       # m, Gaussian on the reported position
     heading_noise: float = 0.0    # rad, Gaussian on the reported heading
-    pose_latency: float = 0.0     # s: the reported pose is the true one this long ago (whole physics steps)
+    pose_latency: float = 0.0     # s: the reported pose is the true one this long ago (between two physics
+                                  # steps: interpolated)
     yaw_rate_noise: float = 0.0   # rad/s, Gaussian on the reported yaw rate (a gyro's; as old as the pose)
     friction_scale: float = 1.0   # the car's mu relative to the model's
     max_steps: int = 0            # truncate an episode after this many steps (0: never)
@@ -72,8 +73,19 @@ class SimConfig:
 
     @property
     def pose_latency_steps(self) -> int:
-        """The pose latency in physics steps, rounded to the nearest."""
-        return int(round(self.pose_latency / self.physics_dt))
+        """The physics steps of true poses to keep for the latency: it rounded up."""
+        return math.ceil(self._latency_in_steps)
+
+    @property
+    def pose_latency_weight(self) -> float:
+        """The weight of the oldest pose kept, against the next one, in the reported pose: 1
+        for a latency of whole physics steps, 0.5 for 25 ms at 0.01 s steps."""
+        steps = self._latency_in_steps
+        return 1.0 if steps == math.ceil(steps) else steps - math.floor(steps)
+
+    @property
+    def _latency_in_steps(self) -> float:
+        return round(self.pose_latency / self.physics_dt, 9)      # (0.1 / 0.01 is 10, not 10.000000000000002)
 
 
 class SimCar:
@@ -176,9 +188,21 @@ class SimCar:
     def true_pose(self) -> tuple[float, float, float]:
         return float(self.state[X]), float(self.state[Y]), float(self.state[YAW])
 
+    def _late(self) -> np.ndarray:
+        """The true (x, y, yaw, yaw rate) `pose_latency` ago: the oldest pose kept, or for a
+        latency between physics steps, a blend of it and the next one."""
+        w = self.config.pose_latency_weight
+        old = self._poses[0]
+        if w == 1.0:
+            return old
+        new = self._poses[1]
+        turn = math.remainder(new[2] - old[2], math.tau)
+        return np.array([w * old[0] + (1 - w) * new[0], w * old[1] + (1 - w) * new[1], old[2] + (1 - w) * turn,
+                         w * old[3] + (1 - w) * new[3]])
+
     def measured_pose(self) -> tuple[float, float, float]:
         cfg = self.config
-        x, y, yaw = (float(v) for v in self._poses[0, :3]) if cfg.pose_latency_steps else self.true_pose()
+        x, y, yaw = (float(v) for v in self._late()[:3]) if cfg.pose_latency_steps else self.true_pose()
         if cfg.pose_noise > 0:
             x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
         if cfg.heading_noise > 0:
@@ -187,7 +211,7 @@ class SimCar:
 
     def measured_yaw_rate(self) -> float:
         cfg = self.config
-        r = float(self._poses[0, 3] if cfg.pose_latency_steps else self.state[YAW_RATE])
+        r = float(self._late()[3] if cfg.pose_latency_steps else self.state[YAW_RATE])
         return r + self.rng.normal(0, cfg.yaw_rate_noise) if cfg.yaw_rate_noise > 0 else r
 
     def _info(self, lap: bool, lap_time: float | None) -> dict:
