@@ -11,7 +11,8 @@ atomically on a timer, when the data stops and at the end, the one before kept
 any moment, or whose latest file is damaged, resumes without losing or repeating a
 transition: the cars' spools still hold the rest.  A restarted learner numbers its
 policies above any version a car reports running, so the cars, which refuse older
-versions, take its weights at once.
+versions, take its weights at once, and above every version it sent before
+(published_version, written before each is sent), so no number names two policies.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from typing import Callable
 import zenoh
 
 from learner.experience_receiver import ExperienceReceiver
-from learner.policy_publisher import PolicyPublisher
+from learner.policy_publisher import PolicyPublisher, read_record
 from learner.td3 import Checkpoint, TD3Config, load_checkpoint, previous_checkpoint, save_checkpoint
 from learner.trainer import Trainer
 from shared.errors import InputError
@@ -38,6 +39,7 @@ from shared.policy import POLICY_FILE, PolicyWeights, save_policy
 log = logging.getLogger("viable.learner")
 
 CHECKPOINT = "checkpoint.pt"
+PUBLISHED = "published_version"         # the newest version sent (policy_publisher.py)
 SENT_KEPT = 16          # published versions kept for `export`, beside the one a car reports running
 
 
@@ -81,6 +83,8 @@ class LearnerNode:
         self.checkpoint_problems: list[str] = []
         ckpt = self._resume(self.run_dir / CHECKPOINT)
         self.trainer = Trainer(config.td3, ckpt)
+        # weights sent after the checkpoint it resumed from keep their numbers: new ones go above
+        self.trainer.version = max(self.trainer.version, read_record(self.run_dir / PUBLISHED))
         receiver_state = ckpt.extra.get("receiver") if ckpt is not None else None
         if ckpt is not None:
             log.info("resumed from %s: version %d, %d transitions", self.resumed_from, self.trainer.version,
@@ -91,7 +95,7 @@ class LearnerNode:
         self._unacked = (receiver_state, self.trainer.stats.stored) if receiver_state is not None else None
         self._acked_stored = 0
         self._last_data = time.monotonic()
-        self.publisher = PolicyPublisher(session, fleet)
+        self.publisher = PolicyPublisher(session, fleet, record=self.run_dir / PUBLISHED)
         self._telemetry_rejections = Rejections("telemetry")
         self.tick = TickClock()
         self._due_since: float | None = None

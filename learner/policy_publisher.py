@@ -8,6 +8,11 @@ blocking publisher, so a slow link delays this thread only.  One put on
 `<root>/<fleet>/*/policy` reaches every car; the queryable on
 `<root>/<fleet>/*/policy/latest` answers with the newest encoded weights.  The learner's
 liveliness token `<root>/<fleet>/*/alive/learner` is declared while it runs.
+
+Given a `record` file, each version is written there (fsync'd) before it is sent, so a
+learner that dies after its last checkpoint and resumes can number its weights above
+every version it ever sent (`read_record`).  A record that cannot be written (a full
+disk) is counted and logged; the weights still go out.
 """
 
 from __future__ import annotations
@@ -16,9 +21,12 @@ import contextlib
 import logging
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 
+from shared.atomic import write_atomic
+from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import encode_policy
 from shared.policy import PolicyWeights
@@ -29,9 +37,24 @@ log = logging.getLogger("viable.policy")
 MSGPACK = zenoh.Encoding("application/msgpack")
 
 
+def read_record(path: Path) -> int:
+    """The newest version a `record` file says was sent (-1: there is none)."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return -1
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read the published version: {e}") from e
+    try:
+        return int(text.strip())
+    except ValueError:
+        raise InputError(path, f"not a policy version number: {text.strip()[:40]!r}") from None
+
+
 class PolicyPublisher:
-    def __init__(self, session: zenoh.Session, fleet: FleetKeys):
-        self.session, self.fleet = session, fleet
+    def __init__(self, session: zenoh.Session, fleet: FleetKeys, record: Path | None = None):
+        self.session, self.fleet, self.record = session, fleet, record
+        self.record_errors = 0
         self._pending: tuple[PolicyWeights, float] | None = None
         self._latest: bytes | None = None               # the newest encoded weights (for the queryable)
         self.latest_version = -1
@@ -72,6 +95,13 @@ class PolicyPublisher:
             if item is None:
                 continue
             weights, called_at = item
+            if self.record is not None:
+                try:
+                    write_atomic(self.record, f"{int(weights.version)}\n".encode())
+                except OSError as e:
+                    self.record_errors += 1
+                    log.warning("policy publisher: version %s sent unrecorded (%s): a learner resumed "
+                                "from an older checkpoint could number new weights the same", weights.version, e)
             try:
                 payload = encode_policy(weights, published_at=called_at)
                 self._latest, self.latest_version = payload, int(weights.version)
@@ -107,4 +137,4 @@ class PolicyPublisher:
 
     def stats(self) -> dict:
         return {"published": self.published, "superseded": self.superseded, "errors": self.errors,
-                "latest_version": self.latest_version}
+                "record_errors": self.record_errors, "latest_version": self.latest_version}

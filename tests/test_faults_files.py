@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -106,6 +107,70 @@ def test_learner_falls_back_to_the_previous_checkpoint(tmp_path):
     assert again.resumed_from == previous_checkpoint(tmp_path / CHECKPOINT).name and again.version == 7
     assert "sha256" in again.checkpoint_problems[0]
     assert (tmp_path / f"{CHECKPOINT}.corrupt").is_file()
+
+
+def test_a_resumed_learner_numbers_new_weights_above_every_version_it_sent(tmp_path):
+    """Weights sent after the last checkpoint keep their numbers: a learner that dies then
+    and resumes from that checkpoint must not give a number to two policies."""
+    import zenoh
+
+    from learner.learner_node import PUBLISHED, LearnerNode, LearnerNodeConfig
+    from learner.td3 import TD3Config
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config
+
+    cfg = LearnerNodeConfig(td3=TD3Config(hidden=(8, 8), buffer_size=64))
+    with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
+        node = LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
+        node.checkpoint()                                  # at version 0
+        node.publisher.start()
+        try:
+            for _ in range(3):                             # versions 1, 2, 3 go out after it
+                node._publish()
+                deadline = time.monotonic() + 10
+                while node.publisher.latest_version < node.version and time.monotonic() < deadline:
+                    time.sleep(0.01)
+        finally:
+            node.publisher.close()
+            node.receiver.close()
+        assert node.publisher.latest_version == 3 and (tmp_path / PUBLISHED).read_text() == "3\n"
+        again = LearnerNode(s, FleetKeys("t"), tmp_path, cfg)          # the learner died: resumed
+        again.receiver.close()
+    assert again.resumed_from == "checkpoint.pt"
+    assert again.trainer.publish().version == 4, "above every version sent, not the checkpoint's 0"
+
+
+def test_a_damaged_published_version_file_is_a_one_line_error_naming_it(tmp_path):
+    import zenoh
+
+    from learner.learner_node import PUBLISHED, LearnerNode, LearnerNodeConfig
+    from learner.td3 import TD3Config
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config
+
+    (tmp_path / PUBLISHED).write_text("seven\n")
+    cfg = LearnerNodeConfig(td3=TD3Config(hidden=(8, 8), buffer_size=64))
+    with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
+        with pytest.raises(InputError, match=f"{PUBLISHED}.*not a policy version number"):
+            LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
+
+
+def test_weights_go_out_when_their_version_cannot_be_recorded(tmp_path):
+    import zenoh
+
+    from learner.policy_publisher import PolicyPublisher
+    from learner.td3 import TD3, TD3Config
+    from shared.keys import FleetKeys
+    from shared.zenoh_session import make_config
+
+    weights = TD3(TD3Config(hidden=(8, 8), buffer_size=64)).policy_weights(5)
+    with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
+        with PolicyPublisher(s, FleetKeys("t"), record=tmp_path / "gone" / "published_version") as pub:
+            pub.publish(weights)
+            deadline = time.monotonic() + 10
+            while pub.latest_version < 5 and time.monotonic() < deadline:
+                time.sleep(0.01)
+    assert pub.latest_version == 5 and pub.published == 1 and pub.record_errors == 1
 
 
 def test_a_spooled_batch_damaged_on_disk_is_counted_lost_not_replayed(tmp_path):

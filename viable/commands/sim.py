@@ -42,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--friction-scale", type=positive_float, default=1.0, metavar="X",
                         help="the car's tyre friction relative to the model's (default: 1.0)")
     faults.add_argument("--pose-latency", type=float_arg(0, MAX_POSE_LATENCY, unit=" s"), default=0.0, metavar="S",
-                        help="the reported pose is the true one S seconds old, to the nearest 0.01 s physics step "
-                             f"(at most {MAX_POSE_LATENCY:g}; default: 0)")
+                        help="the reported pose (and gyro) is the true one S seconds old, interpolated between "
+                             f"0.01 s physics steps (at most {MAX_POSE_LATENCY:g}; default: 0)")
     faults.add_argument("--steer-delay", type=int_arg(0, MAX_STEER_DELAY, unit=" physics steps"), default=0,
                         metavar="N", help="physics steps (0.01 s) between a steering command and the servo "
                                           f"(the F1Tenth gym's: 2; at most {MAX_STEER_DELAY}; default: 0)")
