@@ -9,10 +9,12 @@ blocking publisher, so a slow link delays this thread only.  One put on
 `<root>/<fleet>/*/policy/latest` answers with the newest encoded weights.  The learner's
 liveliness token `<root>/<fleet>/*/alive/learner` is declared while it runs.
 
-Given a `record` file, each version is written there (fsync'd) before it is sent, so a
-learner that dies after its last checkpoint and resumes can number its weights above
-every version it ever sent (`read_record`).  A record that cannot be written (a full
-disk) is counted and logged; the weights still go out.
+Given a `record` file, the versions it sends are reserved there (fsync'd) before they go
+out, so a learner that dies after its last checkpoint and resumes can number its weights
+above every version it ever sent (`read_record`).  They are reserved `RESERVED` at a time,
+so one send in that many waits for the disk, not every one (a gap in the numbers is
+harmless: a car takes any newer version).  A record that cannot be written (a full disk)
+is counted and logged; the weights still go out.
 """
 
 from __future__ import annotations
@@ -35,10 +37,12 @@ from shared.presence import announce
 log = logging.getLogger("viable.policy")
 
 MSGPACK = zenoh.Encoding("application/msgpack")
+RESERVED = 64              # versions reserved in the record at a time
+_MAX_VERSION = 1 << 62     # (the telemetry's guard against a bogus version: learner_node.py)
 
 
 def read_record(path: Path) -> int:
-    """The newest version a `record` file says was sent (-1: there is none)."""
+    """The version a `record` file reserved: at or above every one sent (-1: there is none)."""
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -46,15 +50,19 @@ def read_record(path: Path) -> int:
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, f"cannot read the published version: {e}") from e
     try:
-        return int(text.strip())
+        version = int(text.strip())
     except ValueError:
         raise InputError(path, f"not a policy version number: {text.strip()[:40]!r}") from None
+    if not 0 <= version < _MAX_VERSION:
+        raise InputError(path, f"not a policy version number: {version} is out of range")
+    return version
 
 
 class PolicyPublisher:
     def __init__(self, session: zenoh.Session, fleet: FleetKeys, record: Path | None = None):
         self.session, self.fleet, self.record = session, fleet, record
         self.record_errors = 0
+        self._reserved = -1                             # the record holds this: versions up to it may go out
         self._pending: tuple[PolicyWeights, float] | None = None
         self._latest: bytes | None = None               # the newest encoded weights (for the queryable)
         self.latest_version = -1
@@ -95,9 +103,11 @@ class PolicyPublisher:
             if item is None:
                 continue
             weights, called_at = item
-            if self.record is not None:
+            if self.record is not None and weights.version > self._reserved:
                 try:
-                    write_atomic(self.record, f"{int(weights.version)}\n".encode())
+                    reserve = int(weights.version) + RESERVED
+                    write_atomic(self.record, f"{reserve}\n".encode())
+                    self._reserved = reserve
                 except OSError as e:
                     self.record_errors += 1
                     log.warning("policy publisher: version %s sent unrecorded (%s): a learner resumed "

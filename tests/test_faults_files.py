@@ -115,6 +115,7 @@ def test_a_resumed_learner_numbers_new_weights_above_every_version_it_sent(tmp_p
     import zenoh
 
     from learner.learner_node import PUBLISHED, LearnerNode, LearnerNodeConfig
+    from learner.policy_publisher import RESERVED
     from learner.td3 import TD3Config
     from shared.keys import FleetKeys
     from shared.zenoh_session import make_config
@@ -133,11 +134,12 @@ def test_a_resumed_learner_numbers_new_weights_above_every_version_it_sent(tmp_p
         finally:
             node.publisher.close()
             node.receiver.close()
-        assert node.publisher.latest_version == 3 and (tmp_path / PUBLISHED).read_text() == "3\n"
+        # reserved once, at the first send, for the next RESERVED: one wait for the disk, not three
+        assert node.publisher.latest_version == 3 and (tmp_path / PUBLISHED).read_text() == f"{1 + RESERVED}\n"
         again = LearnerNode(s, FleetKeys("t"), tmp_path, cfg)          # the learner died: resumed
         again.receiver.close()
     assert again.resumed_from == "checkpoint.pt"
-    assert again.trainer.publish().version == 4, "above every version sent, not the checkpoint's 0"
+    assert again.trainer.publish().version == 2 + RESERVED, "above every version sent, not the checkpoint's 0"
 
 
 def test_a_damaged_published_version_file_is_a_one_line_error_naming_it(tmp_path):
@@ -148,11 +150,12 @@ def test_a_damaged_published_version_file_is_a_one_line_error_naming_it(tmp_path
     from shared.keys import FleetKeys
     from shared.zenoh_session import make_config
 
-    (tmp_path / PUBLISHED).write_text("seven\n")
     cfg = LearnerNodeConfig(td3=TD3Config(hidden=(8, 8), buffer_size=64))
     with zenoh.open(make_config("peer", listen=[f"unixsock-stream/{tmp_path / 'z.sock'}"])) as s:
-        with pytest.raises(InputError, match=f"{PUBLISHED}.*not a policy version number"):
-            LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
+        for text in ("seven\n", f"{1 << 63}\n", "-3\n"):
+            (tmp_path / PUBLISHED).write_text(text)
+            with pytest.raises(InputError, match=f"{PUBLISHED}.*not a policy version number"):
+                LearnerNode(s, FleetKeys("t"), tmp_path, cfg)
 
 
 def test_weights_go_out_when_their_version_cannot_be_recorded(tmp_path):

@@ -80,6 +80,8 @@ def test_any_numbers_are_taken_as_floats_whatever_the_first_check_was_given(ring
     pose32 = tuple(np.float32(v) for v in (x, y, yaw))
     assert first.check(pose32, np.float32(2.0), np.float32(0.05), 0.1) == \
         as_floats.check(tuple(map(float, pose32)), 2.0, float(np.float32(0.05)), 0.1)
+    with pytest.raises(TypeError, match="NoneType"):          # not a number: float()'s own words
+        first.check((x, y, yaw), None, 0.0, 0.1)
 
 
 def test_an_unsafe_action_gets_pure_pursuit(ring):

@@ -200,5 +200,5 @@ def test_projection_finds_the_nearest_point_of_the_loop_from_a_hint_across_the_w
         assert everywhere[0] == pytest.approx((arc[nearest] + t[nearest] * (arc[nearest + 1] - arc[nearest])) % arc[n])
         for hint in (nearest, (nearest + PROJECT_WINDOW) % n, (nearest - PROJECT_WINDOW) % n):
             assert project(x, y, path, arc, hint, PROJECT_WINDOW) == everywhere, (i, hint)
-        far = (nearest + n // 2) % n                      # a window that misses it finds another point
-        assert project(x, y, path, arc, far, PROJECT_WINDOW)[1] != nearest
+        for far in ((nearest + n // 2) % n, (nearest + PROJECT_WINDOW + 1) % n, (nearest - PROJECT_WINDOW - 1) % n):
+            assert project(x, y, path, arc, far, PROJECT_WINDOW)[1] != nearest, "a window that misses it"

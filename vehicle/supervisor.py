@@ -534,7 +534,7 @@ class Supervisor:
         if carried and self.racing:
             # the heading the car reached tells which tyres it is on: the one model's yaw
             # rate and slip replace the other's when its heading was clearly nearer
-            miss, miss_low = (abs(math.remainder(yaw - h, math.tau)) for h in self._headings)
+            miss, miss_low = (abs(math.remainder(float(yaw) - h, math.tau)) for h in self._headings)
             if miss_low + _HEADING_MATCH < miss:
                 r, b = r_low, b_low
             elif miss + _HEADING_MATCH < miss_low:
@@ -550,7 +550,12 @@ class Supervisor:
         args = (*self._fixed, self.hint, x, y, yaw, speed, steering, *self._last_start, steer, target, ok, self._plan)
         if self._decide is None:
             self._decide = self._compiled_decide()
-        applied, v, code, self.hint, self._carried, self._headings, self._plan = self._decide(*args)
+        try:
+            out = self._decide(*args)
+        except TypeError:           # not numbers: float()'s own error names what was given
+            x, y, yaw, speed, steering = map(float, (x, y, yaw, speed, steering))
+            raise
+        applied, v, code, self.hint, self._carried, self._headings, self._plan = out
         return Decision(applied, code != _SAFE, code >= _EMERGENCY, REASONS[code], v)
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
