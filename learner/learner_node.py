@@ -12,7 +12,7 @@ any moment, or whose latest file is damaged, resumes without losing or repeating
 transition: the cars' spools still hold the rest.  A restarted learner numbers its
 policies above any version a car reports running, so the cars, which refuse older
 versions, take its weights at once, and above every version it sent before
-(published_version, written before each is sent), so no number names two policies.
+(published_version reserves them before they are sent), so no number names two policies.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from shared.policy import POLICY_FILE, PolicyWeights, save_policy
 log = logging.getLogger("viable.learner")
 
 CHECKPOINT = "checkpoint.pt"
-PUBLISHED = "published_version"         # the newest version sent (policy_publisher.py)
+PUBLISHED = "published_version"         # versions reserved, at or above every one sent (policy_publisher.py)
 SENT_KEPT = 16          # published versions kept for `export`, beside the one a car reports running
 
 

@@ -552,8 +552,9 @@ class Supervisor:
             self._decide = self._compiled_decide()
         try:
             out = self._decide(*args)
-        except TypeError:           # not numbers: float()'s own error names what was given
-            x, y, yaw, speed, steering = map(float, (x, y, yaw, speed, steering))
+        except TypeError:
+            for value in (x, y, yaw, speed, steering):
+                float(value)        # not a number: float()'s own error says what was given
             raise
         applied, v, code, self.hint, self._carried, self._headings, self._plan = out
         return Decision(applied, code != _SAFE, code >= _EMERGENCY, REASONS[code], v)

@@ -128,6 +128,7 @@ class SimCar:
         # true poses and yaw rates of the last pose_latency_steps + 1 physics steps, oldest
         # first (before the reset the car is taken to have been where it starts)
         self._poses = np.tile([x, y, yaw, 0.0], (self.config.pose_latency_steps + 1, 1)).astype(np.float64)
+        self._late = self._late_sample()
         self.steps = 0
         self.time = self._lap_start = 0.0
         self._hint = -1
@@ -151,6 +152,7 @@ class SimCar:
         if cfg.pose_latency_steps:
             ran = self._trace[:cfg.substeps if hit < 0 else hit + 1]
             self._poses = np.concatenate([self._poses, ran[:, [X, Y, YAW, YAW_RATE]]])[-len(self._poses):]
+            self._late = self._late_sample()
         self.steps += 1
         self.time += cfg.agent_dt
 
@@ -188,21 +190,22 @@ class SimCar:
     def true_pose(self) -> tuple[float, float, float]:
         return float(self.state[X]), float(self.state[Y]), float(self.state[YAW])
 
-    def _late(self) -> np.ndarray:
-        """The true (x, y, yaw, yaw rate) `pose_latency` ago: the oldest pose kept, or for a
-        latency between physics steps, a blend of it and the next one."""
+    def _late_sample(self) -> tuple[float, float, float, float]:
+        """The true (x, y, yaw, yaw rate) `pose_latency` ago, taken once each time the kept
+        poses move on: the oldest pose kept, or for a latency between physics steps, a
+        blend of it and the next one."""
         w = self.config.pose_latency_weight
         old = self._poses[0]
         if w == 1.0:
-            return old
+            return float(old[0]), float(old[1]), float(old[2]), float(old[3])
         new = self._poses[1]
         turn = math.remainder(new[2] - old[2], math.tau)
-        return np.array([w * old[0] + (1 - w) * new[0], w * old[1] + (1 - w) * new[1], old[2] + (1 - w) * turn,
-                         w * old[3] + (1 - w) * new[3]])
+        return (float(w * old[0] + (1 - w) * new[0]), float(w * old[1] + (1 - w) * new[1]),
+                float(old[2] + (1 - w) * turn), float(w * old[3] + (1 - w) * new[3]))
 
     def measured_pose(self) -> tuple[float, float, float]:
         cfg = self.config
-        x, y, yaw = (float(v) for v in self._late()[:3]) if cfg.pose_latency_steps else self.true_pose()
+        x, y, yaw = self._late[:3] if cfg.pose_latency_steps else self.true_pose()
         if cfg.pose_noise > 0:
             x, y = x + self.rng.normal(0, cfg.pose_noise), y + self.rng.normal(0, cfg.pose_noise)
         if cfg.heading_noise > 0:
@@ -211,7 +214,7 @@ class SimCar:
 
     def measured_yaw_rate(self) -> float:
         cfg = self.config
-        r = float(self._late()[3] if cfg.pose_latency_steps else self.state[YAW_RATE])
+        r = self._late[3] if cfg.pose_latency_steps else float(self.state[YAW_RATE])
         return r + self.rng.normal(0, cfg.yaw_rate_noise) if cfg.yaw_rate_noise > 0 else r
 
     def _info(self, lap: bool, lap_time: float | None) -> dict:

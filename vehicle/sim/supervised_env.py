@@ -80,8 +80,8 @@ class SupervisedEnv(gymnasium.Wrapper):
             agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
         d = self.supervisor.check(s["pose"], s["speed"], s["steering"], agent, s.get("yaw_rate"))
-        applied = np.array((d.action, d.speed) if racing else (d.action,))
-        obs, reward, terminated, truncated, info = self.env.step(applied)
+        applied = (d.action, d.speed) if racing else (d.action,)
+        obs, reward, terminated, truncated, info = self.env.step(np.array(applied))
         if self.reward_mode == "supervised":
             reward = 0.0
         elif self.reward_mode == "racing":
@@ -93,7 +93,7 @@ class SupervisedEnv(gymnasium.Wrapper):
             self.interventions += 1
         self.collisions += bool(info["collision"])
         self._state = info
-        info = {**info, "agent_action": agent, "applied_action": (d.action, d.speed) if racing else d.action,
+        info = {**info, "agent_action": agent, "applied_action": applied if racing else d.action,
                 "intervened": d.intervened, "emergency": d.emergency, "reason": d.reason}
         return obs, float(reward), bool(terminated), bool(truncated), info
 
