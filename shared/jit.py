@@ -97,10 +97,14 @@ def jit(fn=None, **options):
     return compile_ if fn is None else compile_(fn)
 
 
-def direct(dispatcher, args):
+def direct(dispatcher, args, constant=()):
     """`dispatcher`'s compiled function for the types of `args`, to call without numba's
     dispatch (which types every argument at every call: a microsecond for thirty of
-    them).  Only for arguments whose types never change between calls."""
+    them).  Only for arguments whose types never change between calls.  The arguments
+    at the indices in `constant` (ints and bools) are compiled in as the values given,
+    and must be given the same at every call: the loops they bound and the branches they
+    choose are then fixed at compile time."""
     if not hasattr(dispatcher, "compile"):          # NUMBA_DISABLE_JIT=1: a plain function
         return dispatcher
-    return dispatcher.compile(tuple(map(dispatcher.typeof_pyval, args)))
+    return dispatcher.compile(tuple(numba.types.literal(a) if i in constant else dispatcher.typeof_pyval(a)
+                                    for i, a in enumerate(args)))

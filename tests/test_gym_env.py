@@ -140,6 +140,25 @@ def test_an_intervention_is_the_agents_outcome_and_the_car_drives_on_without_a_t
     assert np.hypot(info3["true_pose"][0] - where[0], info3["true_pose"][1] - where[1]) < 0.25   # one 0.1 s step
 
 
+def test_actions_out_of_range_or_broken_drive_what_info_says(track):
+    """An action the supervisor lets through goes to the car as the agent gave it: out of
+    range, NaN or float64, the car drives what `applied_action` says, as the bare env
+    given those does."""
+    env = gymnasium.make(SUPERVISED, map=track)
+    env.reset(seed=0)
+    actions = [np.array([a]) for a in (5.0, -7.0, np.nan, 0.05, -0.02)] * 6
+    applied, poses = [], []
+    for a in actions:
+        info = env.step(a.astype(np.float32) if np.isfinite(a[0]) and abs(a[0]) < 1 else a)[4]
+        applied.append(info["applied_action"])
+        poses.append(info["true_pose"])
+        assert not info["collision"]
+    assert any(abs(a) == pytest.approx(0.4) for a in applied)          # clipped, let through
+    bare = gymnasium.make(BARE, map=track)
+    bare.reset(seed=0)
+    assert [bare.step(np.array([a]))[4]["true_pose"] for a in applied] == poses
+
+
 def test_a_seeded_reset_or_a_pose_starts_over(track):
     env = gymnasium.make(SUPERVISED, map=track)
     _, info = env.reset(seed=0)

@@ -65,6 +65,54 @@ def test_a_supervisor_that_has_checked_pickles_and_its_copy_decides_the_same(rin
         assert copy_.check(pose, 2.0, 0.1, action) == sup.check(pose, 2.0, 0.1, action)
 
 
+def test_a_copy_checks_on_its_own(ring):
+    """copy.copy of a supervisor (a what-if check) leaves the original's memory of its
+    last decision as it was: its next decision is the one it would have made."""
+    track, kernel = ring
+    pose = _on_ring(0.0, 2.3)
+    sup, untouched = Supervisor(kernel, track), Supervisor(kernel, track)
+    for s in (sup, untouched):
+        s.check(pose, 2.0, 0.1, 0.1)
+    what_if = copy.copy(sup)
+    what_if.reset()
+    what_if.check(_on_ring(1.0, 2.6), 2.0, -0.3, 0.4)
+    assert sup._last_start == untouched._last_start and sup.hint == untouched.hint
+    near = _on_ring(0.05, 2.31)
+    assert sup.check(near, 2.0, 0.1, -0.4) == untouched.check(near, 2.0, 0.1, -0.4)
+    assert sup._last_start == untouched._last_start
+
+
+def test_the_fixed_arrays_come_back_as_they_went(ring):
+    """`_decide`'s fixed arrays travel packed in two buffers: unpacked, each is the array it
+    was, in value, dtype and shape (a fixed-speed kernel and a racing one, whose route has
+    a speed profile and whose kernel has several speed levels)."""
+    from shared.track import load_track
+    from tests.conftest import SMALL_RACE, map_yaml
+    from vehicle.supervisor import _packed, _unpacked
+
+    track = load_track(map_yaml("f1_aut"))
+    race = Supervisor(build_kernel(track, SMALL_RACE), track)
+    for sup in (Supervisor(*reversed(ring)), race):
+        arrays = (sup.kernel.lut, *sup._route[:3], sup._p, sup._p_low, sup._modes, sup._speeds)
+        lut, *rest = _unpacked(*_packed(sup.kernel.lut, sup._route, sup._p, sup._p_low, sup._modes, sup._speeds))
+        for got, want in zip((*lut, *rest), (*arrays[0], *arrays[1:]), strict=True):
+            assert got.dtype == want.dtype and got.shape == want.shape
+            np.testing.assert_array_equal(got, want)
+    assert race._route[2].size > 0 and race.kernel.lut[4].shape[0] > 1
+
+
+def test_the_heading_miss_is_math_remainders(ring):
+    """The compiled heading match wraps an angle as math.remainder(a, tau) does, exactly
+    (numba has no math.remainder), ties and the far side of several turns included."""
+    from vehicle.supervisor import _angle_off
+
+    rng = np.random.default_rng(0)
+    values = [*rng.uniform(-20, 20, 2000), *rng.uniform(-1e4, 1e4, 500), 0.0, -0.0, 1e-300]
+    values += [k * math.pi for k in range(-9, 10)] + [math.nextafter(k * math.pi, 0) for k in range(-9, 10)]
+    for a in values:
+        assert _angle_off(a) == abs(math.remainder(a, math.tau)), a
+
+
 def test_any_numbers_are_taken_as_floats_whatever_the_first_check_was_given(ring):
     """The compiled decision is built once, at the first check: ints or float32s given
     there must not make it read the floats of later checks as ints."""

@@ -92,7 +92,28 @@ class Decision(NamedTuple):        # (a named tuple: built on every check, and a
 
 
 REASONS = ("safe", "pure-pursuit", "mode", "emergency", "no-safe-mode")
+_decision = tuple.__new__           # a Decision from its tuple, without the named tuple's Python-level __new__
 _SAFE, _PURE_PURSUIT, _MODE, _EMERGENCY, _NO_SAFE_MODE = range(5)
+
+# What one decision leaves for the next, in the supervisor's `memory` (float64): the
+# fallback's place on its path; each model's (yaw rate, slip) one period on and whether
+# they are carried; the same as this decision started from; each model's expected
+# heading; the plan (the applied steering and speed, periods of its check still ahead).
+_HINT, _CARRIED, _STARTED, _HEADINGS, _PLAN = 0, 1, 6, 11, 13
+_MEMORY_SIZE = 16
+_NO_GYRO = math.nan
+
+
+@jit
+def _angle_off(a):
+    """|a| wrapped to [0, pi]: math.remainder(a, tau)'s size, which numba lacks (exact
+    as it is: fmod and one subtraction of tau from a number within tau of it)."""
+    r = np.fmod(a, math.tau)
+    if r > math.pi:
+        r -= math.tau
+    elif r < -math.pi:
+        r += math.tau
+    return abs(r)
 
 
 @jit
@@ -146,7 +167,10 @@ def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
     return contains(lut, t[X], t[Y], t[YAW], t[STEER], t[SPEED])
 
 
-@jit
+# `_safe_under`, `_safety`, `_safe` and `_choose` are inlined into `_decide` (compiled
+# longer, once): a call passes some twenty arrays, and numba counts a reference to each
+# on the way in and out, atomically, which was a fifth of a 2 m/s check
+@jit(inline="always")
 def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep,
                 first, max_slip=np.inf):
     """Holding (steering `target`, `speed`) for `periods` periods, is the car safe: in the
@@ -173,7 +197,7 @@ def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, 
     return True
 
 
-@jit
+@jit(inline="always")
 def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep,
             first, first_low, max_slip=np.inf):
     """`_safe_under` by the model from `state`, and, racing, by the model with less grip
@@ -190,7 +214,7 @@ def _safety(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt
     return _SAFE_MODEL
 
 
-@jit
+@jit(inline="always")
 def _safe(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, n, periods, integrator, sweep, first,
           first_low, max_slip=np.inf):
     """Safe on both tyres (`_safety`)."""
@@ -229,7 +253,7 @@ def _fallback(x, y, yaw, speed, route, hint, p):
     return steer, profile_speed(arc, profile, s, speed, lead), hint
 
 
-@jit
+@jit(inline="always")
 def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, state_low,
             action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first,
             first_low):
@@ -330,16 +354,71 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
 
 
+# numba unboxes every array argument at every call (~40 ns and a heap block apiece), and
+# `_decide` has fifteen that never change: they travel as three, the kernel's bitset as it
+# is and the others, 8-byte numbers all, end to end in one float64 and one int64 array,
+# the ints led by where each array starts and the kernel's speed level count
+_FLOATS, _INTS = 9, 3
+_LAYOUT = _FLOATS + _INTS + 3
+
+
+def _packed(lut, route, p, p_low, modes, speeds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ints, floats, the kernel's bitset): what `_unpacked` takes apart again."""
+    words, rank, safe, geom, substates, levels = lut
+    floats = (geom, levels, route[0], route[1], route[2], p, p_low, modes, speeds)
+    ints = (words.view(np.int64), rank, substates)
+    starts = np.cumsum([0] + [a.size for a in floats])
+    int_starts = _LAYOUT + np.cumsum([0] + [a.size for a in ints])
+    head = np.concatenate([starts, int_starts, [substates.shape[0]]])
+    return (np.concatenate([head, *(a.ravel() for a in ints)]).astype(np.int64),
+            np.concatenate([a.ravel() for a in floats]).astype(np.float64), safe)
+
+
+@jit(inline="always")
+def _unpacked(ints, floats, safe):
+    """The kernel's lookup table, the fallback route's path, arc and profile, the two
+    models' parameters, the modes and the speeds, from `_packed`'s arrays (views)."""
+    f, i, rows = ints[:_FLOATS + 1], ints[_FLOATS + 1:_LAYOUT - 1], ints[_LAYOUT - 1]
+    substates = ints[i[2]:i[3]].reshape((rows, (i[3] - i[2]) // rows))
+    lut = (ints[i[0]:i[1]].view(np.uint64), ints[i[1]:i[2]], safe, floats[f[0]:f[1]], substates, floats[f[1]:f[2]])
+    path = floats[f[2]:f[3]].reshape(((f[3] - f[2]) // 2, 2))
+    return (lut, path, floats[f[3]:f[4]], floats[f[4]:f[5]], floats[f[5]:f[6]], floats[f[6]:f[7]],
+            floats[f[7]:f[8]], floats[f[8]:f[9]])
+
+
 @jit
-def _decide(lut, dist, res, frame, route, p, p_low, modes, speeds, steer_per_speed, brake, dt, n, periods, integrator,
-            sweep, recovery_periods, hint, x, y, yaw, speed, steer, yaw_rate, slip, yaw_rate_low, slip_low, carried,
-            action, speed_target, agent_ok, plan):
-    """One whole decision (the arguments the same at every check first): the model states
-    now (the model's and, racing, the low-grip model's), the choice, and what the next
-    decision carries from it.  Returns (applied steering, speed target, reason code, hint,
-    (yaw rate, slip, low-grip yaw rate, low-grip slip, True): what each model expects one
-    period later, (heading, low-grip heading): the same, and the plan: (applied steering,
-    speed target, periods of its check still ahead after this one))."""
+def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake, dt, n, periods, integrator, sweep,
+            recovery_periods, memory, x, y, yaw, speed, steer, gyro, action, speed_target, agent_ok):
+    """One whole decision (the arguments the same at every check first, `memory` last of
+    them; `gains` the fallback route's lookahead, gain, lead and fixed speed): the model
+    states now (the model's and, racing, the low-grip model's), the choice, and, into
+    `memory`, what the next decision carries from it.  Returns (applied steering, speed
+    target, reason code)."""
+    lut, path, arc, profile, p, p_low, modes, speeds = _unpacked(ints, floats, safe)
+    route = (path, arc, profile) + gains
+    # A localiser reports pose, speed and steering but not slip, and not always the yaw
+    # rate: those come from the last decision's prediction, each model's from its own
+    # (exact when the car is that model), or, after a reset, the values of steady cornering.
+    yaw_rate, slip = memory[_CARRIED], memory[_CARRIED + 1]
+    yaw_rate_low, slip_low = memory[_CARRIED + 2], memory[_CARRIED + 3]
+    carried = memory[_CARRIED + 4] != 0.0
+    if carried and sweep:
+        # the heading the car reached tells which tyres it is on: the one model's yaw
+        # rate and slip replace the other's when its heading was clearly nearer
+        miss, miss_low = _angle_off(yaw - memory[_HEADINGS]), _angle_off(yaw - memory[_HEADINGS + 1])
+        if miss_low + _HEADING_MATCH < miss:
+            yaw_rate, slip = yaw_rate_low, slip_low
+        elif miss + _HEADING_MATCH < miss_low:
+            yaw_rate_low, slip_low = yaw_rate, slip
+        # a measured yaw rate (a gyro) replaces both predictions of it: a car sliding at
+        # its limit turns in ways neither model's open-loop prediction keeps up with
+        # (docs/safety.md, "At racing speed"); at 2 m/s the prediction is kept, exact enough
+        if np.isfinite(gyro):
+            yaw_rate = yaw_rate_low = gyro
+    memory[_STARTED], memory[_STARTED + 1], memory[_STARTED + 2] = yaw_rate, slip, yaw_rate_low
+    memory[_STARTED + 3], memory[_STARTED + 4] = slip_low, memory[_CARRIED + 4]
+    plan = (memory[_PLAN], memory[_PLAN + 1], memory[_PLAN + 2])
+    hint = int(memory[_HINT])
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     state_low = _start_state(p_low, x, y, yaw, speed, steer, yaw_rate_low, slip_low, carried) if sweep else state
     hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
@@ -350,9 +429,13 @@ def _decide(lut, dist, res, frame, route, p, p_low, modes, speeds, steer_per_spe
                                            plan, dt, n, periods, integrator, sweep, recovery_periods, first, first_low)
     # what is left of the applied action's check after this period (racing: the fallback
     # of the next decision)
-    left = periods - 1 if full else max(plan[2] - 1, 0)
-    return (applied, v, code, hint, (first[YAW_RATE], first[SLIP], first_low[YAW_RATE], first_low[SLIP], True),
-            (first[YAW], first_low[YAW]), (applied, v, left))
+    memory[_HINT] = hint
+    memory[_CARRIED], memory[_CARRIED + 1] = first[YAW_RATE], first[SLIP]
+    memory[_CARRIED + 2], memory[_CARRIED + 3], memory[_CARRIED + 4] = first_low[YAW_RATE], first_low[SLIP], 1.0
+    memory[_HEADINGS], memory[_HEADINGS + 1] = first[YAW], first_low[YAW]
+    memory[_PLAN], memory[_PLAN + 1] = applied, v
+    memory[_PLAN + 2] = periods - 1 if full else max(plan[2] - 1.0, 0.0)
+    return applied, v, code
 
 
 @jit
@@ -460,26 +543,53 @@ class Supervisor:
             if race is not None:
                 path, arc, profile = race
                 self._route = (path, arc, np.minimum(profile, levels[-1]), RACE_LOOKAHEAD, RACE_GAIN, RACE_LEAD, 0.0)
-        # `_decide`'s arguments that are the same at every check, gathered once, and the
-        # compiled `_decide` called directly: looking them up one by one and numba's
-        # dispatch were a fifth of a 2 m/s check
+        # `_decide`'s arguments that are the same at every check, gathered (and its arrays
+        # packed) once, and the compiled `_decide` called directly: looking them up one by
+        # one and numba's dispatch were a fifth of a 2 m/s check
         self._decide = None
-        self._fixed = (kernel.lut, self._dist, track.resolution, self._frame, self._route, self._p, self._p_low,
-                       self._modes, self._speeds, self._steer_per_speed, self._brake, config.physics_dt, self._n,
-                       self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
+        self._memory = np.zeros(_MEMORY_SIZE)         # what each decision leaves the next (`_decide`)
+        self._fixed = (*_packed(kernel.lut, self._route, self._p, self._p_low, self._modes, self._speeds),
+                       self._dist, track.resolution, self._frame, self._route[3:], self._steer_per_speed,
+                       self._brake, config.physics_dt, self._n, self._periods, self._integrator, self.racing,
+                       _RECOVERY_PERIODS)
         self.reset()
 
     def _compiled_decide(self):
         """`_decide` compiled for the types its arguments have at every check: the car's
         numbers (pose, speed, steering, action) as floats, so that numba takes any number
         given for one as float() would."""
-        return direct(_decide, (*self._fixed, self.hint, 0.0, 0.0, 0.0, 0.0, 0.0, *self._last_start, 0.0, 0.0, True,
-                                self._plan))
+        return direct(_decide, (*self._fixed, self._memory, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True),
+                      constant=range(10, 15))
 
     def __getstate__(self) -> dict:
         """Pickled without the compiled decision (a process's own code): the copy compiles
         it again, or loads it from the cache, at its first check."""
         return {**self.__dict__, "_decide": None}
+
+    def __copy__(self) -> "Supervisor":
+        """A copy that checks on its own from here (what-if checks): its own memory of the
+        last decision, the rest shared."""
+        twin = object.__new__(type(self))
+        twin.__dict__.update(self.__dict__)
+        twin._memory = self._memory.copy()
+        return twin
+
+    @property
+    def hint(self) -> int:
+        """The fallback's place on its path (a segment index; -1: not known, search it all)."""
+        return int(self._memory[_HINT])
+
+    @hint.setter
+    def hint(self, value: int) -> None:
+        self._memory[_HINT] = int(value)
+
+    @property
+    def _last_start(self) -> tuple[float, float, float, float, bool]:
+        """The yaw rate and slip the last check started from (the model's, the low-grip
+        model's) and whether they were carried from the decision before (else steady
+        cornering)."""
+        m = self._memory[_STARTED:_STARTED + 5].tolist()
+        return m[0], m[1], m[2], m[3], m[4] != 0.0
 
     @property
     def speed(self) -> float:
@@ -496,12 +606,13 @@ class Supervisor:
         """Forget where the car was: the fallback's place on its path, the yaw rate and slip
         each model carried from the last decision and the headings they expected (or start
         the next decision of both models from `yaw_rate_slip`, to replay a recorded one)."""
-        self.hint = -1
-        self._carried = ((0.0, 0.0, 0.0, 0.0, False) if yaw_rate_slip is None
-                         else (*map(float, yaw_rate_slip), *map(float, yaw_rate_slip), True))
-        self._last_start = self._carried
-        self._headings = (0.0, 0.0)         # the heading each model expects at the next check
-        self._plan = (0.0, 0.0, 0)          # the last decision's (steering, speed), if it was checked safe
+        m = self._memory
+        m[:] = 0.0                  # (headings and the plan too: no action checked yet)
+        m[_HINT] = -1
+        if yaw_rate_slip is not None:
+            r, b = map(float, yaw_rate_slip)
+            m[_CARRIED:_CARRIED + 5] = r, b, r, b, 1.0
+        m[_STARTED:_STARTED + 5] = m[_CARRIED:_CARRIED + 5]
 
     def _targets(self, action, speed: float) -> tuple[float, float, bool]:
         """(steering, speed target, usable) of an action: a fixed-speed kernel drives its
@@ -527,37 +638,17 @@ class Supervisor:
             steer, target, ok = (action if math.isfinite(action) else 0.0), self._lowest_speed, True
         else:
             steer, target, ok = self._targets(action, float(speed))
-        # A localiser reports pose, speed and steering but not slip, and not always the yaw
-        # rate: those come from the last decision's prediction, each model's from its own
-        # (exact when the car is that model), or, after a reset, the values of steady cornering.
-        r, b, r_low, b_low, carried = self._carried
-        if carried and self.racing:
-            # the heading the car reached tells which tyres it is on: the one model's yaw
-            # rate and slip replace the other's when its heading was clearly nearer
-            miss, miss_low = (abs(math.remainder(float(yaw) - h, math.tau)) for h in self._headings)
-            if miss_low + _HEADING_MATCH < miss:
-                r, b = r_low, b_low
-            elif miss + _HEADING_MATCH < miss_low:
-                r_low, b_low = r, b
-            # a measured yaw rate (a gyro) replaces both predictions of it: a car sliding at
-            # its limit turns in ways neither model's open-loop prediction keeps up with
-            # (docs/safety.md, "At racing speed"); at 2 m/s the prediction is kept, exact enough
-            if yaw_rate is not None and math.isfinite(yaw_rate):
-                r = r_low = float(yaw_rate)
-            self._last_start = (r, b, r_low, b_low, carried)
-        else:
-            self._last_start = self._carried
-        args = (*self._fixed, self.hint, x, y, yaw, speed, steering, *self._last_start, steer, target, ok, self._plan)
         if self._decide is None:
             self._decide = self._compiled_decide()
+        gyro = _NO_GYRO if yaw_rate is None else yaw_rate
         try:
-            out = self._decide(*args)
+            applied, v, code = self._decide(*self._fixed, self._memory, x, y, yaw, speed, steering, gyro, steer,
+                                            target, ok)
         except TypeError:
-            for value in (x, y, yaw, speed, steering):
+            for value in (x, y, yaw, speed, steering, gyro):
                 float(value)        # not a number: float()'s own error says what was given
             raise
-        applied, v, code, self.hint, self._carried, self._headings, self._plan = out
-        return Decision(applied, code != _SAFE, code >= _EMERGENCY, REASONS[code], v)
+        return _decision(Decision, (applied, code != _SAFE, code >= _EMERGENCY, REASONS[code], v))
 
     def accepts(self, pose: tuple[float, float, float], speed: float, steering: float, actions,
                 yaw_offsets=None):

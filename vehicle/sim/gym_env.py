@@ -41,11 +41,13 @@ from vehicle.sim.top_view import TopView
 def steering_of(action, low: float, high: float) -> float:
     """The steering angle in an action (an array of one, or a number), clipped to
     [low, high]; NaN reads as straight on, as in the simulator."""
-    if type(action) is np.ndarray and action.size == 1:      # the usual case, in a fraction of a µs
-        steer = float(action.item())
+    if type(action) is np.ndarray and action.size == 1:      # the usual case, in a tenth of a µs
+        steer = action.item()
     else:
         steer = float(np.asarray(action, dtype=np.float64).reshape(-1)[0])
-    return min(high, max(low, steer)) if steer == steer else 0.0
+    if steer != steer:
+        return 0.0
+    return low if steer < low else (high if steer > high else float(steer))
 
 
 class F1TenthEnv(gymnasium.Env):

@@ -72,29 +72,34 @@ class SupervisedEnv(gymnasium.Wrapper):
         return obs, info
 
     def step(self, action):
-        if self._state is None:
-            raise gymnasium.error.ResetNeeded("call reset() before step()")
-        racing = self.supervisor.racing
-        agent = steering_of(action, self._low, self._high)
-        if racing:          # (steering, speed): the supervisor governs both
-            agent = (agent, self.env.unwrapped.speed_of(action))
         s = self._state
-        d = self.supervisor.check(s["pose"], s["speed"], s["steering"], agent, s.get("yaw_rate"))
-        applied = (d.action, d.speed) if racing else (d.action,)
-        obs, reward, terminated, truncated, info = self.env.step(np.array(applied))
+        if s is None:
+            raise gymnasium.error.ResetNeeded("call reset() before step()")
+        supervisor = self.supervisor
+        agent = steering_of(action, self._low, self._high)
+        if supervisor.racing:       # (steering, speed): the supervisor governs both
+            agent = (agent, self.env.unwrapped.speed_of(action))
+        gyro = s.get("yaw_rate") if supervisor.racing else None       # (a fixed-speed check keeps its own)
+        steer, intervened, emergency, reason, speed = supervisor.check(s["pose"], s["speed"], s["steering"], agent,
+                                                                       gyro)
+        applied = (steer, speed) if supervisor.racing else steer
+        # an action let through goes on as the agent gave it (the env reads it as the supervisor did)
+        obs, reward, terminated, truncated, info = self.env.step(
+            np.array(applied if supervisor.racing else (steer,)) if intervened else action)
+        collision = info["collision"]
         if self.reward_mode == "supervised":
             reward = 0.0
         elif self.reward_mode == "racing":
             reward = info["progress_m"] - s["progress_m"]
-        if info["collision"]:                    # (the supervisor's model is not the car: rare, not never)
+        if collision:               # (the supervisor's model is not the car: rare, not never)
             reward = -1.0
-        if d.intervened:
+            self.collisions += 1
+        if intervened:
             reward, terminated = self.intervention_reward, True
             self.interventions += 1
-        self.collisions += bool(info["collision"])
         self._state = info
-        info = {**info, "agent_action": agent, "applied_action": applied if racing else d.action,
-                "intervened": d.intervened, "emergency": d.emergency, "reason": d.reason}
+        info = dict(info, agent_action=agent, applied_action=applied, intervened=intervened, emergency=emergency,
+                    reason=reason)
         return obs, float(reward), bool(terminated), bool(truncated), info
 
 
