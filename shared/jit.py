@@ -101,9 +101,9 @@ def direct(dispatcher, args, constant=()):
     """`dispatcher`'s compiled function for the types of `args`, to call without numba's
     dispatch (which types every argument at every call: a microsecond for thirty of
     them).  Only for arguments whose types never change between calls.  The arguments
-    at the indices in `constant` (ints and bools) are compiled in as the values given,
-    and must be given the same at every call: the loops they bound and the branches they
-    choose are then fixed at compile time."""
+    at the indices in `constant` (ints and bools) are compiled in as the values given:
+    the loops they bound and the branches they choose are fixed at compile time, and a
+    later call's values for them are not read (give the same ones every time)."""
     if not hasattr(dispatcher, "compile"):          # NUMBA_DISABLE_JIT=1: a plain function
         return dispatcher
     return dispatcher.compile(tuple(numba.types.literal(a) if i in constant else dispatcher.typeof_pyval(a)

@@ -130,6 +130,11 @@ def test_any_numbers_are_taken_as_floats_whatever_the_first_check_was_given(ring
         as_floats.check(tuple(map(float, pose32)), 2.0, float(np.float32(0.05)), 0.1)
     with pytest.raises(TypeError, match="NoneType"):          # not a number: float()'s own words
         first.check((x, y, yaw), None, 0.0, 0.1)
+    for bad in ((x, y, math.inf), (math.nan, y, yaw)):       # a pose no localiser gives is refused, not decided on
+        with pytest.raises(ValueError, match="finite"):
+            first.check(bad, 2.0, 0.0, 0.1)
+    with pytest.raises(ValueError, match="finite"):
+        first.check((x, y, yaw), 2.0, math.nan, 0.1)
 
 
 def test_an_unsafe_action_gets_pure_pursuit(ring):

@@ -169,7 +169,7 @@ def _in_kernel(lut, dist, res, frame, s, target, p, dt, n, integrator, sweep):
 
 # `_safe_under`, `_safety`, `_safe` and `_choose` are inlined into `_decide` (compiled
 # longer, once): a call passes some twenty arrays, and numba counts a reference to each
-# on the way in and out, atomically, which was a fifth of a 2 m/s check
+# on the way in and out, atomically, which was a quarter of the compiled call's time
 @jit(inline="always")
 def _safe_under(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep,
                 first, max_slip=np.inf):
@@ -355,9 +355,10 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
 
 
 # numba unboxes every array argument at every call (~40 ns and a heap block apiece), and
-# `_decide` has fifteen that never change: they travel as three, the kernel's bitset as it
-# is and the others, 8-byte numbers all, end to end in one float64 and one int64 array,
-# the ints led by where each array starts and the kernel's speed level count
+# `_decide` has fourteen that never change: they travel as four, the kernel's bitset and
+# the distance map as they are and the others, 8-byte numbers all, end to end in one
+# float64 and one int64 array, the ints led by where each array starts and the kernel's
+# speed level count
 _FLOATS, _INTS = 9, 3
 _LAYOUT = _FLOATS + _INTS + 3
 
@@ -366,7 +367,9 @@ def _packed(lut, route, p, p_low, modes, speeds) -> tuple[np.ndarray, np.ndarray
     """(ints, floats, the kernel's bitset): what `_unpacked` takes apart again."""
     words, rank, safe, geom, substates, levels = lut
     floats = (geom, levels, route[0], route[1], route[2], p, p_low, modes, speeds)
-    ints = (words.view(np.int64), rank, substates)
+    # (the bitmask words as their bits; the rest converted, so that nothing promotes the
+    # buffer to floats)
+    ints = (words.view(np.int64), rank.astype(np.int64), substates.astype(np.int64))
     starts = np.cumsum([0] + [a.size for a in floats])
     int_starts = _LAYOUT + np.cumsum([0] + [a.size for a in ints])
     head = np.concatenate([starts, int_starts, [substates.shape[0]]])
@@ -394,6 +397,8 @@ def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake,
     states now (the model's and, racing, the low-grip model's), the choice, and, into
     `memory`, what the next decision carries from it.  Returns (applied steering, speed
     target, reason code)."""
+    if not np.isfinite(x + y + yaw + speed + steer):
+        raise ValueError("check: the pose, speed and steering angle must be finite numbers")
     lut, path, arc, profile, p, p_low, modes, speeds = _unpacked(ints, floats, safe)
     route = (path, arc, profile) + gains
     # A localiser reports pose, speed and steering but not slip, and not always the yaw
@@ -556,8 +561,8 @@ class Supervisor:
 
     def _compiled_decide(self):
         """`_decide` compiled for the types its arguments have at every check: the car's
-        numbers (pose, speed, steering, action) as floats, so that numba takes any number
-        given for one as float() would."""
+        numbers (pose, speed, steering, gyro, action) as floats, so that numba takes any
+        number given for one as float() would."""
         return direct(_decide, (*self._fixed, self._memory, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True),
                       constant=range(10, 15))
 
