@@ -3,6 +3,8 @@
 Built kernels are cached by the map's content (occupancy grid and centerline), the
 kernel parameters and the vehicle model's revision, under $VIABLE_CACHE (default
 ~/.cache/viable/kernels), so a second run on the same map starts at once.  Kernels are never written into the repository.
+A cache that cannot be written (a full or read-only disk) costs only the next run's
+build: the kernel just built is used all the same, with one line on stderr saying so.
 The car's commands (a simulated car without a kernel file) and the learner's use it
 alike; `vehicle.supervisor.supervisor_for` wraps it in the supervisor.
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from pathlib import Path
 
 from shared.errors import InputError
@@ -62,7 +65,12 @@ def kernel_for(track: Track, kernel_path: str | Path | None = None, speed: float
     if kernel is None:
         kernel = build_kernel(track, params, on_stage=on_stage)
         check_start(kernel, track, "--speed", "lower --speed")      # an unusable kernel is not cached
-        folder.mkdir(parents=True, exist_ok=True)
-        save_kernel(kernel, path)           # atomic: a concurrent builder's file is whole too
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            save_kernel(kernel, path)           # atomic: a concurrent builder's file is whole too
+        except (OSError, InputError) as e:      # (save_kernel's InputError: the write failed)
+            why = e.problem if isinstance(e, InputError) else (e.strerror or str(e))
+            print(f"viable: the kernel is not cached ({why}): {path}; it is built again next time",
+                  file=sys.stderr)
     check_start(kernel, track, "--speed", "lower --speed")
     return kernel

@@ -196,6 +196,27 @@ def test_a_full_disk_while_a_result_is_written_is_one_line_naming_the_file(capsy
     assert list((tmp_path / "map").iterdir()) == [], "no temporary file left"
 
 
+def test_a_full_disk_under_the_kernel_cache_costs_only_the_next_build(capsys, tmp_path, monkeypatch):
+    """The kernel just built is used all the same (one line on stderr says it is not
+    cached, and why); nothing half-written is left to be picked up by the next run."""
+    import shared.atomic
+    from kernels.cache import kernel_for
+    from tests.conftest import ring_track
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    track = ring_track(3.0, 1.6)
+    monkeypatch.setattr(shared.atomic.os, "fsync", full)
+    kernel = kernel_for(track, cache=tmp_path)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not cached" in err[0] and "No space left on device" in err[0], err
+    assert kernel.safe_states > 0 and not list(tmp_path.iterdir())
+    monkeypatch.undo()
+    kernel_for(track, cache=tmp_path)                  # the disk has room again: built and cached
+    assert len(list(tmp_path.glob("*.kernel"))) == 1
+
+
 def test_a_failed_atomic_write_names_the_target_and_keeps_the_error(tmp_path):
     from shared.atomic import write_atomic
 
