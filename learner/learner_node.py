@@ -34,7 +34,7 @@ from learner.trainer import Trainer
 from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import LearnerReport, Rejections, decode_telemetry, encode_learner_stats
-from shared.policy import POLICY_FILE, PolicyWeights, save_policy
+from shared.policy import MAX_POLICY_VERSION, POLICY_FILE, PolicyWeights, save_policy
 
 log = logging.getLogger("viable.learner")
 
@@ -277,7 +277,7 @@ class LearnerNode:
         if t is None:
             return
         self.tick.observe(t.car, t.time)
-        if self.fleet_version < t.policy_version < 1 << 62:     # e.g. a lost learner's last weights
+        if self.fleet_version < t.policy_version < MAX_POLICY_VERSION:     # e.g. a lost learner's last weights
             self.fleet_version = t.policy_version
         if self.recorder is not None:
             self.recorder.log_telemetry(t, learner_version=self.version)

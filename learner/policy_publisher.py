@@ -31,14 +31,13 @@ from shared.atomic import write_atomic
 from shared.errors import InputError
 from shared.keys import FleetKeys
 from shared.messages import encode_policy
-from shared.policy import PolicyWeights
+from shared.policy import MAX_POLICY_VERSION, PolicyWeights
 from shared.presence import announce
 
 log = logging.getLogger("viable.policy")
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 RESERVED = 64              # versions reserved in the record at a time
-_MAX_VERSION = 1 << 62     # (the telemetry's guard against a bogus version: learner_node.py)
 
 
 def read_record(path: Path) -> int:
@@ -53,7 +52,7 @@ def read_record(path: Path) -> int:
         version = int(text.strip())
     except ValueError:
         raise InputError(path, f"not a policy version number: {text.strip()[:40]!r}") from None
-    if not 0 <= version < _MAX_VERSION:
+    if not 0 <= version < MAX_POLICY_VERSION:
         raise InputError(path, f"not a policy version number: {version} is out of range")
     return version
 

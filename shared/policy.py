@@ -91,6 +91,11 @@ def layer_names(architecture: dict) -> list[tuple[str, tuple[int, int]]]:
     return names
 
 
+# Above any policy version a learner gives out: a larger one (a car's report, a record on
+# disk) is bogus, not a newer policy
+MAX_POLICY_VERSION = 1 << 62
+
+
 @dataclass(frozen=True)
 class PolicyWeights:
     """One version of the policy: what the learner publishes and the actor runs."""

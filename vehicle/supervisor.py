@@ -432,13 +432,13 @@ def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake,
     applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
                                            steer_per_speed, brake, state, state_low, action, speed_target, agent_ok,
                                            plan, dt, n, periods, integrator, sweep, recovery_periods, first, first_low)
-    # what is left of the applied action's check after this period (racing: the fallback
-    # of the next decision)
     memory[_HINT] = hint
     memory[_CARRIED], memory[_CARRIED + 1] = first[YAW_RATE], first[SLIP]
     memory[_CARRIED + 2], memory[_CARRIED + 3], memory[_CARRIED + 4] = first_low[YAW_RATE], first_low[SLIP], 1.0
     memory[_HEADINGS], memory[_HEADINGS + 1] = first[YAW], first_low[YAW]
     memory[_PLAN], memory[_PLAN + 1] = applied, v
+    # what is left of the applied action's check after this period (racing: the fallback
+    # of the next decision)
     memory[_PLAN + 2] = periods - 1 if full else max(plan[2] - 1.0, 0.0)
     return applied, v, code
 
@@ -552,19 +552,21 @@ class Supervisor:
         # packed) once, and the compiled `_decide` called directly: looking them up one by
         # one and numba's dispatch were a fifth of a 2 m/s check
         self._decide = None
+        # (the last five, compiled in as constants: steps a period, periods, integrator, racing, recovery periods)
+        self._constants = (self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
         self._memory = np.zeros(_MEMORY_SIZE)         # what each decision leaves the next (`_decide`)
         self._fixed = (*_packed(kernel.lut, self._route, self._p, self._p_low, self._modes, self._speeds),
                        self._dist, track.resolution, self._frame, self._route[3:], self._steer_per_speed,
-                       self._brake, config.physics_dt, self._n, self._periods, self._integrator, self.racing,
-                       _RECOVERY_PERIODS)
+                       self._brake, config.physics_dt, *self._constants)
         self.reset()
 
     def _compiled_decide(self):
         """`_decide` compiled for the types its arguments have at every check: the car's
         numbers (pose, speed, steering, gyro, action) as floats, so that numba takes any
         number given for one as float() would."""
+        end = len(self._fixed)
         return direct(_decide, (*self._fixed, self._memory, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, True),
-                      constant=range(10, 15))
+                      constant=range(end - len(self._constants), end))
 
     def __getstate__(self) -> dict:
         """Pickled without the compiled decision (a process's own code): the copy compiles

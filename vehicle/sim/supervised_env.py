@@ -75,17 +75,16 @@ class SupervisedEnv(gymnasium.Wrapper):
         s = self._state
         if s is None:
             raise gymnasium.error.ResetNeeded("call reset() before step()")
-        supervisor = self.supervisor
+        racing = self.supervisor.racing
         agent = steering_of(action, self._low, self._high)
-        if supervisor.racing:       # (steering, speed): the supervisor governs both
+        if racing:                  # (steering, speed): the supervisor governs both
             agent = (agent, self.env.unwrapped.speed_of(action))
-        gyro = s.get("yaw_rate") if supervisor.racing else None       # (a fixed-speed check keeps its own)
-        steer, intervened, emergency, reason, speed = supervisor.check(s["pose"], s["speed"], s["steering"], agent,
-                                                                       gyro)
-        applied = (steer, speed) if supervisor.racing else steer
+        steer, intervened, emergency, reason, speed = self.supervisor.check(s["pose"], s["speed"], s["steering"],
+                                                                            agent, s.get("yaw_rate"))
+        applied = (steer, speed) if racing else steer
         # an action let through goes on as the agent gave it (the env reads it as the supervisor did)
         obs, reward, terminated, truncated, info = self.env.step(
-            np.array(applied if supervisor.racing else (steer,)) if intervened else action)
+            np.array(applied if racing else (steer,)) if intervened else action)
         collision = info["collision"]
         if self.reward_mode == "supervised":
             reward = 0.0
