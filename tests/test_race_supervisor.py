@@ -23,10 +23,17 @@ from shared.vehicle_model import (SLIP, SPEED, STEER, X, Y, YAW, YAW_RATE, Vehic
 from vehicle.drivers import make_driver
 from vehicle.sim import SimCar, SimConfig
 from vehicle.sim.drive import drive
-from vehicle.supervisor import Supervisor
+from vehicle.supervisor import Supervisor, SupervisorConfig
 from tests.conftest import SMALL_RACE, map_yaml, race_ring
 
 SMALL = SMALL_RACE
+
+
+@pytest.fixture(scope="module")
+def gbr_race():
+    """f1_gbr and its default racing kernel."""
+    track = load_track(map_yaml("f1_gbr"))
+    return track, build_kernel(track, KernelParams.race())
 
 
 @pytest.fixture(scope="module")
@@ -163,13 +170,12 @@ _GBR_EDGE = [
 ]
 
 
-def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency():
+def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency(gbr_race):
     """Where no mode no faster than the fallback is safe by both tyres, a faster one (a
     level up at most) is tried, then one safe by the model alone: what the kernel promises,
     so the nominal car has no emergency.  The mode chosen is clear of the walls for the
     0.2 s and ends in the kernel by the model."""
-    track = load_track(map_yaml("f1_gbr"))
-    kernel = build_kernel(track, KernelParams.race())
+    track, kernel = gbr_race
     sup = Supervisor(kernel, track)
     p, frame = VehicleParams().array(), map_frame(track, 0.29, 0.155)
     decisions = []
@@ -184,6 +190,34 @@ def test_at_the_kernels_edge_a_mode_is_found_not_an_emergency():
         assert kernel.contains(s[X], s[Y], s[YAW], s[STEER], s[SPEED])
         decisions.append(d)
     assert decisions[1].speed == 8.0        # the raceline's speed there is 7.83 m/s
+
+
+def test_the_raceline_is_let_through_on_its_braking_way_on(gbr_race):
+    """An action near the fallback's steering whose 0.2 s does not end in the kernel passes
+    when the braking way on after it does reach the kernel: the raceline agent on f1_gbr
+    (8 m/s on its straights) is intervened on less than half as often as with the 0.2 s
+    end alone, with no collision and no emergency (a car let through on its way on finds
+    that way on as a fallback at the next decision).  `accepts` (the learner's labels)
+    answers as `check` did, way on included."""
+    track, kernel = gbr_race
+    counts = {}
+    for way_on in (True, False):
+        sup = Supervisor(kernel, track, config=SupervisorConfig(braking_way=way_on))
+        car, driver = SimCar(track, SimConfig(speed=2.0)), make_driver("raceline", track)
+        obs, info = car.reset(seed=0)
+        sup.reset()
+        interventions = emergencies = 0
+        for _ in range(600):
+            action = (driver.act(obs, info), driver.speed(info))
+            d = sup.check(info["pose"], info["speed"], info["steering"], action, info["yaw_rate"])
+            assert sup.accepts(info["pose"], info["speed"], info["steering"], action) == (not d.intervened)
+            interventions += d.intervened
+            emergencies += d.emergency
+            obs, _, crashed, _, info = car.step(d.action, speed=d.speed)
+            assert not crashed
+        assert emergencies == 0
+        counts[way_on] = interventions
+    assert counts[True] < counts[False] / 2, counts
 
 
 def test_on_a_slipperier_floor_than_the_model_the_car_does_not_crash():

@@ -85,7 +85,8 @@ def test_a_copy_checks_on_its_own(ring):
 def test_the_fixed_arrays_come_back_as_they_went(ring):
     """`_decide`'s fixed arrays travel packed in two buffers: unpacked, each is the array it
     was, in value, dtype and shape (a fixed-speed kernel and a racing one, whose route has
-    a speed profile and whose kernel has several speed levels)."""
+    a speed profile and whose kernel has several speed levels; the braking way's path and
+    arc last)."""
     from shared.track import load_track
     from tests.conftest import SMALL_RACE, map_yaml
     from vehicle.supervisor import _packed, _unpacked
@@ -93,8 +94,9 @@ def test_the_fixed_arrays_come_back_as_they_went(ring):
     track = load_track(map_yaml("f1_aut"))
     race = Supervisor(build_kernel(track, SMALL_RACE), track)
     for sup in (Supervisor(*reversed(ring)), race):
-        arrays = (sup.kernel.lut, *sup._route[:3], sup._p, sup._p_low, sup._modes, sup._speeds)
-        lut, *rest = _unpacked(*_packed(sup.kernel.lut, sup._route, sup._p, sup._p_low, sup._modes, sup._speeds))
+        arrays = (sup.kernel.lut, *sup._route[:3], sup._p, sup._p_low, sup._modes, sup._speeds, *sup._way[:2])
+        lut, *rest = _unpacked(*_packed(sup.kernel.lut, sup._route, sup._p, sup._p_low, sup._modes, sup._speeds,
+                                        sup._way))
         for got, want in zip((*lut, *rest), (*arrays[0], *arrays[1:]), strict=True):
             assert got.dtype == want.dtype and got.shape == want.shape
             np.testing.assert_array_equal(got, want)

@@ -14,7 +14,14 @@ from its own yaw rate and slip carried from the last decision (the one whose hea
 came out nearer the car's replaces the other's; a measured yaw rate, a gyro's, replaces
 both predictions of it); and the agent's own action must not make
 the car slide (its slip angle at most 0.2 rad at the end of each period):
-docs/kernels.md, "The supervisor at speed".
+docs/kernels.md, "The supervisor at speed".  A racing action whose 0.2 s does not end in
+the kernel is safe all the same when it is near the fallback's (steering within 0.05 rad,
+speed at most the profile's), clear of walls by a footprint 0.1 m wider, and the *braking
+way on* after it reaches the kernel: pure pursuit on the centerline, slowing 1.5 m/s a
+period, clear of walls at every physics step until, two periods on at the soonest, the
+end of one is in the kernel (within 1 s), by both models.  That way on is itself a
+fallback below, so a car let through on it always has one: docs/safety.md, "The braking
+way on".
 Then, in this order:
 
 1. the agent's action, if its prediction is safe ("safe");
@@ -29,8 +36,9 @@ Then, in this order:
    (a car well under the level it is looked up at: up to that level only; or 0, the
    hardest braking, tried last), faster than the fallback's only when no
    slower one is safe; the last decision's action, for what is left of its checked 0.2 s,
-   comes after the modes, and then a mode safe by the model alone (what the kernel
-   promises), not also with less grip;
+   comes after the modes (racing: or that action, then its braking way on), then the
+   braking way on from here, and then, by the model alone (what the kernel promises),
+   not also with less grip: a mode, the last action and its way on, the way on;
 4. if the car is already outside the kernel (a disturbance, a bad pose), or no mode is
    safe (the continuous car is not the discrete model), the best recovery mode: the one
    that gets back into the kernel soonest, else the one that stays clear of the walls
@@ -72,6 +80,8 @@ class SupervisorConfig:
                                       # friction (a car on a slipperier floor than the model's; 0.8 and not
                                       # the faulty car's own 0.9 leaves room for a late, noisy pose as well:
                                       # docs/safety.md, "At racing speed")
+    braking_way: bool = True          # racing: an action near the fallback's may pass on its braking way on
+                                      # (docs/safety.md, "The braking way on"); False: the 0.2 s end alone
 
     def __post_init__(self):
         if self.integrator not in INTEGRATORS:
@@ -98,9 +108,10 @@ _SAFE, _PURE_PURSUIT, _MODE, _EMERGENCY, _NO_SAFE_MODE = range(5)
 # What one decision leaves for the next, in the supervisor's `memory` (float64): the
 # fallback's place on its path; each model's (yaw rate, slip) one period on and whether
 # they are carried; the same as this decision started from; each model's expected
-# heading; the plan (the applied steering and speed, periods of its check still ahead).
-_HINT, _CARRIED, _STARTED, _HEADINGS, _PLAN = 0, 1, 6, 11, 13
-_MEMORY_SIZE = 16
+# heading; the plan (the applied steering and speed, periods of its check still ahead);
+# the periods of the braking way on driven so far; the braking way's place on its path.
+_HINT, _CARRIED, _STARTED, _HEADINGS, _PLAN, _WAY, _WAY_HINT = 0, 1, 6, 11, 13, 16, 17
+_MEMORY_SIZE = 18
 _NO_GYRO = math.nan
 
 
@@ -141,6 +152,17 @@ _LEVEL_REACHED = 0.5
 _SAFE_MODEL, _SAFE_BOTH = 1, 2     # `_safety`: by the model alone, or also with less grip
 _RECOVERY_PERIODS = 10      # how far (in periods) an emergency looks for a way back
 _HEADING_MATCH = 0.01       # rad: how much nearer one model's heading must be for it to be the car's
+# The braking way on (racing): pure pursuit on the centerline (away from the walls, where
+# the kernel holds most) with the fallback's lookahead, slowing `_BRAKE_STEP` m/s a period
+# (the kernel's own level per 0.2 s), for at most `_BRAKE_PERIODS`, until the end of a
+# period is in the kernel, `_WAY_SETTLE` periods on at the soonest (the end of a swerve
+# is not yet a state the kernel's transient bound covers).  An agent's action may take it
+# when it is near the fallback's (steering within `_WAY_NEAR`, speed at most the
+# fallback's) and clear of walls by a footprint `_WAY_MARGIN` wider on every side: room
+# for a car that is not the model (docs/safety.md, "The braking way on").
+_BRAKE_PERIODS, _BRAKE_STEP, _WAY_SETTLE = 10, 1.5, 2
+_WAY_LOOKAHEAD, _WAY_GAIN = RACE_LOOKAHEAD, RACE_GAIN
+_WAY_NEAR, _WAY_MARGIN = 0.05, 0.1         # rad, m
 
 
 @jit
@@ -222,6 +244,60 @@ def _safe(lut, dist, res, frame, state, state_low, target, speed, p, p_low, dt, 
                    sweep, first, first_low, max_slip) == _SAFE_BOTH
 
 
+@jit(inline="always")
+def _widened(frame):
+    """A collision frame whose footprint is `_WAY_MARGIN` wider on every side."""
+    return (frame[0], frame[1], frame[2], frame[3], frame[4], frame[5] + _WAY_MARGIN, frame[6] + _WAY_MARGIN)
+
+
+@jit(inline="always")
+def _brakes_in(lut, dist, res, frame, way, hint, s, p, dt, n, integrator, periods, first, done):
+    """From state `s` (changed), the braking way on: pure pursuit on `way`'s path, slowing
+    `_BRAKE_STEP` a period down to the lowest level.  Is it clear of walls at every
+    physics step until the end of a period is in the kernel, within `periods` and, with
+    the `done` periods of it already driven, `_WAY_SETTLE` on at the soonest?  The state
+    after its first period is left in `first`."""
+    path, arc, lookahead, gain = way
+    lowest = lut[5][0]
+    for k in range(periods):
+        steer, hint = pure_pursuit(s[X], s[Y], s[YAW], path, arc, hint, lookahead + gain * s[SPEED], p[3] + p[4],
+                                   p[9])
+        if not hold_until_contact(s, steer, max(lowest - _UNDERSHOOT, s[SPEED] - _BRAKE_STEP), p, dt, n,
+                                  integrator, dist, res, frame):
+            return False
+        if k == 0:
+            first[:] = s
+        if done + k + 1 >= _WAY_SETTLE and _in_kernel(lut, dist, res, frame, s, steer, p, dt, n, integrator, True):
+            return True
+    return False
+
+
+@jit(inline="always")
+def _then_brakes(lut, dist, res, frame, way, hint, state, state_low, target, speed, p, p_low, dt, n, integrator,
+                 periods, first, first_low, max_slip, both=True):
+    """Racing: holding (steering `target`, `speed`) for `periods` periods, clear of walls
+    with a footprint `_WAY_MARGIN` wider and not sliding at the end of each, and then the
+    braking way on (`_brakes_in`), by the model and (`both`) the low-grip model too?  Each
+    model's state after the first period is left in `first` and `first_low`."""
+    scratch = np.empty_like(state)
+    wide = _widened(frame)
+    for which in range(2 if both else 1):
+        s, q, out = (state, p, first) if which == 0 else (state_low, p_low, first_low)
+        out[:] = s
+        t = out
+        for k in range(periods):
+            if k == 1:
+                t = out.copy()
+            if not hold_until_contact(t, target, speed, q, dt, n, integrator, dist, res, wide):
+                return False
+            if abs(t[SLIP]) > max_slip:
+                return False
+        if not _brakes_in(lut, dist, res, frame, way, hint, t if periods > 1 else t.copy(), q, dt, n, integrator,
+                          _BRAKE_PERIODS, scratch, 0):
+            return False
+    return True
+
+
 @jit
 def _recovery_score(lut, dist, res, frame, state, target, speed, p, dt, n, periods, integrator, sweep):
     """Lower is better: the period at which holding (`target`, `speed`) gets back into the
@@ -255,10 +331,11 @@ def _fallback(x, y, yaw, speed, route, hint, p):
 
 @jit(inline="always")
 def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_per_speed, brake, state, state_low,
-            action, speed_target, agent_ok, plan, dt, n, periods, integrator, sweep, recovery_periods, first,
-            first_low):
-    """(applied steering, speed target, reason code, the fallback's new hint, whether the
-    action was checked for all `periods`) for the car in `state` (racing: in `state_low`
+            action, speed_target, agent_ok, plan, done, way, way_hint, dt, n, periods, integrator, sweep,
+            recovery_periods, way_on, first, first_low):
+    """(applied steering, speed target, reason code, the fallback's new hint, periods of
+    the applied action's check still ahead after this one, or -1 for a period of the
+    braking way on) for the car in `state` (racing: in `state_low`
     by the low-grip model); `first` and `first_low` are left holding each model's state
     one period after the applied action (fixed-speed: `first_low` is `first`, and only the
     model runs).  `speeds` are the speed targets a mode may take (the fixed speed alone,
@@ -266,7 +343,8 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     steering one when ordering modes by nearness to the fallback; `brake` is the
     emergency's speed target (racing: also a level down from the car's, or the lowest
     level from under it); `plan` the last decision's (steering, speed, periods of its
-    check still ahead)."""
+    check still ahead); `done` the periods of the braking way on driven so far, `way`
+    its path, arc, lookahead and gain, and `way_hint` its place on that path."""
     x, y, yaw, steer = state[X], state[Y], state[YAW], state[STEER]
     # fixed-speed: only from a kernel state; racing: any action whose whole prediction is
     # checked, since between the ends of its periods the car is not expected to be in it
@@ -274,8 +352,13 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
     may = sweep or contains(lut, x, y, yaw, steer, state[SPEED])
     if may and agent_ok and _safe(lut, dist, res, frame, state, state_low, action, speed_target, p, p_low, dt, n,
                                   periods, integrator, sweep, first, first_low, _MAX_SLIP):
-        return action, speed_target, _SAFE, hint, True
-    pp, pp_speed, hint = _fallback(x, y, yaw, state[SPEED], route, hint, p)
+        return action, speed_target, _SAFE, hint, periods - 1.0
+    pp, pp_speed, hint_pp = _fallback(x, y, yaw, state[SPEED], route, hint, p)
+    if (sweep and way_on and agent_ok and abs(action - pp) <= _WAY_NEAR and speed_target <= pp_speed
+            and _then_brakes(lut, dist, res, frame, way, way_hint, state, state_low, action, speed_target, p, p_low,
+                             dt, n, integrator, periods, first, first_low, _MAX_SLIP)):
+        return action, speed_target, _SAFE, hint_pp, periods - 1.0
+    hint = hint_pp
     # racing: the fallback and the modes change speed by at most a level per decision, as
     # the kernel's modes do (a target far above the car's speed is full throttle in a turn)
     lo_v, hi_v = 0.0, np.inf
@@ -289,7 +372,7 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         pp_speed = min(pp_speed, hi_v)
     if may and _safe(lut, dist, res, frame, state, state_low, pp, pp_speed, p, p_low, dt, n, periods, integrator,
                      sweep, first, first_low):
-        return pp, pp_speed, _PURE_PURSUIT, hint, True
+        return pp, pp_speed, _PURE_PURSUIT, hint, periods - 1.0
     m = modes.shape[0]
     if may:
         cost = np.empty(m * speeds.shape[0])
@@ -311,23 +394,50 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
             safety = _safety(lut, dist, res, frame, state, state_low, target, v, p, p_low, dt, n, periods,
                              integrator, sweep, first, first_low)
             if safety == _SAFE_BOTH:
-                return target, v, _MODE, hint, True
+                return target, v, _MODE, hint, periods - 1.0
             if safety == _SAFE_MODEL and nominal < 0:
                 nominal = k
                 kept[:] = first
         if sweep:
             # racing: the last decision's action for what is left of its checked periods, to
             # the kernel state its check ended in (where the kernel promises a mode)
-            if plan[2] > 0 and _safe(lut, dist, res, frame, state, state_low, plan[0], plan[1], p, p_low, dt, n,
-                                     int(plan[2]), integrator, sweep, first, first_low):
-                return plan[0], plan[1], _MODE, hint, False
+            left = int(plan[2])
+            if left > 0 and (_safe(lut, dist, res, frame, state, state_low, plan[0], plan[1], p, p_low, dt, n, left,
+                                   integrator, sweep, first, first_low)
+                             or way_on and _then_brakes(lut, dist, res, frame, way, way_hint, state, state_low,
+                                                        plan[0], plan[1], p, p_low, dt, n, integrator, left, first,
+                                                        first_low, np.inf)):
+                return plan[0], plan[1], _MODE, hint, left - 1.0
+            # then the fallback's braking way on, from here, by both models
+            steer_b, _ = pure_pursuit(x, y, yaw, way[0], way[1], way_hint, way[2] + way[3] * state[SPEED],
+                                      p[3] + p[4], p[9])
+            brake_v = max(speeds[1] - _UNDERSHOOT, state[SPEED] - _BRAKE_STEP)
+            braked = way_on and _brakes_in(lut, dist, res, frame, way, way_hint, state.copy(), p, dt, n,
+                                           integrator, _BRAKE_PERIODS, first, done)
+            if braked and _brakes_in(lut, dist, res, frame, way, way_hint, state_low.copy(), p_low, dt, n,
+                                     integrator, _BRAKE_PERIODS, first_low, done):
+                return steer_b, brake_v, _MODE, hint, -1.0
             # then a mode safe by the model alone: what the kernel promises, without the
             # margin of the slipperier tyres (near the edge a car may have to give that up)
             if nominal >= 0:
                 first[:] = kept
                 first_low[:] = state_low
                 hold(first_low, modes[nominal % m], speeds[nominal // m], p_low, dt, n, integrator)
-                return modes[nominal % m], speeds[nominal // m], _MODE, hint, True
+                return modes[nominal % m], speeds[nominal // m], _MODE, hint, periods - 1.0
+            # and, by the model alone, the last decision's action and then its braking way on, or
+            # the braking way on from here
+            if way_on and left > 0 and _then_brakes(lut, dist, res, frame, way, way_hint, state, state_low, plan[0],
+                                                    plan[1], p, p_low, dt, n, integrator, left, first, first_low,
+                                                    np.inf, False):
+                first_low[:] = state_low
+                hold(first_low, plan[0], plan[1], p_low, dt, n, integrator)
+                return plan[0], plan[1], _MODE, hint, left - 1.0
+            if braked:
+                first[:] = state
+                hold(first, steer_b, brake_v, p, dt, n, integrator)
+                first_low[:] = state_low
+                hold(first_low, steer_b, brake_v, p_low, dt, n, integrator)
+                return steer_b, brake_v, _MODE, hint, -1.0
     # emergency: the best way back by both tyres' reckoning, braking as hard as a racing car
     # can or, racing, a level down from the car's speed: on a slipperier floor the hardest
     # braking leaves the tyres nothing to steer with (and a car stopped outside the kernel
@@ -351,7 +461,7 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
         first_low[:] = state_low
         hold(first_low, best, best_v, p_low, dt, n, integrator)
     inside = _in_kernel(lut, dist, res, frame, state, steer, p, dt, n, integrator, sweep) if sweep else may
-    return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, False
+    return best, best_v, (_NO_SAFE_MODE if inside else _EMERGENCY), hint, 0.0
 
 
 # numba unboxes every array argument at every call (~40 ns and a heap block apiece), and
@@ -359,14 +469,14 @@ def _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds, steer_p
 # the distance map as they are and the others, 8-byte numbers all, end to end in one
 # float64 and one int64 array, the ints led by where each array starts and the kernel's
 # speed level count
-_FLOATS, _INTS = 9, 3
+_FLOATS, _INTS = 11, 3
 _LAYOUT = _FLOATS + _INTS + 3
 
 
-def _packed(lut, route, p, p_low, modes, speeds) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _packed(lut, route, p, p_low, modes, speeds, way) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ints, floats, the kernel's bitset): what `_unpacked` takes apart again."""
     words, rank, safe, geom, substates, levels = lut
-    floats = (geom, levels, route[0], route[1], route[2], p, p_low, modes, speeds)
+    floats = (geom, levels, route[0], route[1], route[2], p, p_low, modes, speeds, way[0], way[1])
     # (the bitmask words as their bits; the rest converted, so that nothing promotes the
     # buffer to floats)
     ints = (words.view(np.int64), rank.astype(np.int64), substates.astype(np.int64))
@@ -380,18 +490,20 @@ def _packed(lut, route, p, p_low, modes, speeds) -> tuple[np.ndarray, np.ndarray
 @jit(inline="always")
 def _unpacked(ints, floats, safe):
     """The kernel's lookup table, the fallback route's path, arc and profile, the two
-    models' parameters, the modes and the speeds, from `_packed`'s arrays (views)."""
+    models' parameters, the modes, the speeds and the braking way's path and arc, from
+    `_packed`'s arrays (views)."""
     f, i, rows = ints[:_FLOATS + 1], ints[_FLOATS + 1:_LAYOUT - 1], ints[_LAYOUT - 1]
     substates = ints[i[2]:i[3]].reshape((rows, (i[3] - i[2]) // rows))
     lut = (ints[i[0]:i[1]].view(np.uint64), ints[i[1]:i[2]], safe, floats[f[0]:f[1]], substates, floats[f[1]:f[2]])
     path = floats[f[2]:f[3]].reshape(((f[3] - f[2]) // 2, 2))
+    way = floats[f[9]:f[10]].reshape(((f[10] - f[9]) // 2, 2))
     return (lut, path, floats[f[3]:f[4]], floats[f[4]:f[5]], floats[f[5]:f[6]], floats[f[6]:f[7]],
-            floats[f[7]:f[8]], floats[f[8]:f[9]])
+            floats[f[7]:f[8]], floats[f[8]:f[9]], way, floats[f[10]:f[11]])
 
 
 @jit
 def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake, dt, n, periods, integrator, sweep,
-            recovery_periods, memory, x, y, yaw, speed, steer, gyro, action, speed_target, agent_ok):
+            recovery_periods, way_on, memory, x, y, yaw, speed, steer, gyro, action, speed_target, agent_ok):
     """One whole decision (the arguments the same at every check first, `memory` last of
     them; `gains` the fallback route's lookahead, gain, lead and fixed speed): the model
     states now (the model's and, racing, the low-grip model's), the choice, and, into
@@ -399,8 +511,9 @@ def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake,
     target, reason code)."""
     if not np.isfinite(x + y + yaw + speed + steer):
         raise ValueError("check: the pose, speed and steering angle must be finite numbers")
-    lut, path, arc, profile, p, p_low, modes, speeds = _unpacked(ints, floats, safe)
+    lut, path, arc, profile, p, p_low, modes, speeds, way_path, way_arc = _unpacked(ints, floats, safe)
     route = (path, arc, profile) + gains
+    way = (way_path, way_arc, _WAY_LOOKAHEAD, _WAY_GAIN)
     # A localiser reports pose, speed and steering but not slip, and not always the yaw
     # rate: those come from the last decision's prediction, each model's from its own
     # (exact when the car is that model), or, after a reset, the values of steady cornering.
@@ -427,11 +540,16 @@ def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake,
     state = _start_state(p, x, y, yaw, speed, steer, yaw_rate, slip, carried)
     state_low = _start_state(p_low, x, y, yaw, speed, steer, yaw_rate_low, slip_low, carried) if sweep else state
     hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]     # the fallback's place, kept current
+    way_hint = int(memory[_WAY_HINT])
+    if sweep:
+        way_hint = project(x, y, way_path, way_arc, way_hint, PROJECT_WINDOW)[1]
+    memory[_WAY_HINT] = way_hint
     first = np.empty_like(state)
     first_low = np.empty_like(state) if sweep else first
-    applied, v, code, hint, full = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
+    applied, v, code, hint, left = _choose(lut, dist, res, frame, route, hint, p, p_low, modes, speeds,
                                            steer_per_speed, brake, state, state_low, action, speed_target, agent_ok,
-                                           plan, dt, n, periods, integrator, sweep, recovery_periods, first, first_low)
+                                           plan, memory[_WAY], way, way_hint, dt, n, periods, integrator, sweep,
+                                           recovery_periods, way_on, first, first_low)
     memory[_HINT] = hint
     memory[_CARRIED], memory[_CARRIED + 1] = first[YAW_RATE], first[SLIP]
     memory[_CARRIED + 2], memory[_CARRIED + 3], memory[_CARRIED + 4] = first_low[YAW_RATE], first_low[SLIP], 1.0
@@ -439,18 +557,24 @@ def _decide(ints, floats, safe, dist, res, frame, gains, steer_per_speed, brake,
     memory[_PLAN], memory[_PLAN + 1] = applied, v
     # what is left of the applied action's check after this period (racing: the fallback
     # of the next decision)
-    memory[_PLAN + 2] = periods - 1 if full else max(plan[2] - 1.0, 0.0)
+    memory[_PLAN + 2] = max(left, 0.0)
+    # (-1: a period of the braking way on, counted until it settles)
+    memory[_WAY] = memory[_WAY] + 1.0 if left < 0.0 else 0.0
     return applied, v, code
 
 
 @jit
-def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip, yaw_rate_low, slip_low, carried,
-             actions, speed_targets, yaw_offsets, dt, n, periods, integrator, sweep, firsts):
+def _accepts(lut, dist, res, frame, route, hint, way, way_hint, p, p_low, x, y, yaw, speed, steer, yaw_rate, slip,
+             yaw_rate_low, slip_low, carried, actions, speed_targets, yaw_offsets, dt, n, periods, integrator, sweep,
+             way_on, firsts):
     """Per action: would `_decide` let it through from this state, the heading off by its
-    `yaw_offsets` entry?  The decision's first branch alone.  `firsts[i]` is left holding
+    `yaw_offsets` entry?  The decision's first branches alone.  `firsts[i]` is left holding
     the model's state one period after action i, where it was let through."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
     scratch = np.empty(firsts.shape[1])
+    hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]
+    if sweep:
+        way_hint = project(x, y, way[0], way[1], way_hint, PROJECT_WINDOW)[1]
     for i in range(actions.shape[0]):
         h = yaw + yaw_offsets[i]
         if not (np.isfinite(actions[i]) and np.isfinite(speed_targets[i])):
@@ -460,6 +584,13 @@ def _accepts(lut, dist, res, frame, p, p_low, x, y, yaw, speed, steer, yaw_rate,
         if sweep or contains(lut, x, y, h, steer, speed):
             out[i] = _safe(lut, dist, res, frame, state, state_low, actions[i], speed_targets[i], p, p_low, dt, n,
                            periods, integrator, sweep, firsts[i], scratch, _MAX_SLIP)
+            if sweep and way_on and not out[i]:
+                pp, pp_speed, _ = _fallback(x, y, h, speed, route, hint, p)
+                if abs(actions[i] - pp) > _WAY_NEAR or speed_targets[i] > pp_speed:
+                    continue
+                out[i] = _then_brakes(lut, dist, res, frame, way, way_hint, state, state_low, actions[i],
+                                      speed_targets[i], p, p_low, dt, n, integrator, periods, firsts[i], scratch,
+                                      _MAX_SLIP)
     return out
 
 
@@ -552,10 +683,14 @@ class Supervisor:
         # packed) once, and the compiled `_decide` called directly: looking them up one by
         # one and numba's dispatch were a fifth of a 2 m/s check
         self._decide = None
-        # (the last five, compiled in as constants: steps a period, periods, integrator, racing, recovery periods)
-        self._constants = (self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS)
+        # (the last six, compiled in as constants: steps a period, periods, integrator, racing, recovery
+        # periods, the braking way on)
+        self._constants = (self._n, self._periods, self._integrator, self.racing, _RECOVERY_PERIODS,
+                           bool(config.braking_way))
         self._memory = np.zeros(_MEMORY_SIZE)         # what each decision leaves the next (`_decide`)
-        self._fixed = (*_packed(kernel.lut, self._route, self._p, self._p_low, self._modes, self._speeds),
+        # the braking way on: pure pursuit on the centerline, with the fallback's lookahead
+        self._way = (track.centerline, track.arc, _WAY_LOOKAHEAD, _WAY_GAIN)
+        self._fixed = (*_packed(kernel.lut, self._route, self._p, self._p_low, self._modes, self._speeds, self._way),
                        self._dist, track.resolution, self._frame, self._route[3:], self._steer_per_speed,
                        self._brake, config.physics_dt, *self._constants)
         self.reset()
@@ -615,7 +750,7 @@ class Supervisor:
         the next decision of both models from `yaw_rate_slip`, to replay a recorded one)."""
         m = self._memory
         m[:] = 0.0                  # (headings and the plan too: no action checked yet)
-        m[_HINT] = -1
+        m[_HINT] = m[_WAY_HINT] = -1
         if yaw_rate_slip is not None:
             r, b = map(float, yaw_rate_slip)
             m[_CARRIED:_CARRIED + 5] = r, b, r, b, 1.0
@@ -685,9 +820,11 @@ class Supervisor:
             targets = np.full(len(steers), self.speed)
         offsets = np.zeros(len(steers)) if yaw_offsets is None else np.asarray(yaw_offsets, np.float64)
         firsts = np.empty((len(steers), STATE_SIZE))
-        out = _accepts(self.kernel.lut, self._dist, self.track.resolution, self._frame, self._p, self._p_low, x, y,
+        out = _accepts(self.kernel.lut, self._dist, self.track.resolution, self._frame, self._route, self.hint,
+                       self._way, int(self._memory[_WAY_HINT]), self._p, self._p_low, x, y,
                        yaw, float(speed), float(steering), *self._last_start, steers, targets, offsets,
-                       self.config.physics_dt, self._n, self._periods, self._integrator, self.racing, firsts)
+                       self.config.physics_dt, self._n, self._periods, self._integrator, self.racing,
+                       self.config.braking_way, firsts)
         return (bool(out[0]), firsts[0]) if one else (out, firsts)
 
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
