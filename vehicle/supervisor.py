@@ -572,8 +572,8 @@ def _accepts(lut, dist, res, frame, route, hint, way, way_hint, p, p_low, x, y, 
     the model's state one period after action i, where it was let through."""
     out = np.zeros(actions.shape[0], dtype=np.bool_)
     scratch = np.empty(firsts.shape[1])
-    hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]
-    if sweep:
+    if sweep:       # (the fallback's and the way on's places: asked only of a racing action)
+        hint = project(x, y, route[0], route[1], hint, PROJECT_WINDOW)[1]
         way_hint = project(x, y, way[0], way[1], way_hint, PROJECT_WINDOW)[1]
     for i in range(actions.shape[0]):
         h = yaw + yaw_offsets[i]
