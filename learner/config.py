@@ -19,11 +19,12 @@ from vehicle.actor import ActorConfig
 # What the conventional baseline changes in the actor: no supervisor labels, the
 # progress reward and +1 a lap (docs/design.md §4).
 BASELINE_ACTOR = {"counterfactuals": 0, "progress_reward": True, "lap_reward": 1.0}
-# and a racing one: no labels; the racing recipe's progress reward already values time.  Its
+# and a racing one: no labels (nor the raceline's action to pull toward); the racing recipe's progress
+# reward already values time.  Its
 # learner keeps the 10-step returns it was measured with (docs/racing.md): `race` went to one
 # step for its predicted transitions, and the baseline has none.
-BASELINE_RACING_ACTOR = {"counterfactuals": 0}
-BASELINE_RACING_TD3 = {"n_step": 10}
+BASELINE_RACING_ACTOR = {"counterfactuals": 0, "reference_labels": False}
+BASELINE_RACING_TD3 = {"n_step": 10, "reference_weight": 0.0}
 
 
 @dataclass(frozen=True)

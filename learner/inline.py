@@ -171,7 +171,7 @@ def train_inline(track: Track, config: TrainConfig, supervisor, out_dir: str | P
     save_checkpoint(out / "checkpoint.pt", trainer.agent, trainer.replay,
                     {**trainer.state(), "train_config": cfg.to_dict(), "step": steps, "seq": link.seq,
                      "actor_stats": asdict(st), "actor_rng": actor.rng.bit_generator.state,
-                     "last_intervention": last_intervention, "map": track.name})
+                     "last_intervention": last_intervention, "map": track.name}, references=trainer.references)
     write_json(out / "summary.json", summary)
     if cfg.eval_laps and finished:              # (a stop now leaves the run's summary without it)
         summary["eval"] = evaluate_run(track, out, cfg, on_lap)

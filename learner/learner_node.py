@@ -186,7 +186,7 @@ class LearnerNode:
         state = self.receiver.checkpoint_state(trainer.store)
         try:
             save_checkpoint(self.run_dir / CHECKPOINT, trainer.agent, trainer.replay,
-                            {**trainer.state(), "receiver": state}, keep_previous=True)
+                            {**trainer.state(), "receiver": state}, keep_previous=True, references=trainer.references)
         except OSError as e:
             self.stats.checkpoint_errors += 1
             log.error("checkpoint failed (%s); nothing more is acknowledged until one succeeds", e)

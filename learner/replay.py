@@ -87,17 +87,20 @@ class ReplayAdder:
     row with the return it has, bootstrapped from the last next_obs, or terminal) at a
     terminal, before an episode's `first` transition, and before a row whose seq does not
     follow the previous one (a drop, a gap pulled back late, another stream).
-    Counterfactual labels (terminal by definition) go in as they are.  Values are taken
+    Counterfactual labels (terminal by definition) go in as they are; a reference
+    transition (the raceline's own action) also goes into `references`, where given.  Values are taken
     as float32, as the wire carries them, so a transition stored in one process and one
     sent over Zenoh give the same rows.
     """
 
-    def __init__(self, replay: ReplayBuffer, actions: ActionRange, n_step: int = 1, gamma: float = 0.99):
+    def __init__(self, replay: ReplayBuffer, actions: ActionRange, n_step: int = 1, gamma: float = 0.99,
+                 references: ReplayBuffer | None = None):
         if n_step < 1:
             raise ValueError("n_step must be >= 1")
         if actions.dim != replay.action_size:
             raise ValueError(f"{actions.dim} action dimensions, the replay buffer holds {replay.action_size}")
         self.replay, self.actions, self.n_step, self.gamma = replay, actions, n_step, gamma
+        self.references = references
         self._window: deque = deque()
         self._last: tuple[str, int] | None = None       # (stream, seq) of the last row
 
@@ -105,22 +108,25 @@ class ReplayAdder:
         """One transition (`shared.messages.Transition`), in the car's order."""
         self.add(np.asarray(t.obs, np.float32), np.asarray(t.action, np.float32), np.float32(t.reward),
                  np.asarray(t.next_obs, np.float32), bool(t.terminal), counterfactual=bool(t.counterfactual),
-                 first=bool(t.first))
+                 first=bool(t.first), reference=bool(getattr(t, "reference", False)))
 
     def add_batch(self, b) -> None:
         """A batch of one car (`shared.messages.ExperienceBatch`), its seqs in order."""
         for i in range(b.n):
             self.add(b.obs[i], b.action[i], b.reward[i], b.next_obs[i], bool(b.terminal[i]),
-                     counterfactual=bool(b.counterfactual[i]), first=bool(b.first[i]), at=(b.stream, b.seq + i))
+                     counterfactual=bool(b.counterfactual[i]), first=bool(b.first[i]),
+                     reference=bool(b.reference[i]), at=(b.stream, b.seq + i))
 
     def add(self, obs, action, reward, next_obs, terminal: bool, *, counterfactual: bool = False,
-            first: bool = False, at: tuple[str, int] | None = None) -> None:
+            first: bool = False, reference: bool = False, at: tuple[str, int] | None = None) -> None:
         """One row; `at` (stream, seq), where known, must follow the last one's."""
         if at is not None:
             if self._last is not None and at != (self._last[0], self._last[1] + 1):
                 first = True
             self._last = at
         row = (obs, self.actions.to_unit(action), float(reward), next_obs, terminal)
+        if reference and self.references is not None:
+            self.references.add(*row)
         if self.n_step == 1 or counterfactual:
             self.replay.add(*row)
             return

@@ -62,6 +62,9 @@ class TD3Config:
                                         # action within greedy_gap of that best
     greedy_gap: float = 0.05
     greedy_grid: int = 21
+    reference_weight: float = 0.0       # > 0: also pull the actor toward the reference actions (the raceline's,
+                                        # where the supervisor let it through): this x (pi(s) - a_ref)^2, mean
+                                        # over a batch of them, beside ascending Q (TD3+BC's form)
     seed: int = 0
     threads: int = 1                    # torch intra-op threads (small MLPs: 1 is fastest)
 
@@ -142,10 +145,10 @@ class TD3:
         self.updates = 0
         self.last_losses = {"critic": float("nan"), "actor": float("nan"), "q": float("nan")}
 
-    def update(self, obs, action, reward, next_obs, terminal, steps=None) -> None:
+    def update(self, obs, action, reward, next_obs, terminal, steps=None, reference=None) -> None:
         """One TD3 step on a batch: obs/next_obs (B, obs_size); action (B, action_dim) in [-1, 1];
         reward, terminal (B, 1); steps (B, 1) between obs and next_obs (n-step returns), or
-        None for 1."""
+        None for 1; reference: (observations, actions) the actor is pulled toward, or None."""
         cfg, batch = self.config, obs.shape[0]
 
         # Clipped double-Q target with target policy smoothing.
@@ -169,22 +172,28 @@ class TD3:
         # actor's action, then move the target networks.
         if self.updates % cfg.policy_delay == 0:
             smooth = cfg.smooth_temporal > 0 or cfg.smooth_spatial > 0
-            if smooth:      # one actor pass over obs | next_obs | obs + noise
-                noisy = torch.randn(obs.shape, generator=self.generator).mul_(cfg.smooth_sigma).add_(obs)
-                actions = self.actor(torch.cat([obs, next_obs, noisy]))[0]
-                new_action = actions[:batch]
-            else:
-                new_action = self.actor(obs)[0]
+            pull = reference is not None and cfg.reference_weight > 0
+            inputs = [obs]
+            if smooth:      # one actor pass over obs | next_obs | obs + noise (| the reference observations)
+                inputs += [next_obs, torch.randn(obs.shape, generator=self.generator).mul_(cfg.smooth_sigma).add_(obs)]
+            if pull:
+                inputs.append(reference[0])
+            actions = self.actor(torch.cat(inputs) if len(inputs) > 1 else obs)[0]
+            new_action = actions[:batch]
             members = 1 if cfg.n_critics == 2 else cfg.n_critics
             q_pi = self.critic(torch.cat([obs, new_action], dim=1), members)
             d_input = self.critic.backward(torch.full_like(q_pi, -1.0 / q_pi.numel()), weights=False, inputs=True)
             d_action = d_input[:, :, -cfg.action_dim:].sum(dim=0, keepdim=True)
             if cfg.greedy_weight > 0:
                 d_action[0] += self._greedy_grad(obs, new_action)
-            if smooth:
-                d_smooth = self._smoothness_grad(actions, terminal)
-                d_smooth[:batch] += d_action[0]
-                d_action = d_smooth.unsqueeze(0)
+            if len(inputs) > 1:
+                grad = torch.zeros_like(actions)
+                grad[:batch] = d_action[0]
+                if smooth:
+                    grad[:3 * batch] += self._smoothness_grad(actions[:3 * batch], terminal)
+                if pull:
+                    grad[-len(reference[0]):] = self._reference_grad(actions[-len(reference[0]):], reference[1])
+                d_action = grad.unsqueeze(0)
             self.actor.backward(d_action)
             self.actor_opt.step(self.actor.grad)
             self.actor_target.params.lerp_(self.actor.params, cfg.tau)
@@ -214,6 +223,14 @@ class TD3:
         wrong = q[:, -1:] < good_enough
         return (own - target).mul_(wrong).mul_(2.0 * cfg.greedy_weight / batch)
 
+    def _reference_grad(self, actions: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        """dLoss/d(action) of reference_weight x |pi(s) - a_ref|^2, mean over the batch: the
+        raceline's action where the supervisor lets it through.  Ascending Q alone finds
+        only what is near the actor's action, and a fast line is a narrow ridge (the
+        supervisor lets a fast action through near the raceline's steering); the pull
+        takes the actor there, and Q moves it from there where the critics see better."""
+        return (actions - reference).mul_(2.0 * self.config.reference_weight / actions.shape[0])
+
     def _smoothness_grad(self, actions: torch.Tensor, terminal: torch.Tensor) -> torch.Tensor:
         """dLoss/d(action) of the CAPS regulariser (Mysore et al. 2021): a term of the
         actor's loss, not of the reward.  actions: the actor's outputs for
@@ -238,14 +255,18 @@ class TD3:
     def _norm_grad(self, diff: torch.Tensor) -> torch.Tensor:
         return torch.sign(diff) if self.config.smooth_power == 1 else diff * 2.0
 
-    def update_from(self, replay: ReplayBuffer, n: int) -> None:
-        """n updates on batches sampled from the replay buffer."""
-        c, multi_step = replay.cols, self.config.n_step > 1
+    def update_from(self, replay: ReplayBuffer, n: int, references: ReplayBuffer | None = None) -> None:
+        """n updates on batches sampled from the replay buffer (and, once `references` holds a
+        batch of them, the reference transitions' observations and actions for the pull)."""
+        c, multi_step, size = replay.cols, self.config.n_step > 1, self.config.batch_size
+        pull = references is not None and self.config.reference_weight > 0 and len(references) >= size
         with flush_denormals():
             for _ in range(n):
-                rows = torch.from_numpy(replay.sample_rows(self.config.batch_size, self.rng))
+                rows = torch.from_numpy(replay.sample_rows(size, self.rng))
+                ref = torch.from_numpy(references.sample_rows(size, self.rng)) if pull else None
                 self.update(rows[:, c["obs"]], rows[:, c["action"]], rows[:, c["reward"]], rows[:, c["next_obs"]],
-                            rows[:, c["terminal"]], rows[:, c["steps"]] if multi_step else None)
+                            rows[:, c["terminal"]], rows[:, c["steps"]] if multi_step else None,
+                            (ref[:, c["obs"]], ref[:, c["action"]]) if pull else None)
 
     def act(self, obs: np.ndarray):
         """The deterministic action on the car (for tests and comparison with the numpy policy)."""
@@ -312,17 +333,23 @@ def previous_checkpoint(path: str | Path) -> Path:
 
 
 def save_checkpoint(path: str | Path, agent: TD3, replay: ReplayBuffer, extra: dict | None = None, *,
-                    keep_previous: bool = False) -> None:
-    """Networks, optimisers, noise and sampling state, the replay buffer and the caller's
-    own state (`extra`), in one file written atomically (write, fsync, rename, fsync the
-    directory) with a sha256 of its contents.  `keep_previous`: first move the current
-    file to `previous_checkpoint(path)`, so a latest file found damaged has a fallback."""
+                    keep_previous: bool = False, references: ReplayBuffer | None = None) -> None:
+    """Networks, optimisers, noise and sampling state, the replay buffer (and the reference
+    transitions, where kept) and the caller's own state (`extra`), in one file written
+    atomically (write, fsync, rename, fsync the directory) with a sha256 of its contents.
+    `keep_previous`: first move the current file to `previous_checkpoint(path)`, so a
+    latest file found damaged has a fallback."""
     path = Path(path)
-    r = replay.state_dict()
-    r["rows"] = torch.from_numpy(r["rows"])      # tensors only, so loading needs no pickle
+
+    def buffer_state(b: ReplayBuffer) -> dict:
+        r = b.state_dict()
+        r["rows"] = torch.from_numpy(r["rows"])      # tensors only, so loading needs no pickle
+        return r
+
     buffer = io.BytesIO()
     torch.save({"format": "viable-td3-checkpoint", "version": 1, "agent": agent.state_dict(),
-                "replay": r, "extra": extra or {}}, buffer)
+                "replay": buffer_state(replay), "extra": extra or {},
+                **({"references": buffer_state(references)} if references is not None else {})}, buffer)
     payload = buffer.getbuffer()
     head = _ENVELOPE.pack(CHECKPOINT_MAGIC, CHECKPOINT_VERSION, len(payload), hashlib.sha256(payload).digest())
     if keep_previous and path.is_file():
@@ -335,6 +362,7 @@ class Checkpoint:
     agent: TD3
     replay: ReplayBuffer
     extra: dict = field(default_factory=dict)
+    references: ReplayBuffer | None = None      # the reference transitions, where the run keeps them
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
@@ -383,19 +411,25 @@ def _restore(state: dict) -> Checkpoint:
             and 1 <= cfg.buffer_size <= MAX_BUFFER and 2 <= cfg.n_critics <= 64 and 0 <= cfg.threads <= 256
             and cfg.policy_delay >= 1 and cfg.n_step >= 1 and cfg.batch_size >= 1):
         raise ValueError("network or buffer sizes out of range")
-    r = state["replay"]
-    capacity, obs_size, action_size = (int(r[k]) for k in ("capacity", "obs_size", "action_size"))
-    rows = r["rows"]
-    if not (1 <= capacity <= MAX_BUFFER and obs_size == cfg.obs_size and action_size == cfg.action_dim
-            and isinstance(rows, torch.Tensor) and rows.dtype == torch.float32 and rows.ndim == 2
-            and rows.shape[0] <= capacity and rows.shape[1] == 2 * obs_size + action_size + 3):
-        raise ValueError("replay buffer of the wrong size or shape")
+
+    def buffer(r: dict, what: str) -> ReplayBuffer:
+        capacity, obs_size, action_size = (int(r[k]) for k in ("capacity", "obs_size", "action_size"))
+        rows = r["rows"]
+        if not (1 <= capacity <= MAX_BUFFER and obs_size == cfg.obs_size and action_size == cfg.action_dim
+                and isinstance(rows, torch.Tensor) and rows.dtype == torch.float32 and rows.ndim == 2
+                and rows.shape[0] <= capacity and rows.shape[1] == 2 * obs_size + action_size + 3):
+            raise ValueError(f"{what} of the wrong size or shape")
+        b = ReplayBuffer(capacity, obs_size, action_size)
+        b.load_state_dict({**r, "rows": rows.numpy()})
+        return b
+
     if not isinstance(state["extra"], dict):
         raise TypeError("extra is not a map")
     if not all(torch.isfinite(state["agent"][name]).all() for name in TD3.NETWORKS):
         raise ValueError("non-finite network weights")
+    replay = buffer(state["replay"], "replay buffer")
+    references = buffer(state["references"], "reference transitions") if state.get("references") is not None \
+        else None
     agent = TD3(cfg)
     agent.load_state_dict(state["agent"])
-    replay = ReplayBuffer(capacity, obs_size, action_size)
-    replay.load_state_dict({**r, "rows": rows.numpy()})
-    return Checkpoint(agent, replay, state["extra"])
+    return Checkpoint(agent, replay, state["extra"], references)

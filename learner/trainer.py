@@ -44,9 +44,11 @@ class Trainer:
         if checkpoint is None:
             self.agent = TD3(config)
             self.replay = ReplayBuffer(config.buffer_size, config.obs_size, config.action_dim)
+            self.references = self._references()
             return
         self.agent, self.replay = checkpoint.agent, checkpoint.replay
         self.config = checkpoint.agent.config
+        self.references = checkpoint.references if checkpoint.references is not None else self._references()
         extra = checkpoint.extra
         self.version = int(extra.get("version", 0))
         self._owed = float(extra.get("owed", 0.0))
@@ -81,7 +83,7 @@ class Trainer:
         """Make `n` TD3 updates (none before replay holds `learning_starts` rows)."""
         if n <= 0 or len(self.replay) < self.config.learning_starts:
             return 0
-        self.agent.update_from(self.replay, n)
+        self.agent.update_from(self.replay, n, self.references)
         return n
 
     def publish(self, above: int = -1) -> PolicyWeights:
@@ -99,8 +101,14 @@ class Trainer:
     def lag_p50(self) -> float:
         return float(np.percentile(self.stats.lag, 50)) if self.stats.lag else 0.0
 
+    def _references(self) -> ReplayBuffer | None:
+        """Where the reference transitions are kept apart too, for the pull toward them
+        (TD3Config.reference_weight; None: not pulled, not kept)."""
+        cfg = self.config
+        return ReplayBuffer(cfg.buffer_size, cfg.obs_size, cfg.action_dim) if cfg.reference_weight > 0 else None
+
     def _adder(self, car: str) -> ReplayAdder:
         if car not in self.adders:
             cfg = self.config
-            self.adders[car] = ReplayAdder(self.replay, cfg.action_range, cfg.n_step, cfg.gamma)
+            self.adders[car] = ReplayAdder(self.replay, cfg.action_range, cfg.n_step, cfg.gamma, self.references)
         return self.adders[car]

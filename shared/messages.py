@@ -248,6 +248,8 @@ class Transition:
     first: bool = False             # the first of an episode: obs does not follow the car's previous
                                     # transition (a start, a reset, a hold, a restart), so no n-step
                                     # return may reach back across it
+    reference: bool = False         # racing: the raceline's own action, let through by the supervisor (a
+                                    # predicted transition): what the learner pulls its actor toward
 
 
 def new_stream_id() -> str:
@@ -279,10 +281,12 @@ class ExperienceBatch:
     counterfactual: np.ndarray      # bool (n,): labelled by the supervisor, not driven
     sent_at: float = 0.0            # sender's wall clock (time.time()) when encoded
     first: np.ndarray | None = None     # bool (n,): an episode's first transition (None: all False)
+    reference: np.ndarray | None = None     # bool (n,): the raceline's own action (None: all False)
 
     def __post_init__(self):
-        if self.first is None:
-            object.__setattr__(self, "first", np.zeros(len(self.reward), dtype=bool))
+        for name in ("first", "reference"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.zeros(len(self.reward), dtype=bool))
 
     @property
     def n(self) -> int:
@@ -300,7 +304,7 @@ class ExperienceBatch:
         return ExperienceBatch(self.car, self.stream, self.seq + i, self.policy_version[cut], self.obs[cut],
                                self.action[cut], self.reward[cut], self.next_obs[cut],
                                self.terminal[cut], self.intervened[cut], self.lap[cut],
-                               self.counterfactual[cut], self.sent_at, self.first[cut])
+                               self.counterfactual[cut], self.sent_at, self.first[cut], self.reference[cut])
 
     @classmethod
     def from_transitions(cls, car: str, stream: str, seq: int, transitions: list,
@@ -318,7 +322,8 @@ class ExperienceBatch:
                    np.array([t.lap for t in ts], dtype=bool),
                    np.array([getattr(t, "counterfactual", False) for t in ts], dtype=bool),
                    sent_at,
-                   np.array([getattr(t, "first", False) for t in ts], dtype=bool))
+                   np.array([getattr(t, "first", False) for t in ts], dtype=bool),
+                   np.array([getattr(t, "reference", False) for t in ts], dtype=bool))
 
 
 _EXPERIENCE_FIELDS = ("car", "stream", "seq", "n", "obs_dim", "action_dim", "policy_version", "obs", "action",
@@ -345,13 +350,15 @@ def encode_experience(b: ExperienceBatch) -> bytes:
         "counterfactual": np.ascontiguousarray(b.counterfactual, U8).tobytes(),
         "first": np.ascontiguousarray(b.first, U8).tobytes(),
         "sent_at": float(b.sent_at),
+        # a racing car's only (a steering learner's field set is as it was)
+        **({"reference": np.ascontiguousarray(b.reference, U8).tobytes()} if action_dim > 1 else {}),
     })
 
 
 def decode_experience(payload: bytes, obs_dim: int | None = None, action_dim: int | None = None) -> ExperienceBatch:
     """Validate and decode an experience batch; `obs_dim` and `action_dim`, if given,
     must match (a steering learner refuses a racing car's batches, and the reverse)."""
-    m = _unpack(payload, MAX_EXPERIENCE_BYTES, "experience", _EXPERIENCE_FIELDS, optional=("first",))
+    m = _unpack(payload, MAX_EXPERIENCE_BYTES, "experience", _EXPERIENCE_FIELDS, optional=("first", "reference"))
     return _experience_from_map(m, obs_dim, action_dim)
 
 
@@ -380,7 +387,8 @@ def _experience_from_map(m: dict, obs_dim: int | None, action_dim: int | None) -
         _array(m, "next_obs", F32, n * d, finite=True).reshape(n, d),
         _flags(m, "terminal", n), _flags(m, "intervened", n), _flags(m, "lap", n),
         _flags(m, "counterfactual", n), _float(m, "sent_at"),
-        _flags(m, "first", n) if "first" in m else None)
+        _flags(m, "first", n) if "first" in m else None,
+        _flags(m, "reference", n) if "reference" in m else None)
 
 
 # ---------------------------------------------------------------------------------------

@@ -305,3 +305,91 @@ def test_a_racing_cars_telemetry_carries_both_speeds_as_schema_2():
     m["schema"] = 1
     with pytest.raises(MessageError):
         decode_telemetry(msgpack.packb(m, use_bin_type=True))
+
+
+def test_the_raceline_action_is_asked_each_step_and_flagged_where_let_through(ring_race):
+    """Reference labels: the last candidate is the supervisor's own raceline action (pure
+    pursuit on the raceline at its profile); let through, its predicted transition is the
+    one flagged `reference`, and no other is."""
+    track, kernel = ring_race
+    sup = Supervisor(kernel, track)
+    stored = []
+    actor = Actor(_constant_racing_policy(0.0, 2.5), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=8, progress_per_m=1.25, predicted_labels=True,
+                              reference_labels=True, seed=0))
+    platform = SimPlatform(SimCar(track), seed=0)
+    for _ in range(5):
+        sensors = platform.sensors()
+        expected = sup.reference(sensors.pose, sensors.speed)
+        before = len(stored)
+        s = actor.step(sensors)
+        refs = [t for t in stored[before:] if t.reference]
+        assert len(refs) == 1 and refs[0].counterfactual and not refs[0].terminal
+        np.testing.assert_allclose(refs[0].action, expected, atol=1e-6)
+        assert refs[0].reward > 0
+        platform.drive(s.steering, s.speed)
+    assert expected[1] == pytest.approx(3.0)            # the ring's raceline profile
+
+
+def test_no_reference_without_a_raceline_or_at_one_speed(ring_race):
+    from kernels.params import KernelParams
+
+    track, kernel = ring_race
+    plain = Track("ring-race", track.free, track.resolution, track.origin, track.centerline, track.widths)
+    assert plain.raceline_path is None
+    assert Supervisor(kernel, plain).reference((0.0, 0.0, 0.0), 2.0) is None
+    fixed = build_kernel(track, KernelParams.paper(cells_per_m=20, headings=32, modes=5))
+    assert Supervisor(fixed, track).reference((0.0, 0.0, 0.0), 2.0) is None
+
+
+def test_reference_flags_cross_the_wire_for_a_racing_car_only():
+    import msgpack
+    n = 3
+    batch = ExperienceBatch("car0", "0" * 16, 0, np.zeros(n, np.int64), np.zeros((n, RACE_OBS_SIZE), np.float32),
+                            np.zeros((n, 2), np.float32), np.zeros(n, np.float32),
+                            np.zeros((n, RACE_OBS_SIZE), np.float32), np.zeros(n, bool), np.zeros(n, bool),
+                            np.zeros(n, bool), np.ones(n, bool), reference=np.array([False, True, False]))
+    back = decode_experience(encode_experience(batch), RACE_OBS_SIZE, 2)
+    assert back.reference.tolist() == [False, True, False]
+    assert back.slice(1, 2).reference.tolist() == [True]
+    m = msgpack.unpackb(encode_experience(batch))
+    del m["reference"]                                  # a racing car from before reference labels
+    assert not decode_experience(msgpack.packb(m, use_bin_type=True), RACE_OBS_SIZE, 2).reference.any()
+    steering = ExperienceBatch("car0", "0" * 16, 0, np.zeros(n, np.int64), np.zeros((n, 20), np.float32),
+                               np.zeros((n, 1), np.float32), np.zeros(n, np.float32), np.zeros((n, 20), np.float32),
+                               np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool))
+    assert "reference" not in msgpack.unpackb(encode_experience(steering))     # its field set as it was
+
+
+def test_the_reference_pull_takes_the_actor_to_the_reference_action_and_is_kept_in_checkpoints(tmp_path):
+    """Reference transitions go into replay and into their own buffer; with a reference
+    weight the actor moves to their actions (the critics alone say nothing here: every
+    reward is 0), without one it does not; a checkpoint keeps them."""
+    from learner.td3 import load_checkpoint, save_checkpoint
+    from learner.trainer import Trainer
+
+    target = np.array([0.2, 3.2])           # (rad, m/s)
+    rng = np.random.default_rng(0)
+    moved = {}
+    for weight in (0.0, 3.0):
+        trainer = Trainer(TD3Config(obs_size=RACE_OBS_SIZE, speeds=SPEEDS, learning_starts=10, batch_size=32,
+                                    reference_weight=weight, seed=0))
+        obs = rng.uniform(0, 1, (64, RACE_OBS_SIZE)).astype(np.float32)
+        n = len(obs)
+        trainer.store(ExperienceBatch("car0", "0" * 16, 0, np.zeros(n, np.int64), obs, np.tile(target, (n, 1)),
+                                      np.zeros(n, np.float32), obs, np.zeros(n, bool), np.zeros(n, bool),
+                                      np.zeros(n, bool), np.ones(n, bool), reference=np.ones(n, bool)))
+        assert len(trainer.replay) == n
+        assert (trainer.references is None) == (weight == 0)
+        trainer.train(300)
+        moved[weight] = np.abs(np.array([trainer.agent.act(o) for o in obs[:8]]) - target).mean(axis=0)
+    assert (moved[3.0] < 0.3 * moved[0.0]).all() and moved[3.0][0] < 0.05, moved
+    save_checkpoint(tmp_path / "c.pt", trainer.agent, trainer.replay, references=trainer.references)
+    back = Trainer(trainer.config, load_checkpoint(tmp_path / "c.pt"))
+    np.testing.assert_array_equal(back.references.column("action"), trainer.references.column("action"))
+
+
+def test_race_pulls_toward_the_raceline_and_its_baseline_does_not():
+    race, baseline = TrainConfig.from_recipe("race"), TrainConfig.from_recipe("race", baseline=True)
+    assert race.actor.reference_labels and race.td3.reference_weight > 0
+    assert not baseline.actor.reference_labels and baseline.td3.reference_weight == 0

@@ -77,6 +77,9 @@ class ActorConfig:
                                           # driven outcome (reward, next observation), beside the agent's -1
     predicted_labels: bool = False      # racing: each accepted candidate becomes a transition to the state the
                                         # supervisor's model predicts (vehicle/predicted_labels.py)
+    reference_labels: bool = False      # racing, with predicted_labels: also ask about the raceline's own action
+                                        # (Supervisor.reference); let through, its predicted transition is
+                                        # flagged `reference`, an action the learner pulls its actor toward
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
@@ -231,13 +234,18 @@ class Actor:
         next observation is never used).  Candidates drawn over the whole range teach the
         critic where the safe actions end, from states the car actually visited; those
         drawn near the agent's own action tell it when that action is only just safe,
-        which pushes the policy to the middle of the safe interval."""
+        which pushes the policy to the middle of the safe interval.  With reference labels
+        the last candidate is the raceline's own action (`Supervisor.reference`), a
+        predicted transition flagged `reference` where it is let through."""
         cfg = self.config
         k = cfg.counterfactuals
         candidates = self._candidates(action, k)
+        predicted = self.policy.racing and cfg.predicted_labels
+        ref = self.supervisor.reference(sensors.pose, sensors.speed) if predicted and cfg.reference_labels else None
+        if ref is not None:             # the last candidate
+            candidates, k = np.concatenate([candidates, [ref]]), k + 1
         # each label asks as if the heading were a little off (heading noise), or as it is
         offsets = self.rng.normal(0.0, cfg.label_heading_noise, k) if cfg.label_heading_noise > 0 else np.zeros(k)
-        predicted = self.policy.racing and cfg.predicted_labels
         if predicted:
             ok, states = self.supervisor.predict(sensors.pose, sensors.speed, sensors.steering, candidates, offsets)
             rejected = ~ok
@@ -263,19 +271,23 @@ class Actor:
                 self.adder(Transition(obs, a if racing else float(a), float(r), obs, True, bool(bad), False,
                                       self.policy.version, counterfactual=True, applied=float("nan")))
         if predicted and free.any():
-            self._predicted(sensors, obs, candidates[free], states[free])
+            reference = np.zeros(k, dtype=bool)
+            reference[-1] = ref is not None
+            self._predicted(sensors, obs, candidates[free], states[free], reference[free])
 
-    def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray) -> None:
-        """Accepted racing candidates as transitions to their predicted next states."""
+    def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray,
+                   reference: np.ndarray) -> None:
+        """Accepted racing candidates as transitions to their predicted next states (the
+        raceline's own action flagged `reference`)."""
         cfg = self.config
         r = self.policy.range
         nxt = self._predictor.observations(states, r.speeds[1], r.scale)
         reward = (self._predictor.progress(sensors.pose, states) - cfg.progress_floor_m) * cfg.progress_per_m
         self.stats.counterfactuals += len(actions)
         if self.adder is not None:
-            for a, rw, o in zip(actions, reward, nxt):
+            for a, rw, o, is_ref in zip(actions, reward, nxt, reference):
                 self.adder(Transition(obs, a, float(rw), o, False, False, False, self.policy.version,
-                                      counterfactual=True, applied=float("nan")))
+                                      counterfactual=True, reference=bool(is_ref), applied=float("nan")))
 
     def _candidates(self, action, k: int) -> np.ndarray:
         """k actions to ask the supervisor about: half near the agent's (with a spread),

@@ -827,6 +827,17 @@ class Supervisor:
                        self.config.braking_way, firsts)
         return (bool(out[0]), firsts[0]) if one else (out, firsts)
 
+    def reference(self, pose: tuple[float, float, float], speed: float) -> tuple[float, float] | None:
+        """The raceline's own action from `pose` at `speed`: pure pursuit on the raceline at
+        its profile (steering rad, speed target m/s), as the fallback drives it first; None
+        unless racing on a map with a raceline.  Nothing about the supervisor changes.  The
+        actor's reference labels (vehicle/actor.py) ask `predict` about it."""
+        if not self.racing or self.track.raceline_path is None:
+            return None
+        x, y, yaw = (float(v) for v in pose)
+        steer, target, _ = _fallback(x, y, yaw, float(speed), self._route, self.hint, self._p)
+        return float(steer), float(target)
+
     def progress_gain(self, pose: tuple[float, float, float], speed: float, steering: float, actions: np.ndarray,
                       seconds: float, heading_margin: float = 0.0) -> np.ndarray:
         """How much farther along the centerline (m) each action takes the car than pure
