@@ -331,6 +331,23 @@ def test_the_raceline_action_is_asked_each_step_and_flagged_where_let_through(ri
     assert expected[1] == pytest.approx(3.0)            # the ring's raceline profile
 
 
+def test_the_raceline_action_pulls_only_where_it_keeps_a_heading_margin(ring_race):
+    """With a reference margin, the raceline's action is flagged only if the supervisor
+    also lets it through with the heading that far off either way; where it does not,
+    the action is still an accepted candidate with its predicted transition."""
+    track, kernel = ring_race
+    flagged = {}
+    for margin in (0.0, 0.05, 1.2):
+        stored = []
+        actor = Actor(_constant_racing_policy(0.0, 2.5), Supervisor(kernel, track), stored.append,
+                      ActorConfig(exploration_noise=0.0, counterfactuals=8, progress_per_m=1.25, predicted_labels=True,
+                                  reference_labels=True, reference_margin=margin, seed=0))
+        actor.step(SimPlatform(SimCar(track), seed=0).sensors())
+        flagged[margin] = sum(t.reference for t in stored)
+        assert sum(t.counterfactual and not t.terminal for t in stored) >= 1
+    assert flagged == {0.0: 1, 0.05: 1, 1.2: 0}, flagged
+
+
 def test_no_reference_without_a_raceline_or_at_one_speed(ring_race):
     from kernels.params import KernelParams
 
@@ -391,5 +408,5 @@ def test_the_reference_pull_takes_the_actor_to_the_reference_action_and_is_kept_
 
 def test_race_pulls_toward_the_raceline_and_its_baseline_does_not():
     race, baseline = TrainConfig.from_recipe("race"), TrainConfig.from_recipe("race", baseline=True)
-    assert race.actor.reference_labels and race.td3.reference_weight > 0
+    assert race.actor.reference_labels and race.td3.reference_weight > 0 and race.actor.reference_margin > 0
     assert not baseline.actor.reference_labels and baseline.td3.reference_weight == 0

@@ -80,6 +80,8 @@ class ActorConfig:
     reference_labels: bool = False      # racing, with predicted_labels: also ask about the raceline's own action
                                         # (Supervisor.reference); let through, its predicted transition is
                                         # flagged `reference`, an action the learner pulls its actor toward
+    reference_margin: float = 0.0       # rad: ... and flagged only if also let through with the heading this far
+                                        # off either way (no pull where the raceline skims the supervisor's edge)
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
@@ -272,8 +274,15 @@ class Actor:
                                       self.policy.version, counterfactual=True, applied=float("nan")))
         if predicted and free.any():
             reference = np.zeros(k, dtype=bool)
-            reference[-1] = ref is not None
+            reference[-1] = ref is not None and free[-1] and self._clear_reference(sensors, candidates[-1])
             self._predicted(sensors, obs, candidates[free], states[free], reference[free])
+
+    def _clear_reference(self, sensors: Sensors, ref: np.ndarray) -> bool:
+        """Is the raceline's action also let through with the heading `reference_margin`
+        off either way?  Where the raceline passes a wall close, a policy that copies its
+        steering from the beams copies it with an error, and the pull would take it there."""
+        m = self.config.reference_margin
+        return m <= 0 or bool(self._accepts(sensors, np.array([ref, ref]), np.array([-m, m])).all())
 
     def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray,
                    reference: np.ndarray) -> None:
