@@ -32,15 +32,16 @@ RECIPES: dict[str, Recipe] = {
     "race": Recipe(
         "steering and speed under a racing kernel: progress above the lowest level's as the reward, the "
         "supervisor's rejections as labels (each asked with the heading a little off), its own action after an "
-        "intervention, predicted transitions for the candidates it accepts, a pull toward the raceline's own "
-        "action where it accepts that with a margin, and one-step returns",
+        "intervention, predicted transitions for the candidates it accepts, a pull toward the raceline's steering "
+        "at the fastest speed it accepts with a margin, and one-step returns",
         actor={"progress_per_m": 1.25, "progress_floor_m": 0.2, "counterfactuals": 32, "counterfactual_spread": 0.25,
                "label_heading_noise": 0.1, "supervisor_transitions": True, "predicted_labels": True,
-               "reference_labels": True, "reference_margin": 0.1},
+               "reference_labels": True, "reference_margin": 0.1, "reference_faster": 20, "reference_slower": 2,
+               "reference_step": 0.05, "reference_speed_margin": 0.3},
         # one-step returns (TD3's own): the predicted transitions are one step each, and n-step returns on the
         # driven ones alone valued the agent's own speed above every other (docs/racing.md)
         td3={"speeds": (2.0, 8.0), "obs_size": 22, "updates_per_step": 4.0, "policy_average": 0.001,
-             "smooth_spatial": 3.0, "reference_weight": 3.0}),
+             "smooth_spatial": 3.0, "reference_weight": 5.0}),
 }
 RACING = "race"         # the recipe whose policy picks speed too (a racing kernel's supervisor)
 

@@ -348,6 +348,67 @@ def test_the_raceline_action_pulls_only_where_it_keeps_a_heading_margin(ring_rac
     assert flagged == {0.0: 1, 0.05: 1, 1.2: 0}, flagged
 
 
+def test_faster_raceline_actions_pull_at_the_fastest_let_through(ring_race):
+    """With faster references, the raceline's steering is also asked at speeds a step of
+    the profile's apart up to the top speed; the one flagged is the fastest of those let
+    through with the heading margin."""
+    track, kernel = ring_race
+    margin, step = 0.05, 0.05
+    sup = Supervisor(kernel, track)
+    stored = []
+    actor = Actor(_constant_racing_policy(0.0, 2.5), sup, stored.append,
+                  ActorConfig(exploration_noise=0.0, counterfactuals=8, progress_per_m=1.25, predicted_labels=True,
+                              reference_labels=True, reference_margin=margin, reference_faster=10,
+                              reference_step=step, seed=0))
+    platform = SimPlatform(SimCar(track), seed=0)
+    picked = []
+    for _ in range(8):
+        sensors = platform.sensors()
+        before = len(stored)
+        s = actor.step(sensors)
+        steer, profile = sup.reference(sensors.pose, sensors.speed)     # as the step's check left it
+        speeds = np.unique(np.minimum(profile * (1.0 + step * np.arange(11)), SPEEDS[1]))
+        rows = np.stack([np.full(len(speeds), steer), speeds], axis=1)
+        args = (sensors.pose, sensors.speed, sensors.steering)
+        clear = np.flatnonzero(sup.accepts(*args, rows) & sup.accepts(*args, rows, np.full(len(rows), -margin))
+                               & sup.accepts(*args, rows, np.full(len(rows), margin)))
+        refs = [t for t in stored[before:] if t.reference]
+        assert len(refs) == (clear.size > 0)
+        if clear.size:
+            np.testing.assert_allclose(refs[0].action, rows[clear[-1]], atol=1e-6)
+            picked.append(speeds[clear[-1]] / profile)
+        platform.drive(s.steering, s.speed)
+    assert max(picked) > 1.0 + step / 2, picked          # faster than the profile
+
+
+@pytest.mark.parametrize("free, speed_margin, flagged", [
+    ([1, 1, 1, 1, 1, 0], 0.0, 4),         # the fastest let through
+    ([1, 1, 1, 1, 1, 0], 0.1, 3),         # less the margin: 3.2 m/s at most
+    ([1, 1, 1, 1, 1, 0], 0.3, 2),
+    ([1, 1, 1, 1, 1, 0], 0.5, 2),         # not under the profile's 3 m/s, which is let through
+    ([0, 0, 1, 1, 0, 0], 0.3, 2),         # none that far under: the slowest let through
+    ([1, 1, 0, 0, 0, 0], 0.1, 0),         # under the profile where it is not let through
+    ([1, 1, 1, 1, 1, 1], 0.3, 5),         # the top speed needs no margin
+    ([0, 0, 0, 0, 0, 0], 0.3, -1),
+])
+def test_the_flagged_reference_keeps_a_speed_margin_under_the_fastest_let_through(ring_race, free, speed_margin,
+                                                                                   flagged):
+    track, kernel = ring_race
+    actor = Actor(_constant_racing_policy(0.0, 2.5), Supervisor(kernel, track), None,
+                  ActorConfig(predicted_labels=True, reference_labels=True, reference_speed_margin=speed_margin))
+    refs = np.array([[0.1, v] for v in (2.7, 2.85, 3.0, 3.15, 3.3, SPEEDS[1])])
+    assert actor._flagged_reference(None, refs, np.array(free, bool), 3.0) == flagged
+
+
+def test_the_raceline_action_is_asked_at_slower_and_faster_speeds_within_the_range(ring_race):
+    track, kernel = ring_race
+    actor = Actor(_constant_racing_policy(0.0, 2.5), Supervisor(kernel, track), None,
+                  ActorConfig(reference_faster=3, reference_slower=2, reference_step=0.1))
+    np.testing.assert_allclose(actor._references(0.2, 3.0)[:, 1], [2.4, 2.7, 3.0, 3.3, SPEEDS[1]])
+    np.testing.assert_allclose(actor._references(0.2, 2.1)[:, 1], [SPEEDS[0], 2.1, 2.31, 2.52, 2.73])
+    assert (actor._references(0.2, 3.0)[:, 0] == 0.2).all()
+
+
 def test_no_reference_without_a_raceline_or_at_one_speed(ring_race):
     from kernels.params import KernelParams
 
@@ -409,4 +470,5 @@ def test_the_reference_pull_takes_the_actor_to_the_reference_action_and_is_kept_
 def test_race_pulls_toward_the_raceline_and_its_baseline_does_not():
     race, baseline = TrainConfig.from_recipe("race"), TrainConfig.from_recipe("race", baseline=True)
     assert race.actor.reference_labels and race.td3.reference_weight > 0 and race.actor.reference_margin > 0
+    assert race.actor.reference_faster > 0 and race.actor.reference_speed_margin > 0      # faster than the profile
     assert not baseline.actor.reference_labels and baseline.td3.reference_weight == 0

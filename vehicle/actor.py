@@ -82,6 +82,10 @@ class ActorConfig:
                                         # flagged `reference`, an action the learner pulls its actor toward
     reference_margin: float = 0.0       # rad: ... and flagged only if also let through with the heading this far
                                         # off either way (no pull where the raceline skims the supervisor's edge)
+    reference_faster: int = 0           # ... and at this many faster and slower speeds on the raceline's steering,
+    reference_slower: int = 0           # each reference_step x the profile's speed from the last (within the
+    reference_step: float = 0.05        # policy's range): the fastest let through, less reference_speed_margin
+    reference_speed_margin: float = 0.0  # (m/s), is the one flagged
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
@@ -237,15 +241,16 @@ class Actor:
         critic where the safe actions end, from states the car actually visited; those
         drawn near the agent's own action tell it when that action is only just safe,
         which pushes the policy to the middle of the safe interval.  With reference labels
-        the last candidate is the raceline's own action (`Supervisor.reference`), a
-        predicted transition flagged `reference` where it is let through."""
+        the last candidates are the raceline's own action (`Supervisor.reference`) and its
+        steering at other speeds, one of them a predicted transition flagged `reference`."""
         cfg = self.config
         k = cfg.counterfactuals
         candidates = self._candidates(action, k)
         predicted = self.policy.racing and cfg.predicted_labels
         ref = self.supervisor.reference(sensors.pose, sensors.speed) if predicted and cfg.reference_labels else None
-        if ref is not None:             # the last candidate
-            candidates, k = np.concatenate([candidates, [ref]]), k + 1
+        refs = None if ref is None else self._references(*ref)
+        if refs is not None:            # the last candidates
+            candidates, k = np.concatenate([candidates, refs]), k + len(refs)
         # each label asks as if the heading were a little off (heading noise), or as it is
         offsets = self.rng.normal(0.0, cfg.label_heading_noise, k) if cfg.label_heading_noise > 0 else np.zeros(k)
         if predicted:
@@ -274,15 +279,49 @@ class Actor:
                                       self.policy.version, counterfactual=True, applied=float("nan")))
         if predicted and free.any():
             reference = np.zeros(k, dtype=bool)
-            reference[-1] = ref is not None and free[-1] and self._clear_reference(sensors, candidates[-1])
+            if refs is not None:
+                j = self._flagged_reference(sensors, refs, free[k - len(refs):], ref[1])
+                if j >= 0:
+                    reference[k - len(refs) + j] = True
             self._predicted(sensors, obs, candidates[free], states[free], reference[free])
 
-    def _clear_reference(self, sensors: Sensors, ref: np.ndarray) -> bool:
-        """Is the raceline's action also let through with the heading `reference_margin`
-        off either way?  Where the raceline passes a wall close, a policy that copies its
-        steering from the beams copies it with an error, and the pull would take it there."""
-        m = self.config.reference_margin
-        return m <= 0 or bool(self._accepts(sensors, np.array([ref, ref]), np.array([-m, m])).all())
+    def _references(self, steer: float, speed: float) -> np.ndarray:
+        """The raceline's own action from here (`Supervisor.reference`: steering, the
+        profile's speed), and its steering at `reference_slower` slower and
+        `reference_faster` faster speeds: rows, slowest first, none twice, the others
+        within the policy's speed range.  The profile is a lap the supervisor mostly lets
+        through, not the fastest one: it corners at 4.45 m/s^2 where the tyres give 10.3,
+        and where the kernel holds more the supervisor lets more through (docs/racing.md)."""
+        cfg = self.config
+        lo, hi = self.policy.range.speeds
+        factors = 1.0 + cfg.reference_step * np.arange(-cfg.reference_slower, cfg.reference_faster + 1)
+        speeds = np.unique(np.clip(speed * factors, min(speed, lo), max(speed, hi)))
+        return np.stack([np.full(len(speeds), steer), speeds], axis=1)
+
+    def _flagged_reference(self, sensors: Sensors, refs: np.ndarray, free: np.ndarray, profile: float) -> int:
+        """Which of `refs` (slowest first) to pull toward, or -1.  Of those let through
+        (`free`), and also with the heading `reference_margin` off either way: the fastest
+        less `reference_speed_margin` (the slowest, if none is that much slower; the top
+        speed needs no margin), and slower than the `profile`'s speed only where that is
+        not let through.  A policy copies the raceline's steering from its beams with an
+        error, and its speed too: where the raceline passes a wall close, or at the
+        fastest the supervisor allows, that error is a crash once the supervisor is gone."""
+        cfg = self.config
+        ok = np.flatnonzero(free)
+        m = cfg.reference_margin
+        if m > 0 and ok.size:
+            both = self._accepts(sensors, np.repeat(refs[ok], 2, axis=0), np.tile([-m, m], ok.size))
+            ok = ok[both.reshape(-1, 2).all(axis=1)]
+        if ok.size == 0:
+            return -1
+        speeds = refs[ok, 1]
+        if speeds[-1] >= self.policy.range.speeds[1]:
+            return int(ok[-1])
+        under = ok[speeds <= speeds[-1] - cfg.reference_speed_margin]
+        j = under[-1] if under.size else ok[0]
+        if refs[j, 1] < profile and speeds[-1] >= profile:
+            j = ok[speeds >= profile][0]
+        return int(j)
 
     def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray,
                    reference: np.ndarray) -> None:
