@@ -36,7 +36,7 @@ CASES = {"paper": ("paper", {}),
          "fast without lap-time labels": ("fast", {"progress_labels": 0.0}),
          "fast": ("fast", {})}
 RACE_CASES = {"race without references": ("race", {"reference_labels": False}),
-              "race without faster references": ("race", {"reference_faster": 0}),
+              "race at the profile's speed alone": ("race", {"reference_faster": 0, "reference_slower": 0}),
               "race": ("race", {})}
 
 

@@ -85,7 +85,8 @@ class ActorConfig:
     reference_faster: int = 0           # ... and at this many faster and slower speeds on the raceline's steering,
     reference_slower: int = 0           # each reference_step x the profile's speed from the last (within the
     reference_step: float = 0.05        # policy's range): the fastest let through, less reference_speed_margin
-    reference_speed_margin: float = 0.0  # (m/s), is the one flagged
+    reference_speed_margin: float = 0.0  # (m/s; none at the top speed), is the one flagged, and under the profile's
+                                         # speed only where nothing at or over it is let through
     progress_labels: float = 0.0        # > 0: the other accepted candidates are labelled this x the model's
                                         # progress over pure pursuit's action / (speed x progress_horizon)
     progress_horizon: float = 2.0       # s: how far ahead that progress is predicted
@@ -295,15 +296,15 @@ class Actor:
         cfg = self.config
         lo, hi = self.policy.range.speeds
         factors = 1.0 + cfg.reference_step * np.arange(-cfg.reference_slower, cfg.reference_faster + 1)
-        speeds = np.unique(np.clip(speed * factors, min(speed, lo), max(speed, hi)))
+        speeds = np.unique(np.append(np.clip(speed * factors, lo, hi), speed))
         return np.stack([np.full(len(speeds), steer), speeds], axis=1)
 
     def _flagged_reference(self, sensors: Sensors, refs: np.ndarray, free: np.ndarray, profile: float) -> int:
         """Which of `refs` (slowest first) to pull toward, or -1.  Of those let through
         (`free`), and also with the heading `reference_margin` off either way: the fastest
         less `reference_speed_margin` (the slowest, if none is that much slower; the top
-        speed needs no margin), and slower than the `profile`'s speed only where that is
-        not let through.  A policy copies the raceline's steering from its beams with an
+        speed needs no margin), and slower than the `profile`'s speed only where nothing
+        at or over it is let through.  A policy copies the raceline's steering from its beams with an
         error, and its speed too: where the raceline passes a wall close, or at the
         fastest the supervisor allows, that error is a crash once the supervisor is gone."""
         cfg = self.config
@@ -326,7 +327,7 @@ class Actor:
     def _predicted(self, sensors: Sensors, obs: np.ndarray, actions: np.ndarray, states: np.ndarray,
                    reference: np.ndarray) -> None:
         """Accepted racing candidates as transitions to their predicted next states (the
-        raceline's own action flagged `reference`)."""
+        reference row `_flagged_reference` picks flagged `reference`)."""
         cfg = self.config
         r = self.policy.range
         nxt = self._predictor.observations(states, r.speeds[1], r.scale)
