@@ -32,6 +32,8 @@ from shared.jit import jit
 from shared.vehicle_model import INTEGRATORS
 
 
+_MAX_PHYSICS_STEPS = 10_000     # physics steps a period: beyond, a header is absurd (and a float ratio overflows)
+
 @dataclass(frozen=True)
 class KernelParams:
     cells_per_m: int = 40
@@ -87,8 +89,8 @@ class KernelParams:
             if self.max_steer == 0 and self.modes > 1:
                 problems.append("max_steer must be > 0 with more than one mode")
             ratio = self.period / self.physics_dt
-            if not problems and (ratio < 1 or abs(ratio - round(ratio)) > 1e-9):
-                problems.append("period must be a whole multiple of physics_dt")
+            if not problems and not (1 <= ratio <= _MAX_PHYSICS_STEPS and abs(ratio - round(ratio)) <= 1e-9):
+                problems.append(f"period must be a whole multiple of physics_dt, at most {_MAX_PHYSICS_STEPS} of them")
         if not (isinstance(self.checks, int) and 1 <= self.checks <= max(1, self.physics_steps)):
             problems.append(f"checks must be a whole number in 1..{self.physics_steps}, got {self.checks!r}")
         if not problems and not (isinstance(self.decisions, int) and self.decisions >= 0

@@ -238,6 +238,14 @@ def test_bad_kernel_files_are_refused_with_one_clear_message(tmp_path):
         load_kernel(tmp_path / "missing.kernel")
 
 
+@pytest.mark.parametrize("period", [1e308, float("inf"), 0.005, 0.105])
+def test_kernel_parameters_refuse_a_period_that_is_not_a_whole_number_of_physics_steps(period):
+    """A header's period of 1e308 s once overflowed the check itself (found by the fuzzer)."""
+    with pytest.raises(InputError, match="period") as e:
+        KernelParams(cells_per_m=10, headings=8, modes=3, period=period)
+    assert "\n" not in str(e.value)
+
+
 # ------------------------------------------------------------------- commands
 def _viable(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "viable", *args], capture_output=True, text=True, timeout=300)
