@@ -34,6 +34,7 @@ from shared.vehicle_model import INTEGRATORS
 
 _MAX_PHYSICS_STEPS = 10_000     # physics steps a period: beyond, a header is absurd (and a float ratio overflows)
 
+
 @dataclass(frozen=True)
 class KernelParams:
     cells_per_m: int = 40

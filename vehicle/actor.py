@@ -249,8 +249,8 @@ class Actor:
         candidates = self._candidates(action, k)
         predicted = self.policy.racing and cfg.predicted_labels
         ref = self.supervisor.reference(sensors.pose, sensors.speed) if predicted and cfg.reference_labels else None
-        refs = None if ref is None else self._references(*ref)
-        if refs is not None:            # the last candidates
+        if ref is not None:             # the last candidates
+            refs = self._references(*ref)
             candidates, k = np.concatenate([candidates, refs]), k + len(refs)
         # each label asks as if the heading were a little off (heading noise), or as it is
         offsets = self.rng.normal(0.0, cfg.label_heading_noise, k) if cfg.label_heading_noise > 0 else np.zeros(k)
@@ -280,7 +280,7 @@ class Actor:
                                       self.policy.version, counterfactual=True, applied=float("nan")))
         if predicted and free.any():
             reference = np.zeros(k, dtype=bool)
-            if refs is not None:
+            if ref is not None:
                 j = self._flagged_reference(sensors, refs, free[k - len(refs):], ref[1])
                 if j >= 0:
                     reference[k - len(refs) + j] = True
@@ -304,9 +304,10 @@ class Actor:
         (`free`), and also with the heading `reference_margin` off either way: the fastest
         less `reference_speed_margin` (the slowest, if none is that much slower; the top
         speed needs no margin), and slower than the `profile`'s speed only where nothing
-        at or over it is let through.  A policy copies the raceline's steering from its beams with an
-        error, and its speed too: where the raceline passes a wall close, or at the
-        fastest the supervisor allows, that error is a crash once the supervisor is gone."""
+        at or over it is let through.  A policy copies the raceline's steering from its
+        beams with an error, and its speed too: where the raceline passes a wall close, or
+        at the fastest the supervisor allows, that error is a crash once the supervisor is
+        gone."""
         cfg = self.config
         ok = np.flatnonzero(free)
         m = cfg.reference_margin
