@@ -8,7 +8,8 @@ The simulated car drives the built-in track (or --map) under the supervisor with
 untrained policy (straight ahead plus exploration: the supervisor does much of the
 steering, as early in training; racing: the middle of the speed range); each `step`
 call is timed with perf_counter.  Prints one JSON object: per recipe, the median and
-99th percentile in ms, and the supervisor checks per step.
+99th percentile in ms, and the supervisor rows per step (one `check` is a row, a batch
+of n candidates n).
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ RACE_CASES = {"race without references": ("race", {"reference_labels": False}),
 
 
 class CountingSupervisor:
+    """The supervisor, counting the rows it is asked about (a check, or each action of a batch)."""
+
     def __init__(self, supervisor):
         self.supervisor, self.calls = supervisor, 0
 
@@ -88,7 +91,7 @@ def main() -> None:
         ms = np.asarray(times) * 1e3
         out["recipes"][name] = {"step_ms_p50": round(float(np.percentile(ms, 50)), 3),
                                 "step_ms_p99": round(float(np.percentile(ms, 99)), 3),
-                                "supervisor_checks_per_step": round(supervisor.calls / args.steps, 1)}
+                                "supervisor_rows_per_step": round(supervisor.calls / args.steps, 1)}
     print(json.dumps(out))
 
 

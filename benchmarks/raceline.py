@@ -24,7 +24,7 @@ import numpy as np
 
 from shared.track import load_track
 from tracks import MAPS_DIR, PAPER_MAPS
-from vehicle.drivers import make_driver
+from vehicle.drivers import RacelineDriver
 from vehicle.sim import SimCar
 from vehicle.sim.drive import drive
 from vehicle.supervisor import supervisor_for
@@ -33,8 +33,7 @@ TRACKS = {**{m: f"{m}/{m}.yaml" for m in PAPER_MAPS}, "BrandsHatch": "BrandsHatc
 
 
 def bench(track, laps: int, faster: float = 1.0, supervisor=None) -> dict:
-    driver = make_driver("raceline", track)
-    driver.profile = np.minimum(driver.profile * faster, driver.profile.max())
+    driver = RacelineDriver(track, faster=faster)
     profile = float(np.sum(np.diff(driver.pp.arc) / driver.profile))
     result = drive(SimCar(track), driver, int((laps + 1.5) * profile / 0.1), seed=0, supervisor=supervisor)
     driven = result["lap_times_s"][1:laps + 1]

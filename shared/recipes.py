@@ -36,7 +36,7 @@ RECIPES: dict[str, Recipe] = {
         "at the fastest speed it accepts with a margin, and one-step returns",
         actor={"progress_per_m": 1.25, "progress_floor_m": 0.2, "counterfactuals": 32, "counterfactual_spread": 0.25,
                "label_heading_noise": 0.1, "supervisor_transitions": True, "predicted_labels": True,
-               "reference_labels": True, "reference_margin": 0.1, "reference_faster": 20, "reference_slower": 2,
+               "reference_labels": True, "reference_margin": 0.1, "reference_faster": 20, "reference_slower": 1,
                "reference_step": 0.05, "reference_speed_margin": 0.3},
         # one-step returns (TD3's own): the predicted transitions are one step each, and n-step returns on the
         # driven ones alone valued the agent's own speed above every other (docs/racing.md)

@@ -471,4 +471,5 @@ def test_race_pulls_toward_the_raceline_and_its_baseline_does_not():
     race, baseline = TrainConfig.from_recipe("race"), TrainConfig.from_recipe("race", baseline=True)
     assert race.actor.reference_labels and race.td3.reference_weight > 0 and race.actor.reference_margin > 0
     assert race.actor.reference_faster > 0 and race.actor.reference_speed_margin > 0      # faster than the profile
+    assert 0 < race.actor.reference_slower * race.actor.reference_step <= 0.05 + 1e-9    # 10 % under cost f1_gbr
     assert not baseline.actor.reference_labels and baseline.td3.reference_weight == 0

@@ -96,13 +96,16 @@ class RacelineDriver(PurePursuitDriver):
     ahead of the car, so it brakes for a corner before it reaches it.  From the start
     line, which lies on the centerline, it joins the raceline at no more than
     `settle_speed` until it is within `settle_m` of it and heads along it (within
-    `settle_rad`): pure pursuit overshoots at racing speed."""
+    `settle_rad`): pure pursuit overshoots at racing speed.  `faster` scales the profile
+    (at most its top speed): how much faster than the profile a car can go."""
 
     def __init__(self, track: Track, lookahead: float = RACE_LOOKAHEAD, gain: float = RACE_GAIN,
-                 lead: float = RACE_LEAD, settle_m: float = 0.1, settle_rad: float = 0.1, settle_speed: float = 3.0):
+                 lead: float = RACE_LEAD, settle_m: float = 0.1, settle_rad: float = 0.1, settle_speed: float = 3.0,
+                 faster: float = 1.0):
         if track.raceline_path is None:
             raise InputError(track.name, "has no raceline to drive (a <map>_raceline.csv beside it, or --raceline)")
-        path, arc, self.profile = track.raceline_path
+        path, arc, profile = track.raceline_path
+        self.profile = profile if faster == 1.0 else np.minimum(profile * faster, profile.max())
         self.pp = PurePursuit(track, lookahead, path=(path, arc), gain=gain)
         self.lead, self.settle_m, self.settle_rad, self.settle_speed = lead, settle_m, settle_rad, settle_speed
         self.joined = False
