@@ -409,6 +409,15 @@ def test_the_raceline_action_is_asked_at_slower_and_faster_speeds_within_the_ran
     assert (actor._references(0.2, 3.0)[:, 0] == 0.2).all()
 
 
+def test_without_other_speeds_the_reference_is_the_raceline_action_alone(ring_race):
+    """No faster or slower speeds: the one row is the raceline's action as it is, even
+    where its profile is under the policy's range (no clipped row beside it)."""
+    track, kernel = ring_race
+    actor = Actor(_constant_racing_policy(0.0, 2.5), Supervisor(kernel, track), None, ActorConfig())
+    np.testing.assert_array_equal(actor._references(0.2, 1.5), [[0.2, 1.5]])
+    np.testing.assert_array_equal(actor._references(-0.1, 3.0), [[-0.1, 3.0]])
+
+
 def test_no_reference_without_a_raceline_or_at_one_speed(ring_race):
     from kernels.params import KernelParams
 

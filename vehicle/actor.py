@@ -295,8 +295,9 @@ class Actor:
         and where the kernel holds more the supervisor lets more through (docs/racing.md)."""
         cfg = self.config
         lo, hi = self.policy.range.speeds
-        factors = 1.0 + cfg.reference_step * np.arange(-cfg.reference_slower, cfg.reference_faster + 1)
-        speeds = np.unique(np.append(np.clip(speed * factors, lo, hi), speed))
+        k = np.arange(-cfg.reference_slower, cfg.reference_faster + 1)
+        others = np.clip(speed * (1.0 + cfg.reference_step * k[k != 0]), lo, hi)
+        speeds = np.unique(np.append(others, speed))
         return np.stack([np.full(len(speeds), steer), speeds], axis=1)
 
     def _flagged_reference(self, sensors: Sensors, refs: np.ndarray, free: np.ndarray, profile: float) -> int:

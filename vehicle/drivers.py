@@ -105,7 +105,7 @@ class RacelineDriver(PurePursuitDriver):
         if track.raceline_path is None:
             raise InputError(track.name, "has no raceline to drive (a <map>_raceline.csv beside it, or --raceline)")
         path, arc, profile = track.raceline_path
-        self.profile = profile if faster == 1.0 else np.minimum(profile * faster, profile.max())
+        self.profile = np.minimum(profile * faster, profile.max())
         self.pp = PurePursuit(track, lookahead, path=(path, arc), gain=gain)
         self.lead, self.settle_m, self.settle_rad, self.settle_speed = lead, settle_m, settle_rad, settle_speed
         self.joined = False
